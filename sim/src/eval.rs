@@ -1,0 +1,225 @@
+//! Running episodes and summarising them: win rate with its Wilson interval, simultaneous
+//! lock times, rewards and separation violations.
+
+use crate::config::{Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
+use crate::policy::{
+    EvaderParams, RandomPolicy, ScriptedEvader, ScriptedSearcher, UavPolicy, UgvPolicy,
+};
+use crate::world::{STREAM_UAV_POLICY, STREAM_UGV_POLICY, World};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// A policy named on the command line.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PolicySpec {
+    Random,
+    Scripted,
+}
+
+impl std::str::FromStr for PolicySpec {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "random" => Ok(PolicySpec::Random),
+            "scripted" => Ok(PolicySpec::Scripted),
+            other => Err(format!(
+                "unknown policy `{other}`: expected `random` or `scripted` (checkpoints arrive with the learner)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for PolicySpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PolicySpec::Random => "random",
+            PolicySpec::Scripted => "scripted",
+        })
+    }
+}
+
+impl PolicySpec {
+    pub fn uav_policy(&self, seed: u64) -> Box<dyn UavPolicy> {
+        match self {
+            PolicySpec::Random => Box::new(RandomPolicy::new(seed, STREAM_UAV_POLICY)),
+            PolicySpec::Scripted => Box::new(ScriptedSearcher::default()),
+        }
+    }
+    pub fn ugv_policy(&self, seed: u64) -> Box<dyn UgvPolicy> {
+        match self {
+            PolicySpec::Random => Box::new(RandomPolicy::new(seed, STREAM_UGV_POLICY)),
+            PolicySpec::Scripted => Box::new(ScriptedEvader::new(
+                seed,
+                STREAM_UGV_POLICY,
+                EvaderParams::default(),
+            )),
+        }
+    }
+}
+
+/// What one episode came to.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EpisodeOutcome {
+    pub seed: u64,
+    pub win: bool,
+    /// Start times of every simultaneous lock event, seconds.
+    pub lock_times: Vec<f64>,
+    pub team_reward: f64,
+    pub uav_separation_pair_steps: u64,
+    pub ugv_separation_pair_steps: u64,
+}
+
+/// Plays one full episode of `scenario` on `seed`. `observe` sees the world before every
+/// step with the actions about to be applied, and once more at the end with `None`.
+pub fn run_episode_with(
+    scenario: &Scenario,
+    seed: u64,
+    uav: &mut dyn UavPolicy,
+    ugv: &mut dyn UgvPolicy,
+    mut observe: impl FnMut(&World, Option<(&[f32], &[f32])>),
+) -> EpisodeOutcome {
+    let mut world = World::new(scenario, seed);
+    uav.reset(&world);
+    ugv.reset(&world);
+    let mut ua = vec![0.0f32; scenario.uav.count * UAV_ACT_DIM];
+    let mut ga = vec![0.0f32; scenario.ugv.count * UGV_ACT_DIM];
+    while !world.done() {
+        uav.act(&world, world.uav_obs(), &mut ua);
+        ugv.act(&world, world.ugv_obs(), &mut ga);
+        observe(&world, Some((&ua, &ga)));
+        world.step(&ua, &ga);
+    }
+    observe(&world, None);
+    let c = world.counters();
+    EpisodeOutcome {
+        seed,
+        win: world.uav_win(),
+        lock_times: world.lock_events().to_vec(),
+        team_reward: c.team_reward,
+        uav_separation_pair_steps: c.uav_separation_pair_steps,
+        ugv_separation_pair_steps: c.ugv_separation_pair_steps,
+    }
+}
+
+pub fn run_episode(
+    scenario: &Scenario,
+    seed: u64,
+    uav: &PolicySpec,
+    ugv: &PolicySpec,
+) -> EpisodeOutcome {
+    let mut u = uav.uav_policy(seed);
+    let mut g = ugv.ugv_policy(seed);
+    run_episode_with(scenario, seed, u.as_mut(), g.as_mut(), |_, _| {})
+}
+
+/// Runs episodes on seeds `seed0, seed0 + 1, …` on all cores. `progress` is called with
+/// the number of finished episodes after each one (from any thread).
+pub fn evaluate(
+    scenario: &Scenario,
+    uav: &PolicySpec,
+    ugv: &PolicySpec,
+    episodes: u64,
+    seed0: u64,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Vec<EpisodeOutcome> {
+    let done = AtomicU64::new(0);
+    (0..episodes)
+        .into_par_iter()
+        .map(|k| {
+            let out = run_episode(scenario, seed0.wrapping_add(k), uav, ugv);
+            progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+            out
+        })
+        .collect()
+}
+
+/// The 95% Wilson score interval of `wins` successes in `n` trials.
+pub fn wilson_interval(wins: u64, n: u64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let n_f = n as f64;
+    let p = wins as f64 / n_f;
+    let z2 = z * z;
+    let denom = 1.0 + z2 / n_f;
+    let centre = (p + z2 / (2.0 * n_f)) / denom;
+    let half = z / denom * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// The summary `usg eval` prints; `--json` prints exactly this object.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalSummary {
+    pub scenario: String,
+    pub uav_policy: String,
+    pub ugv_policy: String,
+    pub seed0: u64,
+    pub episodes: u64,
+    pub wins: u64,
+    pub win_rate: f64,
+    /// 95% Wilson interval of the win rate, [lo, hi].
+    pub win_ci: [f64; 2],
+    /// Mean start time of the 1st, 2nd and 3rd simultaneous lock over the episodes that
+    /// reach it, seconds; null where no episode does.
+    pub lock_times: [Option<f64>; 3],
+    /// How many episodes reach the 1st, 2nd and 3rd simultaneous lock.
+    pub lock_counts: [u64; 3],
+    /// Mean over episodes of the summed team reward.
+    pub mean_team_reward: f64,
+    /// Mean over episodes of the UAV pair-steps closer than the separation.
+    pub mean_uav_separation_violations: f64,
+    /// The same for the UGVs.
+    pub mean_ugv_separation_violations: f64,
+}
+
+impl EvalSummary {
+    pub fn from_outcomes(
+        scenario: &Scenario,
+        uav: &PolicySpec,
+        ugv: &PolicySpec,
+        seed0: u64,
+        outcomes: &[EpisodeOutcome],
+    ) -> Self {
+        let n = outcomes.len() as u64;
+        let wins = outcomes.iter().filter(|o| o.win).count() as u64;
+        let nf = (n.max(1)) as f64;
+        let mut lock_times = [None; 3];
+        let mut lock_counts = [0u64; 3];
+        for k in 0..3 {
+            let reached: Vec<f64> = outcomes
+                .iter()
+                .filter_map(|o| o.lock_times.get(k).copied())
+                .collect();
+            lock_counts[k] = reached.len() as u64;
+            if !reached.is_empty() {
+                lock_times[k] = Some(reached.iter().sum::<f64>() / reached.len() as f64);
+            }
+        }
+        let (lo, hi) = wilson_interval(wins, n);
+        EvalSummary {
+            scenario: scenario.name.clone(),
+            uav_policy: uav.to_string(),
+            ugv_policy: ugv.to_string(),
+            seed0,
+            episodes: n,
+            wins,
+            win_rate: if n == 0 { 0.0 } else { wins as f64 / n as f64 },
+            win_ci: [lo, hi],
+            lock_times,
+            lock_counts,
+            mean_team_reward: outcomes.iter().map(|o| o.team_reward).sum::<f64>() / nf,
+            mean_uav_separation_violations: outcomes
+                .iter()
+                .map(|o| o.uav_separation_pair_steps as f64)
+                .sum::<f64>()
+                / nf,
+            mean_ugv_separation_violations: outcomes
+                .iter()
+                .map(|o| o.ugv_separation_pair_steps as f64)
+                .sum::<f64>()
+                / nf,
+        }
+    }
+}

@@ -1,0 +1,792 @@
+//! One copy of the confrontation: six UAV searchers against two UGVs on a bounded plane.
+//!
+//! Everything here follows `docs/scenario.md`; the short version:
+//!
+//! * kinematics: the unicycle of eq. (1), integrated exactly over each step of ΔT for the
+//!   turn rate held constant during the step (the vehicle moves on an arc of radius v/ω);
+//! * boundary: a wall with specular reflection — a vehicle that would leave the arena is
+//!   mirrored back inside and its heading mirrored, and that step counts as a wall contact;
+//! * sensing: the UAV group shares what any member's footprint sees (the paper's fully
+//!   connected group); each UGV senses the UAVs within its counter-reconnaissance range
+//!   (shared between the UGVs only in scenario 2);
+//! * lock: a UGV is locked while some UAV is within the lock radius; a simultaneous lock
+//!   event starts when every UGV becomes locked at once (with a re-arm time);
+//! * rewards: a team (whole) reward, a member reward per UAV, a reward per UGV.
+
+use crate::config::{Scenario, UAV_ACT_DIM, UGV_ACT_DIM, UGV_SENSED_SLOTS};
+use crate::rng::Rng;
+use nalgebra::Vector2;
+use std::f64::consts::{PI, TAU};
+
+pub type V2 = Vector2<f64>;
+
+/// Distance scale of the squashed distance d/(d + D) in UAV observations, metres: fine
+/// resolution near the lock radius, still monotone across the arena.
+pub const OBS_DISTANCE_SCALE: f64 = 20.0;
+/// Age at which the group's information on a UGV counts as fully stale, seconds.
+pub const OBS_MEMORY_S: f64 = 30.0;
+/// Random stream ids: the environment and each side's policy draw from separate streams.
+pub const STREAM_ENV: u64 = 0;
+pub const STREAM_UAV_POLICY: u64 = 1;
+pub const STREAM_UGV_POLICY: u64 = 2;
+
+/// State of one vehicle. `turn_rate` and `speed` are the values applied during the last
+/// step (for a recording: the ones applied from this step to the next).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Vehicle {
+    /// Position, metres.
+    pub pos: V2,
+    /// Course ψ, radians in (−π, π].
+    pub heading: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// Turn rate ω, rad/s.
+    pub turn_rate: f64,
+}
+
+impl Vehicle {
+    pub fn velocity(&self) -> V2 {
+        V2::new(self.heading.cos(), self.heading.sin()) * self.speed
+    }
+}
+
+/// What the UAV group knows of one UGV.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intel {
+    /// Some UAV's footprint covers the UGV at this step.
+    pub detected: bool,
+    /// Step at which it was last detected, if ever.
+    pub last_seen_step: Option<u32>,
+    /// Position when last detected, metres.
+    pub last_pos: V2,
+    /// Velocity when last detected, m/s.
+    pub last_vel: V2,
+}
+
+/// The result of one [`World::step`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInfo {
+    /// The team (whole) reward of this step.
+    pub team_reward: f32,
+    /// A simultaneous lock event started at this step.
+    pub lock_event: bool,
+    /// The episode is over (its last step was this one).
+    pub done: bool,
+}
+
+/// Per-episode counters, for evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EpisodeCounters {
+    /// Sum of the team reward over the episode so far.
+    pub team_reward: f64,
+    /// Sum over steps of the number of UAV pairs closer than the separation.
+    pub uav_separation_pair_steps: u64,
+    /// The same for UGV pairs.
+    pub ugv_separation_pair_steps: u64,
+    /// Steps at which some UAV was reflected by the wall (summed over UAVs).
+    pub uav_wall_contacts: u64,
+    /// The same for UGVs.
+    pub ugv_wall_contacts: u64,
+    /// Steps with at least one UGV locked.
+    pub steps_any_locked: u64,
+    /// Steps with every UGV locked.
+    pub steps_all_locked: u64,
+}
+
+#[derive(Clone, Debug)]
+pub struct World {
+    sc: Scenario,
+    rng: Rng,
+    seed: u64,
+    step: u32,
+    uavs: Vec<Vehicle>,
+    ugvs: Vec<Vehicle>,
+    uav_cs: Vec<(f64, f64)>,
+    ugv_cs: Vec<(f64, f64)>,
+    intel: Vec<Intel>,
+    /// Per UGV, a bit mask of the UAVs it knows about at this step.
+    ugv_sensed: Vec<u32>,
+    locked: Vec<bool>,
+    /// Distance UAV i – UGV j at index i * n_ugv + j.
+    dist: Vec<f64>,
+    uav_wall: Vec<bool>,
+    ugv_wall: Vec<bool>,
+    uav_sep_violation: Vec<bool>,
+    ugv_sep_violation: Vec<bool>,
+    /// Nearest other UAV of each UAV, as (index, distance).
+    uav_nearest: Vec<Option<(usize, f64)>>,
+    /// UAV pairs closer than the separation at this step.
+    uav_pairs_now: u64,
+    /// Shaping memory: per UAV, (UGV index, distance to its last-known position).
+    member_track: Vec<Option<(usize, f64)>>,
+    /// Shaping memory: per UGV, (UAV index, distance).
+    ugv_track: Vec<Option<(usize, f64)>>,
+    all_locked_prev: bool,
+    last_event_step: Option<u32>,
+    lock_events: Vec<f64>,
+    counters: EpisodeCounters,
+    uav_obs: Vec<f32>,
+    ugv_obs: Vec<f32>,
+    member_reward: Vec<f32>,
+    ugv_reward: Vec<f32>,
+}
+
+#[inline]
+fn wrap_angle(a: f64) -> f64 {
+    let mut a = a % TAU;
+    if a > PI {
+        a -= TAU;
+    } else if a <= -PI {
+        a += TAU;
+    }
+    a
+}
+
+/// A non-finite action component counts as 0; a finite one is clamped to [-1, 1].
+#[inline]
+fn sanitize(a: f32) -> f64 {
+    if a.is_finite() {
+        (a as f64).clamp(-1.0, 1.0)
+    } else {
+        0.0
+    }
+}
+
+/// The turn rate, rad/s, that a UAV action value commands.
+#[inline]
+pub fn uav_command(sc: &Scenario, a: f32) -> f64 {
+    sanitize(a) * sc.uav.max_turn_rate
+}
+
+/// The (turn rate rad/s, speed m/s) that a UGV's two action values command.
+#[inline]
+pub fn ugv_command(sc: &Scenario, turn: f32, speed: f32) -> (f64, f64) {
+    let g = &sc.ugv;
+    let s = (sanitize(speed) + 1.0) * 0.5;
+    (
+        sanitize(turn) * g.max_turn_rate,
+        g.min_speed + s * (g.max_speed - g.min_speed),
+    )
+}
+
+/// Integrates eq. (1) over `dt` with the turn rate held constant: exact on the arc.
+#[inline]
+pub fn integrate_unicycle(v: &mut Vehicle, dt: f64) {
+    let (s0, c0) = v.heading.sin_cos();
+    let w = v.turn_rate;
+    let h1 = v.heading + w * dt;
+    if w.abs() > 1e-9 {
+        let (s1, c1) = h1.sin_cos();
+        let r = v.speed / w;
+        v.pos.x += r * (s1 - s0);
+        v.pos.y += r * (c0 - c1);
+    } else {
+        v.pos.x += v.speed * c0 * dt;
+        v.pos.y += v.speed * s0 * dt;
+    }
+    v.heading = wrap_angle(h1);
+}
+
+/// Specular reflection at the walls of [0, w] × [0, h]. Returns whether it touched one.
+#[inline]
+fn reflect(v: &mut Vehicle, w: f64, h: f64) -> bool {
+    let mut hit = false;
+    if v.pos.x < 0.0 {
+        v.pos.x = (-v.pos.x).min(w);
+        v.heading = PI - v.heading;
+        hit = true;
+    } else if v.pos.x > w {
+        v.pos.x = (2.0 * w - v.pos.x).max(0.0);
+        v.heading = PI - v.heading;
+        hit = true;
+    }
+    if v.pos.y < 0.0 {
+        v.pos.y = (-v.pos.y).min(h);
+        v.heading = -v.heading;
+        hit = true;
+    } else if v.pos.y > h {
+        v.pos.y = (2.0 * h - v.pos.y).max(0.0);
+        v.heading = -v.heading;
+        hit = true;
+    }
+    if hit {
+        v.heading = wrap_angle(v.heading);
+    }
+    hit
+}
+
+/// `rel` rotated into the body frame of a vehicle with heading cos/sin `cs`:
+/// (forward, left).
+#[inline]
+fn body(rel: V2, cs: (f64, f64)) -> (f64, f64) {
+    let (c, s) = cs;
+    (rel.x * c + rel.y * s, -rel.x * s + rel.y * c)
+}
+
+impl World {
+    /// A world for `scenario`, reset for `seed`. The scenario must be valid
+    /// ([`Scenario::validate`]); every constructor of a `Scenario` from text checks it.
+    pub fn new(scenario: &Scenario, seed: u64) -> Self {
+        let nu = scenario.uav.count;
+        let ng = scenario.ugv.count;
+        let zero = Vehicle {
+            pos: V2::zeros(),
+            heading: 0.0,
+            speed: 0.0,
+            turn_rate: 0.0,
+        };
+        let mut w = World {
+            sc: scenario.clone(),
+            rng: Rng::new(seed, STREAM_ENV),
+            seed,
+            step: 0,
+            uavs: vec![zero; nu],
+            ugvs: vec![zero; ng],
+            uav_cs: vec![(1.0, 0.0); nu],
+            ugv_cs: vec![(1.0, 0.0); ng],
+            intel: vec![
+                Intel {
+                    detected: false,
+                    last_seen_step: None,
+                    last_pos: V2::zeros(),
+                    last_vel: V2::zeros(),
+                };
+                ng
+            ],
+            ugv_sensed: vec![0; ng],
+            locked: vec![false; ng],
+            dist: vec![0.0; nu * ng],
+            uav_wall: vec![false; nu],
+            ugv_wall: vec![false; ng],
+            uav_sep_violation: vec![false; nu],
+            ugv_sep_violation: vec![false; ng],
+            uav_nearest: vec![None; nu],
+            uav_pairs_now: 0,
+            member_track: vec![None; nu],
+            ugv_track: vec![None; ng],
+            all_locked_prev: false,
+            last_event_step: None,
+            lock_events: Vec::new(),
+            counters: EpisodeCounters::default(),
+            uav_obs: vec![0.0; nu * scenario.uav_obs_dim()],
+            ugv_obs: vec![0.0; ng * scenario.ugv_obs_dim()],
+            member_reward: vec![0.0; nu],
+            ugv_reward: vec![0.0; ng],
+        };
+        w.reset(seed);
+        w
+    }
+
+    /// Starts a new episode for `seed`: random positions in the spawn areas (keeping the
+    /// separation distances where a few hundred tries allow), random courses in [0, 2π).
+    pub fn reset(&mut self, seed: u64) {
+        self.seed = seed;
+        self.rng = Rng::new(seed, STREAM_ENV);
+        self.step = 0;
+        let a = self.sc.arena.clone();
+        let (uav_speed, uav_sep) = (self.sc.uav.speed, self.sc.uav.separation);
+        let (ugv_speed, ugv_sep) = (self.sc.ugv.max_speed, self.sc.ugv.separation);
+        let mut placed: Vec<V2> = Vec::new();
+        for i in 0..self.uavs.len() {
+            let p = Self::spawn_point(&mut self.rng, a.uav_spawn, &placed, uav_sep);
+            placed.push(p);
+            let heading = wrap_angle(self.rng.range(0.0, TAU));
+            self.uavs[i] = Vehicle {
+                pos: p,
+                heading,
+                speed: uav_speed,
+                turn_rate: 0.0,
+            };
+        }
+        placed.clear();
+        for j in 0..self.ugvs.len() {
+            let p = Self::spawn_point(&mut self.rng, a.ugv_spawn, &placed, ugv_sep);
+            placed.push(p);
+            let heading = wrap_angle(self.rng.range(0.0, TAU));
+            self.ugvs[j] = Vehicle {
+                pos: p,
+                heading,
+                speed: ugv_speed,
+                turn_rate: 0.0,
+            };
+        }
+        for it in self.intel.iter_mut() {
+            *it = Intel {
+                detected: false,
+                last_seen_step: None,
+                last_pos: V2::zeros(),
+                last_vel: V2::zeros(),
+            };
+        }
+        self.uav_wall.fill(false);
+        self.ugv_wall.fill(false);
+        self.member_track.fill(None);
+        self.ugv_track.fill(None);
+        self.all_locked_prev = false;
+        self.last_event_step = None;
+        self.lock_events.clear();
+        self.counters = EpisodeCounters::default();
+        self.member_reward.fill(0.0);
+        self.ugv_reward.fill(0.0);
+        self.update_trig();
+        self.sense();
+        self.all_locked_prev = self.locked.iter().all(|&l| l);
+        self.init_tracks();
+        self.observe();
+    }
+
+    fn spawn_point(rng: &mut Rng, r: [f64; 4], placed: &[V2], sep: f64) -> V2 {
+        let mut p = V2::zeros();
+        for _ in 0..300 {
+            p = V2::new(rng.range(r[0], r[2]), rng.range(r[1], r[3]));
+            if placed.iter().all(|q| (p - q).norm() >= sep) {
+                break;
+            }
+        }
+        p
+    }
+
+    /// Advances one step of ΔT.
+    ///
+    /// `uav_act`: one value per UAV in [-1, 1], the turn rate as a fraction of its bound.
+    /// `ugv_act`: two values per UGV in [-1, 1]: turn-rate fraction, then speed
+    /// (−1 = `min_speed`, +1 = `max_speed`). Values outside [-1, 1] are clamped; a
+    /// non-finite value counts as 0, so nothing non-finite ever enters the state.
+    ///
+    /// # Panics
+    /// If a slice has the wrong length (a programming error, not data).
+    pub fn step(&mut self, uav_act: &[f32], ugv_act: &[f32]) -> StepInfo {
+        assert_eq!(
+            uav_act.len(),
+            self.uavs.len() * UAV_ACT_DIM,
+            "uav action length"
+        );
+        assert_eq!(
+            ugv_act.len(),
+            self.ugvs.len() * UGV_ACT_DIM,
+            "ugv action length"
+        );
+        let dt = self.sc.episode.dt;
+        let (w, h) = (self.sc.arena.width, self.sc.arena.height);
+        for i in 0..self.uavs.len() {
+            let v = &mut self.uavs[i];
+            v.turn_rate = uav_command(&self.sc, uav_act[i]);
+            integrate_unicycle(v, dt);
+            self.uav_wall[i] = reflect(v, w, h);
+        }
+        for j in 0..self.ugvs.len() {
+            let v = &mut self.ugvs[j];
+            (v.turn_rate, v.speed) = ugv_command(&self.sc, ugv_act[2 * j], ugv_act[2 * j + 1]);
+            integrate_unicycle(v, dt);
+            self.ugv_wall[j] = reflect(v, w, h);
+        }
+        self.step += 1;
+        self.update_trig();
+        self.sense();
+        let info = self.reward_and_events();
+        self.observe();
+        info
+    }
+
+    fn update_trig(&mut self) {
+        for (cs, v) in self.uav_cs.iter_mut().zip(&self.uavs) {
+            let (s, c) = v.heading.sin_cos();
+            *cs = (c, s);
+        }
+        for (cs, v) in self.ugv_cs.iter_mut().zip(&self.ugvs) {
+            let (s, c) = v.heading.sin_cos();
+            *cs = (c, s);
+        }
+    }
+
+    /// Distances, detection, the group's intel, UGV sensing, locks and separations.
+    fn sense(&mut self) {
+        let ng = self.ugvs.len();
+        let fp = self.sc.uav.footprint_radius;
+        let cr = self.sc.ugv.sensing_radius;
+        let lr = self.sc.lock.radius;
+        let mut shared = 0u32;
+        for j in 0..ng {
+            let gp = self.ugvs[j].pos;
+            let mut detected = false;
+            let mut min_d = f64::INFINITY;
+            let mut sensed = 0u32;
+            for (i, u) in self.uavs.iter().enumerate() {
+                let d = (u.pos - gp).norm();
+                self.dist[i * ng + j] = d;
+                detected |= d <= fp;
+                min_d = min_d.min(d);
+                if d <= cr {
+                    sensed |= 1 << i;
+                }
+            }
+            self.locked[j] = min_d <= lr;
+            self.ugv_sensed[j] = sensed;
+            shared |= sensed;
+            let it = &mut self.intel[j];
+            it.detected = detected;
+            if detected {
+                it.last_seen_step = Some(self.step);
+                it.last_pos = gp;
+                it.last_vel = self.ugvs[j].velocity();
+            }
+        }
+        if self.sc.ugv.share_sensing {
+            self.ugv_sensed.fill(shared);
+        }
+        let sep = self.sc.uav.separation;
+        self.uav_sep_violation.fill(false);
+        self.uav_nearest.fill(None);
+        let nu = self.uavs.len();
+        let mut pairs = 0u64;
+        for i in 0..nu {
+            for k in (i + 1)..nu {
+                let d = (self.uavs[i].pos - self.uavs[k].pos).norm();
+                if d < sep {
+                    pairs += 1;
+                    self.uav_sep_violation[i] = true;
+                    self.uav_sep_violation[k] = true;
+                }
+                if self.uav_nearest[i].is_none_or(|(_, dn)| d < dn) {
+                    self.uav_nearest[i] = Some((k, d));
+                }
+                if self.uav_nearest[k].is_none_or(|(_, dn)| d < dn) {
+                    self.uav_nearest[k] = Some((i, d));
+                }
+            }
+        }
+        self.uav_pairs_now = pairs;
+        self.counters.uav_separation_pair_steps += if self.step > 0 { pairs } else { 0 };
+        let gsep = self.sc.ugv.separation;
+        self.ugv_sep_violation.fill(false);
+        let mut gpairs = 0u64;
+        for j in 0..ng {
+            for k in (j + 1)..ng {
+                if (self.ugvs[j].pos - self.ugvs[k].pos).norm() < gsep {
+                    gpairs += 1;
+                    self.ugv_sep_violation[j] = true;
+                    self.ugv_sep_violation[k] = true;
+                }
+            }
+        }
+        self.counters.ugv_separation_pair_steps += if self.step > 0 { gpairs } else { 0 };
+    }
+
+    /// The UGV whose last-known position is nearest to UAV i, with that distance.
+    fn nearest_known_ugv(&self, i: usize) -> Option<(usize, f64)> {
+        let p = self.uavs[i].pos;
+        self.intel
+            .iter()
+            .enumerate()
+            .filter(|(_, it)| it.last_seen_step.is_some())
+            .map(|(j, it)| (j, (it.last_pos - p).norm()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
+    /// The sensed UAV nearest to UGV j, with its distance.
+    fn nearest_sensed_uav(&self, j: usize) -> Option<(usize, f64)> {
+        let mask = self.ugv_sensed[j];
+        let p = self.ugvs[j].pos;
+        (0..self.uavs.len())
+            .filter(|i| mask & (1 << i) != 0)
+            .map(|i| (i, (self.uavs[i].pos - p).norm()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
+    fn init_tracks(&mut self) {
+        for i in 0..self.uavs.len() {
+            self.member_track[i] = self.nearest_known_ugv(i);
+        }
+        for j in 0..self.ugvs.len() {
+            self.ugv_track[j] = self.nearest_sensed_uav(j);
+        }
+    }
+
+    fn reward_and_events(&mut self) -> StepInfo {
+        let r = &self.sc.reward;
+        let nu = self.uavs.len();
+        let ng = self.ugvs.len();
+        let dt = self.sc.episode.dt;
+        let lr = self.sc.lock.radius;
+        let all_locked = self.locked.iter().all(|&l| l);
+        let n_locked = self.locked.iter().filter(|&&l| l).count();
+        let n_det = self.intel.iter().filter(|it| it.detected).count();
+        let mut lock_event = false;
+        if all_locked && !self.all_locked_prev {
+            let rearmed = self
+                .last_event_step
+                .is_none_or(|s| (self.step - s) as f64 * dt >= self.sc.lock.rearm_s - 1e-9);
+            if rearmed {
+                lock_event = true;
+                self.last_event_step = Some(self.step);
+                self.lock_events.push(self.step as f64 * dt);
+            }
+        }
+        self.all_locked_prev = all_locked;
+        let violating_pairs = self.uav_pairs_now;
+        let team = r.team_detect * n_det as f64 / ng as f64
+            + r.team_lock * n_locked as f64 / ng as f64
+            + if all_locked { r.team_all_locked } else { 0.0 }
+            + if lock_event { r.team_lock_event } else { 0.0 }
+            - r.team_separation * violating_pairs as f64;
+
+        let uav_step = self.sc.uav.speed * dt;
+        for i in 0..nu {
+            let mut m = 0.0;
+            if let Some((j, d_prev)) = self.member_track[i] {
+                let d_now = (self.intel[j].last_pos - self.uavs[i].pos).norm();
+                m += r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0);
+            }
+            if (0..ng).any(|j| self.dist[i * ng + j] <= lr) {
+                m += r.member_lock;
+            }
+            if self.uav_sep_violation[i] {
+                m -= r.member_separation;
+            }
+            if self.uav_wall[i] {
+                m -= r.wall;
+            }
+            self.member_reward[i] = m as f32;
+        }
+        let ugv_step = self.sc.ugv.max_speed * dt;
+        for j in 0..ng {
+            let mut g = 0.0;
+            if let Some((i, d_prev)) = self.ugv_track[j]
+                && self.ugv_sensed[j] & (1 << i) != 0
+            {
+                let d_now = (self.uavs[i].pos - self.ugvs[j].pos).norm();
+                g += r.ugv_flee * ((d_now - d_prev) / ugv_step).clamp(-2.0, 2.0);
+            }
+            if self.locked[j] {
+                g -= r.ugv_locked;
+            }
+            if self.intel[j].detected {
+                g -= r.ugv_detected;
+            }
+            if self.ugv_sep_violation[j] {
+                g -= r.ugv_separation;
+            }
+            if self.ugv_wall[j] {
+                g -= r.wall;
+            }
+            self.ugv_reward[j] = g as f32;
+        }
+        self.init_tracks();
+
+        let c = &mut self.counters;
+        c.team_reward += team;
+        c.uav_wall_contacts += self.uav_wall.iter().filter(|&&b| b).count() as u64;
+        c.ugv_wall_contacts += self.ugv_wall.iter().filter(|&&b| b).count() as u64;
+        c.steps_any_locked += (n_locked > 0) as u64;
+        c.steps_all_locked += all_locked as u64;
+        StepInfo {
+            team_reward: team as f32,
+            lock_event,
+            done: self.step >= self.sc.episode.steps,
+        }
+    }
+
+    /// Writes every agent's observation (layouts in docs/scenario.md).
+    fn observe(&mut self) {
+        let ng = self.ugvs.len();
+        let (w, h) = (self.sc.arena.width, self.sc.arena.height);
+        let fp = self.sc.uav.footprint_radius;
+        let ud = self.sc.uav_obs_dim();
+        let dt = self.sc.episode.dt;
+        let sep = self.sc.uav.separation.max(1.0);
+        for (i, u) in self.uavs.iter().enumerate() {
+            let cs = self.uav_cs[i];
+            let o = &mut self.uav_obs[i * ud..(i + 1) * ud];
+            o[0] = (2.0 * u.pos.x / w - 1.0) as f32;
+            o[1] = (2.0 * u.pos.y / h - 1.0) as f32;
+            o[2] = cs.0 as f32;
+            o[3] = cs.1 as f32;
+            o[4] = (0..ng).any(|j| self.dist[i * ng + j] <= fp) as u8 as f32;
+            for (j, it) in self.intel.iter().enumerate() {
+                let b = 5 + 4 * j;
+                match it.last_seen_step {
+                    Some(seen) => {
+                        let (f, l) = body(it.last_pos - u.pos, cs);
+                        let d = (f * f + l * l).sqrt();
+                        let (df, dl) = if d > 1e-9 { (f / d, l / d) } else { (0.0, 0.0) };
+                        o[b] = df as f32;
+                        o[b + 1] = dl as f32;
+                        o[b + 2] = (d / (d + OBS_DISTANCE_SCALE)) as f32;
+                        let age = (self.step - seen) as f64 * dt;
+                        o[b + 3] = (age / OBS_MEMORY_S).min(1.0) as f32;
+                    }
+                    None => {
+                        o[b] = 0.0;
+                        o[b + 1] = 0.0;
+                        o[b + 2] = 1.0;
+                        o[b + 3] = 1.0;
+                    }
+                }
+            }
+            let b = 5 + 4 * ng;
+            match self.uav_nearest[i] {
+                Some((k, d)) => {
+                    let (f, l) = body(self.uavs[k].pos - u.pos, cs);
+                    o[b] = (f / (d + sep)) as f32;
+                    o[b + 1] = (l / (d + sep)) as f32;
+                }
+                None => {
+                    o[b] = 0.0;
+                    o[b + 1] = 0.0;
+                }
+            }
+        }
+        let gd = self.sc.ugv_obs_dim();
+        let cr = self.sc.ugv.sensing_radius;
+        let gsep = self.sc.ugv.separation.max(1.0);
+        let vmax = self.sc.ugv.max_speed;
+        for (j, g) in self.ugvs.iter().enumerate() {
+            let cs = self.ugv_cs[j];
+            let o = &mut self.ugv_obs[j * gd..(j + 1) * gd];
+            o[0] = (2.0 * g.pos.x / w - 1.0) as f32;
+            o[1] = (2.0 * g.pos.y / h - 1.0) as f32;
+            o[2] = cs.0 as f32;
+            o[3] = cs.1 as f32;
+            o[4] = (g.speed / vmax) as f32;
+            let mask = self.ugv_sensed[j];
+            o[5] = if self.locked[j] {
+                1.0
+            } else if mask != 0 {
+                0.5
+            } else {
+                0.0
+            };
+            // The nearest sensed UAVs, nearest first.
+            let mut best = [(usize::MAX, f64::INFINITY); UGV_SENSED_SLOTS];
+            for (i, u) in self.uavs.iter().enumerate() {
+                if mask & (1 << i) == 0 {
+                    continue;
+                }
+                let d = (u.pos - g.pos).norm();
+                if d < best[UGV_SENSED_SLOTS - 1].1 {
+                    let mut k = UGV_SENSED_SLOTS - 1;
+                    while k > 0 && best[k - 1].1 > d {
+                        best[k] = best[k - 1];
+                        k -= 1;
+                    }
+                    best[k] = (i, d);
+                }
+            }
+            for (s, &(i, d)) in best.iter().enumerate() {
+                let b = 6 + 3 * s;
+                if i == usize::MAX {
+                    o[b] = 0.0;
+                    o[b + 1] = 0.0;
+                    o[b + 2] = 0.0;
+                } else {
+                    let (f, l) = body(self.uavs[i].pos - g.pos, cs);
+                    let (df, dl) = if d > 1e-9 { (f / d, l / d) } else { (0.0, 0.0) };
+                    o[b] = df as f32;
+                    o[b + 1] = dl as f32;
+                    o[b + 2] = (cr / (d + cr)) as f32;
+                }
+            }
+            let mut b = 6 + 3 * UGV_SENSED_SLOTS;
+            for (k, other) in self.ugvs.iter().enumerate() {
+                if k == j {
+                    continue;
+                }
+                let rel = other.pos - g.pos;
+                let d = rel.norm();
+                let (f, l) = body(rel, cs);
+                o[b] = (f / (d + gsep)) as f32;
+                o[b + 1] = (l / (d + gsep)) as f32;
+                b += 2;
+            }
+        }
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.sc
+    }
+    /// The seed of the current episode.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    /// Steps taken in this episode.
+    pub fn step_index(&self) -> u32 {
+        self.step
+    }
+    /// Simulated time, seconds.
+    pub fn time(&self) -> f64 {
+        self.step as f64 * self.sc.episode.dt
+    }
+    pub fn done(&self) -> bool {
+        self.step >= self.sc.episode.steps
+    }
+    pub fn uavs(&self) -> &[Vehicle] {
+        &self.uavs
+    }
+    pub fn ugvs(&self) -> &[Vehicle] {
+        &self.ugvs
+    }
+    /// What the UAV group knows of each UGV.
+    pub fn intel(&self) -> &[Intel] {
+        &self.intel
+    }
+    /// Bit mask of the UAVs that UGV j knows about (bit i = UAV i).
+    pub fn ugv_sensed(&self, j: usize) -> u32 {
+        self.ugv_sensed[j]
+    }
+    /// Lock state of each UGV at this step.
+    pub fn locked(&self) -> &[bool] {
+        &self.locked
+    }
+    /// Distance from UAV i to UGV j, metres.
+    pub fn distance(&self, i: usize, j: usize) -> f64 {
+        self.dist[i * self.ugvs.len() + j]
+    }
+    /// Start times of the simultaneous lock events so far, seconds.
+    pub fn lock_events(&self) -> &[f64] {
+        &self.lock_events
+    }
+    /// The UAVs have won: enough simultaneous lock events.
+    pub fn uav_win(&self) -> bool {
+        self.lock_events.len() >= self.sc.lock.win_locks as usize
+    }
+    pub fn counters(&self) -> &EpisodeCounters {
+        &self.counters
+    }
+    /// UAV observations, `uav_obs_dim()` values per UAV, UAV-major.
+    pub fn uav_obs(&self) -> &[f32] {
+        &self.uav_obs
+    }
+    /// UGV observations, `ugv_obs_dim()` values per UGV.
+    pub fn ugv_obs(&self) -> &[f32] {
+        &self.ugv_obs
+    }
+    /// Member reward of each UAV at the last step.
+    pub fn member_reward(&self) -> &[f32] {
+        &self.member_reward
+    }
+    /// Reward of each UGV at the last step.
+    pub fn ugv_reward(&self) -> &[f32] {
+        &self.ugv_reward
+    }
+    /// Which UAVs touched the wall at the last step.
+    pub fn uav_wall(&self) -> &[bool] {
+        &self.uav_wall
+    }
+    /// Which UAVs are closer than the separation to another UAV at this step.
+    pub fn uav_separation_violation(&self) -> &[bool] {
+        &self.uav_sep_violation
+    }
+
+    /// Test hook: places vehicles by hand (positions, headings) and recomputes sensing
+    /// and observations, as if the episode had just started in that state.
+    #[doc(hidden)]
+    pub fn set_state(&mut self, uavs: &[Vehicle], ugvs: &[Vehicle]) {
+        self.uavs.copy_from_slice(uavs);
+        self.ugvs.copy_from_slice(ugvs);
+        self.update_trig();
+        self.sense();
+        self.all_locked_prev = self.locked.iter().all(|&l| l);
+        self.init_tracks();
+        self.observe();
+    }
+}
