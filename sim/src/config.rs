@@ -252,7 +252,7 @@ impl Default for RewardConfig {
             team_lock: 1.0,
             team_all_locked: 5.0,
             team_lock_event: 50.0,
-            team_separation: 0.02,
+            team_separation: 0.005,
             member_approach: 0.1,
             member_lock: 1.0,
             member_separation: 0.05,

@@ -777,15 +777,17 @@ impl World {
         &self.uav_sep_violation
     }
 
-    /// Test hook: places vehicles by hand (positions, headings) and recomputes sensing
-    /// and observations, as if the episode had just started in that state.
+    /// Test hook: moves the vehicles by hand and recomputes sensing and observations. The
+    /// episode's history (step count, lock events, the previous step's lock state) stays,
+    /// so the next [`World::step`] judges lock onsets against the state before the move.
     #[doc(hidden)]
     pub fn set_state(&mut self, uavs: &[Vehicle], ugvs: &[Vehicle]) {
         self.uavs.copy_from_slice(uavs);
         self.ugvs.copy_from_slice(ugvs);
         self.update_trig();
+        let prev = self.all_locked_prev;
         self.sense();
-        self.all_locked_prev = self.locked.iter().all(|&l| l);
+        self.all_locked_prev = prev;
         self.init_tracks();
         self.observe();
     }

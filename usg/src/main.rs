@@ -1,1 +1,213 @@
-fn main() {}
+//! `usg`: the one executable of the system. Thin: parse, dispatch, report errors.
+
+mod bench;
+mod plot;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use usg_sim::Scenario;
+use usg_sim::eval::{EvalSummary, PolicySpec, evaluate};
+use usg_sim::record::record_episode;
+
+#[derive(Parser)]
+#[command(
+    name = "usg",
+    version,
+    about = "UAV searchers against evasive UGVs: the ACS-ACL system"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
+    Eval {
+        /// UAV policy: `random` or `scripted`.
+        #[arg(long, default_value = "scripted")]
+        uav: PolicySpec,
+        /// UGV policy: `random` or `scripted`.
+        #[arg(long, default_value = "scripted")]
+        ugv: PolicySpec,
+        /// Built-in scenario `1` or `2`, or a TOML file.
+        #[arg(long, default_value = "1")]
+        scenario: String,
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// First seed; episode k plays seed S0 + k.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Play one episode and write every step to a JSON file (`usg plot` draws it).
+    Record {
+        #[arg(long, default_value = "scripted")]
+        uav: PolicySpec,
+        #[arg(long, default_value = "scripted")]
+        ugv: PolicySpec,
+        #[arg(long, default_value = "1")]
+        scenario: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Draw a recorded episode as a PNG: every track, starts and lock events marked.
+    Plot {
+        /// A file written by `usg record`.
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Print a scenario as TOML (a starting point for your own file).
+    Scenario {
+        #[arg(default_value = "1")]
+        scenario: String,
+    },
+    /// Benchmarks, each against a reference measured in the same run.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Simulator agent-steps per second, one core and batched on all cores, against
+    /// PettingZoo MPE2 simple_tag (6 adversaries, 2 good agents, random continuous actions).
+    Sim {
+        /// Seconds to time each of our measurements.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Seconds to time the reference.
+        #[arg(long, default_value_t = 10.0)]
+        reference_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn load_scenario(arg: &str) -> Result<Scenario> {
+    Ok(Scenario::resolve(arg)?)
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Eval {
+            uav,
+            ugv,
+            scenario,
+            episodes,
+            seed,
+            json,
+        } => {
+            let sc = load_scenario(&scenario)?;
+            if episodes == 0 {
+                bail!("--episodes must be at least 1");
+            }
+            let bar = ProgressBar::new(episodes);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})",
+                )
+                .expect("static template"),
+            );
+            bar.set_message(format!("{} {uav} vs {ugv}", sc.name));
+            let outcomes = evaluate(&sc, &uav, &ugv, episodes, seed, &|n| bar.set_position(n));
+            bar.finish_and_clear();
+            let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                print_summary(&s, &sc);
+            }
+        }
+        Cmd::Record {
+            uav,
+            ugv,
+            scenario,
+            seed,
+            out,
+        } => {
+            let sc = load_scenario(&scenario)?;
+            let mut u = uav.uav_policy(seed);
+            let mut g = ugv.ugv_policy(seed);
+            let rec = record_episode(
+                &sc,
+                seed,
+                u.as_mut(),
+                g.as_mut(),
+                &uav.to_string(),
+                &ugv.to_string(),
+            );
+            let text = serde_json::to_string(&rec)?;
+            std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "wrote {} ({} steps, {}; simultaneous locks at {:?} s)",
+                out.display(),
+                rec.steps.len(),
+                if rec.win { "UAVs win" } else { "UGVs escape" },
+                rec.lock_events
+            );
+        }
+        Cmd::Plot { input, out } => {
+            let rec = plot::load_recording(&input)?;
+            plot::draw(&rec, &out)?;
+            println!("wrote {}", out.display());
+        }
+        Cmd::Scenario { scenario } => {
+            let sc = load_scenario(&scenario)?;
+            print!("{}", toml::to_string(&sc)?);
+        }
+        Cmd::Bench { what } => match what {
+            BenchCmd::Sim {
+                seconds,
+                reference_seconds,
+                json,
+            } => bench::sim(seconds, reference_seconds, json)?,
+        },
+    }
+    Ok(())
+}
+
+fn print_summary(s: &EvalSummary, sc: &Scenario) {
+    println!(
+        "{}: UAV {} vs UGV {}, {} episodes from seed {} ({} s each)",
+        s.scenario,
+        s.uav_policy,
+        s.ugv_policy,
+        s.episodes,
+        s.seed0,
+        sc.episode_seconds()
+    );
+    println!(
+        "  win rate            {:.1}%  (95% Wilson interval {:.1}% – {:.1}%; {} wins; a win is {} simultaneous lock{})",
+        100.0 * s.win_rate,
+        100.0 * s.win_ci[0],
+        100.0 * s.win_ci[1],
+        s.wins,
+        sc.lock.win_locks,
+        if sc.lock.win_locks == 1 { "" } else { "s" }
+    );
+    for k in 0..3 {
+        let label = ["1st", "2nd", "3rd"][k];
+        match s.lock_times[k] {
+            Some(t) => println!(
+                "  {label} simultaneous lock  mean {:.2} s over the {} episodes that reach it",
+                t, s.lock_counts[k]
+            ),
+            None => println!("  {label} simultaneous lock  never reached"),
+        }
+    }
+    println!("  mean team reward    {:.1}", s.mean_team_reward);
+    println!(
+        "  separation violations per episode (pair-steps)  UAV {:.0}  UGV {:.0}",
+        s.mean_uav_separation_violations, s.mean_ugv_separation_violations
+    );
+}

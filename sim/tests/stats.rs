@@ -1,0 +1,67 @@
+//! Evaluation statistics.
+
+use usg_sim::Scenario;
+use usg_sim::eval::{EpisodeOutcome, EvalSummary, PolicySpec, wilson_interval};
+
+#[test]
+fn wilson_interval_matches_known_values() {
+    let (lo, hi) = wilson_interval(5, 10);
+    assert!(
+        (lo - 0.2366).abs() < 1e-4 && (hi - 0.7634).abs() < 1e-4,
+        "{lo} {hi}"
+    );
+    let (lo, hi) = wilson_interval(0, 10);
+    assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-4, "{lo} {hi}");
+    let (lo, hi) = wilson_interval(220, 1000);
+    assert!(
+        (lo - 0.1952).abs() < 1e-3 && (hi - 0.2470).abs() < 1e-3,
+        "{lo} {hi}"
+    );
+    assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+}
+
+fn outcome(seed: u64, locks: &[f64], reward: f64) -> EpisodeOutcome {
+    EpisodeOutcome {
+        seed,
+        win: !locks.is_empty(),
+        lock_times: locks.to_vec(),
+        team_reward: reward,
+        uav_separation_pair_steps: 10 * seed,
+        ugv_separation_pair_steps: seed,
+    }
+}
+
+#[test]
+fn the_summary_averages_lock_times_over_the_episodes_that_reach_them() {
+    let sc = Scenario::resolve("1").unwrap();
+    let outs = vec![
+        outcome(0, &[10.0, 20.0], 1.0),
+        outcome(1, &[30.0], 2.0),
+        outcome(2, &[], 3.0),
+        outcome(3, &[], 6.0),
+    ];
+    let s = EvalSummary::from_outcomes(&sc, &PolicySpec::Scripted, &PolicySpec::Random, 0, &outs);
+    assert_eq!(s.episodes, 4);
+    assert_eq!(s.wins, 2);
+    assert_eq!(s.win_rate, 0.5);
+    assert_eq!(s.lock_counts, [2, 1, 0]);
+    assert_eq!(s.lock_times, [Some(20.0), Some(20.0), None]);
+    assert_eq!(s.mean_team_reward, 3.0);
+    assert_eq!(s.mean_uav_separation_violations, 15.0);
+    let (lo, hi) = wilson_interval(2, 4);
+    assert_eq!(s.win_ci, [lo, hi]);
+    let v: serde_json::Value = serde_json::to_value(&s).unwrap();
+    assert!(v["lock_times"][2].is_null());
+    assert_eq!(v["win_ci"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn policy_names_parse_and_unknown_ones_say_what_is_allowed() {
+    assert_eq!("random".parse::<PolicySpec>().unwrap(), PolicySpec::Random);
+    assert_eq!(
+        "scripted".parse::<PolicySpec>().unwrap(),
+        PolicySpec::Scripted
+    );
+    let e = "greedy".parse::<PolicySpec>().unwrap_err();
+    assert!(e.contains("greedy") && e.contains("random") && e.contains("scripted"));
+}

@@ -1,0 +1,393 @@
+//! Behaviour of the simulator: kinematics, bounds, determinism, sensing, locks, rewards.
+
+use std::f64::consts::PI;
+use usg_sim::eval::{PolicySpec, run_episode, run_episode_with};
+use usg_sim::policy::{EvaderParams, ScriptedEvader, ScriptedSearcher, intercept_time};
+use usg_sim::world::{V2, integrate_unicycle};
+use usg_sim::{BatchEnv, Scenario, Vehicle, World};
+
+fn veh(x: f64, y: f64, heading: f64, speed: f64) -> Vehicle {
+    Vehicle {
+        pos: V2::new(x, y),
+        heading,
+        speed,
+        turn_rate: 0.0,
+    }
+}
+
+/// Eq. (1) integrated with many small RK4 steps.
+fn rk4(v: Vehicle, dt: f64) -> Vehicle {
+    let n = 1000;
+    let h = dt / n as f64;
+    let (mut x, mut y, mut p) = (v.pos.x, v.pos.y, v.heading);
+    let f = |p: f64| (v.speed * p.cos(), v.speed * p.sin(), v.turn_rate);
+    for _ in 0..n {
+        let k1 = f(p);
+        let k2 = f(p + 0.5 * h * k1.2);
+        let k3 = f(p + 0.5 * h * k2.2);
+        let k4 = f(p + h * k3.2);
+        x += h / 6.0 * (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0);
+        y += h / 6.0 * (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1);
+        p += h / 6.0 * (k1.2 + 2.0 * k2.2 + 2.0 * k3.2 + k4.2);
+    }
+    Vehicle {
+        pos: V2::new(x, y),
+        heading: p,
+        ..v
+    }
+}
+
+#[test]
+fn one_step_matches_eq_1() {
+    for &(heading, w) in &[(0.3, 3.0), (-2.0, -1.7), (1.0, 0.0), (3.1, 0.5)] {
+        let mut v = Vehicle {
+            turn_rate: w,
+            ..veh(10.0, 20.0, heading, 8.6)
+        };
+        let expect = rk4(v, 0.1);
+        integrate_unicycle(&mut v, 0.1);
+        assert!(
+            (v.pos - expect.pos).norm() < 1e-9,
+            "{:?} vs {:?}",
+            v.pos,
+            expect.pos
+        );
+        let dh = (v.heading - expect.heading).rem_euclid(2.0 * PI);
+        assert!(dh < 1e-9 || 2.0 * PI - dh < 1e-9);
+    }
+}
+
+#[test]
+fn a_full_turn_at_the_bound_closes_the_circle() {
+    // At 3 rad/s a full circle takes 2π/3 s; with dt chosen to divide it evenly the
+    // vehicle comes back to its start, having stayed on a circle of radius v/ω.
+    let n = 100;
+    let dt = 2.0 * PI / 3.0 / n as f64;
+    let mut v = Vehicle {
+        turn_rate: 3.0,
+        ..veh(50.0, 50.0, 0.0, 8.6)
+    };
+    let centre = V2::new(50.0, 50.0 + 8.6 / 3.0);
+    for _ in 0..n {
+        integrate_unicycle(&mut v, dt);
+        assert!(((v.pos - centre).norm() - 8.6 / 3.0).abs() < 1e-9);
+    }
+    assert!((v.pos - V2::new(50.0, 50.0)).norm() < 1e-9);
+}
+
+#[test]
+fn actions_are_bounded_and_non_finite_values_count_as_zero() {
+    let sc = Scenario::resolve("1").unwrap();
+    let mut w = World::new(&sc, 3);
+    let before: Vec<Vehicle> = w.uavs().to_vec();
+    let mut ua = vec![5.0f32; 6];
+    ua[1] = f32::NAN;
+    ua[2] = -f32::INFINITY;
+    let ga = [f32::NAN, 9.0, -9.0, -9.0];
+    w.step(&ua, &ga);
+    let u = w.uavs();
+    assert_eq!(u[0].turn_rate, 3.0);
+    assert_eq!(u[1].turn_rate, 0.0);
+    assert_eq!(u[2].turn_rate, 0.0);
+    for (a, b) in before.iter().zip(u) {
+        assert_eq!(b.speed, 8.6, "UAV speed is constant");
+        assert!(a.pos.x.is_finite() && b.pos.x.is_finite());
+    }
+    let g = w.ugvs();
+    assert_eq!(g[0].turn_rate, 0.0);
+    assert!((g[0].speed - 9.2).abs() < 1e-12);
+    assert_eq!(g[1].turn_rate, -1.8);
+    assert_eq!(g[1].speed, 0.0);
+    assert!(w.uav_obs().iter().chain(w.ugv_obs()).all(|x| x.is_finite()));
+}
+
+#[test]
+fn turn_and_speed_bounds_hold_over_a_random_episode() {
+    let sc = Scenario::resolve("1").unwrap();
+    let mut w = World::new(&sc, 11);
+    let mut rng = usg_sim::rng::Rng::new(5, 5);
+    let dt = sc.episode.dt;
+    while !w.done() {
+        let prev: Vec<Vehicle> = w.uavs().iter().chain(w.ugvs()).copied().collect();
+        let ua: Vec<f32> = (0..6).map(|_| 3.0 * rng.symmetric_f32()).collect();
+        let ga: Vec<f32> = (0..4).map(|_| 3.0 * rng.symmetric_f32()).collect();
+        w.step(&ua, &ga);
+        let walls: Vec<bool> = w.uav_wall().to_vec();
+        for (k, (a, b)) in prev.iter().zip(w.uavs().iter().chain(w.ugvs())).enumerate() {
+            let bound = if k < 6 { 3.0 } else { 1.8 };
+            assert!(b.turn_rate.abs() <= bound + 1e-12);
+            assert!(b.pos.x >= 0.0 && b.pos.x <= sc.arena.width);
+            assert!(b.pos.y >= 0.0 && b.pos.y <= sc.arena.height);
+            if k < 6 && !walls[k] {
+                let mut dh = (b.heading - a.heading).rem_euclid(2.0 * PI);
+                if dh > PI {
+                    dh = 2.0 * PI - dh;
+                }
+                assert!(dh <= bound * dt + 1e-9, "heading jumped {dh}");
+                let step = (b.pos - a.pos).norm();
+                assert!(step <= 8.6 * dt + 1e-9);
+            }
+            if k >= 6 {
+                assert!(b.speed >= 0.0 && b.speed <= 9.2 + 1e-12);
+            }
+        }
+        assert!(
+            w.uav_obs()
+                .iter()
+                .chain(w.ugv_obs())
+                .all(|x| x.is_finite() && x.abs() <= 1.0 + 1e-6)
+        );
+        assert!(
+            w.member_reward()
+                .iter()
+                .chain(w.ugv_reward())
+                .all(|x| x.is_finite())
+        );
+    }
+}
+
+#[test]
+fn an_episode_is_deterministic_for_its_seed() {
+    let sc = Scenario::resolve("2").unwrap();
+    let trace = |seed: u64| {
+        let mut u = ScriptedSearcher::default();
+        let mut g = ScriptedEvader::new(seed, 2, EvaderParams::default());
+        let mut xs = Vec::new();
+        let out = run_episode_with(&sc, seed, &mut u, &mut g, |w, _| {
+            xs.push(w.uavs()[0].pos.x);
+            xs.push(w.ugvs()[1].pos.y);
+        });
+        (out, xs)
+    };
+    let (a, xa) = trace(42);
+    let (b, xb) = trace(42);
+    let (c, xc) = trace(43);
+    assert_eq!(a, b);
+    assert_eq!(xa, xb);
+    assert_ne!(xa, xc);
+    assert_ne!(a.team_reward, c.team_reward);
+    for spec in [PolicySpec::Random, PolicySpec::Scripted] {
+        assert_eq!(
+            run_episode(&sc, 9, &spec, &spec),
+            run_episode(&sc, 9, &spec, &spec)
+        );
+    }
+}
+
+#[test]
+fn a_batch_steps_exactly_like_separate_worlds() {
+    let sc = Scenario::resolve("1").unwrap();
+    for threshold in [1, 1000] {
+        let mut b = BatchEnv::new(&sc, 3, 100);
+        b.parallel_threshold = threshold;
+        let mut ws: Vec<World> = (0..3).map(|k| World::new(&sc, 100 + k)).collect();
+        let mut rng = usg_sim::rng::Rng::new(1, 1);
+        for _ in 0..200 {
+            let ua: Vec<f32> = (0..18).map(|_| rng.symmetric_f32()).collect();
+            let ga: Vec<f32> = (0..12).map(|_| rng.symmetric_f32()).collect();
+            b.step(&ua, &ga);
+            for (k, w) in ws.iter_mut().enumerate() {
+                let info = w.step(&ua[k * 6..k * 6 + 6], &ga[k * 4..k * 4 + 4]);
+                assert_eq!(info, b.infos()[k]);
+                assert_eq!(w.uav_obs(), b.worlds()[k].uav_obs());
+                assert_eq!(w.ugv_obs(), b.worlds()[k].ugv_obs());
+            }
+        }
+        let mut obs = Vec::new();
+        b.gather_uav_obs(&mut obs);
+        assert_eq!(obs.len(), 3 * 6 * sc.uav_obs_dim());
+    }
+}
+
+#[test]
+fn finished_worlds_reset_on_fresh_seeds() {
+    let mut sc = Scenario::resolve("1").unwrap();
+    sc.episode.steps = 5;
+    let mut b = BatchEnv::new(&sc, 2, 10);
+    for _ in 0..5 {
+        b.step(&[0.0; 12], &[0.0; 8]);
+    }
+    assert!(b.infos().iter().all(|i| i.done));
+    assert_eq!(b.reset_done(), 2);
+    let seeds: Vec<u64> = b.worlds().iter().map(|w| w.seed()).collect();
+    assert_eq!(seeds, vec![12, 13]);
+    assert!(b.worlds().iter().all(|w| w.step_index() == 0));
+}
+
+/// A scenario in which every vehicle moves at the same speed, so hand-placed formations
+/// keep their shape while stepping straight.
+fn formation_scenario() -> Scenario {
+    let mut sc = Scenario::resolve("1").unwrap();
+    sc.ugv.max_speed = 8.6;
+    sc.ugv.min_speed = 8.6;
+    sc.lock.win_locks = 2;
+    sc.lock.rearm_s = 1.0;
+    sc.validate().unwrap();
+    sc
+}
+
+/// UAV 0 sits on UGV 0; UAV 1 is 1 m (locked) or 3 m (not) from UGV 1; the rest far away.
+fn formation(x: f64, lock_second: bool) -> (Vec<Vehicle>, Vec<Vehicle>) {
+    let off = if lock_second { 1.0 } else { 3.0 };
+    let uavs = vec![
+        veh(x, 40.0 + 0.5, 0.0, 8.6),
+        veh(x, 100.0 + off, 0.0, 8.6),
+        veh(x, 140.0, 0.0, 8.6),
+        veh(x - 40.0, 10.0, 0.0, 8.6),
+        veh(x - 40.0, 70.0, 0.0, 8.6),
+        veh(x - 40.0, 130.0, 0.0, 8.6),
+    ];
+    let ugvs = vec![veh(x, 40.0, 0.0, 8.6), veh(x, 100.0, 0.0, 8.6)];
+    (uavs, ugvs)
+}
+
+#[test]
+fn simultaneous_lock_events_rearm_and_win() {
+    let sc = formation_scenario();
+    let mut w = World::new(&sc, 0);
+    let zero_u = [0.0f32; 6];
+    let go = [0.0f32, 1.0, 0.0, 1.0];
+    let step = |w: &mut World, lock_second: bool| {
+        let x = w.uavs()[0].pos.x.max(40.0);
+        let (u, g) = formation(x, lock_second);
+        w.set_state(&u, &g);
+        w.step(&zero_u, &go)
+    };
+    let info = step(&mut w, false);
+    assert_eq!(w.locked(), &[true, false]);
+    assert!(!info.lock_event);
+    let info = step(&mut w, true);
+    assert_eq!(w.locked(), &[true, true]);
+    assert!(info.lock_event, "all UGVs locked at once starts an event");
+    assert_eq!(w.lock_events().len(), 1);
+    assert!(!w.uav_win(), "two events needed");
+    let info = step(&mut w, true);
+    assert!(!info.lock_event, "a held lock is one event");
+    step(&mut w, false);
+    let info = step(&mut w, true);
+    assert!(
+        !info.lock_event,
+        "regained within the re-arm time: no new event"
+    );
+    for _ in 0..10 {
+        step(&mut w, false);
+    }
+    let info = step(&mut w, true);
+    assert!(
+        info.lock_event,
+        "regained after the re-arm time: a new event"
+    );
+    assert_eq!(w.lock_events().len(), 2);
+    assert!(w.uav_win());
+    assert!((w.lock_events()[0] - 0.2).abs() < 1e-9);
+}
+
+#[test]
+fn locks_pay_the_team_and_the_locking_member_and_cost_the_ugv() {
+    let sc = formation_scenario();
+    let mut w = World::new(&sc, 0);
+    let (u, g) = formation(60.0, false);
+    w.set_state(&u, &g);
+    let unlocked = w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+    let (u, g) = formation(w.uavs()[0].pos.x, true);
+    w.set_state(&u, &g);
+    let locked = w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+    let r = &sc.reward;
+    assert!(locked.team_reward > unlocked.team_reward);
+    let gain = (locked.team_reward - unlocked.team_reward) as f64;
+    let expect = r.team_lock * 0.5 + r.team_all_locked + r.team_lock_event;
+    assert!(
+        (gain - expect).abs() < 1e-3,
+        "gain {gain} expected {expect}"
+    );
+    assert!(w.member_reward()[1] > w.member_reward()[2]);
+    assert!(w.ugv_reward()[1] <= -(r.ugv_locked as f32));
+}
+
+#[test]
+fn close_uavs_are_separation_violations() {
+    let sc = formation_scenario();
+    let mut w = World::new(&sc, 0);
+    let mut u = formation(60.0, false).0;
+    u[3] = veh(20.0, 10.0, 0.0, 8.6);
+    u[4] = veh(20.0, 30.0, 0.0, 8.6); // 20 m from UAV 3: closer than 32 m
+    let g = formation(60.0, false).1;
+    w.set_state(&u, &g);
+    w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+    let v = w.uav_separation_violation();
+    assert!(v[3] && v[4]);
+    assert!(w.member_reward()[3] < 0.0);
+    assert!(w.counters().uav_separation_pair_steps >= 1);
+}
+
+#[test]
+fn detection_feeds_the_group_and_scenario_2_ugvs_share_sensing() {
+    for (name, share) in [("1", false), ("2", true)] {
+        let sc = Scenario::resolve(name).unwrap();
+        assert_eq!(sc.ugv.share_sensing, share);
+        let mut w = World::new(&sc, 0);
+        let uavs = vec![
+            veh(30.0, 30.0, 0.0, 8.6),
+            veh(140.0, 140.0, 0.0, 8.6),
+            veh(140.0, 10.0, 0.0, 8.6),
+            veh(10.0, 140.0, 0.0, 8.6),
+            veh(75.0, 140.0, 0.0, 8.6),
+            veh(140.0, 75.0, 0.0, 8.6),
+        ];
+        // UGV 0 is 10 m from UAV 0 (detected, and it senses UAV 0); UGV 1 is far from all.
+        let ugvs = vec![veh(40.0, 30.0, 1.0, 5.0), veh(80.0, 80.0, 0.0, 5.0)];
+        w.set_state(&uavs, &ugvs);
+        assert!(w.intel()[0].detected && !w.intel()[1].detected);
+        assert_eq!(w.intel()[0].last_pos, V2::new(40.0, 30.0));
+        assert_eq!(w.ugv_sensed(0), 1);
+        assert_eq!(w.ugv_sensed(1), if share { 1 } else { 0 });
+        let d = sc.uav_obs_dim();
+        // Every UAV's slot for UGV 0 says "seen now" (age 0); UGV 1 was never seen.
+        for i in 0..6 {
+            assert_eq!(w.uav_obs()[i * d + 5 + 3], 0.0);
+            assert_eq!(w.uav_obs()[i * d + 9 + 3], 1.0);
+        }
+        // UAV 0 heads east and UGV 0 is 10 m straight ahead of it.
+        let o = &w.uav_obs()[0..d];
+        assert!((o[5] - 1.0).abs() < 1e-6 && o[6].abs() < 1e-6);
+        assert!((o[7] - (10.0 / 30.0) as f32).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn observation_widths_follow_the_counts() {
+    let sc = Scenario::resolve("1").unwrap();
+    assert_eq!(sc.uav_obs_dim(), 15, "the paper's Actor input width");
+    assert_eq!(sc.ugv_obs_dim(), 14);
+    let w = World::new(&sc, 1);
+    assert_eq!(w.uav_obs().len(), 6 * 15);
+    assert_eq!(w.ugv_obs().len(), 2 * 14);
+}
+
+#[test]
+fn intercept_time_solves_the_meeting_triangle() {
+    // A still target 10 m away at 5 m/s: 2 s.
+    let t = intercept_time(V2::new(10.0, 0.0), V2::zeros(), 5.0).unwrap();
+    assert!((t - 2.0).abs() < 1e-12);
+    // A target crossing ahead: the meeting point is reachable in exactly that time.
+    let rel = V2::new(30.0, -20.0);
+    let vel = V2::new(0.0, 6.0);
+    let t = intercept_time(rel, vel, 8.6).unwrap();
+    assert!(((rel + vel * t).norm() - 8.6 * t).abs() < 1e-9);
+    // A faster target running straight away cannot be met.
+    assert!(intercept_time(V2::new(10.0, 0.0), V2::new(9.2, 0.0), 8.6).is_none());
+}
+
+#[test]
+fn the_scripted_searcher_beats_random_uavs() {
+    let sc = Scenario::resolve("1").unwrap();
+    let wins = |uav: PolicySpec| {
+        (0..120u64)
+            .filter(|&s| run_episode(&sc, 5000 + s, &uav, &PolicySpec::Scripted).win)
+            .count()
+    };
+    let scripted = wins(PolicySpec::Scripted);
+    let random = wins(PolicySpec::Random);
+    assert!(random <= 3, "random UAVs won {random} of 120");
+    assert!(scripted >= 10, "scripted UAVs won only {scripted} of 120");
+}

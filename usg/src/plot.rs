@@ -1,0 +1,212 @@
+//! `usg plot`: a recorded episode drawn like the paper's Figs. 8 and 9.
+
+use anyhow::{Context, Result, anyhow, bail};
+use plotters::prelude::*;
+use std::path::Path;
+use usg_sim::record::{Recording, VehicleState};
+
+/// Reads and checks a recording; a malformed one is refused with what is wrong.
+pub fn load_recording(path: &Path) -> Result<Recording> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let rec: Recording = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a usg recording", path.display()))?;
+    check(&rec).with_context(|| format!("{} is not a usable recording", path.display()))?;
+    Ok(rec)
+}
+
+fn check(rec: &Recording) -> Result<()> {
+    if !(rec.arena.width.is_finite() && rec.arena.width > 0.0)
+        || !(rec.arena.height.is_finite() && rec.arena.height > 0.0)
+    {
+        bail!(
+            "arena must have a positive finite width and height, got {} × {}",
+            rec.arena.width,
+            rec.arena.height
+        );
+    }
+    let Some(first) = rec.steps.first() else {
+        bail!("`steps` is empty");
+    };
+    let (nu, ng) = (first.uavs.len(), first.ugvs.len());
+    if nu == 0 || ng == 0 {
+        bail!("step 0 has {nu} UAVs and {ng} UGVs; both must be at least 1");
+    }
+    for (k, s) in rec.steps.iter().enumerate() {
+        if s.uavs.len() != nu || s.ugvs.len() != ng || s.locked.len() != ng {
+            bail!(
+                "step {k} has {} UAVs, {} UGVs and {} lock flags; step 0 has {nu}, {ng} and {ng}",
+                s.uavs.len(),
+                s.ugvs.len(),
+                s.locked.len()
+            );
+        }
+        let finite = |v: &VehicleState| v.x.is_finite() && v.y.is_finite();
+        if !s.t.is_finite() || !s.uavs.iter().chain(&s.ugvs).all(finite) {
+            bail!("step {k} holds a non-finite time or position");
+        }
+    }
+    Ok(())
+}
+
+fn uav_colour(i: usize) -> RGBColor {
+    const C: [RGBColor; 8] = [
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(23, 190, 207),
+        RGBColor(140, 86, 75),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(0, 0, 128),
+    ];
+    C[i % C.len()]
+}
+
+fn ugv_colour(j: usize) -> RGBColor {
+    const C: [RGBColor; 4] = [
+        RGBColor(214, 39, 40),
+        RGBColor(255, 127, 14),
+        RGBColor(227, 119, 194),
+        RGBColor(128, 0, 0),
+    ];
+    C[j % C.len()]
+}
+
+/// Draws every track in its own colour (UAVs thin, cool colours; UGVs thick, warm), start
+/// points (UAV circle, UGV triangle), every UGV lock onset (small black ring) and every
+/// simultaneous lock event (black cross at each UGV), with a legend and axes in metres.
+pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
+    check(rec)?;
+    // Registering twice fails harmlessly; the first registration stays.
+    let _ =
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+    let (w, h) = (rec.arena.width, rec.arena.height);
+    let side = 1000u32;
+    let px_h = ((side as f64) * (h / w)).clamp(400.0, 2000.0) as u32 + 90;
+    let root = BitMapBackend::new(out, (side + 70, px_h)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
+    root.fill(&WHITE).map_err(e)?;
+    let n_events = rec.lock_events.len();
+    let title = format!(
+        "{}, seed {}: UAV {} vs UGV {} — {} ({} simultaneous lock{})",
+        rec.scenario,
+        rec.seed,
+        rec.uav_policy,
+        rec.ugv_policy,
+        if rec.win { "UAVs win" } else { "UGVs escape" },
+        n_events,
+        if n_events == 1 { "" } else { "s" }
+    );
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..w, 0.0..h)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(e)?;
+
+    let nu = rec.steps[0].uavs.len();
+    let ng = rec.steps[0].ugvs.len();
+    for i in 0..nu {
+        let c = uav_colour(i);
+        let pts: Vec<(f64, f64)> = rec
+            .steps
+            .iter()
+            .map(|s| (s.uavs[i].x, s.uavs[i].y))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(1)))
+            .map_err(e)?
+            .label(format!("UAV {}", i + 1))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        let s0 = rec.steps[0].uavs[i];
+        chart
+            .draw_series(std::iter::once(Circle::new((s0.x, s0.y), 5, c.filled())))
+            .map_err(e)?;
+    }
+    for j in 0..ng {
+        let c = ugv_colour(j);
+        let pts: Vec<(f64, f64)> = rec
+            .steps
+            .iter()
+            .map(|s| (s.ugvs[j].x, s.ugvs[j].y))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(3)))
+            .map_err(e)?
+            .label(format!("UGV {}", j + 1))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(4)));
+        let s0 = rec.steps[0].ugvs[j];
+        chart
+            .draw_series(std::iter::once(TriangleMarker::new(
+                (s0.x, s0.y),
+                8,
+                c.filled(),
+            )))
+            .map_err(e)?;
+    }
+    // Lock onsets of single UGVs.
+    let mut onsets = Vec::new();
+    for k in 1..rec.steps.len() {
+        for j in 0..ng {
+            if rec.steps[k].locked[j] && !rec.steps[k - 1].locked[j] {
+                onsets.push((rec.steps[k].ugvs[j].x, rec.steps[k].ugvs[j].y));
+            }
+        }
+    }
+    chart
+        .draw_series(
+            onsets
+                .iter()
+                .map(|&p| Circle::new(p, 4, BLACK.stroke_width(1))),
+        )
+        .map_err(e)?
+        .label("UGV lock onset")
+        .legend(|(x, y)| Circle::new((x + 10, y), 4, BLACK.stroke_width(1)));
+    let mut events = Vec::new();
+    for &t in &rec.lock_events {
+        if let Some(s) = rec
+            .steps
+            .iter()
+            .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
+        {
+            events.extend(s.ugvs.iter().map(|g| (g.x, g.y)));
+        }
+    }
+    chart
+        .draw_series(
+            events
+                .iter()
+                .map(|&p| Cross::new(p, 9, BLACK.stroke_width(3))),
+        )
+        .map_err(e)?
+        .label("simultaneous lock")
+        .legend(|(x, y)| Cross::new((x + 10, y), 6, BLACK.stroke_width(3)));
+    chart
+        .draw_series(std::iter::once(Circle::new(
+            (-100.0, -100.0),
+            0,
+            WHITE.filled(),
+        )))
+        .map_err(e)?
+        .label("start: ● UAV  ▲ UGV")
+        .legend(|(x, y)| Circle::new((x + 10, y), 0, WHITE.filled()));
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}
