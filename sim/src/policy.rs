@@ -156,7 +156,7 @@ impl ScriptedSearcher {
     fn plan(&mut self, world: &World) {
         let sc = world.scenario();
         let n = sc.uav.count;
-        let cols = (1..=n).filter(|c| n % c == 0).min_by_key(|&c| {
+        let cols = (1..=n).filter(|c| n.is_multiple_of(*c)).min_by_key(|&c| {
             let rows = n / c;
             let cell_w = sc.arena.width / c as f64;
             let cell_h = sc.arena.height / rows as f64;

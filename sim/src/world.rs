@@ -368,11 +368,10 @@ impl World {
         );
         let dt = self.sc.episode.dt;
         let (w, h) = (self.sc.arena.width, self.sc.arena.height);
-        for i in 0..self.uavs.len() {
-            let v = &mut self.uavs[i];
-            v.turn_rate = uav_command(&self.sc, uav_act[i]);
+        for ((v, &a), wall) in self.uavs.iter_mut().zip(uav_act).zip(&mut self.uav_wall) {
+            v.turn_rate = uav_command(&self.sc, a);
             integrate_unicycle(v, dt);
-            self.uav_wall[i] = reflect(v, w, h);
+            *wall = reflect(v, w, h);
         }
         for j in 0..self.ugvs.len() {
             let v = &mut self.ugvs[j];

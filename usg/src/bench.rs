@@ -32,7 +32,9 @@ struct SimBench {
 const POOL: usize = 64;
 fn action_pool(n: usize, seed: u64) -> Vec<Vec<f32>> {
     let mut rng = Rng::new(seed, 7);
-    (0..POOL).map(|_| (0..n).map(|_| rng.symmetric_f32()).collect()).collect()
+    (0..POOL)
+        .map(|_| (0..n).map(|_| rng.symmetric_f32()).collect())
+        .collect()
 }
 
 /// Agent-steps per second of one world on the calling thread, random actions.

@@ -16,9 +16,8 @@ pub fn load_recording(path: &Path) -> Result<Recording> {
 }
 
 fn check(rec: &Recording) -> Result<()> {
-    if !(rec.arena.width.is_finite() && rec.arena.width > 0.0)
-        || !(rec.arena.height.is_finite() && rec.arena.height > 0.0)
-    {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if !(positive(rec.arena.width) && positive(rec.arena.height)) {
         bail!(
             "arena must have a positive finite width and height, got {} × {}",
             rec.arena.width,
