@@ -1,10 +1,440 @@
-//! The one place where every message on the USG bus is defined.
+//! The one place where every message on the USG bus is defined: types, key expressions,
+//! encodings and the schema version.
 //!
-//! Status: the simulator milestone (issue 2) does not put anything on the bus yet. The
-//! message types, the `usg/<run>/…` key expressions and the bincode / JSON encodings land
-//! with the distributed actor–learner (issue 3). Only the schema version lives here now, so
-//! that every later message carries it from the first commit that sends one.
+//! * Key expressions live under a run namespace, `usg/<run>/…`, built only by [`Keys`].
+//! * Bulk topics (transition batches, weights) are bincode 2 behind [`encode_bulk`] /
+//!   [`decode_bulk`]; topics a person watches (metrics, status, situation reports,
+//!   intentions) are JSON behind [`encode_json`] / [`decode_json`], readable with a stock
+//!   Zenoh client.
+//! * Every message carries [`SCHEMA_VERSION`]; a message of another version is refused with
+//!   an error naming both versions, never decoded as garbage.
+//! * Decoding never panics: failures are [`DecodeError`] values that a subscriber counts
+//!   and drops. Transition batches are checked for consistent shapes and finite values
+//!   ([`TransitionBatch::validate`]) so that nothing non-finite reaches a replay pool.
+//!
+//! Status: the types and encodings are here and tested; nothing publishes them yet (the
+//! actors and the learner of issue 3 will).
 
-/// Version of the wire schema. Bumped whenever any message layout changes; a peer that
-/// sees another version rejects the message with an error naming both.
-pub const SCHEMA_VERSION: u32 = 1;
+use serde::{Deserialize, Serialize, de::DeserializeOwned};
+use std::collections::BTreeMap;
+
+/// Version of the wire schema. Bumped whenever any message layout changes.
+pub const SCHEMA_VERSION: u16 = 1;
+
+/// Four bytes that open every bulk message: "USG" and a format byte.
+const BULK_MAGIC: [u8; 4] = *b"USGb";
+
+/// The largest bulk message a decoder accepts, bytes. Bounds the allocation a malformed
+/// length prefix could ask for.
+pub const MAX_BULK_BYTES: usize = 64 << 20;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("not a USG bulk message (bad magic bytes)")]
+    BadMagic,
+    #[error("message has schema version {got}, this build speaks version {want}")]
+    Version { got: u16, want: u16 },
+    #[error("message is a {got}, expected a {want}")]
+    WrongKind {
+        got: &'static str,
+        want: &'static str,
+    },
+    #[error("message is larger than {MAX_BULK_BYTES} bytes")]
+    TooLarge,
+    #[error("malformed message: {0}")]
+    Malformed(String),
+    #[error("invalid message: {0}")]
+    Invalid(String),
+}
+
+/// A valid run name: non-empty, at most 64 characters of `[A-Za-z0-9_-.]`, so it is one
+/// chunk of a key expression with no wildcard or separator in it.
+pub fn check_run_name(run: &str) -> Result<(), String> {
+    let ok = !run.is_empty()
+        && run.len() <= 64
+        && run
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c));
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "run name `{run}` is not allowed: use 1–64 characters from A–Z, a–z, 0–9, `_`, `-`, `.`"
+        ))
+    }
+}
+
+/// Which side a message is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Team {
+    Uav,
+    Ugv,
+}
+
+impl Team {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Team::Uav => "uav",
+            Team::Ugv => "ugv",
+        }
+    }
+}
+
+/// Which kind of process publishes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    Learner,
+    Actor,
+    Commander,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Learner => "learner",
+            Role::Actor => "actor",
+            Role::Commander => "commander",
+        }
+    }
+}
+
+/// Every key expression of one run. The only place key strings are built.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    root: String,
+}
+
+impl Keys {
+    pub fn new(run: &str) -> Result<Self, String> {
+        check_run_name(run)?;
+        Ok(Keys {
+            root: format!("usg/{run}"),
+        })
+    }
+    /// Transition batches of one team, from every actor (binary).
+    pub fn transitions(&self, team: Team) -> String {
+        format!("{}/transitions/{}", self.root, team.as_str())
+    }
+    /// Versioned policy weights of one team, from the learner (binary).
+    pub fn weights(&self, team: Team) -> String {
+        format!("{}/weights/{}", self.root, team.as_str())
+    }
+    /// Metrics of one process (JSON).
+    pub fn metrics(&self, role: Role, id: u32) -> String {
+        format!("{}/metrics/{}/{id}", self.root, role.as_str())
+    }
+    /// Every metrics key of the run, for a subscriber.
+    pub fn all_metrics(&self) -> String {
+        format!("{}/metrics/**", self.root)
+    }
+    /// Status of one process (JSON).
+    pub fn status(&self, role: Role, id: u32) -> String {
+        format!("{}/status/{}/{id}", self.root, role.as_str())
+    }
+    /// Situation reports from one actor to the commander (JSON).
+    pub fn report(&self, actor: u32) -> String {
+        format!("{}/reports/{actor}", self.root)
+    }
+    pub fn all_reports(&self) -> String {
+        format!("{}/reports/*", self.root)
+    }
+    /// Intention corrections from the commander (JSON).
+    pub fn intentions(&self) -> String {
+        format!("{}/intentions", self.root)
+    }
+}
+
+/// A batch of transitions of one team from one actor. Arrays are flat and step-major:
+/// `obs[(s * n_agents + a) * obs_dim + k]`.
+///
+/// # Shapes
+/// * `obs`, `next_obs`: `[steps, n_agents, obs_dim]`
+/// * `act`: `[steps, n_agents, act_dim]`
+/// * `reward`: `[steps, n_agents]` (UAVs: member reward; UGVs: their own)
+/// * `team_reward`: `[steps]` (UAVs: the whole reward; UGVs: their mean)
+/// * `terminal`: `[steps]` (true only where an episode ended by something other than the
+///   time limit, so the critic does not bootstrap past it)
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub team: Team,
+    pub actor_id: u32,
+    /// Weights version the actions were taken with.
+    pub policy_version: u64,
+    /// Sequence number of this batch from this actor, from 0, for counting losses.
+    pub seq: u64,
+    pub steps: u32,
+    pub n_agents: u16,
+    pub obs_dim: u16,
+    pub act_dim: u16,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub team_reward: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub terminal: Vec<bool>,
+}
+
+impl TransitionBatch {
+    /// Checks that every array has the length its shape says and holds only finite values.
+    pub fn validate(&self) -> Result<(), DecodeError> {
+        let (s, n) = (self.steps as usize, self.n_agents as usize);
+        let (o, a) = (self.obs_dim as usize, self.act_dim as usize);
+        let want = [
+            ("obs", self.obs.len(), s * n * o),
+            ("next_obs", self.next_obs.len(), s * n * o),
+            ("act", self.act.len(), s * n * a),
+            ("reward", self.reward.len(), s * n),
+            ("team_reward", self.team_reward.len(), s),
+            ("terminal", self.terminal.len(), s),
+        ];
+        for (name, got, expect) in want {
+            if got != expect {
+                return Err(DecodeError::Invalid(format!(
+                    "`{name}` has {got} values, its shape says {expect}"
+                )));
+            }
+        }
+        for (name, v) in [
+            ("obs", &self.obs),
+            ("next_obs", &self.next_obs),
+            ("act", &self.act),
+            ("reward", &self.reward),
+            ("team_reward", &self.team_reward),
+        ] {
+            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                return Err(DecodeError::Invalid(format!(
+                    "`{name}[{k}]` is {}, not a finite number",
+                    v[k]
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One network's parameters, by name, flat.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Tensor {
+    pub name: String,
+    pub shape: Vec<u32>,
+    pub data: Vec<f32>,
+}
+
+/// Versioned policy weights of one team, as the learner publishes them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    pub team: Team,
+    /// Increases by one with every publication of a run.
+    pub version: u64,
+    /// Algorithm that produced them (`maddpg`, `pdrm-maddpg`, `il-ddpg`, …).
+    pub algo: String,
+    pub tensors: Vec<Tensor>,
+}
+
+impl Weights {
+    pub fn validate(&self) -> Result<(), DecodeError> {
+        for t in &self.tensors {
+            let n: u64 = t.shape.iter().map(|&d| d as u64).product();
+            if n != t.data.len() as u64 {
+                return Err(DecodeError::Invalid(format!(
+                    "tensor `{}` has {} values, its shape {:?} says {n}",
+                    t.name,
+                    t.data.len(),
+                    t.shape
+                )));
+            }
+            if t.data.iter().any(|x| !x.is_finite()) {
+                return Err(DecodeError::Invalid(format!(
+                    "tensor `{}` holds a non-finite value",
+                    t.name
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The bulk message kinds, as they travel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Bulk {
+    Transitions(TransitionBatch),
+    Weights(Weights),
+}
+
+impl Bulk {
+    fn kind(&self) -> &'static str {
+        match self {
+            Bulk::Transitions(_) => "transition batch",
+            Bulk::Weights(_) => "weights message",
+        }
+    }
+}
+
+fn bincode_config() -> impl bincode::config::Config {
+    bincode::config::standard().with_limit::<MAX_BULK_BYTES>()
+}
+
+/// Encodes a bulk message: magic, schema version (u16 little-endian), bincode body.
+pub fn encode_bulk(msg: &Bulk) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    out.extend_from_slice(&BULK_MAGIC);
+    out.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
+    let body = bincode::serde::encode_to_vec(msg, bincode::config::standard())
+        .expect("encoding plain data into a Vec cannot fail");
+    out.extend_from_slice(&body);
+    out
+}
+
+/// Decodes and validates a bulk message. Never panics on any input.
+pub fn decode_bulk(bytes: &[u8]) -> Result<Bulk, DecodeError> {
+    if bytes.len() > MAX_BULK_BYTES + 6 {
+        return Err(DecodeError::TooLarge);
+    }
+    if bytes.len() < 6 || bytes[..4] != BULK_MAGIC {
+        return Err(DecodeError::BadMagic);
+    }
+    let got = u16::from_le_bytes([bytes[4], bytes[5]]);
+    if got != SCHEMA_VERSION {
+        return Err(DecodeError::Version {
+            got,
+            want: SCHEMA_VERSION,
+        });
+    }
+    let (msg, used): (Bulk, usize) =
+        bincode::serde::decode_from_slice(&bytes[6..], bincode_config())
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    if used != bytes.len() - 6 {
+        return Err(DecodeError::Malformed(format!(
+            "{} trailing bytes after the message",
+            bytes.len() - 6 - used
+        )));
+    }
+    match &msg {
+        Bulk::Transitions(t) => t.validate()?,
+        Bulk::Weights(w) => w.validate()?,
+    }
+    Ok(msg)
+}
+
+/// Decodes a bulk message that must be a transition batch.
+pub fn decode_transitions(bytes: &[u8]) -> Result<TransitionBatch, DecodeError> {
+    match decode_bulk(bytes)? {
+        Bulk::Transitions(t) => Ok(t),
+        other => Err(DecodeError::WrongKind {
+            got: other.kind(),
+            want: "transition batch",
+        }),
+    }
+}
+
+/// Decodes a bulk message that must be weights.
+pub fn decode_weights(bytes: &[u8]) -> Result<Weights, DecodeError> {
+    match decode_bulk(bytes)? {
+        Bulk::Weights(w) => Ok(w),
+        other => Err(DecodeError::WrongKind {
+            got: other.kind(),
+            want: "weights message",
+        }),
+    }
+}
+
+/// Metrics of one process at one point: what TensorBoard and a person watching see.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub schema_version: u16,
+    pub role: Role,
+    pub id: u32,
+    /// The process's own step counter (learner: gradient updates; actor: env steps).
+    pub step: u64,
+    pub values: BTreeMap<String, f64>,
+}
+
+/// Liveness and progress of one process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    pub schema_version: u16,
+    pub role: Role,
+    pub id: u32,
+    /// `starting`, `running`, `stopping`, …
+    pub state: String,
+    pub detail: String,
+}
+
+/// What a UAV group reports to the commander: where it believes the UGVs are.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SituationReport {
+    pub schema_version: u16,
+    pub actor_id: u32,
+    pub env: u32,
+    /// Simulated time, seconds.
+    pub t: f64,
+    /// Per UGV: believed position (metres) and the age of that belief (seconds); null if
+    /// never seen.
+    pub ugvs: Vec<Option<[f64; 3]>>,
+}
+
+/// The commander's correction and intention, sent back to the actors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Intention {
+    pub schema_version: u16,
+    pub actor_id: u32,
+    pub env: u32,
+    pub t: f64,
+    /// Per UGV: corrected position (metres), or null where the commander knows no better.
+    pub ugvs: Vec<Option<[f64; 2]>>,
+    /// Which UGV the commander wants locked first, if any.
+    pub priority: Option<u32>,
+}
+
+/// A JSON message type; each carries its schema version in the field `schema_version`.
+pub trait JsonMessage: Serialize + DeserializeOwned {
+    fn schema_version(&self) -> u16;
+}
+impl JsonMessage for Metrics {
+    fn schema_version(&self) -> u16 {
+        self.schema_version
+    }
+}
+impl JsonMessage for Status {
+    fn schema_version(&self) -> u16 {
+        self.schema_version
+    }
+}
+impl JsonMessage for SituationReport {
+    fn schema_version(&self) -> u16 {
+        self.schema_version
+    }
+}
+impl JsonMessage for Intention {
+    fn schema_version(&self) -> u16 {
+        self.schema_version
+    }
+}
+
+pub fn encode_json<T: JsonMessage>(msg: &T) -> Vec<u8> {
+    serde_json::to_vec(msg).expect("serialising plain data to JSON cannot fail")
+}
+
+/// Decodes a JSON message, checking the schema version before the rest of the layout, so
+/// that a peer of another version gets a version error rather than a field error.
+pub fn decode_json<T: JsonMessage>(bytes: &[u8]) -> Result<T, DecodeError> {
+    #[derive(Deserialize)]
+    struct Probe {
+        schema_version: Option<u16>,
+    }
+    let probe: Probe =
+        serde_json::from_slice(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    match probe.schema_version {
+        Some(v) if v == SCHEMA_VERSION => {}
+        Some(got) => {
+            return Err(DecodeError::Version {
+                got,
+                want: SCHEMA_VERSION,
+            });
+        }
+        None => return Err(DecodeError::Malformed("no `schema_version` field".into())),
+    }
+    serde_json::from_slice(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))
+}

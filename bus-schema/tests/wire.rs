@@ -1,0 +1,203 @@
+//! Encodings: round trips, version and kind checks, and no panic on any input.
+
+use usg_bus_schema::*;
+
+fn batch(steps: u32) -> TransitionBatch {
+    let (n, o, a) = (6u16, 15u16, 1u16);
+    let s = steps as usize;
+    let len = |k: usize| {
+        (0..k)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect::<Vec<f32>>()
+    };
+    TransitionBatch {
+        team: Team::Uav,
+        actor_id: 3,
+        policy_version: 17,
+        seq: 5,
+        steps,
+        n_agents: n,
+        obs_dim: o,
+        act_dim: a,
+        obs: len(s * 6 * 15),
+        act: len(s * 6),
+        reward: len(s * 6),
+        team_reward: len(s),
+        next_obs: len(s * 6 * 15),
+        terminal: vec![false; s],
+    }
+}
+
+fn weights() -> Weights {
+    Weights {
+        team: Team::Ugv,
+        version: 4,
+        algo: "il-ddpg".into(),
+        tensors: vec![Tensor {
+            name: "actor.0.weight".into(),
+            shape: vec![2, 3],
+            data: vec![0.1, 0.2, 0.3, -0.4, 0.5, 0.6],
+        }],
+    }
+}
+
+#[test]
+fn bulk_messages_round_trip() {
+    let b = batch(32);
+    let bytes = encode_bulk(&Bulk::Transitions(b.clone()));
+    assert_eq!(decode_transitions(&bytes).unwrap(), b);
+    let w = weights();
+    let bytes = encode_bulk(&Bulk::Weights(w.clone()));
+    assert_eq!(decode_weights(&bytes).unwrap(), w);
+}
+
+#[test]
+fn another_schema_version_is_named_not_decoded() {
+    let mut bytes = encode_bulk(&Bulk::Weights(weights()));
+    bytes[4..6].copy_from_slice(&(SCHEMA_VERSION + 1).to_le_bytes());
+    let e = decode_bulk(&bytes).unwrap_err();
+    assert_eq!(
+        e,
+        DecodeError::Version {
+            got: SCHEMA_VERSION + 1,
+            want: SCHEMA_VERSION
+        }
+    );
+    let text = e.to_string();
+    assert!(
+        text.contains(&(SCHEMA_VERSION + 1).to_string())
+            && text.contains(&SCHEMA_VERSION.to_string())
+    );
+}
+
+#[test]
+fn the_wrong_kind_on_a_key_is_refused() {
+    let bytes = encode_bulk(&Bulk::Weights(weights()));
+    assert!(matches!(
+        decode_transitions(&bytes),
+        Err(DecodeError::WrongKind { .. })
+    ));
+}
+
+#[test]
+fn non_finite_values_and_bad_shapes_never_pass() {
+    let mut b = batch(4);
+    b.reward[7] = f32::NAN;
+    let e = decode_transitions(&encode_bulk(&Bulk::Transitions(b))).unwrap_err();
+    assert!(e.to_string().contains("reward[7]"), "{e}");
+    let mut b = batch(4);
+    b.next_obs.pop();
+    let e = decode_transitions(&encode_bulk(&Bulk::Transitions(b))).unwrap_err();
+    assert!(e.to_string().contains("next_obs"), "{e}");
+    let mut w = weights();
+    w.tensors[0].shape = vec![3, 3];
+    let e = decode_weights(&encode_bulk(&Bulk::Weights(w))).unwrap_err();
+    assert!(e.to_string().contains("actor.0.weight"), "{e}");
+}
+
+#[test]
+fn garbage_truncation_and_bit_flips_are_errors_not_panics() {
+    let good = encode_bulk(&Bulk::Transitions(batch(8)));
+    assert_eq!(decode_bulk(b"hello"), Err(DecodeError::BadMagic));
+    assert_eq!(decode_bulk(&[]), Err(DecodeError::BadMagic));
+    for cut in 0..good.len() {
+        assert!(decode_bulk(&good[..cut]).is_err());
+    }
+    let mut x: u64 = 12345;
+    for _ in 0..3000 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let mut bad = good.clone();
+        let k = 6 + (x as usize) % (bad.len() - 6);
+        bad[k] ^= 1 << (x % 8);
+        let _ = decode_bulk(&bad); // must return, whatever it returns
+    }
+    assert!(
+        decode_bulk(&[good.clone(), vec![0]].concat()).is_err(),
+        "trailing bytes"
+    );
+}
+
+#[test]
+fn a_huge_claimed_length_is_refused_without_allocating_it() {
+    // A real batch of 8 steps, with the length prefix of `obs` (720, a varint 251 + u16 at
+    // byte 15: magic 4, version 2, then nine one-byte fields) replaced by u64::MAX / 2.
+    let good = encode_bulk(&Bulk::Transitions(batch(8)));
+    assert_eq!(good[15], 251);
+    assert_eq!(u16::from_le_bytes([good[16], good[17]]), 720);
+    let mut bytes = good[..15].to_vec();
+    bytes.push(253);
+    bytes.extend_from_slice(&(u64::MAX / 2).to_le_bytes());
+    bytes.extend_from_slice(&good[18..]);
+    // Reserving that much would abort the process; getting an error back shows the
+    // decoder never tried (serde caps pre-allocation, bincode caps the message size).
+    assert!(matches!(
+        decode_bulk(&bytes),
+        Err(DecodeError::Malformed(_))
+    ));
+}
+
+#[test]
+fn json_messages_round_trip_and_check_the_version_first() {
+    let m = Metrics {
+        schema_version: SCHEMA_VERSION,
+        role: Role::Learner,
+        id: 0,
+        step: 100,
+        values: [("loss/critic".to_string(), 0.25)].into_iter().collect(),
+    };
+    let bytes = encode_json(&m);
+    let text = String::from_utf8(bytes.clone()).unwrap();
+    assert!(text.contains("\"role\":\"learner\"") && text.contains("loss/critic"));
+    assert_eq!(decode_json::<Metrics>(&bytes).unwrap(), m);
+    // A foreign version with a different layout still reports the version.
+    let foreign = br#"{"schema_version": 9, "whatever": true}"#;
+    assert_eq!(
+        decode_json::<Metrics>(foreign),
+        Err(DecodeError::Version {
+            got: 9,
+            want: SCHEMA_VERSION
+        })
+    );
+    assert!(matches!(
+        decode_json::<Metrics>(b"{\"step\": 1}"),
+        Err(DecodeError::Malformed(_))
+    ));
+    assert!(matches!(
+        decode_json::<Status>(b"not json"),
+        Err(DecodeError::Malformed(_))
+    ));
+    let r = SituationReport {
+        schema_version: SCHEMA_VERSION,
+        actor_id: 1,
+        env: 2,
+        t: 3.5,
+        ugvs: vec![Some([10.0, 20.0, 0.0]), None],
+    };
+    assert_eq!(decode_json::<SituationReport>(&encode_json(&r)).unwrap(), r);
+    let i = Intention {
+        schema_version: SCHEMA_VERSION,
+        actor_id: 1,
+        env: 2,
+        t: 3.5,
+        ugvs: vec![None, Some([1.0, 2.0])],
+        priority: Some(1),
+    };
+    assert_eq!(decode_json::<Intention>(&encode_json(&i)).unwrap(), i);
+}
+
+#[test]
+fn keys_live_under_the_run_namespace() {
+    let k = Keys::new("exp-1").unwrap();
+    assert_eq!(k.transitions(Team::Uav), "usg/exp-1/transitions/uav");
+    assert_eq!(k.weights(Team::Ugv), "usg/exp-1/weights/ugv");
+    assert_eq!(k.metrics(Role::Actor, 3), "usg/exp-1/metrics/actor/3");
+    assert_eq!(k.all_metrics(), "usg/exp-1/metrics/**");
+    assert_eq!(k.status(Role::Learner, 0), "usg/exp-1/status/learner/0");
+    assert_eq!(k.report(2), "usg/exp-1/reports/2");
+    assert_eq!(k.intentions(), "usg/exp-1/intentions");
+    for bad in ["", "a/b", "x*", "$y", "a b", &"r".repeat(65)] {
+        assert!(Keys::new(bad).is_err(), "{bad:?} accepted");
+    }
+}
