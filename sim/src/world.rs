@@ -518,7 +518,7 @@ impl World {
             if rearmed {
                 lock_event = true;
                 self.last_event_step = Some(self.step);
-                self.lock_events.push(self.step as f64 * dt);
+                self.lock_events.push(self.time());
             }
         }
         self.all_locked_prev = all_locked;
@@ -711,9 +711,9 @@ impl World {
     pub fn step_index(&self) -> u32 {
         self.step
     }
-    /// Simulated time, seconds.
+    /// Simulated time, seconds (rounded to the nanosecond, so 309 × 0.1 reads 30.9).
     pub fn time(&self) -> f64 {
-        self.step as f64 * self.sc.episode.dt
+        (self.step as f64 * self.sc.episode.dt * 1e9).round() / 1e9
     }
     pub fn done(&self) -> bool {
         self.step >= self.sc.episode.steps

@@ -26,15 +26,8 @@ struct Cli {
 enum Cmd {
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
-        /// UAV policy: `random` or `scripted`.
-        #[arg(long, default_value = "scripted")]
-        uav: PolicySpec,
-        /// UGV policy: `random` or `scripted`.
-        #[arg(long, default_value = "scripted")]
-        ugv: PolicySpec,
-        /// Built-in scenario `1` or `2`, or a TOML file.
-        #[arg(long, default_value = "1")]
-        scenario: String,
+        #[command(flatten)]
+        m: Matchup,
         #[arg(long, default_value_t = 1000)]
         episodes: u64,
         /// First seed; episode k plays seed S0 + k.
@@ -46,12 +39,8 @@ enum Cmd {
     },
     /// Play one episode and write every step to a JSON file (`usg plot` draws it).
     Record {
-        #[arg(long, default_value = "scripted")]
-        uav: PolicySpec,
-        #[arg(long, default_value = "scripted")]
-        ugv: PolicySpec,
-        #[arg(long, default_value = "1")]
-        scenario: String,
+        #[command(flatten)]
+        m: Matchup,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -74,6 +63,20 @@ enum Cmd {
         #[command(subcommand)]
         what: BenchCmd,
     },
+}
+
+/// Who plays whom, where.
+#[derive(clap::Args)]
+struct Matchup {
+    /// UAV policy: `random` or `scripted`.
+    #[arg(long, default_value = "scripted")]
+    uav: PolicySpec,
+    /// UGV policy: `random` or `scripted`.
+    #[arg(long, default_value = "scripted")]
+    ugv: PolicySpec,
+    /// Built-in scenario `1` or `2`, or a TOML file.
+    #[arg(long, default_value = "1")]
+    scenario: String,
 }
 
 #[derive(Subcommand)]
@@ -100,9 +103,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Eval {
-            uav,
-            ugv,
-            scenario,
+            m: Matchup { uav, ugv, scenario },
             episodes,
             seed,
             json,
@@ -129,9 +130,7 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Record {
-            uav,
-            ugv,
-            scenario,
+            m: Matchup { uav, ugv, scenario },
             seed,
             out,
         } => {

@@ -72,6 +72,32 @@ fn ugv_colour(j: usize) -> RGBColor {
     C[j % C.len()]
 }
 
+type Chart<'a> = ChartContext<
+    'a,
+    BitMapBackend<'a>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// One vehicle's track with its legend entry, and a start marker at its first point.
+fn draw_track<'a>(
+    chart: &mut Chart<'a>,
+    track: Vec<(f64, f64)>,
+    colour: RGBColor,
+    width: u32,
+    label: &str,
+    start: impl Fn((f64, f64)) -> DynElement<'static, BitMapBackend<'a>, (f64, f64)>,
+) -> Result<(), DrawingAreaErrorKind<<BitMapBackend<'a> as DrawingBackend>::ErrorType>> {
+    let first = track[0];
+    chart
+        .draw_series(LineSeries::new(track, colour.stroke_width(width)))?
+        .label(label)
+        .legend(move |(x, y)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(width + 1))
+        });
+    chart.draw_series(std::iter::once(start(first)))?;
+    Ok(())
+}
+
 /// Draws every track in its own colour (UAVs thin, cool colours; UGVs thick, warm), start
 /// points (UAV circle, UGV triangle), every UGV lock onset (small black ring) and every
 /// simultaneous lock event (black cross at each UGV), with a legend and axes in metres.
@@ -115,42 +141,30 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
     let nu = rec.steps[0].uavs.len();
     let ng = rec.steps[0].ugvs.len();
     for i in 0..nu {
-        let c = uav_colour(i);
-        let pts: Vec<(f64, f64)> = rec
+        let track: Vec<(f64, f64)> = rec
             .steps
             .iter()
             .map(|s| (s.uavs[i].x, s.uavs[i].y))
             .collect();
-        chart
-            .draw_series(LineSeries::new(pts, c.stroke_width(1)))
-            .map_err(e)?
-            .label(format!("UAV {}", i + 1))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-        let s0 = rec.steps[0].uavs[i];
-        chart
-            .draw_series(std::iter::once(Circle::new((s0.x, s0.y), 5, c.filled())))
-            .map_err(e)?;
+        let c = uav_colour(i);
+        let label = format!("UAV {}", i + 1);
+        draw_track(&mut chart, track, c, 1, &label, |p| {
+            Circle::new(p, 5, c.filled()).into_dyn()
+        })
+        .map_err(e)?;
     }
     for j in 0..ng {
-        let c = ugv_colour(j);
-        let pts: Vec<(f64, f64)> = rec
+        let track: Vec<(f64, f64)> = rec
             .steps
             .iter()
             .map(|s| (s.ugvs[j].x, s.ugvs[j].y))
             .collect();
-        chart
-            .draw_series(LineSeries::new(pts, c.stroke_width(3)))
-            .map_err(e)?
-            .label(format!("UGV {}", j + 1))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(4)));
-        let s0 = rec.steps[0].ugvs[j];
-        chart
-            .draw_series(std::iter::once(TriangleMarker::new(
-                (s0.x, s0.y),
-                8,
-                c.filled(),
-            )))
-            .map_err(e)?;
+        let c = ugv_colour(j);
+        let label = format!("UGV {}", j + 1);
+        draw_track(&mut chart, track, c, 3, &label, |p| {
+            TriangleMarker::new(p, 8, c.filled()).into_dyn()
+        })
+        .map_err(e)?;
     }
     // Lock onsets of single UGVs.
     let mut onsets = Vec::new();
