@@ -784,9 +784,9 @@ impl World {
         self.uavs.copy_from_slice(uavs);
         self.ugvs.copy_from_slice(ugvs);
         self.update_trig();
-        let prev = self.all_locked_prev;
+        let (prev, counters) = (self.all_locked_prev, self.counters);
         self.sense();
-        self.all_locked_prev = prev;
+        (self.all_locked_prev, self.counters) = (prev, counters);
         self.init_tracks();
         self.observe();
     }
