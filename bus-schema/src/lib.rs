@@ -388,30 +388,13 @@ pub struct Intention {
     pub priority: Option<u32>,
 }
 
-/// A JSON message type; each carries its schema version in the field `schema_version`.
-pub trait JsonMessage: Serialize + DeserializeOwned {
-    fn schema_version(&self) -> u16;
-}
-impl JsonMessage for Metrics {
-    fn schema_version(&self) -> u16 {
-        self.schema_version
-    }
-}
-impl JsonMessage for Status {
-    fn schema_version(&self) -> u16 {
-        self.schema_version
-    }
-}
-impl JsonMessage for SituationReport {
-    fn schema_version(&self) -> u16 {
-        self.schema_version
-    }
-}
-impl JsonMessage for Intention {
-    fn schema_version(&self) -> u16 {
-        self.schema_version
-    }
-}
+/// A JSON message type. Each has a `schema_version` field, which [`decode_json`] checks
+/// before anything else.
+pub trait JsonMessage: Serialize + DeserializeOwned {}
+impl JsonMessage for Metrics {}
+impl JsonMessage for Status {}
+impl JsonMessage for SituationReport {}
+impl JsonMessage for Intention {}
 
 pub fn encode_json<T: JsonMessage>(msg: &T) -> Vec<u8> {
     serde_json::to_vec(msg).expect("serialising plain data to JSON cannot fail")

@@ -67,10 +67,8 @@ fn state(v: &Vehicle, speed: f64, turn_rate: f64) -> VehicleState {
 
 fn snapshot(w: &World, acts: Option<(&[f32], &[f32])>) -> RecordedStep {
     let sc = w.scenario();
-    let (uav_act, ugv_act) = match acts {
-        Some((u, g)) => (Some(u), Some(g)),
-        None => (None, None),
-    };
+    let uav_act = acts.map(|(u, _)| u);
+    let ugv_act = acts.map(|(_, g)| g);
     RecordedStep {
         t: w.time(),
         uavs: w

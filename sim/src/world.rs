@@ -83,14 +83,6 @@ pub struct EpisodeCounters {
     pub uav_separation_pair_steps: u64,
     /// The same for UGV pairs.
     pub ugv_separation_pair_steps: u64,
-    /// Steps at which some UAV was reflected by the wall (summed over UAVs).
-    pub uav_wall_contacts: u64,
-    /// The same for UGVs.
-    pub ugv_wall_contacts: u64,
-    /// Steps with at least one UGV locked.
-    pub steps_any_locked: u64,
-    /// Steps with every UGV locked.
-    pub steps_all_locked: u64,
 }
 
 #[derive(Clone, Debug)]
@@ -572,12 +564,7 @@ impl World {
         }
         self.init_tracks();
 
-        let c = &mut self.counters;
-        c.team_reward += team;
-        c.uav_wall_contacts += self.uav_wall.iter().filter(|&&b| b).count() as u64;
-        c.ugv_wall_contacts += self.ugv_wall.iter().filter(|&&b| b).count() as u64;
-        c.steps_any_locked += (n_locked > 0) as u64;
-        c.steps_all_locked += all_locked as u64;
+        self.counters.team_reward += team;
         StepInfo {
             team_reward: team as f32,
             lock_event,

@@ -95,10 +95,6 @@ enum BenchCmd {
     },
 }
 
-fn load_scenario(arg: &str) -> Result<Scenario> {
-    Ok(Scenario::resolve(arg)?)
-}
-
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
@@ -108,7 +104,7 @@ fn main() -> Result<()> {
             seed,
             json,
         } => {
-            let sc = load_scenario(&scenario)?;
+            let sc = Scenario::resolve(&scenario)?;
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
@@ -134,7 +130,7 @@ fn main() -> Result<()> {
             seed,
             out,
         } => {
-            let sc = load_scenario(&scenario)?;
+            let sc = Scenario::resolve(&scenario)?;
             let mut u = uav.uav_policy(seed);
             let mut g = ugv.ugv_policy(seed);
             let rec = record_episode(
@@ -161,7 +157,7 @@ fn main() -> Result<()> {
             println!("wrote {}", out.display());
         }
         Cmd::Scenario { scenario } => {
-            let sc = load_scenario(&scenario)?;
+            let sc = Scenario::resolve(&scenario)?;
             print!("{}", toml::to_string(&sc)?);
         }
         Cmd::Bench { what } => match what {
