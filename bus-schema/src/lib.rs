@@ -12,8 +12,10 @@
 //!   and drops. Transition batches are checked for consistent shapes and finite values
 //!   ([`TransitionBatch::validate`]) so that nothing non-finite reaches a replay pool.
 //!
-//! Status: the types and encodings are here and tested; nothing publishes them yet (the
-//! actors and the learner of issue 3 will).
+//! * [`session`] opens a Zenoh session from the options every role takes on its command
+//!   line (`--mode`, `--connect`, `--listen`).
+
+pub mod session;
 
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use std::collections::BTreeMap;
@@ -65,7 +67,7 @@ pub fn check_run_name(run: &str) -> Result<(), String> {
 }
 
 /// Which side a message is about.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Team {
     Uav,
@@ -121,6 +123,10 @@ impl Keys {
     pub fn weights(&self, team: Team) -> String {
         format!("{}/weights/{}", self.root, team.as_str())
     }
+    /// Both teams' weights, for the learner's queryable that answers late joiners.
+    pub fn all_weights(&self) -> String {
+        format!("{}/weights/*", self.root)
+    }
     /// Metrics of one process (JSON).
     pub fn metrics(&self, role: Role, id: u32) -> String {
         format!("{}/metrics/{}/{id}", self.root, role.as_str())
@@ -128,6 +134,10 @@ impl Keys {
     /// Every metrics key of the run, for a subscriber.
     pub fn all_metrics(&self) -> String {
         format!("{}/metrics/**", self.root)
+    }
+    /// Every metrics key of one role (`metrics/actor/*`).
+    pub fn role_metrics(&self, role: Role) -> String {
+        format!("{}/metrics/{}/*", self.root, role.as_str())
     }
     /// Status of one process (JSON).
     pub fn status(&self, role: Role, id: u32) -> String {

@@ -15,7 +15,35 @@ use std::sync::atomic::{AtomicU64, Ordering};
 pub enum PolicySpec {
     Random,
     Scripted,
+    /// A policy from elsewhere (a trained checkpoint), by its label.
+    Loaded(Loaded),
 }
+
+/// Builds the policies of a [`PolicySpec::Loaded`]: a fresh one per episode.
+pub trait PolicyFactory: Send + Sync {
+    /// What reports and recordings call it (e.g. `pdrm-maddpg@runs/x v412`).
+    fn label(&self) -> String;
+    /// The UAV side, if the source holds one.
+    fn uav(&self) -> Option<Box<dyn UavPolicy>>;
+    /// The UGV side, if the source holds one.
+    fn ugv(&self) -> Option<Box<dyn UgvPolicy>>;
+}
+
+/// A shared [`PolicyFactory`], compared by label.
+#[derive(Clone)]
+pub struct Loaded(pub std::sync::Arc<dyn PolicyFactory>);
+
+impl std::fmt::Debug for Loaded {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Loaded({})", self.0.label())
+    }
+}
+impl PartialEq for Loaded {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.label() == other.0.label()
+    }
+}
+impl Eq for Loaded {}
 
 impl std::str::FromStr for PolicySpec {
     type Err = String;
@@ -24,7 +52,7 @@ impl std::str::FromStr for PolicySpec {
             "random" => Ok(PolicySpec::Random),
             "scripted" => Ok(PolicySpec::Scripted),
             other => Err(format!(
-                "unknown policy `{other}`: expected `random` or `scripted` (checkpoints arrive with the learner)"
+                "unknown policy `{other}`: expected `random`, `scripted`, a checkpoint file or a `usg train` output folder"
             )),
         }
     }
@@ -32,10 +60,11 @@ impl std::str::FromStr for PolicySpec {
 
 impl std::fmt::Display for PolicySpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            PolicySpec::Random => "random",
-            PolicySpec::Scripted => "scripted",
-        })
+        match self {
+            PolicySpec::Random => f.write_str("random"),
+            PolicySpec::Scripted => f.write_str("scripted"),
+            PolicySpec::Loaded(l) => f.write_str(&l.0.label()),
+        }
     }
 }
 
@@ -44,6 +73,8 @@ impl PolicySpec {
         match self {
             PolicySpec::Random => Box::new(RandomPolicy::new(seed, STREAM_UAV_POLICY)),
             PolicySpec::Scripted => Box::new(ScriptedSearcher::default()),
+            // The command line checks that a loaded source has the side it is used for.
+            PolicySpec::Loaded(l) => l.0.uav().expect("a loaded UAV policy"),
         }
     }
     pub fn ugv_policy(&self, seed: u64) -> Box<dyn UgvPolicy> {
@@ -54,6 +85,7 @@ impl PolicySpec {
                 STREAM_UGV_POLICY,
                 EvaderParams::default(),
             )),
+            PolicySpec::Loaded(l) => l.0.ugv().expect("a loaded UGV policy"),
         }
     }
 }

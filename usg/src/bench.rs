@@ -214,3 +214,572 @@ pub fn sim(seconds: f64, reference_seconds: f64, json: bool) -> Result<()> {
     }
     Ok(())
 }
+
+// ---------------------------------------------------------------------------------------
+// usg bench learner
+
+const TORCH_SCRIPT: &str = include_str!("../../bench/torch_pdrm_step.py");
+
+fn cache_dir(name: &str, env: &str) -> PathBuf {
+    if let Some(d) = std::env::var_os(env) {
+        return PathBuf::from(d);
+    }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir);
+    base.join("usg").join(name)
+}
+
+/// A venv with torch (created on first use: PyPI's torch is the CUDA build, about 2.5 GB of
+/// wheels; it runs on the CPU here).
+fn torch_python() -> Result<PathBuf> {
+    let dir = cache_dir("torch-venv", "USG_TORCH_VENV");
+    let py = dir.join("bin").join("python");
+    let ok = py.exists()
+        && Command::new(&py)
+            .args(["-c", "import torch"])
+            .output()
+            .map(|o| o.status.success())
+            .unwrap_or(false);
+    if ok {
+        return Ok(py);
+    }
+    eprintln!(
+        "setting up the reference: torch into {} (about 2.5 GB)",
+        dir.display()
+    );
+    let st = Command::new("python3")
+        .args(["-m", "venv"])
+        .arg(&dir)
+        .status()
+        .context("running python3 -m venv (is python3 installed?)")?;
+    if !st.success() {
+        bail!("python3 -m venv {} failed", dir.display());
+    }
+    let st = Command::new(&py)
+        .args(["-m", "pip", "install", "--quiet", "torch", "numpy"])
+        .status()
+        .context("running pip in the torch venv")?;
+    if !st.success() {
+        bail!("pip install torch failed in {}", dir.display());
+    }
+    Ok(py)
+}
+
+#[derive(serde::Deserialize)]
+struct TorchOut {
+    torch: String,
+    per_agent_updates_per_s: f64,
+    stacked_updates_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct LearnerBench {
+    /// burn-flex updates per second ÷ PyTorch's (per-agent modules, the usual way MADDPG is
+    /// written), same thread count. Above 1 is faster.
+    ratio: f64,
+    /// The same against PyTorch with the six agents stacked (torch.baddbmm): the stricter bar.
+    ratio_stacked: f64,
+    reference: String,
+    reference_updates_per_s: f64,
+    reference_stacked_updates_per_s: f64,
+    flex_updates_per_s: f64,
+    /// Present when built with `--features usg-policy/ndarray`.
+    ndarray_updates_per_s: Option<f64>,
+    threads: usize,
+    batch: usize,
+    agents: usize,
+}
+
+fn random_minibatch(
+    spec: &usg_learner::maddpg::TeamSpec,
+    batch: usize,
+) -> usg_learner::maddpg::Minibatch {
+    let mut rng = Rng::new(5, 5);
+    let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
+    let (n, o, a) = (spec.n, spec.obs_dim, spec.act_dim);
+    usg_learner::maddpg::Minibatch {
+        batch,
+        obs: v(n * batch * o),
+        act: v(n * batch * a),
+        reward: v(n * batch),
+        team_reward: v(batch),
+        next_obs: v(n * batch * o),
+        not_done: vec![1.0; batch],
+    }
+}
+
+fn learner_rate(device: &burn::tensor::Device, seconds: f64) -> f64 {
+    use usg_learner::{UavAlgo, maddpg::TeamLearner, uav_spec};
+    let sc = Scenario::resolve("1").expect("built-in scenario");
+    let spec = uav_spec(UavAlgo::PdrmMaddpg, &sc);
+    let mb = random_minibatch(&spec, 128);
+    let mut l = TeamLearner::new(spec, Default::default(), 0, device);
+    for _ in 0..10 {
+        l.update(&mb);
+    }
+    let t0 = Instant::now();
+    let mut n = 0u64;
+    while t0.elapsed().as_secs_f64() < seconds {
+        l.update(&mb);
+        n += 1;
+    }
+    n as f64 / t0.elapsed().as_secs_f64()
+}
+
+pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
+    if seconds.is_nan() || seconds <= 0.0 || threads == 0 {
+        bail!("--seconds must be positive and --threads at least 1");
+    }
+    let py = torch_python()?;
+    let script = std::env::temp_dir().join(format!("usg-torch-bench-{}.py", std::process::id()));
+    std::fs::write(&script, TORCH_SCRIPT).context("writing the reference script")?;
+    eprintln!("timing the reference (PyTorch, {threads} thread(s), 2 × {seconds} s) …");
+    let out = Command::new(&py)
+        .arg(&script)
+        .args([
+            "--seconds",
+            &seconds.to_string(),
+            "--threads",
+            &threads.to_string(),
+        ])
+        .env("OMP_NUM_THREADS", threads.to_string())
+        .output()
+        .context("running the PyTorch reference")?;
+    let _ = std::fs::remove_file(&script);
+    if !out.status.success() {
+        bail!(
+            "the PyTorch reference failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().last().unwrap_or("");
+    let r: TorchOut = serde_json::from_str(line)
+        .with_context(|| format!("reading the reference output `{line}`"))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("building the thread pool")?;
+    eprintln!("timing burn-flex ({threads} thread(s), {seconds} s) …");
+    let flex = pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds));
+    #[cfg(feature = "ndarray")]
+    #[allow(deprecated)]
+    let nd = Some(pool.install(|| learner_rate(&burn::tensor::Device::ndarray(), seconds)));
+    #[cfg(not(feature = "ndarray"))]
+    let nd = None;
+    let b = LearnerBench {
+        ratio: flex / r.per_agent_updates_per_s,
+        ratio_stacked: flex / r.stacked_updates_per_s,
+        reference: format!(
+            "PyTorch {} CPU, PDRM-MADDPG step, per-agent modules",
+            r.torch
+        ),
+        reference_updates_per_s: r.per_agent_updates_per_s,
+        reference_stacked_updates_per_s: r.stacked_updates_per_s,
+        flex_updates_per_s: flex,
+        ndarray_updates_per_s: nd,
+        threads,
+        batch: 128,
+        agents: 6,
+    };
+    if json {
+        println!("{}", serde_json::to_string(&b)?);
+    } else {
+        println!(
+            "PDRM-MADDPG update (6 UAVs, batch 128, paper networks), updates per second, {threads} thread(s)"
+        );
+        println!(
+            "  PyTorch per-agent   {:>8.1}  {}",
+            b.reference_updates_per_s, b.reference
+        );
+        println!(
+            "  PyTorch stacked     {:>8.1}",
+            b.reference_stacked_updates_per_s
+        );
+        println!(
+            "  burn-flex stacked   {:>8.1}  {:.2}× per-agent PyTorch, {:.2}× stacked PyTorch",
+            b.flex_updates_per_s, b.ratio, b.ratio_stacked
+        );
+        if let Some(nd) = b.ndarray_updates_per_s {
+            println!("  burn-ndarray        {nd:>8.1}");
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// usg bench bus
+
+#[derive(Serialize)]
+struct BusBench {
+    /// Transitions per second into the learner's replay pool ÷ raw Zenoh pub/sub of the
+    /// same payloads in the same run. 1 means the learner's path costs nothing.
+    ratio: f64,
+    reference: String,
+    reference_transitions_per_s: f64,
+    learner_transitions_per_s: f64,
+    /// Steps the learner dropped (queue full) during its measurement.
+    learner_dropped_steps: u64,
+    steps_per_batch: u32,
+    batch_bytes: usize,
+}
+
+/// A UAV transition batch of `steps` steps, finite values, as an actor would send it.
+fn sample_batch(steps: u32, seq: u64) -> usg_bus_schema::TransitionBatch {
+    let mut rng = Rng::new(seq, 3);
+    let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
+    let s = steps as usize;
+    usg_bus_schema::TransitionBatch {
+        team: usg_bus_schema::Team::Uav,
+        actor_id: 0,
+        policy_version: 1,
+        seq,
+        steps,
+        n_agents: 6,
+        obs_dim: 15,
+        act_dim: 1,
+        obs: v(s * 90),
+        act: v(s * 6),
+        reward: v(s * 6),
+        team_reward: v(s),
+        next_obs: v(s * 90),
+        terminal: vec![false; s],
+    }
+}
+
+fn loopback_pair() -> Result<(zenoh::Session, zenoh::Session)> {
+    use usg_bus_schema::session::BusOptions;
+    let ep = format!(
+        "tcp/127.0.0.1:{}",
+        std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port()
+    );
+    let a = BusOptions {
+        listen: vec![ep.clone()],
+        ..Default::default()
+    }
+    .open()
+    .map_err(anyhow::Error::msg)?;
+    let b = BusOptions {
+        connect: vec![ep],
+        ..Default::default()
+    }
+    .open()
+    .map_err(anyhow::Error::msg)?;
+    Ok((a, b))
+}
+
+/// Raw Zenoh: a callback subscriber that only counts, a publisher putting pre-encoded
+/// payloads with congestion control Block.
+fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<f64> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use zenoh::Wait;
+    let (rx, tx) = loopback_pair()?;
+    let got = Arc::new(AtomicU64::new(0));
+    let g = got.clone();
+    let _sub = rx
+        .declare_subscriber("usg/bench/raw")
+        .callback(move |s| {
+            std::hint::black_box(s.payload().len());
+            g.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let publ = tx
+        .declare_publisher("usg/bench/raw")
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // Wait for the route.
+    let t0 = Instant::now();
+    while got.load(Ordering::Relaxed) == 0 {
+        publ.put(payloads[0].clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        if t0.elapsed().as_secs() > 10 {
+            bail!("raw Zenoh: no message arrived within 10 s");
+        }
+    }
+    let start = got.load(Ordering::Relaxed);
+    let t0 = Instant::now();
+    let mut k = 0;
+    while t0.elapsed().as_secs_f64() < seconds {
+        publ.put(payloads[k % payloads.len()].clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        k += 1;
+    }
+    let el = t0.elapsed().as_secs_f64();
+    let n = got.load(Ordering::Relaxed) - start;
+    Ok(n as f64 * steps as f64 / el)
+}
+
+/// The learner's real path: subscriber callback (decode, validate), bounded queue, replay
+/// insert, with the learner's flow control honoured by the publisher (as actors do), and
+/// no training (`updates_per_step` at its floor), so the bus path alone is timed.
+fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(f64, u64)> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::{Arc, Mutex};
+    use usg_bus_schema::session::Shutdown;
+    use usg_bus_schema::{Keys, Metrics, Role, Team};
+    use zenoh::Wait;
+    let (ls, ps) = loopback_pair()?;
+    let out = std::env::temp_dir().join(format!("usg-bench-bus-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut config = usg_learner::LearnerConfig::default();
+    config.updates_per_step = 1e-6;
+    config.warmup_steps = config.replay_capacity;
+    let opts = usg_learner::service::LearnerOptions {
+        run: "bench".into(),
+        algo: usg_learner::UavAlgo::PdrmMaddpg,
+        scenario: Scenario::resolve("1")?,
+        seed: 0,
+        out: out.clone(),
+        episodes: None,
+        config,
+    };
+    let shutdown = Shutdown::new();
+    let counters: Arc<Mutex<(u64, u64)>> = Arc::default();
+    let c2 = counters.clone();
+    let progress: usg_learner::service::Progress = Box::new(move |c| {
+        *c2.lock().unwrap_or_else(|p| p.into_inner()) = (c.uav_steps, c.dropped_steps);
+    });
+    let sd = shutdown.clone();
+    let learner =
+        std::thread::spawn(move || usg_learner::service::run(&ls, opts, sd, Some(progress)));
+    let keys = Keys::new("bench").map_err(anyhow::Error::msg)?;
+    let fill = Arc::new(AtomicU64::new(0f64.to_bits()));
+    let f2 = fill.clone();
+    let _sub = ps
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .callback(move |s| {
+            if let Ok(m) = usg_bus_schema::decode_json::<Metrics>(&s.payload().to_bytes())
+                && let Some(v) = m.values.get("queue_fill")
+            {
+                f2.store(v.to_bits(), Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let publ = ps
+        .declare_publisher(keys.transitions(Team::Uav))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let inserted = || counters.lock().unwrap_or_else(|p| p.into_inner()).0;
+    let t0 = Instant::now();
+    while inserted() == 0 {
+        publ.put(payloads[0].clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        if t0.elapsed().as_secs() > 20 {
+            bail!("learner: no batch arrived within 20 s");
+        }
+    }
+    let (s0, d0) = *counters.lock().unwrap_or_else(|p| p.into_inner());
+    let t0 = Instant::now();
+    let mut k = 0;
+    while t0.elapsed().as_secs_f64() < seconds {
+        while f64::from_bits(fill.load(Ordering::Relaxed)) > 0.5 {
+            std::thread::yield_now();
+        }
+        publ.put(payloads[k % payloads.len()].clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        k += 1;
+    }
+    // Let the learner drain what was sent, then read its counters (published every 200 ms).
+    let sent_steps = k as u64 * steps as u64;
+    let drain = Instant::now();
+    loop {
+        let (s, d) = *counters.lock().unwrap_or_else(|p| p.into_inner());
+        if s - s0 + d - d0 >= sent_steps || drain.elapsed().as_secs() > 10 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let el = t0.elapsed().as_secs_f64();
+    shutdown.trigger();
+    learner
+        .join()
+        .map_err(|_| anyhow::anyhow!("learner panicked"))??;
+    let (s, d) = *counters.lock().unwrap_or_else(|p| p.into_inner());
+    let _ = std::fs::remove_dir_all(&out);
+    Ok(((s - s0) as f64 / el, d - d0))
+}
+
+pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
+    if seconds.is_nan() || seconds <= 0.0 || steps == 0 {
+        bail!("--seconds must be positive and --steps at least 1");
+    }
+    let payloads: Vec<Vec<u8>> = (0..8)
+        .map(|k| {
+            usg_bus_schema::encode_bulk(&usg_bus_schema::Bulk::Transitions(sample_batch(steps, k)))
+        })
+        .collect();
+    eprintln!("timing raw Zenoh pub/sub ({seconds} s) …");
+    let raw = raw_zenoh_rate(&payloads, steps, seconds)?;
+    eprintln!("timing actors → learner replay pool ({seconds} s) …");
+    let (ours, dropped) = learner_path_rate(&payloads, steps, seconds)?;
+    let b = BusBench {
+        ratio: ours / raw,
+        reference: "raw Zenoh 1.10 pub/sub, peer to peer over loopback TCP, same payloads".into(),
+        reference_transitions_per_s: raw,
+        learner_transitions_per_s: ours,
+        learner_dropped_steps: dropped,
+        steps_per_batch: steps,
+        batch_bytes: payloads[0].len(),
+    };
+    if json {
+        println!("{}", serde_json::to_string(&b)?);
+    } else {
+        println!(
+            "transitions per second, UAV batches of {} steps ({} bytes)",
+            b.steps_per_batch, b.batch_bytes
+        );
+        println!(
+            "  raw Zenoh        {:>12.0}  {}",
+            b.reference_transitions_per_s, b.reference
+        );
+        println!(
+            "  into the replay  {:>12.0}  {:.2}× raw ({} steps dropped)",
+            b.learner_transitions_per_s, b.ratio, b.learner_dropped_steps
+        );
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// usg bench train
+
+#[derive(Serialize)]
+struct TrainPoint {
+    actors: u32,
+    env_steps_per_s: f64,
+    updates_per_s: f64,
+    /// env_steps_per_s ÷ the target.
+    ratio: f64,
+    dropped_steps: u64,
+}
+
+#[derive(Serialize)]
+struct TrainBench {
+    reference: String,
+    target_env_steps_per_s: f64,
+    algo: String,
+    seconds: f64,
+    points: Vec<TrainPoint>,
+}
+
+/// End-to-end `usg train` throughput: learner and K actors in one process, default config,
+/// PDRM-MADDPG on scenario 1, for `seconds` each (after the first weights are out).
+pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
+    use std::sync::{Arc, Mutex};
+    use usg_bus_schema::session::Shutdown;
+    if seconds.is_nan() || seconds <= 0.0 || actors.is_empty() || actors.contains(&0) {
+        bail!("--seconds must be positive and every --actors count at least 1");
+    }
+    // The paper's 6,000 episodes × 1,800 steps inside one hour.
+    let target = 6000.0 * 1800.0 / 3600.0;
+    let mut points = Vec::new();
+    for &k in actors {
+        let out = std::env::temp_dir().join(format!("usg-bench-train-{}-{k}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let t = crate::roles::TrainArgs {
+            algo: usg_learner::UavAlgo::PdrmMaddpg,
+            scenario: "1".into(),
+            seed: 0,
+            out: out.clone(),
+            config: None,
+        };
+        let opts = t.learner_options("bench-train", None)?;
+        let shutdown = Shutdown::new();
+        // (when, steps in, updates, steps dropped), at every progress report.
+        type Seen = Vec<(Instant, u64, u64, u64)>;
+        let seen: Arc<Mutex<Seen>> = Arc::default();
+        let s2 = seen.clone();
+        let progress: usg_learner::service::Progress = Box::new(move |c| {
+            s2.lock().unwrap_or_else(|p| p.into_inner()).push((
+                Instant::now(),
+                c.uav_steps,
+                c.uav_updates,
+                c.dropped_steps,
+            ));
+        });
+        let sd = shutdown.clone();
+        let a = crate::roles::ActorArgs {
+            envs: 4,
+            noise: 0.3,
+            noise_decay: 0.99,
+        };
+        eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
+        let h =
+            std::thread::spawn(move || crate::roles::run_local(opts, k, &a, sd, Some(progress)));
+        // Measure from the first steps in to `seconds` later.
+        let t0 = Instant::now();
+        loop {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            let first = seen
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .iter()
+                .find(|x| x.1 > 0)
+                .copied();
+            if let Some(f) = first
+                && f.0.elapsed().as_secs_f64() >= seconds
+            {
+                break;
+            }
+            if t0.elapsed().as_secs_f64() > seconds + 120.0 {
+                break;
+            }
+        }
+        shutdown.trigger();
+        h.join().map_err(|_| anyhow::anyhow!("train panicked"))??;
+        let v = seen.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let first = v
+            .iter()
+            .find(|x| x.1 > 0)
+            .copied()
+            .context("no steps arrived")?;
+        let last = *v.last().expect("non-empty");
+        let el = (last.0 - first.0).as_secs_f64().max(1e-9);
+        let sps = (last.1 - first.1) as f64 / el;
+        points.push(TrainPoint {
+            actors: k,
+            env_steps_per_s: sps,
+            updates_per_s: (last.2 - first.2) as f64 / el,
+            ratio: sps / target,
+            dropped_steps: last.3,
+        });
+        let _ = std::fs::remove_dir_all(&out);
+    }
+    let b = TrainBench {
+        reference: "the paper's 6,000 episodes × 1,800 steps in one hour".into(),
+        target_env_steps_per_s: target,
+        algo: "pdrm-maddpg, scenario 1, default learner config".into(),
+        seconds,
+        points,
+    };
+    if json {
+        println!("{}", serde_json::to_string(&b)?);
+    } else {
+        println!(
+            "usg train end to end, env steps per second (target {target:.0}: {})",
+            b.reference
+        );
+        for p in &b.points {
+            println!(
+                "  {} actor(s)  {:>8.0} steps/s  {:>6.1} updates/s  {:.2}× target  ({} steps dropped)",
+                p.actors, p.env_steps_per_s, p.updates_per_s, p.ratio, p.dropped_steps
+            );
+        }
+    }
+    Ok(())
+}

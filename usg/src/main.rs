@@ -2,13 +2,14 @@
 
 mod bench;
 mod plot;
+mod roles;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use usg_sim::Scenario;
-use usg_sim::eval::{EvalSummary, PolicySpec, evaluate};
+use usg_sim::eval::{EvalSummary, evaluate};
 use usg_sim::record::record_episode;
 
 #[derive(Parser)]
@@ -24,6 +25,52 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Train: the learner and K actors in this one process, Zenoh peers on loopback.
+    Train {
+        #[command(flatten)]
+        t: roles::TrainArgs,
+        /// Episodes to train (counted over all actors).
+        #[arg(long)]
+        episodes: u64,
+        /// Rollout actors.
+        #[arg(long, default_value_t = 2)]
+        actors: u32,
+        #[command(flatten)]
+        a: roles::ActorArgs,
+        /// Run name (key namespace).
+        #[arg(long, default_value = "train")]
+        run: String,
+    },
+    /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
+    /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
+    Learner {
+        #[command(flatten)]
+        t: roles::TrainArgs,
+        /// Stop after this many episodes (default: train until stopped).
+        #[arg(long)]
+        episodes: Option<u64>,
+        #[command(flatten)]
+        bus: roles::BusArgs,
+    },
+    /// One rollout actor as its own process: joins a learner's run and plays.
+    Actor {
+        /// This actor's id (distinct per actor of a run).
+        #[arg(long)]
+        id: u32,
+        /// Built-in scenario `1` or `2`, or a TOML file (the learner's).
+        #[arg(long, default_value = "1")]
+        scenario: String,
+        /// Seed of this actor's episodes (with --id).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Stop after this many episodes (default: until the learner stops).
+        #[arg(long)]
+        episodes: Option<u64>,
+        #[command(flatten)]
+        a: roles::ActorArgs,
+        #[command(flatten)]
+        bus: roles::BusArgs,
+    },
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
         #[command(flatten)]
@@ -68,12 +115,12 @@ enum Cmd {
 /// Who plays whom, where.
 #[derive(clap::Args)]
 struct Matchup {
-    /// UAV policy: `random` or `scripted`.
+    /// UAV policy: `random`, `scripted`, a checkpoint file or a `usg train` output folder.
     #[arg(long, default_value = "scripted")]
-    uav: PolicySpec,
-    /// UGV policy: `random` or `scripted`.
+    uav: String,
+    /// UGV policy: `random`, `scripted`, a checkpoint file or a `usg train` output folder.
     #[arg(long, default_value = "scripted")]
-    ugv: PolicySpec,
+    ugv: String,
     /// Built-in scenario `1` or `2`, or a TOML file.
     #[arg(long, default_value = "1")]
     scenario: String,
@@ -93,11 +140,66 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Gradient updates per second of the PDRM-MADDPG step (6 UAVs, batch 128) against
+    /// PyTorch on the CPU at the same thread count.
+    Learner {
+        /// Seconds to time each measurement.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Transitions per second from a publisher into the learner's replay pool against raw
+    /// Zenoh pub/sub of the same payloads.
+    Bus {
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Steps per transition batch (an actor's default: 4 worlds × 50 steps).
+        #[arg(long, default_value_t = 200)]
+        steps: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Env steps per second of `usg train` end to end with 1, 2 and 4 actors.
+    Train {
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+        actors: Vec<u32>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,usg=info,usg_learner=info,usg_actor=info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
     match cli.cmd {
+        Cmd::Train {
+            t,
+            episodes,
+            actors,
+            a,
+            run,
+        } => roles::train(t, episodes, actors, a, run)?,
+        Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
+        Cmd::Actor {
+            id,
+            scenario,
+            seed,
+            episodes,
+            a,
+            bus,
+        } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
         Cmd::Eval {
             m: Matchup { uav, ugv, scenario },
             episodes,
@@ -105,6 +207,10 @@ fn main() -> Result<()> {
             json,
         } => {
             let sc = Scenario::resolve(&scenario)?;
+            let (uav, ugv) = (
+                roles::resolve_policy(&uav, &sc)?,
+                roles::resolve_policy(&ugv, &sc)?,
+            );
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
@@ -131,6 +237,10 @@ fn main() -> Result<()> {
             out,
         } => {
             let sc = Scenario::resolve(&scenario)?;
+            let (uav, ugv) = (
+                roles::resolve_policy(&uav, &sc)?,
+                roles::resolve_policy(&ugv, &sc)?,
+            );
             let mut u = uav.uav_policy(seed);
             let mut g = ugv.ugv_policy(seed);
             let rec = record_episode(
@@ -166,6 +276,21 @@ fn main() -> Result<()> {
                 reference_seconds,
                 json,
             } => bench::sim(seconds, reference_seconds, json)?,
+            BenchCmd::Learner {
+                seconds,
+                threads,
+                json,
+            } => bench::learner(seconds, threads, json)?,
+            BenchCmd::Bus {
+                seconds,
+                steps,
+                json,
+            } => bench::bus(seconds, steps, json)?,
+            BenchCmd::Train {
+                seconds,
+                actors,
+                json,
+            } => bench::train(seconds, &actors, json)?,
         },
     }
     Ok(())

@@ -1,0 +1,220 @@
+//! The checkpoint file: every network, target and optimiser moment of both teams, and the
+//! learner's counters. Written atomically (a temporary file, synced, then renamed over the
+//! old one), so a learner killed mid-write leaves the previous checkpoint intact.
+//!
+//! Format: the magic `USGc`, a little-endian u16 format version, then bincode 2.
+
+use crate::maddpg::TeamSpec;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use usg_bus_schema as bus;
+
+const MAGIC: [u8; 4] = *b"USGc";
+/// Version of the checkpoint layout.
+pub const CHECKPOINT_VERSION: u16 = 1;
+/// The checkpoint's file name inside a run folder.
+pub const FILE_NAME: &str = "checkpoint.usgc";
+
+/// Counters that survive a restart.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Gradient updates of the UAV team (the learner's step).
+    pub uav_updates: u64,
+    pub ugv_updates: u64,
+    /// Last published weights version.
+    pub version: u64,
+    /// Steps inserted into each team's pool.
+    pub uav_steps: u64,
+    pub ugv_steps: u64,
+    /// Episodes the actors reported.
+    pub episodes: u64,
+    /// Transition batches received and decoded.
+    pub batches: u64,
+    /// Batches dropped because the subscriber queue was full, and their steps.
+    pub dropped_batches: u64,
+    pub dropped_steps: u64,
+    /// Messages on the transitions keys that failed to decode or validate.
+    pub rejected: u64,
+    /// Batches that never arrived (gaps in an actor's sequence numbers).
+    pub lost_batches: u64,
+    /// Metrics messages from actors that failed to decode or were dropped.
+    pub rejected_metrics: u64,
+}
+
+/// One team's learner state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TeamState {
+    pub spec: TeamSpec,
+    pub tensors: Vec<bus::Tensor>,
+    pub opt_steps: Vec<u64>,
+}
+
+impl TeamState {
+    /// The team's actors as a weights message, for evaluation.
+    pub fn weights(&self, team: bus::Team, version: u64) -> bus::Weights {
+        let prefix = format!("{}.", usg_policy::ACTOR);
+        bus::Weights {
+            team,
+            version,
+            algo: self.spec.algo.clone(),
+            tensors: self
+                .tensors
+                .iter()
+                .filter(|t| t.name.starts_with(&prefix))
+                .cloned()
+                .collect(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// The UAV algorithm (`maddpg`, `pdrm-maddpg`).
+    pub algo: String,
+    /// Name of the scenario trained on.
+    pub scenario: String,
+    pub seed: u64,
+    pub counters: Counters,
+    pub uav: TeamState,
+    pub ugv: TeamState,
+}
+
+/// The checkpoint file a POLICY argument means: the file itself, or `DIR/checkpoint.usgc`
+/// for a `usg train` output folder.
+pub fn resolve(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(FILE_NAME)
+    } else {
+        path.to_path_buf()
+    }
+}
+
+impl Checkpoint {
+    /// Writes atomically to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        let mut bytes = Vec::new();
+        bytes.extend_from_slice(&MAGIC);
+        bytes.extend_from_slice(&CHECKPOINT_VERSION.to_le_bytes());
+        bytes.extend(
+            bincode::serde::encode_to_vec(self, bincode::config::standard())
+                .map_err(|e| format!("encoding checkpoint: {e}"))?,
+        );
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+        }
+        let tmp = path.with_extension("usgc.tmp");
+        let write = || -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, path)
+        };
+        write().map_err(|e| format!("writing checkpoint {}: {e}", path.display()))
+    }
+
+    /// Reads a checkpoint file (or a run folder's latest checkpoint).
+    pub fn load(path: &Path) -> Result<Checkpoint, String> {
+        let file = resolve(path);
+        let bytes = std::fs::read(&file)
+            .map_err(|e| format!("reading checkpoint {}: {e}", file.display()))?;
+        if bytes.len() < 6 || bytes[..4] != MAGIC {
+            return Err(format!("{} is not a USG checkpoint", file.display()));
+        }
+        let v = u16::from_le_bytes([bytes[4], bytes[5]]);
+        if v != CHECKPOINT_VERSION {
+            return Err(format!(
+                "{} has checkpoint version {v}, this build reads version {CHECKPOINT_VERSION}",
+                file.display()
+            ));
+        }
+        let (c, _): (Checkpoint, usize) = bincode::serde::decode_from_slice(
+            &bytes[6..],
+            bincode::config::standard().with_limit::<{ 1 << 30 }>(),
+        )
+        .map_err(|e| format!("{} is corrupt: {e}", file.display()))?;
+        Ok(c)
+    }
+}
+
+/// Both teams' trained actors of a checkpoint, deterministic (no exploration noise), for
+/// `usg eval` and `usg record`.
+pub struct CheckpointPolicy {
+    label: String,
+    uav: std::sync::Arc<usg_policy::TeamPolicy>,
+    ugv: std::sync::Arc<usg_policy::TeamPolicy>,
+}
+
+impl CheckpointPolicy {
+    /// Loads a checkpoint file or a run folder's latest checkpoint.
+    pub fn load(path: &Path) -> Result<CheckpointPolicy, String> {
+        let c = Checkpoint::load(path)?;
+        let team = |s: &TeamState, team: bus::Team| {
+            usg_policy::TeamPolicy::from_weights(
+                &s.weights(team, c.counters.version),
+                (s.spec.n, s.spec.obs_dim, s.spec.act_dim),
+            )
+            .map(std::sync::Arc::new)
+            .map_err(|e| format!("{}: {e}", path.display()))
+        };
+        Ok(CheckpointPolicy {
+            label: format!(
+                "{}@{} v{} ({} updates)",
+                c.algo,
+                path.display(),
+                c.counters.version,
+                c.counters.uav_updates
+            ),
+            uav: team(&c.uav, bus::Team::Uav)?,
+            ugv: team(&c.ugv, bus::Team::Ugv)?,
+        })
+    }
+}
+
+struct Trained(std::sync::Arc<usg_policy::TeamPolicy>);
+
+impl usg_sim::policy::UavPolicy for Trained {
+    fn reset(&mut self, _world: &usg_sim::World) {}
+    fn act(&mut self, _world: &usg_sim::World, obs: &[f32], actions: &mut [f32]) {
+        self.0.act(obs, actions);
+    }
+}
+
+impl usg_sim::policy::UgvPolicy for Trained {
+    fn reset(&mut self, _world: &usg_sim::World) {}
+    fn act(&mut self, _world: &usg_sim::World, obs: &[f32], actions: &mut [f32]) {
+        self.0.act(obs, actions);
+    }
+}
+
+impl usg_sim::eval::PolicyFactory for CheckpointPolicy {
+    fn label(&self) -> String {
+        self.label.clone()
+    }
+    fn uav(&self) -> Option<Box<dyn usg_sim::policy::UavPolicy>> {
+        Some(Box::new(Trained(self.uav.clone())))
+    }
+    fn ugv(&self) -> Option<Box<dyn usg_sim::policy::UgvPolicy>> {
+        Some(Box::new(Trained(self.ugv.clone())))
+    }
+}
+
+impl CheckpointPolicy {
+    /// Refuses a scenario whose team sizes or observation widths differ from the trained
+    /// networks'.
+    pub fn fits(&self, sc: &usg_sim::Scenario) -> Result<(), String> {
+        let want = [
+            ("UAV", sc.uav.count, sc.uav_obs_dim(), &self.uav),
+            ("UGV", sc.ugv.count, sc.ugv_obs_dim(), &self.ugv),
+        ];
+        for (side, n, obs, p) in want {
+            if p.n != n || p.obs_dim != obs {
+                return Err(format!(
+                    "{}: its {side} networks are for {} agents with {} observations, scenario `{}` has {n} with {obs}",
+                    self.label, p.n, p.obs_dim, sc.name
+                ));
+            }
+        }
+        Ok(())
+    }
+}

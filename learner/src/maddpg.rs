@@ -1,0 +1,385 @@
+//! One team's multi-agent DDPG learner: MADDPG, PDRM-MADDPG and IL-DDPG are settings of it.
+//!
+//! Read top to bottom, [`TeamLearner::update`] is the algorithm box:
+//!
+//! 1. `a' = π'(o')` for every agent (target actors);
+//! 2. `y = r + γ·Q'(s', a')` and the critic loss `(Q(s, a) − y)²` (eq. 7) for every agent's
+//!    critic, then the same for the PD-Critic on `(o_i, a_i)` and the member reward (eq. 9)
+//!    when PDRM is on;
+//! 3. the actor gradient: agent i's action replaced by `π_i(o_i)` in its critic's input,
+//!    loss `−(α1·Q_PB + α2·Q_PD)` (eq. 10; plain MADDPG is α1 = 1, no PD);
+//! 4. soft update of every target network with τ.
+//!
+//! | setting | critic input | critic reward | PD-Critic |
+//! |---|---|---|---|
+//! | MADDPG (UAVs) | all observations and actions | whole (team) + member reward | – |
+//! | PDRM-MADDPG (UAVs) | all observations and actions | whole (team) reward | member reward, own `(o_i, a_i)` |
+//! | IL-DDPG (UGVs, scenario 1) | own `(o_i, a_i)` | own reward | – |
+//! | MADDPG (UGVs, scenario 2) | both UGVs' observations and actions | own reward | – |
+//!
+//! Departures from the paper, and why:
+//! * The critics of all agents of a team are one [`StackedMlp`]: one batched matmul per
+//!   layer instead of one per agent. Each agent's critic still has its own parameters and
+//!   sees only its own loss; the loss is averaged over agents, which Adam's per-parameter
+//!   scaling makes equivalent to per-agent losses.
+//! * MADDPG's critic reward is the agent's whole reward (team + member) so that MADDPG and
+//!   PDRM-MADDPG learn from the same signal and differ only in how it is decomposed.
+//! * Episodes end only at the time limit, so targets always bootstrap (`not_done` is kept
+//!   for scenarios that end early).
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use usg_bus_schema as bus;
+use usg_policy::{
+    ACTOR, Adam, MlpConfig, StackedMlp, WeightsError, actor_config, pb_critic_config,
+    pd_critic_config, tensor_vec,
+};
+
+/// What the (PB-)critic of each agent sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum CriticInput {
+    /// Every agent's observation and action (centralised training).
+    Joint,
+    /// The agent's own observation and action (independent learners).
+    Local,
+}
+
+/// Which reward the (PB-)critic learns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum CriticReward {
+    /// The team's whole reward (PDRM's PB-Critic).
+    Team,
+    /// Team plus the agent's own member reward (MADDPG for the UAVs).
+    TeamPlusOwn,
+    /// The agent's own reward (the UGVs).
+    Own,
+}
+
+/// The hyper-parameters of Table 1 that a DDPG-style learner uses.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Hyper {
+    /// Discount γ. Default 0.98 (Table 1).
+    pub gamma: f32,
+    /// Soft-update rate τ. Default 0.01 (Table 1, "inertial update rate").
+    pub tau: f32,
+    /// Actor learning rate. Default 1e-3 (Table 1).
+    pub actor_lr: f32,
+    /// Critic learning rate. Default 1e-4 (Table 1).
+    pub critic_lr: f32,
+    /// PDRM's weight of the PB-Critic's gradient, α1. Default 0.5.
+    pub alpha1: f32,
+    /// PDRM's weight of the PD-Critic's gradient, α2. Default 0.5.
+    pub alpha2: f32,
+}
+
+impl Default for Hyper {
+    fn default() -> Self {
+        Hyper {
+            gamma: 0.98,
+            tau: 0.01,
+            actor_lr: 1e-3,
+            critic_lr: 1e-4,
+            alpha1: 0.5,
+            alpha2: 0.5,
+        }
+    }
+}
+
+/// The shape and algorithm of one team's learner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TeamSpec {
+    /// Algorithm name, as it goes into weights messages.
+    pub algo: String,
+    pub n: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub critic_input: CriticInput,
+    pub critic_reward: CriticReward,
+    /// PDRM's PD-Critic on the member reward.
+    pub pd_critic: bool,
+}
+
+/// One sampled minibatch, agent-major.
+///
+/// # Shapes
+/// * `obs`, `next_obs`: `[n, B, obs_dim]`
+/// * `act`: `[n, B, act_dim]`
+/// * `reward`: `[n, B]` (member reward for UAVs, own reward for UGVs)
+/// * `team_reward`: `[B]`
+/// * `not_done`: `[B]` (0 where the episode ended without a time limit)
+#[derive(Debug, Clone, Default)]
+pub struct Minibatch {
+    pub batch: usize,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub team_reward: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub not_done: Vec<f32>,
+}
+
+/// Losses of one update, for metrics.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    pub pd_loss: f32,
+    /// Mean of the (weighted) critic value of the actors' actions.
+    pub actor_q: f32,
+}
+
+/// A critic stack, its target and its optimiser.
+#[derive(Debug, Clone)]
+struct Critic {
+    q: StackedMlp,
+    target: StackedMlp,
+    opt: Adam,
+}
+
+impl Critic {
+    fn new(cfg: MlpConfig, seed: u64, lr: f32, device: &Device) -> Critic {
+        let q = cfg.init(seed, device);
+        Critic {
+            target: q.clone(),
+            opt: Adam::new(lr, &q.params()),
+            q,
+        }
+    }
+}
+
+/// One team's actors, critics, targets and optimisers.
+#[derive(Debug, Clone)]
+pub struct TeamLearner {
+    pub spec: TeamSpec,
+    pub hyper: Hyper,
+    device: Device,
+    actor: StackedMlp,
+    actor_target: StackedMlp,
+    actor_opt: Adam,
+    pb: Critic,
+    pd: Option<Critic>,
+    /// `[n, 1, n·act_dim]`: 1 where column j belongs to agent i (joint critics only).
+    own_slot: Option<Tensor<3>>,
+    /// Gradient updates taken.
+    pub updates: u64,
+}
+
+impl TeamLearner {
+    pub fn new(spec: TeamSpec, hyper: Hyper, seed: u64, device: &Device) -> TeamLearner {
+        let (n, o, a) = (spec.n, spec.obs_dim, spec.act_dim);
+        let actor = actor_config(n, o, a).init(seed, device);
+        let pb_in = match spec.critic_input {
+            CriticInput::Joint => n * (o + a),
+            CriticInput::Local => o + a,
+        };
+        let pb = Critic::new(
+            pb_critic_config(n, pb_in),
+            seed ^ 0x9b,
+            hyper.critic_lr,
+            device,
+        );
+        let pd = spec.pd_critic.then(|| {
+            Critic::new(
+                pd_critic_config(n, o + a),
+                seed ^ 0xd7,
+                hyper.critic_lr,
+                device,
+            )
+        });
+        let own_slot = (spec.critic_input == CriticInput::Joint).then(|| {
+            let mut m = vec![0.0f32; n * n * a];
+            for i in 0..n {
+                for k in 0..a {
+                    m[i * n * a + i * a + k] = 1.0;
+                }
+            }
+            Tensor::from_data(TensorData::new(m, [n, 1, n * a]), device)
+        });
+        TeamLearner {
+            actor_target: actor.clone(),
+            actor_opt: Adam::new(hyper.actor_lr, &actor.params()),
+            actor,
+            pb,
+            pd,
+            own_slot,
+            updates: 0,
+            spec,
+            hyper,
+            device: device.clone(),
+        }
+    }
+
+    /// The critic input of every agent.
+    ///
+    /// # Shapes
+    /// * `obs` `[n, B, o]`, `act` `[n, B, a]` → `[n, B, n·(o+a)]` (joint) or `[n, B, o+a]`
+    fn critic_input(&self, obs: Tensor<3>, act: Tensor<3>) -> Tensor<3> {
+        match self.spec.critic_input {
+            CriticInput::Local => Tensor::cat(vec![obs, act], 2),
+            CriticInput::Joint => {
+                let [n, b, _] = obs.dims();
+                let joint = |t: Tensor<3>| -> Tensor<3> {
+                    let w = t.dims()[2];
+                    t.swap_dims(0, 1)
+                        .reshape([1, b, n * w])
+                        .expand([n, b, n * w])
+                };
+                Tensor::cat(vec![joint(obs), joint(act)], 2)
+            }
+        }
+    }
+
+    /// One gradient update of every critic and actor of the team, then the soft update.
+    pub fn update(&mut self, mb: &Minibatch) -> UpdateStats {
+        let (n, o, a, b) = (self.spec.n, self.spec.obs_dim, self.spec.act_dim, mb.batch);
+        let dev = &self.device;
+        let t3 = |v: &[f32], w: usize| {
+            Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, b, w]), dev)
+        };
+        let obs = t3(&mb.obs, o);
+        let act = t3(&mb.act, a);
+        let next_obs = t3(&mb.next_obs, o);
+        let own_r = t3(&mb.reward, 1);
+        let team_r =
+            Tensor::<3>::from_data(TensorData::new(mb.team_reward.clone(), [1, b, 1]), dev);
+        let not_done = Tensor::<3>::from_data(TensorData::new(mb.not_done.clone(), [1, b, 1]), dev);
+        let gamma = self.hyper.gamma;
+
+        // 1. Target actions a' = π'(o').
+        let next_act = self.actor_target.forward(next_obs.clone());
+
+        // 2. Critic (PB) regression onto y = r + γ·Q'(s', a').
+        let r = match self.spec.critic_reward {
+            CriticReward::Team => team_r.clone().expand([n, b, 1]),
+            CriticReward::TeamPlusOwn => own_r.clone() + team_r.clone(),
+            CriticReward::Own => own_r.clone(),
+        };
+        let next_in = self.critic_input(next_obs.clone(), next_act.clone());
+        let target_q = r + self.pb.target.forward(next_in).mul_scalar(gamma) * not_done.clone();
+        let x = self.critic_input(obs.clone(), act.clone());
+        let critic_loss = fit(&mut self.pb, x, target_q);
+
+        // 2b. PD-Critic on (o_i, a_i) and the member reward.
+        let mut pd_loss = 0.0;
+        if let Some(pd) = &mut self.pd {
+            let next_in = Tensor::cat(vec![next_obs, next_act], 2);
+            let target_q = own_r + pd.target.forward(next_in).mul_scalar(gamma) * not_done;
+            let x = Tensor::cat(vec![obs.clone(), act.clone()], 2);
+            pd_loss = fit(pd, x, target_q);
+        }
+
+        // 3. Actor: maximise α1·Q_PB(…, π_i(o_i), …) + α2·Q_PD(o_i, π_i(o_i)).
+        let tracked = self.actor.tracked();
+        let obs_ad = obs.clone().autodiff();
+        let mu = tracked.forward(obs_ad.clone());
+        let pb_in = match (&self.own_slot, self.spec.critic_input) {
+            (Some(slot), CriticInput::Joint) => {
+                // Agent i's critic sees the buffer's actions of the others and its own π_i(o_i).
+                let x = self.critic_input(obs.clone(), act.clone()).autodiff();
+                let own = mu.clone().repeat_dim(2, n).mul(slot.clone().autodiff());
+                let others = x.clone().narrow(2, n * o, n * a)
+                    * slot.clone().neg().add_scalar(1.0).autodiff();
+                Tensor::cat(vec![x.narrow(2, 0, n * o), others + own], 2)
+            }
+            _ => Tensor::cat(vec![obs_ad.clone(), mu.clone()], 2),
+        };
+        let (alpha1, alpha2) = if self.pd.is_some() {
+            (self.hyper.alpha1, self.hyper.alpha2)
+        } else {
+            (1.0, 0.0)
+        };
+        let mut q = self.pb.q.forward(pb_in).mul_scalar(alpha1);
+        if let Some(pd) = &self.pd {
+            q = q + pd
+                .q
+                .forward(Tensor::cat(vec![obs_ad, mu], 2))
+                .mul_scalar(alpha2);
+        }
+        let actor_q = q.mean();
+        let loss = actor_q.clone().neg();
+        let grads = loss.backward();
+        let g = tracked.grads(&grads);
+        self.actor_opt.step(&mut self.actor, g);
+
+        // 4. Soft updates.
+        let tau = self.hyper.tau;
+        self.actor_target.soft_update(&self.actor, tau);
+        self.pb.target.soft_update(&self.pb.q, tau);
+        if let Some(pd) = &mut self.pd {
+            pd.target.soft_update(&pd.q, tau);
+        }
+        self.updates += 1;
+        UpdateStats {
+            critic_loss,
+            pd_loss,
+            actor_q: scalar(actor_q),
+        }
+    }
+
+    /// The actors' parameters as a weights message of `version`.
+    pub fn weights(&self, team: bus::Team, version: u64) -> bus::Weights {
+        bus::Weights {
+            team,
+            version,
+            algo: self.spec.algo.clone(),
+            tensors: self.actor.to_bus(ACTOR),
+        }
+    }
+
+    /// Everything a checkpoint holds for this team: every network, target and optimiser
+    /// moment, and the optimisers' step counts.
+    pub fn state(&self) -> (Vec<bus::Tensor>, Vec<u64>) {
+        let mut t = self.actor.to_bus(ACTOR);
+        t.extend(self.actor_target.to_bus("actor_target"));
+        t.extend(self.actor_opt.to_bus("actor_opt"));
+        let mut steps = vec![self.actor_opt.t];
+        for (name, c) in [("pb", Some(&self.pb)), ("pd", self.pd.as_ref())] {
+            if let Some(c) = c {
+                t.extend(c.q.to_bus(name));
+                t.extend(c.target.to_bus(&format!("{name}_target")));
+                t.extend(c.opt.to_bus(&format!("{name}_opt")));
+                steps.push(c.opt.t);
+            }
+        }
+        (t, steps)
+    }
+
+    /// Restores what [`state`](Self::state) saved, into a learner of the same spec.
+    pub fn load_state(&mut self, t: &[bus::Tensor], steps: &[u64]) -> Result<(), WeightsError> {
+        let dev = self.device.clone();
+        let load = |net: &mut StackedMlp, prefix: &str| -> Result<(), WeightsError> {
+            *net = StackedMlp::from_bus(&net.cfg.clone(), t, prefix, &dev)?;
+            Ok(())
+        };
+        load(&mut self.actor, ACTOR)?;
+        load(&mut self.actor_target, "actor_target")?;
+        self.actor_opt.load_bus(t, "actor_opt", &dev)?;
+        let mut k = 0;
+        self.actor_opt.t = steps.first().copied().unwrap_or(0);
+        for (name, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {
+            if let Some(c) = c {
+                k += 1;
+                load(&mut c.q, name)?;
+                load(&mut c.target, &format!("{name}_target"))?;
+                c.opt.load_bus(t, &format!("{name}_opt"), &dev)?;
+                c.opt.t = steps.get(k).copied().unwrap_or(0);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One regression step of a critic stack onto `target` (a constant); returns the loss.
+fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>) -> f32 {
+    let tracked = c.q.tracked();
+    let err = tracked.forward(x.autodiff()) - target.autodiff();
+    let loss = (err.clone() * err).mean();
+    let grads = loss.backward();
+    let g = tracked.grads(&grads);
+    c.opt.step(&mut c.q, g);
+    scalar(loss)
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    tensor_vec(&t).first().copied().unwrap_or(f32::NAN)
+}

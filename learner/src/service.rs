@@ -1,0 +1,534 @@
+//! The learner process: bus in, training, bus out.
+//!
+//! * Transition batches arrive in a Zenoh subscriber callback, are decoded and validated
+//!   there, and go into a bounded queue (`queue_batches`). A full queue drops the batch;
+//!   a message that fails to decode is rejected; gaps in an actor's sequence numbers are
+//!   counted as lost. All three are counters in the metrics, never silent.
+//! * The training loop holds `updates_per_step`: it takes a batch from the queue only
+//!   when the updates owed for what it already inserted are done. It publishes its queue
+//!   fill on `metrics/learner/0`; actors pause while it is above a quarter (the flow control
+//!   that Reverb's rate limiter gets by blocking inserts).
+//! * Weights go out every `publish_every` UAV updates, and a queryable on `weights/*`
+//!   answers a late joiner with the latest ones at once.
+//! * Metrics go to TensorBoard (`OUT/tb`) and the bus; checkpoints to
+//!   `OUT/checkpoint.usgc`, every `checkpoint_every` updates and on exit.
+
+use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
+use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
+use crate::replay::Replay;
+use crate::tensorboard::EventWriter;
+use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
+use anyhow::{Context, bail};
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use usg_bus_schema::session::Shutdown;
+use usg_bus_schema::{
+    self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team, TransitionBatch,
+};
+use usg_sim::Scenario;
+use zenoh::Wait;
+
+/// What the learner process is told to do.
+#[derive(Debug, Clone)]
+pub struct LearnerOptions {
+    pub run: String,
+    pub algo: UavAlgo,
+    pub scenario: Scenario,
+    pub seed: u64,
+    pub out: PathBuf,
+    /// Stop after this many episodes reported by the actors (None: until shut down).
+    pub episodes: Option<u64>,
+    pub config: LearnerConfig,
+}
+
+/// What a finished run comes to.
+#[derive(Debug, Clone)]
+pub struct LearnerSummary {
+    pub counters: Counters,
+    pub resumed: bool,
+    pub checkpoint: PathBuf,
+}
+
+/// Counters the subscriber callbacks update.
+#[derive(Default)]
+struct BusCounters {
+    dropped_batches: AtomicU64,
+    dropped_steps: AtomicU64,
+    rejected: AtomicU64,
+    rejected_metrics: AtomicU64,
+    lost_batches: AtomicU64,
+    /// The last sequence number seen from each actor and team.
+    last_seq: Mutex<HashMap<(u32, Team), u64>>,
+}
+
+/// Progress as the learner sees it, for a progress bar.
+pub type Progress = Box<dyn Fn(&Counters) + Send>;
+
+/// Runs the learner on `session` until `shutdown` is set or the episode budget is met.
+pub fn run(
+    session: &zenoh::Session,
+    opts: LearnerOptions,
+    shutdown: Shutdown,
+    progress: Option<Progress>,
+) -> anyhow::Result<LearnerSummary> {
+    let cfg = opts.config.clone();
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
+    let device = burn::tensor::Device::flex();
+    let sc = &opts.scenario;
+    let uav_spec = uav_spec(opts.algo, sc);
+    let ugv_spec = ugv_spec(sc);
+    let mut uav = TeamLearner::new(uav_spec.clone(), cfg.uav, opts.seed, &device);
+    let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
+    let ckpt_path = opts.out.join(FILE_NAME);
+    let mut counters = Counters::default();
+    let mut resumed = false;
+    if ckpt_path.exists() {
+        let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
+        if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
+            bail!(
+                "{} was written by a `{}` learner on scenario `{}`; this one is `{}` on `{}`: use another --out",
+                ckpt_path.display(),
+                c.algo,
+                c.scenario,
+                opts.algo,
+                sc.name
+            );
+        }
+        uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
+            .context("restoring the UAV learner")?;
+        ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+            .context("restoring the UGV learner")?;
+        counters = c.counters;
+        uav.updates = counters.uav_updates;
+        ugv.updates = counters.ugv_updates;
+        resumed = true;
+        tracing::info!(
+            "resumed from {} at {} updates, weights version {}, {} episodes",
+            ckpt_path.display(),
+            counters.uav_updates,
+            counters.version,
+            counters.episodes
+        );
+    }
+    let mut uav_pool = Replay::new(
+        cfg.replay_capacity,
+        uav_spec.n,
+        uav_spec.obs_dim,
+        uav_spec.act_dim,
+        opts.seed ^ counters.uav_updates,
+    );
+    let mut ugv_pool = Replay::new(
+        cfg.replay_capacity,
+        ugv_spec.n,
+        ugv_spec.obs_dim,
+        ugv_spec.act_dim,
+        opts.seed ^ 0xa5 ^ counters.ugv_updates,
+    );
+    let mut tb =
+        EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
+
+    // Bus in: transitions.
+    let bus_counters = Arc::new(BusCounters::default());
+    let (tx, rx) = std::sync::mpsc::sync_channel::<TransitionBatch>(cfg.queue_batches);
+    let queued = Arc::new(AtomicU64::new(0));
+    let mut subs = Vec::new();
+    for team in [Team::Uav, Team::Ugv] {
+        let (tx, bc, queued) = (tx.clone(), bus_counters.clone(), queued.clone());
+        let sub = session
+            .declare_subscriber(keys.transitions(team))
+            .callback(move |sample| {
+                on_transitions(team, &sample.payload().to_bytes(), &tx, &bc, &queued)
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?;
+        subs.push(sub);
+    }
+    drop(tx);
+    // Bus in: per-episode metrics of the actors.
+    let episodes: Arc<Mutex<Vec<Metrics>>> = Arc::default();
+    let metrics_sub = {
+        let (episodes, bc) = (episodes.clone(), bus_counters.clone());
+        session
+            .declare_subscriber(keys.role_metrics(Role::Actor))
+            .callback(move |sample| {
+                match bus::decode_json::<Metrics>(&sample.payload().to_bytes()) {
+                    Ok(m) if m.values.contains_key("episode_reward") => {
+                        let mut q = episodes.lock().unwrap_or_else(|p| p.into_inner());
+                        if q.len() < 65_536 {
+                            q.push(m);
+                        } else {
+                            bc.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        bc.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!("dropped an actor metrics message: {e}");
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to actor metrics: {e}"))?
+    };
+
+    // Bus out: weights (published and answered to queries), metrics, status.
+    let latest: Arc<Mutex<HashMap<String, Vec<u8>>>> = Arc::default();
+    let queryable = {
+        let latest = latest.clone();
+        session
+            .declare_queryable(keys.all_weights())
+            .callback(move |query| {
+                let held = latest.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                for (key, bytes) in held {
+                    let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key.clone()) else {
+                        continue;
+                    };
+                    if query.key_expr().intersects(&ke)
+                        && let Err(e) = query.reply(ke, bytes).wait()
+                    {
+                        tracing::warn!("answering a weights query: {e}");
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("declaring the weights queryable: {e}"))?
+    };
+    let publish = |key: String, bytes: Vec<u8>| {
+        if let Err(e) = session
+            .put(&key, bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+        {
+            tracing::warn!("publishing on {key}: {e}");
+        }
+    };
+    let publish_weights = |uav: &TeamLearner, ugv: &TeamLearner, version: u64| {
+        for (team, l) in [(Team::Uav, uav), (Team::Ugv, ugv)] {
+            let bytes = bus::encode_bulk(&bus::Bulk::Weights(l.weights(team, version)));
+            let key = keys.weights(team);
+            latest
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(key.clone(), bytes.clone());
+            publish(key, bytes);
+        }
+    };
+    let status = |state: &str, detail: String| {
+        let s = Status {
+            schema_version: SCHEMA_VERSION,
+            role: Role::Learner,
+            id: 0,
+            state: state.into(),
+            detail,
+        };
+        publish(keys.status(Role::Learner, 0), bus::encode_json(&s));
+    };
+
+    if !resumed {
+        counters.version = 1;
+    }
+    publish_weights(&uav, &ugv, counters.version);
+    status(
+        "running",
+        format!(
+            "{} vs {} on `{}`, weights v{}",
+            opts.algo, ugv_spec.algo, sc.name, counters.version
+        ),
+    );
+
+    let mut mb = Minibatch::default();
+    let mut last_bus_metrics = Instant::now() - Duration::from_secs(1);
+    let mut stats_acc = [Acc::default(), Acc::default()];
+    let started = Instant::now();
+    let steps_at_start = counters.uav_steps;
+    let owed = |steps: u64, updates: u64, pool: &Replay| -> bool {
+        pool.len() >= cfg.warmup_steps && ((steps as f64 * cfg.updates_per_step) as u64) > updates
+    };
+    let goal = opts.episodes;
+    loop {
+        if shutdown.is_set() {
+            break;
+        }
+        if let Some(n) = goal
+            && counters.episodes >= n
+        {
+            break;
+        }
+        let uav_owed = owed(counters.uav_steps, counters.uav_updates, &uav_pool);
+        let ugv_owed = owed(counters.ugv_steps, counters.ugv_updates, &ugv_pool);
+        if uav_owed {
+            uav_pool.sample(cfg.batch, &mut mb);
+            let s = uav.update(&mb);
+            stats_acc[0].add(&s);
+            counters.uav_updates += 1;
+            let u = counters.uav_updates;
+            if u % cfg.publish_every == 0 {
+                counters.version += 1;
+                publish_weights(&uav, &ugv, counters.version);
+            }
+            if u % cfg.metrics_every == 0 {
+                for (k, name) in [(0, "uav"), (1, "ugv")] {
+                    if let Some(m) = stats_acc[k].take() {
+                        tb.scalar(&format!("{name}/critic_loss"), u, m.critic_loss)?;
+                        tb.scalar(&format!("{name}/actor_q"), u, m.actor_q)?;
+                        if k == 0 && uav_spec.pd_critic {
+                            tb.scalar("uav/pd_critic_loss", u, m.pd_loss)?;
+                        }
+                    }
+                }
+                let secs = started.elapsed().as_secs_f64().max(1e-9);
+                tb.scalar(
+                    "throughput/env_steps_per_s",
+                    u,
+                    ((counters.uav_steps - steps_at_start) as f64 / secs) as f32,
+                )?;
+                tb.flush()?;
+            }
+            if u % cfg.checkpoint_every == 0 {
+                sync_bus_counters(&mut counters, &bus_counters);
+                save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
+            }
+        }
+        if ugv_owed {
+            ugv_pool.sample(cfg.batch, &mut mb);
+            let s = ugv.update(&mb);
+            stats_acc[1].add(&s);
+            counters.ugv_updates += 1;
+        }
+        if !uav_owed && !ugv_owed {
+            // Nothing owed: take the next batch (waiting a little if there is none).
+            match rx.recv_timeout(Duration::from_millis(20)) {
+                Ok(b) => {
+                    queued.fetch_sub(1, Ordering::Relaxed);
+                    insert(&b, &mut counters, &mut uav_pool, &mut ugv_pool);
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        // Episodes the actors finished.
+        let done: Vec<Metrics> =
+            std::mem::take(&mut *episodes.lock().unwrap_or_else(|p| p.into_inner()));
+        for m in done {
+            counters.episodes += 1;
+            for (k, v) in &m.values {
+                tb.scalar(&format!("episode/{k}"), counters.episodes, *v as f32)?;
+            }
+        }
+        // Metrics on the bus every 100 ms, every 20 ms while the queue is filling (the
+        // actors' flow control reads `queue_fill` from them).
+        let fill = queued.load(Ordering::Relaxed) as f64 / cfg.queue_batches as f64;
+        let every = if fill > 0.2 { 20 } else { 100 };
+        if last_bus_metrics.elapsed() >= Duration::from_millis(every) {
+            last_bus_metrics = Instant::now();
+            sync_bus_counters(&mut counters, &bus_counters);
+            let m = learner_metrics(&counters, fill, started, steps_at_start);
+            publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
+            for (k, v) in &m.values {
+                if let Some(name) = k.strip_prefix("bus_") {
+                    tb.scalar(&format!("bus/{name}"), counters.uav_updates, *v as f32)?;
+                }
+            }
+            if let Some(p) = &progress {
+                p(&counters);
+            }
+        }
+    }
+
+    // Final checkpoint and a last word on the bus.
+    sync_bus_counters(&mut counters, &bus_counters);
+    save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
+    tb.flush()?;
+    let m = learner_metrics(&counters, 0.0, started, steps_at_start);
+    publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
+    status(
+        "stopped",
+        format!(
+            "{} updates, {} episodes, checkpoint {}",
+            counters.uav_updates,
+            counters.episodes,
+            ckpt_path.display()
+        ),
+    );
+    if let Some(p) = &progress {
+        p(&counters);
+    }
+    drop((subs, metrics_sub, queryable));
+    Ok(LearnerSummary {
+        counters,
+        resumed,
+        checkpoint: ckpt_path,
+    })
+}
+
+fn on_transitions(
+    team: Team,
+    bytes: &[u8],
+    tx: &SyncSender<TransitionBatch>,
+    bc: &BusCounters,
+    queued: &AtomicU64,
+) {
+    match bus::decode_transitions(bytes) {
+        Ok(b) if b.team == team => {
+            let steps = b.steps as u64;
+            {
+                let mut seen = bc.last_seq.lock().unwrap_or_else(|p| p.into_inner());
+                let key = (b.actor_id, b.team);
+                if let Some(&prev) = seen.get(&key)
+                    && b.seq > prev + 1
+                {
+                    bc.lost_batches
+                        .fetch_add(b.seq - prev - 1, Ordering::Relaxed);
+                }
+                let last = seen.entry(key).or_insert(b.seq);
+                *last = (*last).max(b.seq);
+            }
+            queued.fetch_add(1, Ordering::Relaxed);
+            match tx.try_send(b) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                    queued.fetch_sub(1, Ordering::Relaxed);
+                    bc.dropped_batches.fetch_add(1, Ordering::Relaxed);
+                    bc.dropped_steps.fetch_add(steps, Ordering::Relaxed);
+                }
+            }
+        }
+        Ok(b) => {
+            bc.rejected.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                "rejected a {} batch on the {} transitions key",
+                b.team.as_str(),
+                team.as_str()
+            );
+        }
+        Err(e) => {
+            bc.rejected.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                "rejected a message on the {} transitions key: {e}",
+                team.as_str()
+            );
+        }
+    }
+}
+
+fn insert(b: &TransitionBatch, c: &mut Counters, uav_pool: &mut Replay, ugv_pool: &mut Replay) {
+    let pool = match b.team {
+        Team::Uav => uav_pool,
+        Team::Ugv => ugv_pool,
+    };
+    match pool.insert(b) {
+        Ok(n) => {
+            c.batches += 1;
+            match b.team {
+                Team::Uav => c.uav_steps += n as u64,
+                Team::Ugv => c.ugv_steps += n as u64,
+            }
+        }
+        Err(e) => {
+            c.rejected += 1;
+            tracing::warn!("rejected a batch from actor {}: {e}", b.actor_id);
+        }
+    }
+}
+
+fn sync_bus_counters(c: &mut Counters, bc: &BusCounters) {
+    // The bus counters count from this process's start; add what they gained since the
+    // last sync.
+    let take = |a: &AtomicU64| a.swap(0, Ordering::Relaxed);
+    c.dropped_batches += take(&bc.dropped_batches);
+    c.dropped_steps += take(&bc.dropped_steps);
+    c.rejected += take(&bc.rejected);
+    c.rejected_metrics += take(&bc.rejected_metrics);
+    c.lost_batches += take(&bc.lost_batches);
+}
+
+fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Metrics {
+    let secs = started.elapsed().as_secs_f64().max(1e-9);
+    let mut v = BTreeMap::new();
+    for (k, x) in [
+        ("uav_updates", c.uav_updates as f64),
+        ("ugv_updates", c.ugv_updates as f64),
+        ("weights_version", c.version as f64),
+        ("uav_steps", c.uav_steps as f64),
+        ("ugv_steps", c.ugv_steps as f64),
+        ("episodes", c.episodes as f64),
+        ("queue_fill", fill),
+        ("env_steps_per_s", (c.uav_steps - steps0) as f64 / secs),
+        ("bus_batches", c.batches as f64),
+        ("bus_dropped_batches", c.dropped_batches as f64),
+        ("bus_dropped_steps", c.dropped_steps as f64),
+        ("bus_rejected", c.rejected as f64),
+        ("bus_lost_batches", c.lost_batches as f64),
+        ("bus_rejected_metrics", c.rejected_metrics as f64),
+    ] {
+        v.insert(k.to_string(), x);
+    }
+    Metrics {
+        schema_version: SCHEMA_VERSION,
+        role: Role::Learner,
+        id: 0,
+        step: c.uav_updates,
+        values: v,
+    }
+}
+
+fn save(
+    path: &std::path::Path,
+    opts: &LearnerOptions,
+    counters: &Counters,
+    uav: &TeamLearner,
+    ugv: &TeamLearner,
+) -> anyhow::Result<()> {
+    let team = |l: &TeamLearner| {
+        let (tensors, opt_steps) = l.state();
+        TeamState {
+            spec: l.spec.clone(),
+            tensors,
+            opt_steps,
+        }
+    };
+    Checkpoint {
+        algo: opts.algo.name().into(),
+        scenario: opts.scenario.name.clone(),
+        seed: opts.seed,
+        counters: counters.clone(),
+        uav: team(uav),
+        ugv: team(ugv),
+    }
+    .save(path)
+    .map_err(anyhow::Error::msg)
+}
+
+/// Running mean of update statistics between metric writes.
+#[derive(Default)]
+struct Acc {
+    n: u32,
+    sum: UpdateStats,
+}
+
+impl Acc {
+    fn add(&mut self, s: &UpdateStats) {
+        self.n += 1;
+        self.sum.critic_loss += s.critic_loss;
+        self.sum.pd_loss += s.pd_loss;
+        self.sum.actor_q += s.actor_q;
+    }
+    fn take(&mut self) -> Option<UpdateStats> {
+        if self.n == 0 {
+            return None;
+        }
+        let n = self.n as f32;
+        let s = UpdateStats {
+            critic_loss: self.sum.critic_loss / n,
+            pd_loss: self.sum.pd_loss / n,
+            actor_q: self.sum.actor_q / n,
+        };
+        *self = Acc::default();
+        Some(s)
+    }
+}

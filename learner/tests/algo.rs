@@ -1,0 +1,174 @@
+use burn::tensor::Device;
+use usg_bus_schema::{Team, TransitionBatch};
+use usg_learner::maddpg::{CriticInput, CriticReward, Hyper, Minibatch, TeamLearner, TeamSpec};
+use usg_learner::replay::Replay;
+use usg_policy::TeamPolicy;
+use usg_sim::rng::Rng;
+
+/// A one-step game: agent i is paid −(a_i − target_i)², there is no future (γ = 0).
+/// Every variant of the learner must find each agent's own target, which also checks that
+/// a joint critic's actor gradient reaches agent i through its own action slot only.
+fn one_step_batch(n: usize, targets: &[f32], rng: &mut Rng, steps: usize) -> TransitionBatch {
+    let o = 3;
+    let mut b = TransitionBatch {
+        team: Team::Uav,
+        actor_id: 0,
+        policy_version: 0,
+        seq: 0,
+        steps: steps as u32,
+        n_agents: n as u16,
+        obs_dim: o as u16,
+        act_dim: 1,
+        obs: vec![],
+        act: vec![],
+        reward: vec![],
+        team_reward: vec![],
+        next_obs: vec![],
+        terminal: vec![],
+    };
+    for _ in 0..steps {
+        let mut team = 0.0;
+        for target in targets.iter().take(n) {
+            for _ in 0..o {
+                b.obs.push(rng.symmetric_f32());
+                b.next_obs.push(rng.symmetric_f32());
+            }
+            let a = rng.symmetric_f32();
+            b.act.push(a);
+            let r = -(a - target).powi(2);
+            b.reward.push(r);
+            team += r;
+        }
+        b.team_reward.push(team);
+        b.terminal.push(false);
+    }
+    b
+}
+
+fn learned_actions(spec: TeamSpec, targets: &[f32]) -> Vec<f32> {
+    let dev = Device::flex();
+    let n = spec.n;
+    let hyper = Hyper {
+        gamma: 0.0,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        ..Hyper::default()
+    };
+    let mut l = TeamLearner::new(spec, hyper, 3, &dev);
+    let mut rng = Rng::new(1, 2);
+    let mut pool = Replay::new(4096, n, 3, 1, 9);
+    pool.insert(&one_step_batch(n, targets, &mut rng, 4096))
+        .unwrap();
+    let mut mb = Minibatch::default();
+    for _ in 0..600 {
+        pool.sample(64, &mut mb);
+        let s = l.update(&mb);
+        assert!(s.critic_loss.is_finite() && s.actor_q.is_finite());
+    }
+    let p = TeamPolicy::from_weights(&l.weights(Team::Uav, 1), (n, 3, 1)).unwrap();
+    // Mean action over random observations.
+    let mut mean = vec![0.0; n];
+    let mut out = vec![0.0; n];
+    for _ in 0..200 {
+        let obs: Vec<f32> = (0..n * 3).map(|_| rng.symmetric_f32()).collect();
+        p.act(&obs, &mut out);
+        for i in 0..n {
+            mean[i] += out[i] / 200.0;
+        }
+    }
+    mean
+}
+
+fn spec(algo: &str, input: CriticInput, reward: CriticReward, pd: bool) -> TeamSpec {
+    TeamSpec {
+        algo: algo.into(),
+        n: 3,
+        obs_dim: 3,
+        act_dim: 1,
+        critic_input: input,
+        critic_reward: reward,
+        pd_critic: pd,
+    }
+}
+
+#[test]
+fn every_variant_learns_a_one_step_game() {
+    let targets = [0.5, -0.3, 0.1];
+    for s in [
+        spec(
+            "maddpg",
+            CriticInput::Joint,
+            CriticReward::TeamPlusOwn,
+            false,
+        ),
+        spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true),
+        spec("il-ddpg", CriticInput::Local, CriticReward::Own, false),
+    ] {
+        let name = s.algo.clone();
+        let got = learned_actions(s, &targets);
+        for i in 0..3 {
+            assert!(
+                (got[i] - targets[i]).abs() < 0.15,
+                "{name}: agent {i} acts {:.3}, its optimum is {}",
+                got[i],
+                targets[i]
+            );
+        }
+    }
+}
+
+#[test]
+fn state_round_trips_and_training_continues_identically() {
+    let dev = Device::flex();
+    let s = spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true);
+    let mut a = TeamLearner::new(s.clone(), Hyper::default(), 1, &dev);
+    let mut rng = Rng::new(4, 4);
+    let mut pool = Replay::new(512, 3, 3, 1, 5);
+    pool.insert(&one_step_batch(3, &[0.0; 3], &mut rng, 512))
+        .unwrap();
+    let mut mb = Minibatch::default();
+    for _ in 0..5 {
+        pool.sample(32, &mut mb);
+        a.update(&mb);
+    }
+    let (t, steps) = a.state();
+    let mut b = TeamLearner::new(s, Hyper::default(), 99, &dev);
+    b.load_state(&t, &steps).unwrap();
+    assert_eq!(steps, vec![5, 5, 5]);
+    pool.sample(32, &mut mb);
+    let sa = a.update(&mb);
+    let sb = b.update(&mb);
+    assert_eq!(sa.critic_loss, sb.critic_loss);
+    assert_eq!(a.weights(Team::Uav, 1), b.weights(Team::Uav, 1));
+    // A state missing a tensor is refused.
+    let mut t2 = t.clone();
+    t2.retain(|x| x.name != "pd_opt.v.3");
+    assert!(b.load_state(&t2, &steps).is_err());
+}
+
+#[test]
+fn replay_wraps_and_refuses_other_shapes() {
+    let mut rng = Rng::new(7, 7);
+    let mut pool = Replay::new(100, 3, 3, 1, 1);
+    for _ in 0..3 {
+        pool.insert(&one_step_batch(3, &[0.0; 3], &mut rng, 40))
+            .unwrap();
+    }
+    assert_eq!(pool.len(), 100);
+    let wrong = one_step_batch(2, &[0.0; 2], &mut rng, 5);
+    let e = pool.insert(&wrong).unwrap_err();
+    assert!(e.contains("(2, 3, 1)"), "{e}");
+    let mut nan = one_step_batch(3, &[0.0; 3], &mut rng, 5);
+    nan.obs[4] = f32::NAN;
+    assert!(pool.insert(&nan).is_err());
+    assert_eq!(pool.len(), 100);
+    let mut mb = Minibatch::default();
+    pool.sample(16, &mut mb);
+    assert_eq!(mb.obs.len(), 3 * 16 * 3);
+    assert_eq!(mb.reward.len(), 3 * 16);
+    // Agent-major layout: each sample's team reward is the sum of its agents' rewards.
+    for j in 0..16 {
+        let sum: f32 = (0..3).map(|i| mb.reward[i * 16 + j]).sum();
+        assert!((sum - mb.team_reward[j]).abs() < 1e-5);
+    }
+}

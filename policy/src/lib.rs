@@ -1,0 +1,435 @@
+//! The networks of the paper (section 4.1) in burn, and a plain-Rust inference copy for the
+//! actors.
+//!
+//! * [`StackedMlp`] holds `n` networks of one shape as stacked tensors, `[n, in, out]` per
+//!   layer, so that the six UAVs' actors (or critics) run as one batched matmul instead of
+//!   six small ones (the lever `usg bench learner` measures).
+//! * Parameters are plain (non-autodiff) tensors. A training step asks for a
+//!   [`StackedMlp::tracked`] copy, runs forward and backward on it, reads the gradients with
+//!   [`StackedMlp::grads`], and [`Adam`] updates the plain tensors. Target networks and the
+//!   soft update stay on plain tensors, so no autodiff graph grows across updates.
+//! * [`StackedMlp::to_bus`] / [`StackedMlp::from_bus`] carry the parameters in a bus
+//!   [`usg_bus_schema::Weights`] message; [`InferenceMlp`] runs the same networks from that
+//!   message without burn (faster at batch 1, see STACK-NOTES) — a test checks both agree.
+
+use burn::tensor::{Device, Tensor, TensorData, activation};
+use serde::{Deserialize, Serialize};
+use usg_bus_schema as bus;
+
+pub mod nets;
+pub use nets::*;
+
+/// An activation function.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Act {
+    Relu,
+    /// Leaky ReLU with the given negative slope (PyTorch's default 0.01).
+    LeakyRelu(f32),
+    Tanh,
+    Softplus,
+    /// No activation (the critics' output layer).
+    Linear,
+}
+
+impl Act {
+    fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Act::Relu => activation::relu(x),
+            Act::LeakyRelu(s) => activation::leaky_relu(x, s as f64),
+            Act::Tanh => activation::tanh(x),
+            Act::Softplus => activation::softplus(x, 1.0),
+            Act::Linear => x,
+        }
+    }
+    fn apply_f32(self, x: f32) -> f32 {
+        match self {
+            Act::Relu => x.max(0.0),
+            Act::LeakyRelu(s) => {
+                if x >= 0.0 {
+                    x
+                } else {
+                    s * x
+                }
+            }
+            Act::Tanh => x.tanh(),
+            Act::Softplus => {
+                if x > 20.0 {
+                    x
+                } else {
+                    x.exp().ln_1p()
+                }
+            }
+            Act::Linear => x,
+        }
+    }
+}
+
+/// The shape of a stack of identical fully connected networks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MlpConfig {
+    /// Number of networks in the stack (one per agent).
+    pub n: usize,
+    /// Layer widths, input first, output last: `[in, h1, h2, out]`.
+    pub sizes: Vec<usize>,
+    /// Activation after every hidden layer.
+    pub hidden: Act,
+    /// Activation of the output layer.
+    pub output: Act,
+}
+
+impl MlpConfig {
+    /// Initial parameters as PyTorch's `nn.Linear` draws them (uniform in ±1/√fan_in for
+    /// weights and biases), from a seeded generator so that a run is reproducible.
+    pub fn init(&self, seed: u64, device: &Device) -> StackedMlp {
+        let mut rng = SplitMix(seed);
+        let layers = self
+            .sizes
+            .windows(2)
+            .map(|w| {
+                let (i, o) = (w[0], w[1]);
+                let bound = 1.0 / (i as f32).sqrt();
+                let mut draw = |len: usize| -> Vec<f32> {
+                    (0..len).map(|_| (rng.unit() * 2.0 - 1.0) * bound).collect()
+                };
+                let wv = draw(self.n * i * o);
+                let bv = draw(self.n * o);
+                (
+                    Tensor::from_data(TensorData::new(wv, [self.n, i, o]), device),
+                    Tensor::from_data(TensorData::new(bv, [self.n, 1, o]), device),
+                )
+            })
+            .collect();
+        StackedMlp {
+            cfg: self.clone(),
+            layers,
+        }
+    }
+}
+
+/// `n` networks of one shape, parameters stacked along the first dimension.
+#[derive(Debug, Clone)]
+pub struct StackedMlp {
+    pub cfg: MlpConfig,
+    /// Per layer: weight `[n, in, out]` and bias `[n, 1, out]`.
+    pub layers: Vec<(Tensor<3>, Tensor<3>)>,
+}
+
+impl StackedMlp {
+    /// # Shapes
+    /// * `x`: `[n, batch, in]` → `[n, batch, out]`
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let last = self.layers.len() - 1;
+        let mut h = x;
+        for (k, (w, b)) in self.layers.iter().enumerate() {
+            h = h.matmul(w.clone()) + b.clone();
+            h = if k == last {
+                self.cfg.output.apply(h)
+            } else {
+                self.cfg.hidden.apply(h)
+            };
+        }
+        h
+    }
+
+    /// A copy whose parameters are autodiff leaves that keep their gradients.
+    pub fn tracked(&self) -> StackedMlp {
+        StackedMlp {
+            cfg: self.cfg.clone(),
+            layers: self
+                .layers
+                .iter()
+                .map(|(w, b)| {
+                    (
+                        w.clone().autodiff().require_grad(),
+                        b.clone().autodiff().require_grad(),
+                    )
+                })
+                .collect(),
+        }
+    }
+
+    /// The parameters in a fixed order: w0, b0, w1, b1, …
+    pub fn params(&self) -> Vec<Tensor<3>> {
+        self.layers
+            .iter()
+            .flat_map(|(w, b)| [w.clone(), b.clone()])
+            .collect()
+    }
+
+    /// Replaces the parameters (in [`params`](Self::params) order).
+    pub fn set_params(&mut self, p: Vec<Tensor<3>>) {
+        assert_eq!(p.len(), self.layers.len() * 2, "parameter count");
+        let mut it = p.into_iter();
+        for l in &mut self.layers {
+            l.0 = it.next().unwrap();
+            l.1 = it.next().unwrap();
+        }
+    }
+
+    /// Gradients of a [`tracked`](Self::tracked) copy, plain tensors, in `params` order.
+    /// A parameter the loss did not reach gets a zero gradient.
+    pub fn grads(&self, grads: &burn::tensor::Gradients) -> Vec<Tensor<3>> {
+        self.params()
+            .iter()
+            .map(|p| {
+                p.grad(grads)
+                    .unwrap_or_else(|| p.clone().inner().zeros_like())
+            })
+            .collect()
+    }
+
+    /// `self ← (1 − τ)·self + τ·online`, on plain tensors.
+    pub fn soft_update(&mut self, online: &StackedMlp, tau: f32) {
+        for (t, o) in self.layers.iter_mut().zip(&online.layers) {
+            t.0 = t.0.clone().mul_scalar(1.0 - tau) + o.0.clone().mul_scalar(tau);
+            t.1 = t.1.clone().mul_scalar(1.0 - tau) + o.1.clone().mul_scalar(tau);
+        }
+    }
+
+    /// The parameters as bus tensors named `{prefix}.{layer}.w` / `.b`.
+    pub fn to_bus(&self, prefix: &str) -> Vec<bus::Tensor> {
+        let mut out = Vec::new();
+        for (k, (w, b)) in self.layers.iter().enumerate() {
+            for (name, t) in [("w", w), ("b", b)] {
+                let dims = t.dims();
+                out.push(bus::Tensor {
+                    name: format!("{prefix}.{k}.{name}"),
+                    shape: dims.iter().map(|&d| d as u32).collect(),
+                    data: tensor_vec(t),
+                });
+            }
+        }
+        out
+    }
+
+    /// Builds a stack of the configured shape from bus tensors named as [`to_bus`] names
+    /// them. Fails, naming the tensor, if one is missing or has another shape.
+    pub fn from_bus(
+        cfg: &MlpConfig,
+        tensors: &[bus::Tensor],
+        prefix: &str,
+        device: &Device,
+    ) -> Result<StackedMlp, WeightsError> {
+        let mut layers = Vec::new();
+        for (k, w) in cfg.sizes.windows(2).enumerate() {
+            let (i, o) = (w[0], w[1]);
+            let wt = find(tensors, &format!("{prefix}.{k}.w"), &[cfg.n, i, o])?;
+            let bt = find(tensors, &format!("{prefix}.{k}.b"), &[cfg.n, 1, o])?;
+            layers.push((
+                Tensor::from_data(TensorData::new(wt.data.clone(), [cfg.n, i, o]), device),
+                Tensor::from_data(TensorData::new(bt.data.clone(), [cfg.n, 1, o]), device),
+            ));
+        }
+        Ok(StackedMlp {
+            cfg: cfg.clone(),
+            layers,
+        })
+    }
+}
+
+/// A weights message that does not fit the networks this build expects.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WeightsError {
+    #[error("weights lack tensor `{0}`")]
+    Missing(String),
+    #[error("tensor `{name}` has shape {got:?}, expected {want:?}")]
+    Shape {
+        name: String,
+        got: Vec<u32>,
+        want: Vec<u32>,
+    },
+}
+
+fn find<'a>(
+    tensors: &'a [bus::Tensor],
+    name: &str,
+    shape: &[usize],
+) -> Result<&'a bus::Tensor, WeightsError> {
+    let t = tensors
+        .iter()
+        .find(|t| t.name == name)
+        .ok_or_else(|| WeightsError::Missing(name.to_string()))?;
+    let want: Vec<u32> = shape.iter().map(|&d| d as u32).collect();
+    if t.shape != want || t.data.len() != shape.iter().product::<usize>() {
+        return Err(WeightsError::Shape {
+            name: name.to_string(),
+            got: t.shape.clone(),
+            want,
+        });
+    }
+    Ok(t)
+}
+
+/// The values of a tensor, row-major.
+pub fn tensor_vec<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.clone()
+        .inner()
+        .into_data()
+        .try_into_vec::<f32>()
+        .expect("float tensors hold f32")
+}
+
+/// Adam (Kingma & Ba), PyTorch's defaults (β1 0.9, β2 0.999, ε 1e-8), on plain tensors.
+/// Its state (moments, step count) is part of a checkpoint.
+#[derive(Debug, Clone)]
+pub struct Adam {
+    /// Learning rate.
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    /// Updates taken so far.
+    pub t: u64,
+    /// First and second moments, in the order of the parameters.
+    pub m: Vec<Tensor<3>>,
+    pub v: Vec<Tensor<3>>,
+}
+
+impl Adam {
+    pub fn new(lr: f32, params: &[Tensor<3>]) -> Adam {
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            t: 0,
+            m: params.iter().map(|p| p.zeros_like()).collect(),
+            v: params.iter().map(|p| p.zeros_like()).collect(),
+        }
+    }
+
+    /// One update of `net` with `grads` (plain tensors, `params` order).
+    pub fn step(&mut self, net: &mut StackedMlp, grads: Vec<Tensor<3>>) {
+        self.t += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(self.t.min(i32::MAX as u64) as i32);
+        let c2 = 1.0 - b2.powi(self.t.min(i32::MAX as u64) as i32);
+        let step = self.lr / c1;
+        let params = net.params();
+        let mut out = Vec::with_capacity(params.len());
+        for (k, (p, g)) in params.into_iter().zip(grads).enumerate() {
+            let m = self.m[k].clone().mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1);
+            let v = self.v[k].clone().mul_scalar(b2) + (g.clone() * g).mul_scalar(1.0 - b2);
+            let denom = v.clone().div_scalar(c2).sqrt().add_scalar(self.eps);
+            out.push(p - (m.clone() / denom).mul_scalar(step));
+            self.m[k] = m;
+            self.v[k] = v;
+        }
+        net.set_params(out);
+    }
+
+    /// The moments as bus tensors `{prefix}.m.{k}` / `{prefix}.v.{k}`, for a checkpoint.
+    pub fn to_bus(&self, prefix: &str) -> Vec<bus::Tensor> {
+        let mut out = Vec::new();
+        for (kind, list) in [("m", &self.m), ("v", &self.v)] {
+            for (k, t) in list.iter().enumerate() {
+                out.push(bus::Tensor {
+                    name: format!("{prefix}.{kind}.{k}"),
+                    shape: t.dims().iter().map(|&d| d as u32).collect(),
+                    data: tensor_vec(t),
+                });
+            }
+        }
+        out
+    }
+
+    /// Restores the moments saved by [`to_bus`](Self::to_bus) for parameters of the same
+    /// shapes as `params`; `t` is restored separately.
+    pub fn load_bus(
+        &mut self,
+        tensors: &[bus::Tensor],
+        prefix: &str,
+        device: &Device,
+    ) -> Result<(), WeightsError> {
+        for kind in ["m", "v"] {
+            for k in 0..self.m.len() {
+                let dims = self.m[k].dims();
+                let t = find(tensors, &format!("{prefix}.{kind}.{k}"), &dims)?;
+                let loaded = Tensor::from_data(TensorData::new(t.data.clone(), dims), device);
+                if kind == "m" {
+                    self.m[k] = loaded;
+                } else {
+                    self.v[k] = loaded;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A stack of networks evaluated in plain Rust, one agent and one input at a time: what an
+/// actor runs at every simulator step. Built from the same bus tensors as [`StackedMlp`].
+#[derive(Debug, Clone)]
+pub struct InferenceMlp {
+    pub cfg: MlpConfig,
+    /// Per layer: weights `[n][in][out]` and biases `[n][out]`, flat.
+    layers: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+impl InferenceMlp {
+    pub fn from_bus(
+        cfg: &MlpConfig,
+        tensors: &[bus::Tensor],
+        prefix: &str,
+    ) -> Result<Self, WeightsError> {
+        let mut layers = Vec::new();
+        for (k, w) in cfg.sizes.windows(2).enumerate() {
+            let (i, o) = (w[0], w[1]);
+            let wt = find(tensors, &format!("{prefix}.{k}.w"), &[cfg.n, i, o])?;
+            let bt = find(tensors, &format!("{prefix}.{k}.b"), &[cfg.n, 1, o])?;
+            layers.push((wt.data.clone(), bt.data.clone()));
+        }
+        Ok(InferenceMlp {
+            cfg: cfg.clone(),
+            layers,
+        })
+    }
+
+    /// Network `agent` applied to one input `x` (`sizes[0]` values); writes `sizes.last()`
+    /// values to `out`.
+    pub fn forward(&self, agent: usize, x: &[f32], out: &mut [f32]) {
+        let sizes = &self.cfg.sizes;
+        let last = self.layers.len() - 1;
+        let mut h: Vec<f32> = x.to_vec();
+        for (k, (w, b)) in self.layers.iter().enumerate() {
+            let (i, o) = (sizes[k], sizes[k + 1]);
+            let w = &w[agent * i * o..(agent + 1) * i * o];
+            let mut y = b[agent * o..(agent + 1) * o].to_vec();
+            for (r, &hr) in h.iter().enumerate() {
+                if hr == 0.0 {
+                    continue;
+                }
+                let row = &w[r * o..(r + 1) * o];
+                for (yc, &wc) in y.iter_mut().zip(row) {
+                    *yc += hr * wc;
+                }
+            }
+            let act = if k == last {
+                self.cfg.output
+            } else {
+                self.cfg.hidden
+            };
+            for v in &mut y {
+                *v = act.apply_f32(*v);
+            }
+            h = y;
+        }
+        out.copy_from_slice(&h);
+    }
+}
+
+/// SplitMix64, for weight initialisation.
+struct SplitMix(u64);
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    fn unit(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+}

@@ -1,0 +1,135 @@
+use burn::tensor::{Device, Tensor, TensorData};
+use usg_bus_schema as bus;
+use usg_policy::{
+    ACTOR, Act, Adam, InferenceMlp, MlpConfig, StackedMlp, TeamPolicy, actor_config, tensor_vec,
+};
+
+fn input(n: usize, b: usize, d: usize, seed: u32) -> Vec<f32> {
+    (0..n * b * d)
+        .map(|k| (((k as u32).wrapping_mul(2_654_435_761) ^ seed) % 2000) as f32 / 1000.0 - 1.0)
+        .collect()
+}
+
+/// The actors' plain-Rust copy, built from the bus message, gives the learner's outputs.
+#[test]
+fn inference_copy_matches_the_learner() {
+    let dev = Device::flex();
+    for cfg in [
+        actor_config(6, 15, 1),
+        actor_config(2, 14, 2),
+        MlpConfig {
+            n: 3,
+            sizes: vec![9, 64, 32, 1],
+            hidden: Act::LeakyRelu(0.01),
+            output: Act::Softplus,
+        },
+    ] {
+        let net = cfg.init(7, &dev);
+        let (n, i, o) = (cfg.n, cfg.sizes[0], *cfg.sizes.last().unwrap());
+        let b = 5;
+        let x = input(n, b, i, 3);
+        let y = tensor_vec(&net.forward(Tensor::from_data(
+            TensorData::new(x.clone(), [n, b, i]),
+            &dev,
+        )));
+        let copy = InferenceMlp::from_bus(&cfg, &net.to_bus("p"), "p").unwrap();
+        let mut out = vec![0.0; o];
+        let mut worst = 0.0f32;
+        for a in 0..n {
+            for j in 0..b {
+                copy.forward(a, &x[(a * b + j) * i..(a * b + j + 1) * i], &mut out);
+                for k in 0..o {
+                    worst = worst.max((out[k] - y[(a * b + j) * o + k]).abs());
+                }
+            }
+        }
+        assert!(worst < 1e-5, "{cfg:?}: largest difference {worst}");
+        // Not all outputs equal: the comparison means something.
+        assert!(y.iter().any(|&v| (v - y[0]).abs() > 1e-3));
+    }
+}
+
+/// A weights message round-trips through the bus encoding into an identical policy.
+#[test]
+fn weights_round_trip_over_the_wire() {
+    let dev = Device::flex();
+    let cfg = actor_config(6, 15, 1);
+    let net = cfg.init(1, &dev);
+    let w = bus::Weights {
+        team: bus::Team::Uav,
+        version: 9,
+        algo: "maddpg".into(),
+        tensors: net.to_bus(ACTOR),
+    };
+    let bytes = bus::encode_bulk(&bus::Bulk::Weights(w.clone()));
+    let back = bus::decode_weights(&bytes).unwrap();
+    assert_eq!(back, w);
+    let again = StackedMlp::from_bus(&cfg, &back.tensors, ACTOR, &dev).unwrap();
+    for (a, b) in net.params().iter().zip(again.params()) {
+        assert_eq!(tensor_vec(a), tensor_vec(&b));
+    }
+    let p = TeamPolicy::from_weights(&back, (6, 15, 1)).unwrap();
+    assert_eq!(p.version, 9);
+    // A message for another shape is refused, naming the tensor.
+    let e = TeamPolicy::from_weights(&back, (6, 14, 1)).unwrap_err();
+    assert!(e.to_string().contains("actor.0.w"), "{e}");
+    let mut short = back.clone();
+    short.tensors.pop();
+    let e = TeamPolicy::from_weights(&short, (6, 15, 1)).unwrap_err();
+    assert!(e.to_string().contains("lack tensor `actor.2.b`"), "{e}");
+}
+
+/// Adam on the stacked parameters fits a regression, each network its own target.
+#[test]
+fn adam_fits_each_stacked_network() {
+    let dev = Device::flex();
+    let cfg = MlpConfig {
+        n: 2,
+        sizes: vec![3, 16, 1],
+        hidden: Act::Relu,
+        output: Act::Linear,
+    };
+    let mut net = cfg.init(5, &dev);
+    let mut opt = Adam::new(1e-2, &net.params());
+    let b = 64;
+    let x = input(2, b, 3, 11);
+    // Network 0 learns the sum of its inputs, network 1 minus the first input.
+    let mut y = vec![0.0; 2 * b];
+    for j in 0..b {
+        y[j] = x[j * 3] + x[j * 3 + 1] + x[j * 3 + 2];
+        y[b + j] = -x[(b + j) * 3];
+    }
+    let xt = Tensor::<3>::from_data(TensorData::new(x, [2, b, 3]), &dev);
+    let yt = Tensor::<3>::from_data(TensorData::new(y, [2, b, 1]), &dev);
+    let loss_of = |net: &StackedMlp| {
+        let e = net.forward(xt.clone()) - yt.clone();
+        tensor_vec(&(e.clone() * e).mean())[0]
+    };
+    let first = loss_of(&net);
+    for _ in 0..300 {
+        let tr = net.tracked();
+        let e = tr.forward(xt.clone().autodiff()) - yt.clone().autodiff();
+        let grads = (e.clone() * e).mean().backward();
+        opt.step(&mut net, tr.grads(&grads));
+    }
+    let last = loss_of(&net);
+    assert_eq!(opt.t, 300);
+    assert!(last < first * 0.05, "loss {first} -> {last}");
+}
+
+/// The soft update moves a target by τ of the way.
+#[test]
+fn soft_update_is_a_convex_step() {
+    let dev = Device::flex();
+    let cfg = actor_config(2, 4, 1);
+    let online = cfg.init(1, &dev);
+    let mut target = cfg.init(2, &dev);
+    let before = tensor_vec(&target.params()[0]);
+    target.soft_update(&online, 0.25);
+    let after = tensor_vec(&target.params()[0]);
+    let on = tensor_vec(&online.params()[0]);
+    for k in 0..before.len() {
+        let want = 0.75 * before[k] + 0.25 * on[k];
+        assert!((after[k] - want).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,349 @@
+//! Integration: a real learner process and real actor processes over Zenoh on loopback.
+//! Short episodes and a small learner config keep each test to seconds; every wait has a
+//! deadline, none is a fixed sleep.
+
+use serde_json::Value;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use usg_bus_schema::{self as bus, Keys, Metrics, Role, Team, TransitionBatch};
+use zenoh::Wait;
+
+const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
+const CONFIG: &str = "batch = 32\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\n";
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usg-train-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join("short.toml"), SCENARIO).unwrap();
+    std::fs::write(d.join("learner.toml"), CONFIG).unwrap();
+    d
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn spawn(args: &[String]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starting usg")
+}
+
+fn learner(d: &Path, run: &str, port: u16, extra: &[&str]) -> Child {
+    let mut a: Vec<String> = [
+        "learner",
+        "--algo",
+        "pdrm-maddpg",
+        "--scenario",
+        d.join("short.toml").to_str().unwrap(),
+        "--config",
+        d.join("learner.toml").to_str().unwrap(),
+        "--out",
+        d.join("out").to_str().unwrap(),
+        "--run",
+        run,
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    spawn(&a)
+}
+
+fn actor(d: &Path, run: &str, port: u16, id: u32, episodes: u32) -> Child {
+    spawn(
+        &[
+            "actor",
+            "--id",
+            &id.to_string(),
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--envs",
+            "2",
+            "--episodes",
+            &episodes.to_string(),
+            "--run",
+            run,
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>(),
+    )
+}
+
+/// Waits for a process to exit (killing it at the deadline) and returns its last stdout
+/// line as JSON.
+fn finish(mut c: Child, limit: Duration, what: &str) -> Value {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = c.try_wait().unwrap() {
+            let mut out = String::new();
+            let mut err = String::new();
+            c.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+            c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            assert!(st.success(), "{what} failed ({st}): {err}");
+            let last = out
+                .lines()
+                .last()
+                .unwrap_or_else(|| panic!("{what} printed nothing: {err}"));
+            return serde_json::from_str(last).unwrap();
+        }
+        if t0.elapsed() > limit {
+            c.kill().ok();
+            let mut err = String::new();
+            c.stderr.take().unwrap().read_to_string(&mut err).ok();
+            panic!("{what} did not finish within {limit:?}: {err}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn sigterm(c: &Child) {
+    let ok = Command::new("kill")
+        .args(["-TERM", &c.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -TERM failed");
+}
+
+/// A test's own Zenoh session on the learner's endpoint, as a person watching would open.
+fn watcher(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
+/// Waits until the learner's metrics on the bus satisfy `pred`; returns them.
+fn wait_metrics(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    limit: Duration,
+    what: &str,
+    pred: impl Fn(&Metrics) -> bool,
+) -> Metrics {
+    let t0 = Instant::now();
+    let mut last = None;
+    while t0.elapsed() < limit {
+        if let Ok(Some(s)) = sub.recv_timeout(Duration::from_millis(200))
+            && let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes())
+        {
+            if pred(&m) {
+                return m;
+            }
+            last = Some(m);
+        }
+    }
+    panic!("learner metrics never showed {what}; last: {last:?}");
+}
+
+fn v(m: &Metrics, k: &str) -> f64 {
+    m.values.get(k).copied().unwrap_or(f64::NAN)
+}
+
+#[test]
+fn learner_and_two_actors_train_and_account_for_every_step() {
+    let d = dir("two");
+    let port = free_port();
+    let run = "t-two";
+    let l = learner(&d, run, port, &[]);
+    let w = watcher(port);
+    let keys = Keys::new(run).unwrap();
+    let sub = w
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    let a0 = actor(&d, run, port, 0, 12);
+    let a1 = actor(&d, run, port, 1, 12);
+
+    // Training starts; then messages no learner should accept arrive on the transitions
+    // key: garbage, a foreign schema version, a batch holding NaN, a batch of another shape.
+    wait_metrics(&sub, Duration::from_secs(60), "updates", |m| {
+        v(m, "uav_updates") >= 5.0
+    });
+    let tkey = keys.transitions(Team::Uav);
+    w.put(&tkey, b"definitely not a batch".to_vec())
+        .wait()
+        .unwrap();
+    let mut foreign = b"USGb".to_vec();
+    foreign.extend_from_slice(&99u16.to_le_bytes());
+    foreign.extend_from_slice(&[0; 16]);
+    w.put(&tkey, foreign).wait().unwrap();
+    let mut nan = TransitionBatch {
+        team: Team::Uav,
+        actor_id: 77,
+        policy_version: 0,
+        seq: 0,
+        steps: 1,
+        n_agents: 6,
+        obs_dim: 15,
+        act_dim: 1,
+        obs: vec![0.0; 90],
+        act: vec![0.0; 6],
+        reward: vec![0.0; 6],
+        team_reward: vec![0.0],
+        next_obs: vec![0.0; 90],
+        terminal: vec![false],
+    };
+    nan.obs[3] = f32::NAN;
+    // encode_bulk does not validate; decode_bulk on the learner side must refuse it.
+    w.put(
+        &tkey,
+        bus::encode_bulk(&bus::Bulk::Transitions(nan.clone())),
+    )
+    .wait()
+    .unwrap();
+    let mut narrow = nan;
+    narrow.obs = vec![0.0; 84];
+    narrow.next_obs = vec![0.0; 84];
+    narrow.obs_dim = 14;
+    w.put(&tkey, bus::encode_bulk(&bus::Bulk::Transitions(narrow)))
+        .wait()
+        .unwrap();
+    let before = wait_metrics(&sub, Duration::from_secs(30), "4 rejected", |m| {
+        v(m, "bus_rejected") >= 4.0
+    });
+
+    let s0 = finish(a0, Duration::from_secs(120), "actor 0");
+    let s1 = finish(a1, Duration::from_secs(120), "actor 1");
+    let sent: u64 = [&s0, &s1]
+        .iter()
+        .map(|s| s["sent_uav_steps"].as_u64().unwrap())
+        .sum();
+    // Every step sent is in the pool or counted as dropped.
+    let settled = wait_metrics(&sub, Duration::from_secs(60), "every step", |m| {
+        v(m, "uav_steps") + v(m, "bus_dropped_steps") >= sent as f64
+    });
+    assert!(
+        v(&settled, "uav_updates") > v(&before, "uav_updates"),
+        "training went on"
+    );
+    sigterm(&l);
+    let c = finish(l, Duration::from_secs(60), "learner");
+    let inserted = c["uav_steps"].as_u64().unwrap();
+    let dropped = c["dropped_steps"].as_u64().unwrap();
+    assert_eq!(inserted + dropped, sent, "learner {c}, actors {s0} {s1}");
+    assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
+    assert_eq!(c["rejected"].as_u64().unwrap(), 4, "{c}");
+    assert_eq!(
+        c["episodes"].as_u64().unwrap(),
+        24,
+        "2 actors × 12 episodes: {c}"
+    );
+    assert!(c["uav_updates"].as_u64().unwrap() > 10, "{c}");
+    assert!(c["ugv_updates"].as_u64().unwrap() > 10, "{c}");
+    // The actors moved to newer weights while they played.
+    for s in [&s0, &s1] {
+        assert!(
+            s["last_version"].as_u64() > s["first_version"].as_u64()
+                && s["versions_seen"].as_u64().unwrap() > 1,
+            "{s}"
+        );
+    }
+    // The TensorBoard log exists and holds more than the file header.
+    let tb: Vec<_> = std::fs::read_dir(d.join("out/tb")).unwrap().collect();
+    assert_eq!(tb.len(), 1);
+    let len = tb[0].as_ref().unwrap().metadata().unwrap().len();
+    assert!(len > 1000, "event file has {len} bytes");
+    w.close().wait().ok();
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint() {
+    let d = dir("resume");
+    let run = "t-resume";
+    let port = free_port();
+    let l = learner(&d, run, port, &[]);
+    let w = watcher(port);
+    let keys = Keys::new(run).unwrap();
+    let sub = w
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    let a = actor(&d, run, port, 0, 100);
+    // Past the second periodic checkpoint (every 10 updates), then SIGKILL: no clean exit.
+    wait_metrics(&sub, Duration::from_secs(90), "25 updates", |m| {
+        v(m, "uav_updates") >= 25.0
+    });
+    let mut l = l;
+    l.kill().unwrap();
+    l.wait().unwrap();
+    let mut a = a;
+    a.kill().unwrap();
+    a.wait().unwrap();
+    let ck = usg_learner::checkpoint::Checkpoint::load(&d.join("out")).unwrap();
+    let c1 = ck.counters;
+    assert!(
+        c1.uav_updates >= 20 && c1.uav_updates.is_multiple_of(10),
+        "{c1:?}"
+    );
+    assert!(c1.version > 1 && c1.episodes > 0, "{c1:?}");
+    drop(sub);
+    w.close().wait().ok();
+
+    // Restarted on the same folder: it resumes, and the counters carry on from there.
+    let port = free_port();
+    let l = learner(
+        &d,
+        run,
+        port,
+        &["--episodes", &(c1.episodes + 12).to_string()],
+    );
+    let a = actor(&d, run, port, 0, 100);
+    let c2 = finish(l, Duration::from_secs(120), "restarted learner");
+    finish(a, Duration::from_secs(60), "actor");
+    assert!(
+        c2["uav_updates"].as_u64().unwrap() > c1.uav_updates,
+        "{c2} after {c1:?}"
+    );
+    assert!(c2["version"].as_u64().unwrap() > c1.version, "{c2}");
+    assert!(c2["episodes"].as_u64().unwrap() >= c1.episodes + 12, "{c2}");
+    assert!(c2["uav_steps"].as_u64().unwrap() > c1.uav_steps, "{c2}");
+    // The checkpoint on disk is the final one and evaluates as a policy.
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args([
+            "eval",
+            "--uav",
+            d.join("out").to_str().unwrap(),
+            "--ugv",
+            "scripted",
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--episodes",
+            "4",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let e: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        e["uav_policy"]
+            .as_str()
+            .unwrap()
+            .starts_with("pdrm-maddpg@"),
+        "{e}"
+    );
+    assert_eq!(e["episodes"], 4);
+}

@@ -1,0 +1,329 @@
+//! `usg learner`, `usg actor` and `usg train`: the roles as processes, or all in one.
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use usg_actor::{ActorOptions, ActorSummary};
+use usg_bus_schema::session::{BusOptions, Shutdown};
+use usg_learner::checkpoint::CheckpointPolicy;
+use usg_learner::service::{LearnerOptions, LearnerSummary};
+use usg_learner::{LearnerConfig, UavAlgo};
+use usg_sim::Scenario;
+use usg_sim::eval::{Loaded, PolicySpec};
+
+/// Zenoh options every role takes.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BusArgs {
+    /// Run name: the key namespace `usg/<run>/…`, so that runs on one bus stay apart.
+    #[arg(long, default_value = "default")]
+    pub run: String,
+    /// Zenoh mode: `peer` (default) or `client` (toward a zenohd router).
+    #[arg(long, default_value = "peer")]
+    pub mode: String,
+    /// Endpoint to connect to (repeatable), e.g. `tcp/127.0.0.1:7447`.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on (repeatable), e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long)]
+    pub listen: Vec<String>,
+}
+
+impl BusArgs {
+    /// The options, with a role's default endpoints where none were given: the learner
+    /// listens on `tcp/127.0.0.1:7447`, an actor connects there.
+    fn options(&self, learner: bool) -> BusOptions {
+        let mut o = BusOptions {
+            mode: Some(self.mode.clone()),
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+            multicast_scouting: false,
+        };
+        if o.connect.is_empty() && o.listen.is_empty() {
+            let ep = "tcp/127.0.0.1:7447".to_string();
+            if learner {
+                o.listen.push(ep);
+            } else {
+                o.connect.push(ep);
+            }
+        }
+        o
+    }
+}
+
+/// Sets `shutdown` on Ctrl-C (SIGINT) or SIGTERM.
+pub fn shutdown_on_signal(shutdown: Shutdown) {
+    std::thread::spawn(move || {
+        let rt = match tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            Ok(rt) => rt,
+            Err(e) => {
+                tracing::warn!("no signal handling: {e}");
+                return;
+            }
+        };
+        rt.block_on(async {
+            #[cfg(unix)]
+            {
+                let mut term =
+                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    {
+                        Ok(t) => t,
+                        Err(_) => {
+                            let _ = tokio::signal::ctrl_c().await;
+                            return;
+                        }
+                    };
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+        });
+        tracing::info!("stopping: finishing the current step and writing a checkpoint");
+        shutdown.trigger();
+    });
+}
+
+/// What `usg learner` and `usg train` share.
+#[derive(clap::Args, Clone, Debug)]
+pub struct TrainArgs {
+    /// UAV algorithm: `maddpg` or `pdrm-maddpg`.
+    #[arg(long, default_value = "pdrm-maddpg")]
+    pub algo: UavAlgo,
+    /// Built-in scenario `1` or `2`, or a TOML file.
+    #[arg(long, default_value = "1")]
+    pub scenario: String,
+    /// Training seed (network initialisation, replay sampling, actors' episodes).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: checkpoint.usgc, tb/ (TensorBoard). An existing checkpoint there is
+    /// resumed.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Learner settings (TOML; every field optional, see docs/training.md).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl TrainArgs {
+    pub fn learner_options(&self, run: &str, episodes: Option<u64>) -> Result<LearnerOptions> {
+        let scenario = Scenario::resolve(&self.scenario)?;
+        let config = match &self.config {
+            Some(p) => LearnerConfig::from_file(p).map_err(anyhow::Error::msg)?,
+            None => LearnerConfig::default(),
+        };
+        Ok(LearnerOptions {
+            run: run.into(),
+            algo: self.algo,
+            scenario,
+            seed: self.seed,
+            out: self.out.clone(),
+            episodes,
+            config,
+        })
+    }
+}
+
+fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
+    let c = &s.counters;
+    eprintln!(
+        "learner: {} UAV / {} UGV updates, weights v{}, {} episodes, {} steps in; dropped {} batches ({} steps), rejected {}, lost {}; checkpoint {}",
+        c.uav_updates,
+        c.ugv_updates,
+        c.version,
+        c.episodes,
+        c.uav_steps,
+        c.dropped_batches,
+        c.dropped_steps,
+        c.rejected,
+        c.lost_batches,
+        s.checkpoint.display()
+    );
+    println!("{}", serde_json::to_string(&c)?);
+    Ok(())
+}
+
+/// `usg learner`.
+pub fn learner(t: TrainArgs, bus: BusArgs, episodes: Option<u64>) -> Result<()> {
+    let opts = t.learner_options(&bus.run, episodes)?;
+    let session = bus.options(true).open().map_err(anyhow::Error::msg)?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    eprintln!(
+        "learner: {} on `{}`, run `{}`, out {}",
+        opts.algo,
+        opts.scenario.name,
+        opts.run,
+        opts.out.display()
+    );
+    let s = usg_learner::service::run(&session, opts, shutdown, None)?;
+    print_learner_summary(&s)?;
+    session.close().wait_or_warn();
+    Ok(())
+}
+
+/// Options of `usg actor` beyond the bus.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ActorArgs {
+    /// Simulator copies this actor steps together.
+    #[arg(long, default_value_t = 4)]
+    pub envs: usize,
+    /// Exploration noise: initial standard deviation (action units).
+    #[arg(long, default_value_t = 0.3)]
+    pub noise: f64,
+    /// Exploration noise: factor per episode.
+    #[arg(long, default_value_t = 0.99)]
+    pub noise_decay: f64,
+}
+
+/// `usg actor`.
+pub fn actor(
+    id: u32,
+    scenario: &str,
+    seed: u64,
+    episodes: Option<u64>,
+    a: ActorArgs,
+    bus: BusArgs,
+) -> Result<()> {
+    let sc = Scenario::resolve(scenario)?;
+    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    let mut o = ActorOptions::new(&bus.run, id, sc, seed);
+    o.envs = a.envs;
+    o.noise.std = a.noise;
+    o.noise.decay = a.noise_decay;
+    o.max_episodes = episodes;
+    let s = usg_actor::run(&session, o, shutdown)?;
+    println!("{}", serde_json::to_string(&s)?);
+    session.close().wait_or_warn();
+    Ok(())
+}
+
+/// `usg train`: the learner and K actors in this process, Zenoh peers on loopback.
+pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String) -> Result<()> {
+    if episodes == 0 || actors == 0 {
+        bail!("--episodes and --actors must be at least 1");
+    }
+    let opts = t.learner_options(&run, Some(episodes))?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    let bar = ProgressBar::new(episodes);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})",
+        )
+        .expect("static template"),
+    );
+    bar.set_message(format!("{} on {}", opts.algo, opts.scenario.name));
+    let progress = {
+        let bar = bar.clone();
+        Box::new(move |c: &usg_learner::checkpoint::Counters| {
+            bar.set_position(c.episodes.min(episodes));
+            bar.set_message(format!("v{} {} updates", c.version, c.uav_updates));
+        })
+    };
+    let s = run_local(opts, actors, &a, shutdown, Some(progress));
+    bar.finish_and_clear();
+    let s = s?;
+    print_learner_summary(&s)?;
+    eprintln!(
+        "TensorBoard: tensorboard --logdir {}",
+        t.out.join("tb").display()
+    );
+    Ok(())
+}
+
+/// The learner and `actors` actors as threads of this process, each with its own Zenoh
+/// session (peers on a free loopback port, no router). Returns when the learner stops:
+/// at its episode budget or when `shutdown` is set.
+pub fn run_local(
+    opts: LearnerOptions,
+    actors: u32,
+    a: &ActorArgs,
+    shutdown: Shutdown,
+    progress: Option<usg_learner::service::Progress>,
+) -> Result<LearnerSummary> {
+    let port = free_port().context("finding a free loopback port")?;
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let learner_bus = BusOptions {
+        mode: Some("peer".into()),
+        listen: vec![ep.clone()],
+        ..Default::default()
+    };
+    let session = learner_bus.open().map_err(anyhow::Error::msg)?;
+    let (sc, run, seed) = (opts.scenario.clone(), opts.run.clone(), opts.seed);
+    let learner_shutdown = shutdown.clone();
+    let learner = std::thread::spawn(move || {
+        let s = usg_learner::service::run(&session, opts, learner_shutdown, progress);
+        session.close().wait_or_warn();
+        s
+    });
+    let mut handles = Vec::new();
+    for id in 0..actors {
+        let bus = BusOptions {
+            mode: Some("peer".into()),
+            connect: vec![ep.clone()],
+            ..Default::default()
+        };
+        let mut o = ActorOptions::new(&run, id, sc.clone(), seed);
+        o.envs = a.envs;
+        o.noise.std = a.noise;
+        o.noise.decay = a.noise_decay;
+        let sd = shutdown.clone();
+        handles.push(std::thread::spawn(move || -> Result<ActorSummary> {
+            let session = bus.open().map_err(anyhow::Error::msg)?;
+            let s = usg_actor::run(&session, o, sd);
+            session.close().wait_or_warn();
+            s
+        }));
+    }
+    let summary = learner
+        .join()
+        .map_err(|_| anyhow::anyhow!("the learner thread panicked"))?;
+    // The learner's `stopped` status stops the actors; make sure they do.
+    shutdown.trigger();
+    for h in handles {
+        match h.join() {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::warn!("actor: {e:#}"),
+            Err(_) => tracing::warn!("an actor thread panicked"),
+        }
+    }
+    summary
+}
+
+fn free_port() -> std::io::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// A POLICY argument: `random`, `scripted`, a checkpoint file or a run folder.
+pub fn resolve_policy(arg: &str, sc: &Scenario) -> Result<PolicySpec> {
+    match arg.parse::<PolicySpec>() {
+        Ok(p) => Ok(p),
+        Err(e) if !Path::new(arg).exists() => bail!(e),
+        Err(_) => {
+            let p = CheckpointPolicy::load(Path::new(arg)).map_err(anyhow::Error::msg)?;
+            p.fits(sc).map_err(anyhow::Error::msg)?;
+            Ok(PolicySpec::Loaded(Loaded(Arc::new(p))))
+        }
+    }
+}
+
+trait WaitOrWarn {
+    fn wait_or_warn(self);
+}
+
+impl<T: zenoh::Wait<To = zenoh::Result<()>>> WaitOrWarn for T {
+    fn wait_or_warn(self) {
+        if let Err(e) = self.wait() {
+            tracing::warn!("closing the Zenoh session: {e}");
+        }
+    }
+}
