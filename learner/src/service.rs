@@ -20,6 +20,7 @@ use crate::tensorboard::EventWriter;
 use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
 use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{SyncSender, TrySendError};
@@ -31,6 +32,18 @@ use usg_bus_schema::{
 };
 use usg_sim::Scenario;
 use zenoh::Wait;
+
+/// The columns of `OUT/episodes.csv` after `episode` (an empty cell: not reached).
+pub const EPISODE_COLUMNS: &[&str] = &[
+    "actor",
+    "weights_version",
+    "episode_reward",
+    "member_reward",
+    "ugv_reward",
+    "win",
+    "lock_events",
+    "first_lock_s",
+];
 
 /// What the learner process is told to do.
 #[derive(Debug, Clone)]
@@ -131,6 +144,20 @@ pub fn run(
     );
     let mut tb =
         EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
+    // One line per episode the actors report, for `usg curves` (appended on resume).
+    let csv_path = opts.out.join("episodes.csv");
+    let fresh_csv = !csv_path.exists();
+    let mut csv = std::io::BufWriter::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&csv_path)
+            .with_context(|| format!("opening {}", csv_path.display()))?,
+    );
+    if fresh_csv {
+        writeln!(csv, "episode,{}", EPISODE_COLUMNS.join(","))?;
+    }
+
 
     // Bus in: transitions.
     let bus_counters = Arc::new(BusCounters::default());
@@ -290,6 +317,7 @@ pub fn run(
                 tb.flush()?;
             }
             if u % cfg.checkpoint_every == 0 {
+                csv.flush()?;
                 sync_bus_counters(&mut counters, &bus_counters);
                 save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
             }
@@ -319,6 +347,16 @@ pub fn run(
             for (k, v) in &m.values {
                 tb.scalar(&format!("episode/{k}"), counters.episodes, *v as f32)?;
             }
+            let mut line = counters.episodes.to_string();
+            for c in EPISODE_COLUMNS {
+                line.push(',');
+                if *c == "actor" {
+                    line.push_str(&m.id.to_string());
+                } else if let Some(v) = m.values.get(*c) {
+                    line.push_str(&v.to_string());
+                }
+            }
+            writeln!(csv, "{line}")?;
         }
         // Metrics on the bus every 100 ms, every 20 ms while the queue is filling (the
         // actors' flow control reads `queue_fill` from them).
@@ -341,6 +379,7 @@ pub fn run(
     }
 
     // Final checkpoint and a last word on the bus.
+    csv.flush()?;
     sync_bus_counters(&mut counters, &bus_counters);
     save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
     tb.flush()?;

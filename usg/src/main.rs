@@ -1,6 +1,7 @@
 //! `usg`: the one executable of the system. Thin: parse, dispatch, report errors.
 
 mod bench;
+mod curves;
 mod plot;
 mod roles;
 
@@ -97,6 +98,23 @@ enum Cmd {
     Plot {
         /// A file written by `usg record`.
         input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Draw training curves (Figs. 10 and 13): per group, the mean over its runs of a
+    /// smoothed column of episodes.csv, with the min–max band.
+    Curves {
+        /// `LABEL=DIR[,DIR…]`: one line, averaging these `usg train` output folders.
+        #[arg(long = "group", required = true)]
+        groups: Vec<curves::Group>,
+        /// Column of episodes.csv to draw.
+        #[arg(long, default_value = "episode_reward")]
+        column: String,
+        /// Moving-average window, episodes.
+        #[arg(long, default_value_t = 20)]
+        window: usize,
+        #[arg(long, default_value = "average episode reward")]
+        title: String,
         #[arg(long)]
         out: PathBuf,
     },
@@ -264,6 +282,16 @@ fn main() -> Result<()> {
         Cmd::Plot { input, out } => {
             let rec = plot::load_recording(&input)?;
             plot::draw(&rec, &out)?;
+            println!("wrote {}", out.display());
+        }
+        Cmd::Curves {
+            groups,
+            column,
+            window,
+            title,
+            out,
+        } => {
+            curves::draw(&groups, &column, window, &title, &out)?;
             println!("wrote {}", out.display());
         }
         Cmd::Scenario { scenario } => {

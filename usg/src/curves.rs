@@ -1,0 +1,151 @@
+//! `usg curves`: average episode reward against training episode, one line per algorithm
+//! (the mean over its runs) with the band between the lowest and highest run, like the
+//! paper's Figs. 10 and 13. Reads each run's `episodes.csv`.
+
+use anyhow::{Context, Result, anyhow, bail};
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// One line of the figure: a label and the run folders it averages.
+#[derive(Clone, Debug)]
+pub struct Group {
+    pub label: String,
+    pub runs: Vec<PathBuf>,
+}
+
+impl std::str::FromStr for Group {
+    type Err = String;
+    /// `LABEL=DIR[,DIR…]`
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (label, dirs) = s
+            .split_once('=')
+            .ok_or_else(|| format!("`{s}`: expected LABEL=DIR[,DIR…]"))?;
+        let runs: Vec<PathBuf> = dirs.split(',').filter(|d| !d.is_empty()).map(PathBuf::from).collect();
+        if label.is_empty() || runs.is_empty() {
+            return Err(format!("`{s}`: expected LABEL=DIR[,DIR…]"));
+        }
+        Ok(Group {
+            label: label.into(),
+            runs,
+        })
+    }
+}
+
+/// The `column` of a run's episodes.csv, in episode order; empty cells are skipped.
+pub fn read_column(run: &Path, column: &str) -> Result<Vec<f64>> {
+    let path = run.join("episodes.csv");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?;
+    let k = header
+        .split(',')
+        .position(|c| c == column)
+        .ok_or_else(|| anyhow!("{} has no column `{column}` (it has {header})", path.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let cell = line.split(',').nth(k).unwrap_or("");
+        if cell.is_empty() {
+            continue;
+        }
+        let v: f64 = cell
+            .parse()
+            .with_context(|| format!("{} line {}: `{cell}` is not a number", path.display(), n + 2))?;
+        out.push(v);
+    }
+    Ok(out)
+}
+
+/// Trailing moving average over `w` values.
+fn smooth(v: &[f64], w: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(v.len());
+    let mut sum = 0.0;
+    for i in 0..v.len() {
+        sum += v[i];
+        if i >= w {
+            sum -= v[i - w];
+        }
+        out.push(sum / (i + 1).min(w) as f64);
+    }
+    out
+}
+
+pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Path) -> Result<()> {
+    if groups.is_empty() {
+        bail!("give at least one --group LABEL=DIR[,DIR…]");
+    }
+    let _ =
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+    // Per group: per episode, the mean, min and max over its runs of the smoothed value.
+    let mut lines = Vec::new();
+    for g in groups {
+        let runs: Vec<Vec<f64>> = g
+            .runs
+            .iter()
+            .map(|r| read_column(r, column).map(|v| smooth(&v, window.max(1))))
+            .collect::<Result<_>>()?;
+        let len = runs.iter().map(|r| r.len()).min().unwrap_or(0);
+        if len == 0 {
+            bail!("group `{}` has a run with no episodes", g.label);
+        }
+        let pts: Vec<(f64, f64, f64, f64)> = (0..len)
+            .map(|k| {
+                let vals: Vec<f64> = runs.iter().map(|r| r[k]).collect();
+                let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+                let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                ((k + 1) as f64, mean, lo, hi)
+            })
+            .collect();
+        lines.push((g, pts));
+    }
+    let x_max = lines.iter().map(|(_, p)| p.len()).max().unwrap_or(1) as f64;
+    let y_lo = lines.iter().flat_map(|(_, p)| p.iter().map(|x| x.2)).fold(f64::INFINITY, f64::min);
+    let y_hi = lines.iter().flat_map(|(_, p)| p.iter().map(|x| x.3)).fold(f64::NEG_INFINITY, f64::max);
+    let pad = ((y_hi - y_lo) * 0.05).max(1e-6);
+    let root = BitMapBackend::new(out, (1000, 620)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
+    root.fill(&WHITE).map_err(e)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(1.0..x_max.max(2.0), (y_lo - pad)..(y_hi + pad))
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("training episode")
+        .y_desc(format!("{column} (moving average of {window})"))
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(e)?;
+    const COLOURS: [RGBColor; 4] = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(255, 127, 14),
+    ];
+    for (i, (g, pts)) in lines.iter().enumerate() {
+        let c = COLOURS[i % COLOURS.len()];
+        let mut band: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.3)).collect();
+        band.extend(pts.iter().rev().map(|p| (p.0, p.2)));
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))
+            .map_err(e)?;
+        chart
+            .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))
+            .map_err(e)?
+            .label(format!("{} (mean of {} runs; band: min–max)", g.label, g.runs.len()))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}
