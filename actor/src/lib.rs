@@ -1,6 +1,7 @@
 //! Rollout actor: steps several simulator copies with the latest policy weights of both
 //! teams plus Gaussian exploration noise (decaying per episode), publishes transition
-//! batches and per-episode metrics.
+//! batches and per-episode metrics. A configured fraction of the copies pit the UAVs
+//! against the scripted evader instead of the learning UGVs (the opponent mix).
 //!
 //! * On joining it asks the learner's queryable for the current weights, so a late joiner
 //!   starts at once instead of waiting for the next publication; afterwards it follows
@@ -21,7 +22,9 @@ use usg_bus_schema::{
     self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team, TransitionBatch,
 };
 use usg_policy::TeamPolicy;
+use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
 use usg_sim::rng::Rng;
+use usg_sim::world::STREAM_UGV_POLICY;
 use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
 use zenoh::Wait;
 
@@ -66,6 +69,10 @@ pub struct ActorOptions {
     /// Steps per world in one published batch. Default 50 (a batch of `envs × 50`).
     pub flush_steps: usize,
     pub noise: Noise,
+    /// Fraction of the simulator copies whose UGVs are the scripted evader instead of the
+    /// learning UGVs (the opponent mix; see docs/training.md). Default 0.5. Their UAV
+    /// transitions are published, their UGV transitions are not.
+    pub scripted_ugvs: f64,
     /// Stop after this many episodes (None: until stopped).
     pub max_episodes: Option<u64>,
     /// How long to wait for the first weights before giving up.
@@ -82,6 +89,7 @@ impl ActorOptions {
             envs: 4,
             flush_steps: 50,
             noise: Noise::default(),
+            scripted_ugvs: 0.5,
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
         }
@@ -274,6 +282,19 @@ pub fn run(
 
     let n_env = opts.envs.max(1);
     let mut env = BatchEnv::new(&sc, n_env, seed_base(opts.seed, opts.id));
+    // The opponent mix: the first `round(fraction × envs)` copies play the scripted evader.
+    let n_scripted = (opts.scripted_ugvs.clamp(0.0, 1.0) * n_env as f64).round() as usize;
+    let mut evaders: Vec<Option<ScriptedEvader>> = (0..n_env)
+        .map(|k| {
+            (k < n_scripted).then(|| {
+                let w = &env.worlds()[k];
+                let mut e =
+                    ScriptedEvader::new(w.seed(), STREAM_UGV_POLICY, EvaderParams::default());
+                e.reset(w);
+                e
+            })
+        })
+        .collect();
     let mut rng = Rng::new(seed_base(opts.seed, opts.id), 0xac70);
     let mut uav_obs = Vec::new();
     let mut ugv_obs = Vec::new();
@@ -285,13 +306,33 @@ pub fn run(
     let mut ep_stats = vec![EpStats::default(); n_env];
     let mut episode = 0u64;
     let flush_at = opts.flush_steps.max(1) * n_env;
-    let publish_bulk = |team: Team, b: TransitionBatch| {
-        let bytes = bus::encode_bulk(&bus::Bulk::Transitions(b));
-        session
-            .put(keys.transitions(team), bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))
+    // Publishes both teams' buffered steps as batch `seq`, counting what was sent.
+    let flush = |uav: &mut Buffer,
+                 ugv: &mut Buffer,
+                 seq: u64,
+                 (uav_version, ugv_version): (u64, u64),
+                 summary: &mut ActorSummary|
+     -> anyhow::Result<()> {
+        for (team, buf, ver) in [(Team::Uav, uav, uav_version), (Team::Ugv, ugv, ugv_version)] {
+            if buf.steps == 0 {
+                continue;
+            }
+            let b = buf.take(seq, ver);
+            match team {
+                Team::Uav => summary.sent_uav_steps += b.steps as u64,
+                Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
+            }
+            session
+                .put(
+                    keys.transitions(team),
+                    bus::encode_bulk(&bus::Bulk::Transitions(b)),
+                )
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
+            summary.sent_batches += 1;
+        }
+        Ok(())
     };
     'episodes: loop {
         let sigma = opts.noise.at(episode) as f32;
@@ -326,9 +367,18 @@ pub fn run(
                 let ua = &mut uav_act[k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM];
                 uav_pol.act(&uav_obs[k * nu * ou..(k + 1) * nu * ou], ua);
                 let ga = &mut ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM];
-                ugv_pol.act(&ugv_obs[k * ng * og..(k + 1) * ng * og], ga);
+                let go = &ugv_obs[k * ng * og..(k + 1) * ng * og];
+                match &mut evaders[k] {
+                    Some(e) => e.act(&env.worlds()[k], go, ga),
+                    None => {
+                        ugv_pol.act(go, ga);
+                        for a in ga.iter_mut() {
+                            *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
+                        }
+                    }
+                }
             }
-            for a in uav_act.iter_mut().chain(ugv_act.iter_mut()) {
+            for a in uav_act.iter_mut() {
                 *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
             }
             env.step(&uav_act, &ugv_act);
@@ -345,31 +395,23 @@ pub fn run(
                     w.uav_obs(),
                 );
                 let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
-                ugv_buf.push(
-                    &ugv_obs[k * ng * og..(k + 1) * ng * og],
-                    &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
-                    ugv_r,
-                    ugv_mean,
-                    w.ugv_obs(),
-                );
+                if evaders[k].is_none() {
+                    ugv_buf.push(
+                        &ugv_obs[k * ng * og..(k + 1) * ng * og],
+                        &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
+                        ugv_r,
+                        ugv_mean,
+                        w.ugv_obs(),
+                    );
+                }
                 let e = &mut ep_stats[k];
                 e.team += info.team_reward as f64;
                 e.member += member.iter().map(|&x| x as f64).sum::<f64>() / nu.max(1) as f64;
                 e.ugv += ugv_mean as f64;
             }
             if uav_buf.steps >= flush_at {
-                for (team, buf, ver) in [
-                    (Team::Uav, &mut uav_buf, uav_pol.version),
-                    (Team::Ugv, &mut ugv_buf, ugv_pol.version),
-                ] {
-                    let b = buf.take(seq, ver);
-                    match team {
-                        Team::Uav => summary.sent_uav_steps += b.steps as u64,
-                        Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
-                    }
-                    publish_bulk(team, b)?;
-                    summary.sent_batches += 1;
-                }
+                let versions = (uav_pol.version, ugv_pol.version);
+                flush(&mut uav_buf, &mut ugv_buf, seq, versions, &mut summary)?;
                 seq += 1;
             }
             if env.worlds().iter().any(|w| w.done()) {
@@ -392,6 +434,8 @@ pub fn run(
                 v.insert("first_lock_s".into(), *t);
             }
             v.insert("noise_std".into(), sigma as f64);
+            let scripted = evaders[k].is_some();
+            v.insert("scripted_ugvs".into(), if scripted { 1.0 } else { 0.0 });
             v.insert("weights_version".into(), uav_pol.version as f64);
             let m = Metrics {
                 schema_version: SCHEMA_VERSION,
@@ -408,6 +452,12 @@ pub fn run(
             summary.episodes += 1;
         }
         env.reset_done();
+        for (e, w) in evaders.iter_mut().zip(env.worlds()) {
+            if let Some(e) = e {
+                *e = ScriptedEvader::new(w.seed(), STREAM_UGV_POLICY, EvaderParams::default());
+                e.reset(w);
+            }
+        }
         episode += 1;
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
@@ -415,18 +465,9 @@ pub fn run(
     }
     // Whatever is buffered goes out before leaving.
     if uav_buf.steps > 0 && !learner_stopped.load(Ordering::SeqCst) {
-        for (team, buf, ver) in [
-            (Team::Uav, &mut uav_buf, uav_pol.version),
-            (Team::Ugv, &mut ugv_buf, ugv_pol.version),
-        ] {
-            let b = buf.take(seq, ver);
-            match team {
-                Team::Uav => summary.sent_uav_steps += b.steps as u64,
-                Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
-            }
-            publish_bulk(team, b).context("flushing the last batch")?;
-            summary.sent_batches += 1;
-        }
+        let versions = (uav_pol.version, ugv_pol.version);
+        flush(&mut uav_buf, &mut ugv_buf, seq, versions, &mut summary)
+            .context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
     summary.rejected_weights = rejected.load(Ordering::Relaxed);

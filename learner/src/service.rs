@@ -43,6 +43,8 @@ pub const EPISODE_COLUMNS: &[&str] = &[
     "win",
     "lock_events",
     "first_lock_s",
+    "scripted_ugvs",
+    "noise_std",
 ];
 
 /// What the learner process is told to do.
@@ -157,7 +159,6 @@ pub fn run(
     if fresh_csv {
         writeln!(csv, "episode,{}", EPISODE_COLUMNS.join(","))?;
     }
-
 
     // Bus in: transitions.
     let bus_counters = Arc::new(BusCounters::default());

@@ -85,24 +85,25 @@ fn batch(sc: &Scenario, n_envs: usize, seconds: f64) -> f64 {
     }
 }
 
-fn venv_dir() -> PathBuf {
-    if let Some(d) = std::env::var_os("USG_BENCH_VENV") {
+/// `~/.cache/usg/NAME` (or `$XDG_CACHE_HOME/usg/NAME`), or `$ENV` if set.
+fn cache_dir(name: &str, env: &str) -> PathBuf {
+    if let Some(d) = std::env::var_os(env) {
         return PathBuf::from(d);
     }
     let base = std::env::var_os("XDG_CACHE_HOME")
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
         .unwrap_or_else(std::env::temp_dir);
-    base.join("usg").join("bench-venv")
+    base.join("usg").join(name)
 }
 
-/// A venv with mpe2 installed (created on first use), and its python.
-fn mpe2_python() -> Result<PathBuf> {
-    let dir = venv_dir();
+/// The python of a venv in `dir` that can `import module`, creating the venv and
+/// installing `packages` into it on first use.
+fn venv_python(dir: &std::path::Path, module: &str, packages: &[&str]) -> Result<PathBuf> {
     let py = dir.join("bin").join("python");
     let ok = py.exists()
         && Command::new(&py)
-            .args(["-c", "import mpe2"])
+            .args(["-c", &format!("import {module}")])
             .output()
             .map(|o| o.status.success())
             .unwrap_or(false);
@@ -110,34 +111,40 @@ fn mpe2_python() -> Result<PathBuf> {
         return Ok(py);
     }
     eprintln!(
-        "setting up the reference: mpe2 {MPE2_VERSION} into {}",
+        "setting up the reference: {} into {}",
+        packages.join(" "),
         dir.display()
     );
     let st = Command::new("python3")
         .args(["-m", "venv"])
-        .arg(&dir)
+        .arg(dir)
         .status()
         .context("running python3 -m venv (is python3 installed?)")?;
     if !st.success() {
         bail!("python3 -m venv {} failed", dir.display());
     }
     let st = Command::new(&py)
-        .args([
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            &format!("mpe2=={MPE2_VERSION}"),
-        ])
+        .args(["-m", "pip", "install", "--quiet"])
+        .args(packages)
         .status()
         .context("running pip in the bench venv")?;
     if !st.success() {
         bail!(
-            "pip install mpe2=={MPE2_VERSION} failed in {}",
+            "pip install {} failed in {}",
+            packages.join(" "),
             dir.display()
         );
     }
     Ok(py)
+}
+
+/// A venv with mpe2 installed (created on first use), and its python.
+fn mpe2_python() -> Result<PathBuf> {
+    venv_python(
+        &cache_dir("bench-venv", "USG_BENCH_VENV"),
+        "mpe2",
+        &[&format!("mpe2=={MPE2_VERSION}")],
+    )
 }
 
 #[derive(serde::Deserialize)]
@@ -220,51 +227,14 @@ pub fn sim(seconds: f64, reference_seconds: f64, json: bool) -> Result<()> {
 
 const TORCH_SCRIPT: &str = include_str!("../../bench/torch_pdrm_step.py");
 
-fn cache_dir(name: &str, env: &str) -> PathBuf {
-    if let Some(d) = std::env::var_os(env) {
-        return PathBuf::from(d);
-    }
-    let base = std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-        .unwrap_or_else(std::env::temp_dir);
-    base.join("usg").join(name)
-}
-
 /// A venv with torch (created on first use: PyPI's torch is the CUDA build, about 2.5 GB of
 /// wheels; it runs on the CPU here).
 fn torch_python() -> Result<PathBuf> {
-    let dir = cache_dir("torch-venv", "USG_TORCH_VENV");
-    let py = dir.join("bin").join("python");
-    let ok = py.exists()
-        && Command::new(&py)
-            .args(["-c", "import torch"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false);
-    if ok {
-        return Ok(py);
-    }
-    eprintln!(
-        "setting up the reference: torch into {} (about 2.5 GB)",
-        dir.display()
-    );
-    let st = Command::new("python3")
-        .args(["-m", "venv"])
-        .arg(&dir)
-        .status()
-        .context("running python3 -m venv (is python3 installed?)")?;
-    if !st.success() {
-        bail!("python3 -m venv {} failed", dir.display());
-    }
-    let st = Command::new(&py)
-        .args(["-m", "pip", "install", "--quiet", "torch", "numpy"])
-        .status()
-        .context("running pip in the torch venv")?;
-    if !st.success() {
-        bail!("pip install torch failed in {}", dir.display());
-    }
-    Ok(py)
+    venv_python(
+        &cache_dir("torch-venv", "USG_TORCH_VENV"),
+        "torch",
+        &["torch", "numpy"],
+    )
 }
 
 #[derive(serde::Deserialize)]
@@ -717,6 +687,7 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
             envs: 4,
             noise: 0.3,
             noise_decay: 0.99,
+            scripted_ugvs: 0.5,
         };
         eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
         let h =

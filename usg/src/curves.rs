@@ -20,7 +20,11 @@ impl std::str::FromStr for Group {
         let (label, dirs) = s
             .split_once('=')
             .ok_or_else(|| format!("`{s}`: expected LABEL=DIR[,DIR…]"))?;
-        let runs: Vec<PathBuf> = dirs.split(',').filter(|d| !d.is_empty()).map(PathBuf::from).collect();
+        let runs: Vec<PathBuf> = dirs
+            .split(',')
+            .filter(|d| !d.is_empty())
+            .map(PathBuf::from)
+            .collect();
         if label.is_empty() || runs.is_empty() {
             return Err(format!("`{s}`: expected LABEL=DIR[,DIR…]"));
         }
@@ -34,22 +38,31 @@ impl std::str::FromStr for Group {
 /// The `column` of a run's episodes.csv, in episode order; empty cells are skipped.
 pub fn read_column(run: &Path, column: &str) -> Result<Vec<f64>> {
     let path = run.join("episodes.csv");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
-    let header = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?;
-    let k = header
-        .split(',')
-        .position(|c| c == column)
-        .ok_or_else(|| anyhow!("{} has no column `{column}` (it has {header})", path.display()))?;
+    let header = lines
+        .next()
+        .ok_or_else(|| anyhow!("{} is empty", path.display()))?;
+    let k = header.split(',').position(|c| c == column).ok_or_else(|| {
+        anyhow!(
+            "{} has no column `{column}` (it has {header})",
+            path.display()
+        )
+    })?;
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
         let cell = line.split(',').nth(k).unwrap_or("");
         if cell.is_empty() {
             continue;
         }
-        let v: f64 = cell
-            .parse()
-            .with_context(|| format!("{} line {}: `{cell}` is not a number", path.display(), n + 2))?;
+        let v: f64 = cell.parse().with_context(|| {
+            format!(
+                "{} line {}: `{cell}` is not a number",
+                path.display(),
+                n + 2
+            )
+        })?;
         out.push(v);
     }
     Ok(out)
@@ -99,8 +112,14 @@ pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Pa
         lines.push((g, pts));
     }
     let x_max = lines.iter().map(|(_, p)| p.len()).max().unwrap_or(1) as f64;
-    let y_lo = lines.iter().flat_map(|(_, p)| p.iter().map(|x| x.2)).fold(f64::INFINITY, f64::min);
-    let y_hi = lines.iter().flat_map(|(_, p)| p.iter().map(|x| x.3)).fold(f64::NEG_INFINITY, f64::max);
+    let y_lo = lines
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|x| x.2))
+        .fold(f64::INFINITY, f64::min);
+    let y_hi = lines
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|x| x.3))
+        .fold(f64::NEG_INFINITY, f64::max);
     let pad = ((y_hi - y_lo) * 0.05).max(1e-6);
     let root = BitMapBackend::new(out, (1000, 620)).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
@@ -133,9 +152,16 @@ pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Pa
             .draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))
             .map_err(e)?;
         chart
-            .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.0, p.1)),
+                c.stroke_width(2),
+            ))
             .map_err(e)?
-            .label(format!("{} (mean of {} runs; band: min–max)", g.label, g.runs.len()))
+            .label(format!(
+                "{} (mean of {} runs; band: min–max)",
+                g.label,
+                g.runs.len()
+            ))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
     chart

@@ -196,7 +196,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,usg=info,usg_learner=info,usg_actor=info".into()),
+                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,usg=info,usg_learner=info,usg_actor=info".into()),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))

@@ -179,6 +179,10 @@ pub struct ActorArgs {
     /// Exploration noise: factor per episode.
     #[arg(long, default_value_t = 0.99)]
     pub noise_decay: f64,
+    /// Fraction of each actor's simulator copies whose UGVs are the scripted evader rather
+    /// than the learning UGVs (the opponent mix).
+    #[arg(long, default_value_t = 0.5)]
+    pub scripted_ugvs: f64,
 }
 
 /// `usg actor`.
@@ -198,6 +202,7 @@ pub fn actor(
     o.envs = a.envs;
     o.noise.std = a.noise;
     o.noise.decay = a.noise_decay;
+    o.scripted_ugvs = a.scripted_ugvs;
     o.max_episodes = episodes;
     let s = usg_actor::run(&session, o, shutdown)?;
     println!("{}", serde_json::to_string(&s)?);
@@ -275,6 +280,7 @@ pub fn run_local(
         o.envs = a.envs;
         o.noise.std = a.noise;
         o.noise.decay = a.noise_decay;
+        o.scripted_ugvs = a.scripted_ugvs;
         let sd = shutdown.clone();
         handles.push(std::thread::spawn(move || -> Result<ActorSummary> {
             let session = bus.open().map_err(anyhow::Error::msg)?;
