@@ -70,7 +70,7 @@ pub struct ActorOptions {
     pub flush_steps: usize,
     pub noise: Noise,
     /// Fraction of the simulator copies whose UGVs are the scripted evader instead of the
-    /// learning UGVs (the opponent mix; see docs/training.md). Default 0.5. Their UAV
+    /// learning UGVs (the opponent mix; see docs/training.md). Default 0. Their UAV
     /// transitions are published, their UGV transitions are not.
     pub scripted_ugvs: f64,
     /// Stop after this many episodes (None: until stopped).
@@ -89,7 +89,7 @@ impl ActorOptions {
             envs: 4,
             flush_steps: 50,
             noise: Noise::default(),
-            scripted_ugvs: 0.5,
+            scripted_ugvs: 0.0,
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
         }

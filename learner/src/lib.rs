@@ -114,6 +114,9 @@ pub struct LearnerConfig {
     pub publish_every: u64,
     /// Checkpoint every this many UAV updates (and always on exit). Default 2,000.
     pub checkpoint_every: u64,
+    /// Also keep a copy of the checkpoint as `OUT/snapshots/ckpt-UPDATES.usgc` every this
+    /// many UAV updates, for evaluating a run's progress afterwards (0: none). Default 0.
+    pub snapshot_every: u64,
     /// Write training metrics every this many UAV updates. Default 20.
     pub metrics_every: u64,
     /// Transition batches the subscriber queue holds before it drops. Default 64.
@@ -133,6 +136,7 @@ impl Default for LearnerConfig {
             updates_per_step: 1.0 / 32.0,
             publish_every: 20,
             checkpoint_every: 2_000,
+            snapshot_every: 0,
             metrics_every: 20,
             queue_batches: 64,
             uav: Hyper::default(),
@@ -187,6 +191,12 @@ impl LearnerConfig {
             range(&format!("{team}.critic_lr"), h.critic_lr as f64, 0.0, 1.0)?;
             range(&format!("{team}.alpha1"), h.alpha1 as f64, 0.0, 10.0)?;
             range(&format!("{team}.alpha2"), h.alpha2 as f64, 0.0, 10.0)?;
+            range(
+                &format!("{team}.max_grad_norm"),
+                h.max_grad_norm as f64,
+                0.0,
+                1e6,
+            )?;
         }
         Ok(())
     }

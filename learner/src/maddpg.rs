@@ -71,6 +71,9 @@ pub struct Hyper {
     pub alpha1: f32,
     /// PDRM's weight of the PD-Critic's gradient, α2. Default 0.5.
     pub alpha2: f32,
+    /// Clip each network's gradient to this L2 norm before Adam (0: no clipping). Default
+    /// 0 (the paper says nothing; the reference MADDPG code uses 0.5).
+    pub max_grad_norm: f32,
 }
 
 impl Default for Hyper {
@@ -82,6 +85,7 @@ impl Default for Hyper {
             critic_lr: 1e-4,
             alpha1: 0.5,
             alpha2: 0.5,
+            max_grad_norm: 0.0,
         }
     }
 }
@@ -257,7 +261,8 @@ impl TeamLearner {
         let next_in = self.critic_input(next_obs.clone(), next_act.clone());
         let target_q = r + self.pb.target.forward(next_in).mul_scalar(gamma) * not_done.clone();
         let x = self.critic_input(obs.clone(), act.clone());
-        let critic_loss = fit(&mut self.pb, x, target_q);
+        let clip = self.hyper.max_grad_norm;
+        let critic_loss = fit(&mut self.pb, x, target_q, clip);
 
         // 2b. PD-Critic on (o_i, a_i) and the member reward.
         let mut pd_loss = 0.0;
@@ -265,7 +270,7 @@ impl TeamLearner {
             let next_in = Tensor::cat(vec![next_obs, next_act], 2);
             let target_q = own_r + pd.target.forward(next_in).mul_scalar(gamma) * not_done;
             let x = Tensor::cat(vec![obs.clone(), act.clone()], 2);
-            pd_loss = fit(pd, x, target_q);
+            pd_loss = fit(pd, x, target_q, clip);
         }
 
         // 3. Actor: maximise α1·Q_PB(…, π_i(o_i), …) + α2·Q_PD(o_i, π_i(o_i)).
@@ -298,7 +303,7 @@ impl TeamLearner {
         let actor_q = q.mean();
         let loss = actor_q.clone().neg();
         let grads = loss.backward();
-        let g = tracked.grads(&grads);
+        let g = StackedMlp::clip_grad_norm(tracked.grads(&grads), clip);
         self.actor_opt.step(&mut self.actor, g);
 
         // 4. Soft updates.
@@ -353,7 +358,7 @@ impl TeamLearner {
         };
         load(&mut self.actor, ACTOR)?;
         load(&mut self.actor_target, "actor_target")?;
-        self.actor_opt.load_bus(t, "actor_opt", &dev)?;
+        self.actor_opt.load_bus(t, "actor_opt")?;
         let mut k = 0;
         self.actor_opt.t = steps.first().copied().unwrap_or(0);
         for (name, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {
@@ -361,7 +366,7 @@ impl TeamLearner {
                 k += 1;
                 load(&mut c.q, name)?;
                 load(&mut c.target, &format!("{name}_target"))?;
-                c.opt.load_bus(t, &format!("{name}_opt"), &dev)?;
+                c.opt.load_bus(t, &format!("{name}_opt"))?;
                 c.opt.t = steps.get(k).copied().unwrap_or(0);
             }
         }
@@ -370,12 +375,12 @@ impl TeamLearner {
 }
 
 /// One regression step of a critic stack onto `target` (a constant); returns the loss.
-fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>) -> f32 {
+fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> f32 {
     let tracked = c.q.tracked();
     let err = tracked.forward(x.autodiff()) - target.autodiff();
     let loss = (err.clone() * err).mean();
     let grads = loss.backward();
-    let g = tracked.grads(&grads);
+    let g = StackedMlp::clip_grad_norm(tracked.grads(&grads), clip);
     c.opt.step(&mut c.q, g);
     scalar(loss)
 }

@@ -317,6 +317,11 @@ pub fn run(
                 )?;
                 tb.flush()?;
             }
+            if cfg.snapshot_every > 0 && u % cfg.snapshot_every == 0 {
+                sync_bus_counters(&mut counters, &bus_counters);
+                let snap = opts.out.join("snapshots").join(format!("ckpt-{u:08}.usgc"));
+                save(&snap, &opts, &counters, &uav, &ugv)?;
+            }
             if u % cfg.checkpoint_every == 0 {
                 csv.flush()?;
                 sync_bus_counters(&mut counters, &bus_counters);

@@ -178,11 +178,42 @@ impl StackedMlp {
             .collect()
     }
 
-    /// `self ← (1 − τ)·self + τ·online`, on plain tensors.
+    /// Scales each network's gradients so that their joint L2 norm (over all its layers) is
+    /// at most `max_norm`; networks of the stack are clipped separately. `max_norm` ≤ 0
+    /// leaves them alone.
+    pub fn clip_grad_norm(grads: Vec<Tensor<3>>, max_norm: f32) -> Vec<Tensor<3>> {
+        if max_norm <= 0.0 || grads.is_empty() {
+            return grads;
+        }
+        // Per network: Σ g² over every parameter, `[n, 1, 1]`.
+        let sq = grads
+            .iter()
+            .map(|g| (g.clone() * g.clone()).sum_dim(2).sum_dim(1))
+            .reduce(|a, b| a + b)
+            .expect("non-empty");
+        let scale = sq
+            .sqrt()
+            .add_scalar(1e-6)
+            .recip()
+            .mul_scalar(max_norm)
+            .clamp_max(1.0);
+        grads.into_iter().map(|g| g * scale.clone()).collect()
+    }
+
+    /// `self ← (1 − τ)·self + τ·online`, on plain tensors, one fused loop per parameter.
     pub fn soft_update(&mut self, online: &StackedMlp, tau: f32) {
+        let device = self.layers[0].0.device();
+        let mix = |t: &Tensor<3>, o: &Tensor<3>| -> Tensor<3> {
+            let mut tv = tensor_vec(t);
+            let ov = tensor_vec(o);
+            for (a, b) in tv.iter_mut().zip(&ov) {
+                *a += tau * (b - *a);
+            }
+            Tensor::from_data(TensorData::new(tv, t.dims()), &device)
+        };
         for (t, o) in self.layers.iter_mut().zip(&online.layers) {
-            t.0 = t.0.clone().mul_scalar(1.0 - tau) + o.0.clone().mul_scalar(tau);
-            t.1 = t.1.clone().mul_scalar(1.0 - tau) + o.1.clone().mul_scalar(tau);
+            t.0 = mix(&t.0, &o.0);
+            t.1 = mix(&t.1, &o.1);
         }
     }
 
@@ -269,8 +300,11 @@ pub fn tensor_vec<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
         .expect("float tensors hold f32")
 }
 
-/// Adam (Kingma & Ba), PyTorch's defaults (β1 0.9, β2 0.999, ε 1e-8), on plain tensors.
-/// Its state (moments, step count) is part of a checkpoint.
+/// Adam (Kingma & Ba), PyTorch's defaults (β1 0.9, β2 0.999, ε 1e-8). The moments live in
+/// plain vectors and the update is one fused loop per parameter (reading the parameter
+/// and its gradient out of burn once, writing the result back once), rather than a dozen
+/// elementwise tensor operations: at these sizes that is most of an update's cost (see
+/// BENCHMARKS.md). Its state (moments, step count) is part of a checkpoint.
 #[derive(Debug, Clone)]
 pub struct Adam {
     /// Learning rate.
@@ -280,40 +314,54 @@ pub struct Adam {
     pub eps: f32,
     /// Updates taken so far.
     pub t: u64,
-    /// First and second moments, in the order of the parameters.
-    pub m: Vec<Tensor<3>>,
-    pub v: Vec<Tensor<3>>,
+    /// First and second moments, in the order of the parameters, flat.
+    pub m: Vec<Vec<f32>>,
+    pub v: Vec<Vec<f32>>,
+    /// The parameters' shapes.
+    dims: Vec<[usize; 3]>,
 }
 
 impl Adam {
     pub fn new(lr: f32, params: &[Tensor<3>]) -> Adam {
+        let dims: Vec<[usize; 3]> = params.iter().map(|p| p.dims()).collect();
+        let zeros = || dims.iter().map(|d| vec![0.0; d.iter().product()]).collect();
         Adam {
             lr,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
             t: 0,
-            m: params.iter().map(|p| p.zeros_like()).collect(),
-            v: params.iter().map(|p| p.zeros_like()).collect(),
+            m: zeros(),
+            v: zeros(),
+            dims,
         }
     }
 
     /// One update of `net` with `grads` (plain tensors, `params` order).
     pub fn step(&mut self, net: &mut StackedMlp, grads: Vec<Tensor<3>>) {
         self.t += 1;
-        let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(self.t.min(i32::MAX as u64) as i32);
-        let c2 = 1.0 - b2.powi(self.t.min(i32::MAX as u64) as i32);
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        let t = self.t.min(i32::MAX as u64) as i32;
+        let c1 = 1.0 - b1.powi(t);
+        let c2 = 1.0 - b2.powi(t);
         let step = self.lr / c1;
+        let inv_c2 = 1.0 / c2;
+        let device = net.layers[0].0.device();
         let params = net.params();
         let mut out = Vec::with_capacity(params.len());
         for (k, (p, g)) in params.into_iter().zip(grads).enumerate() {
-            let m = self.m[k].clone().mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1);
-            let v = self.v[k].clone().mul_scalar(b2) + (g.clone() * g).mul_scalar(1.0 - b2);
-            let denom = v.clone().div_scalar(c2).sqrt().add_scalar(self.eps);
-            out.push(p - (m.clone() / denom).mul_scalar(step));
-            self.m[k] = m;
-            self.v[k] = v;
+            let mut p = tensor_vec(&p);
+            let g = tensor_vec(&g);
+            let (m, v) = (&mut self.m[k], &mut self.v[k]);
+            for i in 0..p.len() {
+                let gi = g[i];
+                let mi = b1 * m[i] + (1.0 - b1) * gi;
+                let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
+                m[i] = mi;
+                v[i] = vi;
+                p[i] -= step * mi / ((vi * inv_c2).sqrt() + eps);
+            }
+            out.push(Tensor::from_data(TensorData::new(p, self.dims[k]), &device));
         }
         net.set_params(out);
     }
@@ -325,8 +373,8 @@ impl Adam {
             for (k, t) in list.iter().enumerate() {
                 out.push(bus::Tensor {
                     name: format!("{prefix}.{kind}.{k}"),
-                    shape: t.dims().iter().map(|&d| d as u32).collect(),
-                    data: tensor_vec(t),
+                    shape: self.dims[k].iter().map(|&d| d as u32).collect(),
+                    data: t.clone(),
                 });
             }
         }
@@ -334,23 +382,17 @@ impl Adam {
     }
 
     /// Restores the moments saved by [`to_bus`](Self::to_bus) for parameters of the same
-    /// shapes as `params`; `t` is restored separately.
-    pub fn load_bus(
-        &mut self,
-        tensors: &[bus::Tensor],
-        prefix: &str,
-        device: &Device,
-    ) -> Result<(), WeightsError> {
+    /// shapes; `t` is restored separately.
+    pub fn load_bus(&mut self, tensors: &[bus::Tensor], prefix: &str) -> Result<(), WeightsError> {
         for kind in ["m", "v"] {
             for k in 0..self.m.len() {
-                let dims = self.m[k].dims();
-                let t = find(tensors, &format!("{prefix}.{kind}.{k}"), &dims)?;
-                let loaded = Tensor::from_data(TensorData::new(t.data.clone(), dims), device);
-                if kind == "m" {
-                    self.m[k] = loaded;
+                let t = find(tensors, &format!("{prefix}.{kind}.{k}"), &self.dims[k])?;
+                let slot = if kind == "m" {
+                    &mut self.m[k]
                 } else {
-                    self.v[k] = loaded;
-                }
+                    &mut self.v[k]
+                };
+                slot.clone_from(&t.data);
             }
         }
         Ok(())

@@ -133,3 +133,22 @@ fn soft_update_is_a_convex_step() {
         assert!((after[k] - want).abs() < 1e-6);
     }
 }
+
+/// Gradient clipping scales each network of the stack by its own norm.
+#[test]
+fn clipping_is_per_network() {
+    let dev = Device::flex();
+    // Network 0: gradient (3, 4) → norm 5, clipped to 1. Network 1: (0.3, 0.4), left alone.
+    let a = Tensor::<3>::from_data(TensorData::new(vec![3.0, 0.3], [2, 1, 1]), &dev);
+    let b = Tensor::<3>::from_data(TensorData::new(vec![4.0, 0.4], [2, 1, 1]), &dev);
+    let out = StackedMlp::clip_grad_norm(vec![a, b], 1.0);
+    let (x, y) = (tensor_vec(&out[0]), tensor_vec(&out[1]));
+    assert!(
+        (x[0] - 0.6).abs() < 1e-4 && (y[0] - 0.8).abs() < 1e-4,
+        "{x:?} {y:?}"
+    );
+    assert!(
+        (x[1] - 0.3).abs() < 1e-5 && (y[1] - 0.4).abs() < 1e-5,
+        "{x:?} {y:?}"
+    );
+}

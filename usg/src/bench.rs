@@ -687,7 +687,7 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
             envs: 4,
             noise: 0.3,
             noise_decay: 0.99,
-            scripted_ugvs: 0.5,
+            scripted_ugvs: 0.0,
         };
         eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
         let h =

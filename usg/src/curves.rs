@@ -35,8 +35,9 @@ impl std::str::FromStr for Group {
     }
 }
 
-/// The `column` of a run's episodes.csv, in episode order; empty cells are skipped.
-pub fn read_column(run: &Path, column: &str) -> Result<Vec<f64>> {
+/// The `column` of a run's episodes.csv, in episode order; empty cells are skipped, and
+/// with `only = Some((col, value))` so are the rows whose `col` is not `value`.
+pub fn read_column(run: &Path, column: &str, only: Option<(&str, f64)>) -> Result<Vec<f64>> {
     let path = run.join("episodes.csv");
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -50,8 +51,28 @@ pub fn read_column(run: &Path, column: &str) -> Result<Vec<f64>> {
             path.display()
         )
     })?;
+    let filter = match only {
+        Some((col, v)) => Some((
+            header
+                .split(',')
+                .position(|c| c == col)
+                .ok_or_else(|| anyhow!("{} has no column `{col}`", path.display()))?,
+            v,
+        )),
+        None => None,
+    };
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
+        if let Some((fk, fv)) = filter {
+            let keep = line
+                .split(',')
+                .nth(fk)
+                .and_then(|c| c.parse::<f64>().ok())
+                .is_some_and(|x| x == fv);
+            if !keep {
+                continue;
+            }
+        }
         let cell = line.split(',').nth(k).unwrap_or("");
         if cell.is_empty() {
             continue;
@@ -82,7 +103,14 @@ fn smooth(v: &[f64], w: usize) -> Vec<f64> {
     out
 }
 
-pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Path) -> Result<()> {
+pub fn draw(
+    groups: &[Group],
+    column: &str,
+    only: Option<(&str, f64)>,
+    window: usize,
+    title: &str,
+    out: &Path,
+) -> Result<()> {
     if groups.is_empty() {
         bail!("give at least one --group LABEL=DIR[,DIR…]");
     }
@@ -94,7 +122,7 @@ pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Pa
         let runs: Vec<Vec<f64>> = g
             .runs
             .iter()
-            .map(|r| read_column(r, column).map(|v| smooth(&v, window.max(1))))
+            .map(|r| read_column(r, column, only).map(|v| smooth(&v, window.max(1))))
             .collect::<Result<_>>()?;
         let len = runs.iter().map(|r| r.len()).min().unwrap_or(0);
         if len == 0 {
@@ -133,7 +161,10 @@ pub fn draw(groups: &[Group], column: &str, window: usize, title: &str, out: &Pa
         .map_err(e)?;
     chart
         .configure_mesh()
-        .x_desc("training episode")
+        .x_desc(match only {
+            Some((c, v)) => format!("training episode (those with {c} = {v})"),
+            None => "training episode".into(),
+        })
         .y_desc(format!("{column} (moving average of {window})"))
         .label_style(("sans-serif", 15))
         .draw()

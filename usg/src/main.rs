@@ -110,6 +110,10 @@ enum Cmd {
         /// Column of episodes.csv to draw.
         #[arg(long, default_value = "episode_reward")]
         column: String,
+        /// Only the episodes whose COLUMN is VALUE (e.g. `scripted_ugvs=1`: those played
+        /// against the scripted evader).
+        #[arg(long = "where")]
+        only: Option<String>,
         /// Moving-average window, episodes.
         #[arg(long, default_value_t = 20)]
         window: usize,
@@ -287,11 +291,24 @@ fn main() -> Result<()> {
         Cmd::Curves {
             groups,
             column,
+            only,
             window,
             title,
             out,
         } => {
-            curves::draw(&groups, &column, window, &title, &out)?;
+            let only = match &only {
+                Some(w) => {
+                    let (c, v) = w
+                        .split_once('=')
+                        .with_context(|| format!("--where `{w}`: expected COLUMN=VALUE"))?;
+                    let v: f64 = v
+                        .parse()
+                        .with_context(|| format!("--where `{w}`: `{v}` is not a number"))?;
+                    Some((c, v))
+                }
+                None => None,
+            };
+            curves::draw(&groups, &column, only, window, &title, &out)?;
             println!("wrote {}", out.display());
         }
         Cmd::Scenario { scenario } => {

@@ -181,7 +181,7 @@ pub struct ActorArgs {
     pub noise_decay: f64,
     /// Fraction of each actor's simulator copies whose UGVs are the scripted evader rather
     /// than the learning UGVs (the opponent mix).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.0)]
     pub scripted_ugvs: f64,
 }
 
