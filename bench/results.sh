@@ -25,9 +25,12 @@ for s in 1 2; do
         touch "$d/done"
       fi
       best=""; bestw=-1
+      echo "episode,win_rate,team_reward" > "$d/validation.csv"
+      k=0
       for f in "$d"/snapshots/*.usgc "$d/checkpoint.usgc"; do
-        "$USG" eval --uav "$f" --ugv scripted --scenario "$s" --episodes 100 --seed 500000 --json > "$f.val.json" 2>/dev/null
+        [ -f "$f.val.json" ] || "$USG" eval --uav "$f" --ugv scripted --scenario "$s" --episodes 100 --seed 500000 --json > "$f.val.json" 2>/dev/null
         read -r w r < <(winrate "$f.val.json")
+        k=$((k + 1)); [ "$f" = "$d/checkpoint.usgc" ] || echo "$k,$w,$r" >> "$d/validation.csv"
         if python3 -c "import sys; sys.exit(0 if $w > $bestw else 1)"; then best="$f"; bestw=$w; fi
       done
       echo "$best" > "$d/selected"

@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use std::collections::BTreeMap;
 
 /// Version of the wire schema. Bumped whenever any message layout changes.
-pub const SCHEMA_VERSION: u16 = 1;
+/// 2: float arrays of bulk messages travel as little-endian byte strings.
+pub const SCHEMA_VERSION: u16 = 2;
 
 /// Four bytes that open every bulk message: "USG" and a format byte.
 const BULK_MAGIC: [u8; 4] = *b"USGb";
@@ -178,10 +179,15 @@ pub struct TransitionBatch {
     pub n_agents: u16,
     pub obs_dim: u16,
     pub act_dim: u16,
+    #[serde(with = "f32_le")]
     pub obs: Vec<f32>,
+    #[serde(with = "f32_le")]
     pub act: Vec<f32>,
+    #[serde(with = "f32_le")]
     pub reward: Vec<f32>,
+    #[serde(with = "f32_le")]
     pub team_reward: Vec<f32>,
+    #[serde(with = "f32_le")]
     pub next_obs: Vec<f32>,
     pub terminal: Vec<bool>,
 }
@@ -229,6 +235,7 @@ impl TransitionBatch {
 pub struct Tensor {
     pub name: String,
     pub shape: Vec<u32>,
+    #[serde(with = "f32_le")]
     pub data: Vec<f32>,
 }
 
@@ -279,6 +286,46 @@ impl Bulk {
             Bulk::Transitions(_) => "transition batch",
             Bulk::Weights(_) => "weights message",
         }
+    }
+}
+
+/// Float arrays as one little-endian byte string: decoding is a bulk copy rather than one
+/// serde call per value, which is most of what a learner's subscriber spends.
+mod f32_le {
+    use serde::de::{Error, Visitor};
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        let mut b = Vec::with_capacity(v.len() * 4);
+        for x in v {
+            b.extend_from_slice(&x.to_le_bytes());
+        }
+        s.serialize_bytes(&b)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        struct Floats;
+        impl<'de> Visitor<'de> for Floats {
+            type Value = Vec<f32>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a byte string of little-endian f32 values")
+            }
+            fn visit_bytes<E: Error>(self, b: &[u8]) -> Result<Vec<f32>, E> {
+                if b.len() % 4 != 0 {
+                    return Err(E::custom(format!(
+                        "a float array of {} bytes, not a multiple of 4",
+                        b.len()
+                    )));
+                }
+                Ok(b.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect())
+            }
+            fn visit_byte_buf<E: Error>(self, b: Vec<u8>) -> Result<Vec<f32>, E> {
+                self.visit_bytes(&b)
+            }
+        }
+        d.deserialize_bytes(Floats)
     }
 }
 

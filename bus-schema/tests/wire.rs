@@ -121,11 +121,12 @@ fn garbage_truncation_and_bit_flips_are_errors_not_panics() {
 
 #[test]
 fn a_huge_claimed_length_is_refused_without_allocating_it() {
-    // A real batch of 8 steps, with the length prefix of `obs` (720, a varint 251 + u16 at
-    // byte 15: magic 4, version 2, then nine one-byte fields) replaced by u64::MAX / 2.
+    // A real batch of 8 steps, with the length prefix of `obs` (720 floats = 2,880 bytes, a
+    // varint 251 + u16 at byte 15: magic 4, version 2, then nine one-byte fields) replaced
+    // by u64::MAX / 2.
     let good = encode_bulk(&Bulk::Transitions(batch(8)));
     assert_eq!(good[15], 251);
-    assert_eq!(u16::from_le_bytes([good[16], good[17]]), 720);
+    assert_eq!(u16::from_le_bytes([good[16], good[17]]), 2880);
     let mut bytes = good[..15].to_vec();
     bytes.push(253);
     bytes.extend_from_slice(&(u64::MAX / 2).to_le_bytes());

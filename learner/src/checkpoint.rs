@@ -12,7 +12,8 @@ use usg_bus_schema as bus;
 
 const MAGIC: [u8; 4] = *b"USGc";
 /// Version of the checkpoint layout.
-pub const CHECKPOINT_VERSION: u16 = 1;
+/// 2: tensors hold their floats as little-endian byte strings (schema version 2).
+pub const CHECKPOINT_VERSION: u16 = 2;
 /// The checkpoint's file name inside a run folder.
 pub const FILE_NAME: &str = "checkpoint.usgc";
 

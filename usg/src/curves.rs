@@ -37,8 +37,13 @@ impl std::str::FromStr for Group {
 
 /// The `column` of a run's episodes.csv, in episode order; empty cells are skipped, and
 /// with `only = Some((col, value))` so are the rows whose `col` is not `value`.
-pub fn read_column(run: &Path, column: &str, only: Option<(&str, f64)>) -> Result<Vec<f64>> {
-    let path = run.join("episodes.csv");
+pub fn read_column(
+    run: &Path,
+    file: &str,
+    column: &str,
+    only: Option<(&str, f64)>,
+) -> Result<Vec<f64>> {
+    let path = run.join(file);
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
@@ -103,14 +108,19 @@ fn smooth(v: &[f64], w: usize) -> Vec<f64> {
     out
 }
 
-pub fn draw(
-    groups: &[Group],
-    column: &str,
-    only: Option<(&str, f64)>,
-    window: usize,
-    title: &str,
-    out: &Path,
-) -> Result<()> {
+/// What the figure reads and how its x axis is labelled.
+pub struct Source<'a> {
+    /// CSV file in each run folder (`episodes.csv`).
+    pub file: &'a str,
+    pub column: &'a str,
+    pub only: Option<(&'a str, f64)>,
+    /// Row k is drawn at x = (k + 1) · `x_step`.
+    pub x_step: f64,
+    pub x_label: &'a str,
+}
+
+pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Path) -> Result<()> {
+    let (column, only) = (src.column, src.only);
     if groups.is_empty() {
         bail!("give at least one --group LABEL=DIR[,DIR…]");
     }
@@ -122,7 +132,7 @@ pub fn draw(
         let runs: Vec<Vec<f64>> = g
             .runs
             .iter()
-            .map(|r| read_column(r, column, only).map(|v| smooth(&v, window.max(1))))
+            .map(|r| read_column(r, src.file, column, only).map(|v| smooth(&v, window.max(1))))
             .collect::<Result<_>>()?;
         let len = runs.iter().map(|r| r.len()).min().unwrap_or(0);
         if len == 0 {
@@ -134,12 +144,12 @@ pub fn draw(
                 let mean = vals.iter().sum::<f64>() / vals.len() as f64;
                 let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
                 let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                ((k + 1) as f64, mean, lo, hi)
+                ((k + 1) as f64 * src.x_step, mean, lo, hi)
             })
             .collect();
         lines.push((g, pts));
     }
-    let x_max = lines.iter().map(|(_, p)| p.len()).max().unwrap_or(1) as f64;
+    let x_max = lines.iter().map(|(_, p)| p.len()).max().unwrap_or(1) as f64 * src.x_step;
     let y_lo = lines
         .iter()
         .flat_map(|(_, p)| p.iter().map(|x| x.2))
@@ -157,15 +167,22 @@ pub fn draw(
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(70)
-        .build_cartesian_2d(1.0..x_max.max(2.0), (y_lo - pad)..(y_hi + pad))
+        .build_cartesian_2d(
+            src.x_step..x_max.max(2.0 * src.x_step),
+            (y_lo - pad)..(y_hi + pad),
+        )
         .map_err(e)?;
     chart
         .configure_mesh()
         .x_desc(match only {
-            Some((c, v)) => format!("training episode (those with {c} = {v})"),
-            None => "training episode".into(),
+            Some((c, v)) => format!("{} (those with {c} = {v})", src.x_label),
+            None => src.x_label.to_string(),
         })
-        .y_desc(format!("{column} (moving average of {window})"))
+        .y_desc(if window > 1 {
+            format!("{column} (moving average of {window})")
+        } else {
+            column.to_string()
+        })
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(e)?;

@@ -114,9 +114,17 @@ enum Cmd {
         /// against the scripted evader).
         #[arg(long = "where")]
         only: Option<String>,
-        /// Moving-average window, episodes.
+        /// Moving-average window, rows.
         #[arg(long, default_value_t = 20)]
         window: usize,
+        /// The CSV file of each run folder to read.
+        #[arg(long, default_value = "episodes.csv")]
+        file: String,
+        /// Row k is drawn at x = (k + 1) × X_STEP.
+        #[arg(long, default_value_t = 1.0)]
+        x_step: f64,
+        #[arg(long, default_value = "training episode")]
+        x_label: String,
         #[arg(long, default_value = "average episode reward")]
         title: String,
         #[arg(long)]
@@ -293,6 +301,9 @@ fn main() -> Result<()> {
             column,
             only,
             window,
+            file,
+            x_step,
+            x_label,
             title,
             out,
         } => {
@@ -308,7 +319,14 @@ fn main() -> Result<()> {
                 }
                 None => None,
             };
-            curves::draw(&groups, &column, only, window, &title, &out)?;
+            let src = curves::Source {
+                file: &file,
+                column: &column,
+                only,
+                x_step,
+                x_label: &x_label,
+            };
+            curves::draw(&groups, &src, window, &title, &out)?;
             println!("wrote {}", out.display());
         }
         Cmd::Scenario { scenario } => {
