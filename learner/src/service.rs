@@ -272,6 +272,7 @@ pub fn run(
     let mut mb = Minibatch::default();
     let mut last_bus_metrics = Instant::now() - Duration::from_secs(1);
     let mut last_tb_bus = last_bus_metrics;
+    let mut published_fill = 0.0f64;
     let mut stats_acc = [Acc::default(), Acc::default()];
     let started = Instant::now();
     let steps_at_start = counters.uav_steps;
@@ -368,12 +369,19 @@ pub fn run(
         // Metrics on the bus every 100 ms, every 5 ms while the queue is filling (the
         // actors' flow control reads `queue_fill` from them).
         let fill = queued.load(Ordering::Relaxed) as f64 / cfg.queue_batches as f64;
-        let every = if fill > 0.2 { 5 } else { 100 };
+        // Fast while either the queue or the fill last published is high, so that actors
+        // paused on an old high value hear promptly that it has drained.
+        let every = if fill > 0.2 || published_fill > 0.2 {
+            5
+        } else {
+            100
+        };
         if last_bus_metrics.elapsed() >= Duration::from_millis(every) {
             last_bus_metrics = Instant::now();
             sync_bus_counters(&mut counters, &bus_counters);
             let m = learner_metrics(&counters, fill, started, steps_at_start);
             publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
+            published_fill = fill;
             // The bus counters go to TensorBoard once a second.
             if last_tb_bus.elapsed() >= Duration::from_secs(1) {
                 last_tb_bus = Instant::now();

@@ -556,7 +556,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
     let t0 = Instant::now();
     let mut k = 0;
     while t0.elapsed().as_secs_f64() < seconds {
-        while f64::from_bits(fill.load(Ordering::Relaxed)) > 0.5 {
+        while f64::from_bits(fill.load(Ordering::Relaxed)) > 0.25 {
             std::thread::yield_now();
         }
         publ.put(payloads[k % payloads.len()].clone())
