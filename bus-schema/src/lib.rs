@@ -360,7 +360,8 @@ pub fn decode_bulk(bytes: &[u8]) -> Result<Bulk, DecodeError> {
         });
     }
     let (msg, used): (Bulk, usize) =
-        bincode::serde::decode_from_slice(&bytes[6..], bincode_config())
+        // Borrowing decode: float arrays are read straight from `bytes`, not copied first.
+        bincode::serde::borrow_decode_from_slice(&bytes[6..], bincode_config())
             .map_err(|e| DecodeError::Malformed(e.to_string()))?;
     if used != bytes.len() - 6 {
         return Err(DecodeError::Malformed(format!(

@@ -52,9 +52,17 @@ impl Replay {
         self.capacity
     }
 
-    /// Appends every step of a validated batch. Refuses, naming the mismatch, a batch whose
-    /// shape is not this pool's (a peer with another scenario), and inserts nothing then.
+    /// Appends every step of a batch, validating it first. Refuses, naming the mismatch, a
+    /// batch whose shape is not this pool's (a peer with another scenario) or that holds a
+    /// non-finite value, and inserts nothing then.
     pub fn insert(&mut self, b: &TransitionBatch) -> Result<usize, String> {
+        b.validate().map_err(|e| e.to_string())?;
+        self.insert_decoded(b)
+    }
+
+    /// [`insert`](Self::insert) for a batch that [`usg_bus_schema::decode_transitions`]
+    /// returned, which has been validated already: checks only the shape.
+    pub fn insert_decoded(&mut self, b: &TransitionBatch) -> Result<usize, String> {
         let want = (self.n, self.obs_dim, self.act_dim);
         let got = (b.n_agents as usize, b.obs_dim as usize, b.act_dim as usize);
         if got != want {
@@ -62,23 +70,29 @@ impl Replay {
                 "batch has (agents, obs, act) = {got:?}, this learner's pool holds {want:?}"
             ));
         }
-        b.validate().map_err(|e| e.to_string())?;
         let (n, o, a) = want;
-        for s in 0..b.steps as usize {
+        let mut s = 0;
+        let steps = b.steps as usize;
+        // In runs that do not wrap around the ring: one copy per array and run.
+        while s < steps {
             let k = self.next;
-            self.obs[k * n * o..(k + 1) * n * o]
-                .copy_from_slice(&b.obs[s * n * o..(s + 1) * n * o]);
-            self.next_obs[k * n * o..(k + 1) * n * o]
-                .copy_from_slice(&b.next_obs[s * n * o..(s + 1) * n * o]);
-            self.act[k * n * a..(k + 1) * n * a]
-                .copy_from_slice(&b.act[s * n * a..(s + 1) * n * a]);
-            self.reward[k * n..(k + 1) * n].copy_from_slice(&b.reward[s * n..(s + 1) * n]);
-            self.team_reward[k] = b.team_reward[s];
-            self.not_done[k] = if b.terminal[s] { 0.0 } else { 1.0 };
-            self.next = (k + 1) % self.capacity;
-            self.len = (self.len + 1).min(self.capacity);
+            let run = (steps - s).min(self.capacity - k);
+            let block = |dst: &mut [f32], src: &[f32], w: usize| {
+                dst[k * w..(k + run) * w].copy_from_slice(&src[s * w..(s + run) * w]);
+            };
+            block(&mut self.obs, &b.obs, n * o);
+            block(&mut self.next_obs, &b.next_obs, n * o);
+            block(&mut self.act, &b.act, n * a);
+            block(&mut self.reward, &b.reward, n);
+            block(&mut self.team_reward, &b.team_reward, 1);
+            for j in 0..run {
+                self.not_done[k + j] = if b.terminal[s + j] { 0.0 } else { 1.0 };
+            }
+            s += run;
+            self.next = (k + run) % self.capacity;
+            self.len = (self.len + run).min(self.capacity);
         }
-        Ok(b.steps as usize)
+        Ok(steps)
     }
 
     /// Draws `batch` steps uniformly (with replacement) into `mb`, agent-major.

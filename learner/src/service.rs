@@ -479,7 +479,7 @@ fn insert(b: &TransitionBatch, c: &mut Counters, uav_pool: &mut Replay, ugv_pool
         Team::Uav => uav_pool,
         Team::Ugv => ugv_pool,
     };
-    match pool.insert(b) {
+    match pool.insert_decoded(b) {
         Ok(n) => {
             c.batches += 1;
             match b.team {

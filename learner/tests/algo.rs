@@ -172,3 +172,45 @@ fn replay_wraps_and_refuses_other_shapes() {
         assert!((sum - mb.team_reward[j]).abs() < 1e-5);
     }
 }
+
+#[test]
+fn insertion_across_the_ring_end_keeps_every_step() {
+    // A pool of 10 holding steps 0..25 inserted in batches of 7: it must hold steps 15..25,
+    // each intact. Step t carries the value t in every field.
+    let mut pool = Replay::new(10, 1, 1, 1, 3);
+    let mut t = 0;
+    while t < 25 {
+        let steps = 7.min(25 - t);
+        let v: Vec<f32> = (t..t + steps).map(|x| x as f32).collect();
+        let b = TransitionBatch {
+            team: Team::Uav,
+            actor_id: 0,
+            policy_version: 0,
+            seq: 0,
+            steps: steps as u32,
+            n_agents: 1,
+            obs_dim: 1,
+            act_dim: 1,
+            obs: v.clone(),
+            act: v.clone(),
+            reward: v.clone(),
+            team_reward: v.clone(),
+            next_obs: v.clone(),
+            terminal: vec![false; steps],
+        };
+        pool.insert(&b).unwrap();
+        t += steps;
+    }
+    assert_eq!(pool.len(), 10);
+    let mut mb = Minibatch::default();
+    pool.sample(400, &mut mb);
+    let mut seen = std::collections::BTreeSet::new();
+    for j in 0..400 {
+        let x = mb.obs[j];
+        assert!(
+            mb.act[j] == x && mb.reward[j] == x && mb.next_obs[j] == x && mb.team_reward[j] == x
+        );
+        seen.insert(x as u32);
+    }
+    assert_eq!(seen, (15..25).collect());
+}

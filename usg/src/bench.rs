@@ -389,6 +389,10 @@ struct BusBench {
     ratio: f64,
     reference: String,
     reference_transitions_per_s: f64,
+    /// Raw Zenoh whose callback copies each payload out: what any consumer pays at least.
+    raw_copy_transitions_per_s: f64,
+    /// Raw Zenoh whose callback copies and decodes each payload (no queue, no pool).
+    raw_decode_transitions_per_s: f64,
     learner_transitions_per_s: f64,
     /// Steps the learner dropped (queue full) during its measurement.
     learner_dropped_steps: u64,
@@ -442,9 +446,20 @@ fn loopback_pair() -> Result<(zenoh::Session, zenoh::Session)> {
     Ok((a, b))
 }
 
-/// Raw Zenoh: a callback subscriber that only counts, a publisher putting pre-encoded
-/// payloads with congestion control Block.
-fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<f64> {
+/// What a raw subscriber does with each message.
+#[derive(Clone, Copy)]
+enum RawWork {
+    /// Counts it (the reference).
+    Count,
+    /// Copies the payload out of Zenoh's buffer.
+    Copy,
+    /// Copies and decodes it into a validated batch (no queue, no pool).
+    Decode,
+}
+
+/// Raw Zenoh: a callback subscriber doing `work`, a publisher putting pre-encoded payloads
+/// with congestion control Block.
+fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64, work: RawWork) -> Result<f64> {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicU64, Ordering};
     use zenoh::Wait;
@@ -454,7 +469,18 @@ fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<f64>
     let _sub = rx
         .declare_subscriber("usg/bench/raw")
         .callback(move |s| {
-            std::hint::black_box(s.payload().len());
+            match work {
+                RawWork::Count => {
+                    std::hint::black_box(s.payload().len());
+                }
+                RawWork::Copy => {
+                    std::hint::black_box(s.payload().to_bytes().into_owned());
+                }
+                RawWork::Decode => {
+                    let b = usg_bus_schema::decode_transitions(&s.payload().to_bytes());
+                    std::hint::black_box(b.is_ok());
+                }
+            }
             g.fetch_add(1, Ordering::Relaxed);
         })
         .wait()
@@ -594,13 +620,20 @@ pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
         })
         .collect();
     eprintln!("timing raw Zenoh pub/sub ({seconds} s) …");
-    let raw = raw_zenoh_rate(&payloads, steps, seconds)?;
+    let raw = raw_zenoh_rate(&payloads, steps, seconds, RawWork::Count)?;
+    eprintln!(
+        "timing raw Zenoh with a copy, and with a decode, in the callback ({seconds} s each) …"
+    );
+    let copy = raw_zenoh_rate(&payloads, steps, seconds, RawWork::Copy)?;
+    let decode = raw_zenoh_rate(&payloads, steps, seconds, RawWork::Decode)?;
     eprintln!("timing actors → learner replay pool ({seconds} s) …");
     let (ours, dropped) = learner_path_rate(&payloads, steps, seconds)?;
     let b = BusBench {
         ratio: ours / raw,
         reference: "raw Zenoh 1.10 pub/sub, peer to peer over loopback TCP, same payloads".into(),
         reference_transitions_per_s: raw,
+        raw_copy_transitions_per_s: copy,
+        raw_decode_transitions_per_s: decode,
         learner_transitions_per_s: ours,
         learner_dropped_steps: dropped,
         steps_per_batch: steps,
@@ -616,6 +649,16 @@ pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
         println!(
             "  raw Zenoh        {:>12.0}  {}",
             b.reference_transitions_per_s, b.reference
+        );
+        println!(
+            "  raw + copy       {:>12.0}  {:.2}× raw",
+            b.raw_copy_transitions_per_s,
+            b.raw_copy_transitions_per_s / b.reference_transitions_per_s
+        );
+        println!(
+            "  raw + decode     {:>12.0}  {:.2}× raw",
+            b.raw_decode_transitions_per_s,
+            b.raw_decode_transitions_per_s / b.reference_transitions_per_s
         );
         println!(
             "  into the replay  {:>12.0}  {:.2}× raw ({} steps dropped)",
