@@ -132,9 +132,25 @@ fn watcher(port: u16) -> zenoh::Session {
     zenoh::open(c).wait().unwrap()
 }
 
+type MetricsSub =
+    zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// A learner on a free port, and a watcher session subscribed to its metrics.
+fn learner_watched(d: &Path, run: &str) -> (u16, Child, zenoh::Session, MetricsSub, Keys) {
+    let port = free_port();
+    let l = learner(d, run, port, &[]);
+    let w = watcher(port);
+    let keys = Keys::new(run).unwrap();
+    let sub = w
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    (port, l, w, sub, keys)
+}
+
 /// Waits until the learner's metrics on the bus satisfy `pred`; returns them.
 fn wait_metrics(
-    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    sub: &MetricsSub,
     limit: Duration,
     what: &str,
     pred: impl Fn(&Metrics) -> bool,
@@ -161,15 +177,8 @@ fn v(m: &Metrics, k: &str) -> f64 {
 #[test]
 fn learner_and_two_actors_train_and_account_for_every_step() {
     let d = dir("two");
-    let port = free_port();
     let run = "t-two";
-    let l = learner(&d, run, port, &[]);
-    let w = watcher(port);
-    let keys = Keys::new(run).unwrap();
-    let sub = w
-        .declare_subscriber(keys.metrics(Role::Learner, 0))
-        .wait()
-        .unwrap();
+    let (port, l, w, sub, keys) = learner_watched(&d, run);
     let a0 = actor(&d, run, port, 0, 12);
     let a1 = actor(&d, run, port, 1, 12);
 
@@ -269,14 +278,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
 fn a_killed_learner_resumes_from_its_checkpoint() {
     let d = dir("resume");
     let run = "t-resume";
-    let port = free_port();
-    let l = learner(&d, run, port, &[]);
-    let w = watcher(port);
-    let keys = Keys::new(run).unwrap();
-    let sub = w
-        .declare_subscriber(keys.metrics(Role::Learner, 0))
-        .wait()
-        .unwrap();
+    let (port, l, w, sub, _keys) = learner_watched(&d, run);
     let a = actor(&d, run, port, 0, 100);
     // Past the second periodic checkpoint (every 10 updates), then SIGKILL: no clean exit.
     wait_metrics(&sub, Duration::from_secs(90), "25 updates", |m| {

@@ -311,7 +311,7 @@ mod f32_le {
                 f.write_str("a byte string of little-endian f32 values")
             }
             fn visit_bytes<E: Error>(self, b: &[u8]) -> Result<Vec<f32>, E> {
-                if b.len() % 4 != 0 {
+                if !b.len().is_multiple_of(4) {
                     return Err(E::custom(format!(
                         "a float array of {} bytes, not a multiple of 4",
                         b.len()
