@@ -262,7 +262,7 @@ impl TeamLearner {
         let target_q = r + self.pb.target.forward(next_in).mul_scalar(gamma) * not_done.clone();
         let x = self.critic_input(obs.clone(), act.clone());
         let clip = self.hyper.max_grad_norm;
-        let critic_loss = fit(&mut self.pb, x, target_q, clip);
+        let critic_loss = fit(&mut self.pb, x.clone(), target_q, clip);
 
         // 2b. PD-Critic on (o_i, a_i) and the member reward.
         let mut pd_loss = 0.0;
@@ -280,7 +280,7 @@ impl TeamLearner {
         let pb_in = match (&self.own_slot, self.spec.critic_input) {
             (Some(slot), CriticInput::Joint) => {
                 // Agent i's critic sees the buffer's actions of the others and its own π_i(o_i).
-                let x = self.critic_input(obs.clone(), act.clone()).autodiff();
+                let x = x.autodiff();
                 let own = mu.clone().repeat_dim(2, n).mul(slot.clone().autodiff());
                 let others = x.clone().narrow(2, n * o, n * a)
                     * slot.clone().neg().add_scalar(1.0).autodiff();

@@ -241,16 +241,16 @@ impl StackedMlp {
         prefix: &str,
         device: &Device,
     ) -> Result<StackedMlp, WeightsError> {
-        let mut layers = Vec::new();
-        for (k, w) in cfg.sizes.windows(2).enumerate() {
-            let (i, o) = (w[0], w[1]);
-            let wt = find(tensors, &format!("{prefix}.{k}.w"), &[cfg.n, i, o])?;
-            let bt = find(tensors, &format!("{prefix}.{k}.b"), &[cfg.n, 1, o])?;
-            layers.push((
-                Tensor::from_data(TensorData::new(wt.data.clone(), [cfg.n, i, o]), device),
-                Tensor::from_data(TensorData::new(bt.data.clone(), [cfg.n, 1, o]), device),
-            ));
-        }
+        let layers = layer_tensors(cfg, tensors, prefix)?
+            .into_iter()
+            .zip(cfg.sizes.windows(2))
+            .map(|((w, b), s)| {
+                (
+                    Tensor::from_data(TensorData::new(w.data.clone(), [cfg.n, s[0], s[1]]), device),
+                    Tensor::from_data(TensorData::new(b.data.clone(), [cfg.n, 1, s[1]]), device),
+                )
+            })
+            .collect();
         Ok(StackedMlp {
             cfg: cfg.clone(),
             layers,
@@ -269,6 +269,25 @@ pub enum WeightsError {
         got: Vec<u32>,
         want: Vec<u32>,
     },
+}
+
+/// The weight and bias tensors of every layer of a `cfg` stack named `{prefix}.{k}.w|b`,
+/// each checked against the shape the configuration gives it.
+fn layer_tensors<'a>(
+    cfg: &MlpConfig,
+    tensors: &'a [bus::Tensor],
+    prefix: &str,
+) -> Result<Vec<(&'a bus::Tensor, &'a bus::Tensor)>, WeightsError> {
+    cfg.sizes
+        .windows(2)
+        .enumerate()
+        .map(|(k, s)| {
+            Ok((
+                find(tensors, &format!("{prefix}.{k}.w"), &[cfg.n, s[0], s[1]])?,
+                find(tensors, &format!("{prefix}.{k}.b"), &[cfg.n, 1, s[1]])?,
+            ))
+        })
+        .collect()
 }
 
 fn find<'a>(
@@ -414,13 +433,10 @@ impl InferenceMlp {
         tensors: &[bus::Tensor],
         prefix: &str,
     ) -> Result<Self, WeightsError> {
-        let mut layers = Vec::new();
-        for (k, w) in cfg.sizes.windows(2).enumerate() {
-            let (i, o) = (w[0], w[1]);
-            let wt = find(tensors, &format!("{prefix}.{k}.w"), &[cfg.n, i, o])?;
-            let bt = find(tensors, &format!("{prefix}.{k}.b"), &[cfg.n, 1, o])?;
-            layers.push((wt.data.clone(), bt.data.clone()));
-        }
+        let layers = layer_tensors(cfg, tensors, prefix)?
+            .into_iter()
+            .map(|(w, b)| (w.data.clone(), b.data.clone()))
+            .collect();
         Ok(InferenceMlp {
             cfg: cfg.clone(),
             layers,

@@ -153,25 +153,44 @@ struct RefOut {
     agent_steps_per_s: f64,
 }
 
-fn mpe2_reference(seconds: f64) -> Result<RefOut> {
-    let py = mpe2_python()?;
-    let script = std::env::temp_dir().join(format!("usg-mpe2-bench-{}.py", std::process::id()));
-    std::fs::write(&script, MPE2_SCRIPT).context("writing the reference script")?;
-    let out = Command::new(&py)
-        .arg(&script)
-        .arg(format!("{seconds}"))
+/// Runs a reference script (written to a temporary file) with `python`, and reads the JSON
+/// object on the last line of its output.
+fn run_reference<T: serde::de::DeserializeOwned>(
+    python: &std::path::Path,
+    name: &str,
+    script: &str,
+    args: &[String],
+    env: &[(&str, String)],
+) -> Result<T> {
+    let path = std::env::temp_dir().join(format!("usg-{name}-bench-{}.py", std::process::id()));
+    std::fs::write(&path, script).context("writing the reference script")?;
+    let out = Command::new(python)
+        .arg(&path)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (*k, v)))
         .output()
-        .context("running the mpe2 reference")?;
-    let _ = std::fs::remove_file(&script);
+        .with_context(|| format!("running the {name} reference"));
+    let _ = std::fs::remove_file(&path);
+    let out = out?;
     if !out.status.success() {
         bail!(
-            "the mpe2 reference failed: {}",
+            "the {name} reference failed: {}",
             String::from_utf8_lossy(&out.stderr)
         );
     }
     let text = String::from_utf8_lossy(&out.stdout);
     let line = text.lines().last().unwrap_or("");
     serde_json::from_str(line).with_context(|| format!("reading the reference output `{line}`"))
+}
+
+fn mpe2_reference(seconds: f64) -> Result<RefOut> {
+    run_reference(
+        &mpe2_python()?,
+        "mpe2",
+        MPE2_SCRIPT,
+        &[format!("{seconds}")],
+        &[],
+    )
 }
 
 pub fn sim(seconds: f64, reference_seconds: f64, json: bool) -> Result<()> {
@@ -303,31 +322,19 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
         bail!("--seconds must be positive and --threads at least 1");
     }
     let py = torch_python()?;
-    let script = std::env::temp_dir().join(format!("usg-torch-bench-{}.py", std::process::id()));
-    std::fs::write(&script, TORCH_SCRIPT).context("writing the reference script")?;
     eprintln!("timing the reference (PyTorch, {threads} thread(s), 2 × {seconds} s) …");
-    let out = Command::new(&py)
-        .arg(&script)
-        .args([
-            "--seconds",
-            &seconds.to_string(),
-            "--threads",
-            &threads.to_string(),
-        ])
-        .env("OMP_NUM_THREADS", threads.to_string())
-        .output()
-        .context("running the PyTorch reference")?;
-    let _ = std::fs::remove_file(&script);
-    if !out.status.success() {
-        bail!(
-            "the PyTorch reference failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text.lines().last().unwrap_or("");
-    let r: TorchOut = serde_json::from_str(line)
-        .with_context(|| format!("reading the reference output `{line}`"))?;
+    let r: TorchOut = run_reference(
+        &py,
+        "PyTorch",
+        TORCH_SCRIPT,
+        &[
+            "--seconds".into(),
+            seconds.to_string(),
+            "--threads".into(),
+            threads.to_string(),
+        ],
+        &[("OMP_NUM_THREADS", threads.to_string())],
+    )?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -425,12 +432,7 @@ fn sample_batch(steps: u32, seq: u64) -> usg_bus_schema::TransitionBatch {
 
 fn loopback_pair() -> Result<(zenoh::Session, zenoh::Session)> {
     use usg_bus_schema::session::BusOptions;
-    let ep = format!(
-        "tcp/127.0.0.1:{}",
-        std::net::TcpListener::bind("127.0.0.1:0")?
-            .local_addr()?
-            .port()
-    );
+    let ep = format!("tcp/127.0.0.1:{}", crate::roles::free_port()?);
     let a = BusOptions {
         listen: vec![ep.clone()],
         ..Default::default()

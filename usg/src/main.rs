@@ -7,10 +7,9 @@ mod roles;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use usg_sim::Scenario;
-use usg_sim::eval::{EvalSummary, evaluate};
+use usg_sim::eval::{EvalSummary, PolicySpec, evaluate};
 use usg_sim::record::record_episode;
 
 #[derive(Parser)]
@@ -156,6 +155,16 @@ struct Matchup {
     scenario: String,
 }
 
+impl Matchup {
+    /// The scenario and both sides' policies (loading checkpoints and checking they fit).
+    fn resolve(&self) -> Result<(Scenario, PolicySpec, PolicySpec)> {
+        let sc = Scenario::resolve(&self.scenario)?;
+        let uav = roles::resolve_policy(&self.uav, &sc)?;
+        let ugv = roles::resolve_policy(&self.ugv, &sc)?;
+        Ok((sc, uav, ugv))
+    }
+}
+
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Simulator agent-steps per second, one core and batched on all cores, against
@@ -231,27 +240,16 @@ fn main() -> Result<()> {
             bus,
         } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
         Cmd::Eval {
-            m: Matchup { uav, ugv, scenario },
+            m,
             episodes,
             seed,
             json,
         } => {
-            let sc = Scenario::resolve(&scenario)?;
-            let (uav, ugv) = (
-                roles::resolve_policy(&uav, &sc)?,
-                roles::resolve_policy(&ugv, &sc)?,
-            );
+            let (sc, uav, ugv) = m.resolve()?;
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
-            let bar = ProgressBar::new(episodes);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})",
-                )
-                .expect("static template"),
-            );
-            bar.set_message(format!("{} {uav} vs {ugv}", sc.name));
+            let bar = roles::episode_bar(episodes, format!("{} {uav} vs {ugv}", sc.name));
             let outcomes = evaluate(&sc, &uav, &ugv, episodes, seed, &|n| bar.set_position(n));
             bar.finish_and_clear();
             let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
@@ -261,16 +259,8 @@ fn main() -> Result<()> {
                 print_summary(&s, &sc);
             }
         }
-        Cmd::Record {
-            m: Matchup { uav, ugv, scenario },
-            seed,
-            out,
-        } => {
-            let sc = Scenario::resolve(&scenario)?;
-            let (uav, ugv) = (
-                roles::resolve_policy(&uav, &sc)?,
-                roles::resolve_policy(&ugv, &sc)?,
-            );
+        Cmd::Record { m, seed, out } => {
+            let (sc, uav, ugv) = m.resolve()?;
             let mut u = uav.uav_policy(seed);
             let mut g = ugv.ugv_policy(seed);
             let rec = record_episode(

@@ -185,6 +185,18 @@ pub struct ActorArgs {
     pub scripted_ugvs: f64,
 }
 
+impl ActorArgs {
+    /// The options of actor `id` of `run`, with these settings.
+    fn options(&self, run: &str, id: u32, sc: Scenario, seed: u64) -> ActorOptions {
+        let mut o = ActorOptions::new(run, id, sc, seed);
+        o.envs = self.envs;
+        o.noise.std = self.noise;
+        o.noise.decay = self.noise_decay;
+        o.scripted_ugvs = self.scripted_ugvs;
+        o
+    }
+}
+
 /// `usg actor`.
 pub fn actor(
     id: u32,
@@ -198,11 +210,7 @@ pub fn actor(
     let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
-    let mut o = ActorOptions::new(&bus.run, id, sc, seed);
-    o.envs = a.envs;
-    o.noise.std = a.noise;
-    o.noise.decay = a.noise_decay;
-    o.scripted_ugvs = a.scripted_ugvs;
+    let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
     let s = usg_actor::run(&session, o, shutdown)?;
     println!("{}", serde_json::to_string(&s)?);
@@ -218,14 +226,7 @@ pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String
     let opts = t.learner_options(&run, Some(episodes))?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
-    let bar = ProgressBar::new(episodes);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})",
-        )
-        .expect("static template"),
-    );
-    bar.set_message(format!("{} on {}", opts.algo, opts.scenario.name));
+    let bar = episode_bar(episodes, format!("{} on {}", opts.algo, opts.scenario.name));
     let progress = {
         let bar = bar.clone();
         Box::new(move |c: &usg_learner::checkpoint::Counters| {
@@ -276,11 +277,7 @@ pub fn run_local(
             connect: vec![ep.clone()],
             ..Default::default()
         };
-        let mut o = ActorOptions::new(&run, id, sc.clone(), seed);
-        o.envs = a.envs;
-        o.noise.std = a.noise;
-        o.noise.decay = a.noise_decay;
-        o.scripted_ugvs = a.scripted_ugvs;
+        let o = a.options(&run, id, sc.clone(), seed);
         let sd = shutdown.clone();
         handles.push(std::thread::spawn(move || -> Result<ActorSummary> {
             let session = bus.open().map_err(anyhow::Error::msg)?;
@@ -304,7 +301,20 @@ pub fn run_local(
     summary
 }
 
-fn free_port() -> std::io::Result<u16> {
+/// A progress bar counting `len` episodes.
+pub fn episode_bar(len: u64, msg: String) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})",
+        )
+        .expect("static template"),
+    );
+    bar.set_message(msg);
+    bar
+}
+
+pub(crate) fn free_port() -> std::io::Result<u16> {
     let l = std::net::TcpListener::bind("127.0.0.1:0")?;
     Ok(l.local_addr()?.port())
 }
