@@ -11,7 +11,7 @@ use usg_bus_schema::{self as bus, Keys, Metrics, Role, Team, TransitionBatch};
 use zenoh::Wait;
 
 const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
-const CONFIG: &str = "batch = 32\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\n";
+const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\neval_every = 40\neval_episodes = 3\n";
 
 fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("usg-train-test-{}-{name}", std::process::id()));
@@ -271,6 +271,47 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     assert_eq!(tb.len(), 1);
     let len = tb[0].as_ref().unwrap().metadata().unwrap().len();
     assert!(len > 1000, "event file has {len} bytes");
+    // Validation during training: a line per evaluation (every 40 updates and at the
+    // end), win rates in [0, 1], and the best one kept as a checkpoint.
+    let val = std::fs::read_to_string(d.join("out/validation.csv")).unwrap();
+    let lines: Vec<&str> = val.lines().collect();
+    assert!(
+        lines[0].starts_with("uav_updates,episodes,win_scripted"),
+        "{val}"
+    );
+    assert!(lines.len() >= 3, "{val}");
+    for l in &lines[1..] {
+        let cells: Vec<f64> = l.split(',').map(|c| c.parse().unwrap()).collect();
+        assert_eq!(cells[1], 3.0, "{l}");
+        assert!(
+            (0.0..=1.0).contains(&cells[2]) && (0.0..=1.0).contains(&cells[3]),
+            "{l}"
+        );
+        assert!(cells[5].is_finite() && cells[6].is_finite(), "{l}");
+    }
+    assert!(d.join("out/best.usgc").exists());
+    // The episode log holds the reward split by term, and its team terms add up.
+    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
+    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    for l in eps.lines().skip(1) {
+        let c: Vec<f64> = l
+            .split(',')
+            .map(|x| x.parse().unwrap_or(f64::NAN))
+            .collect();
+        let terms: f64 = [
+            "r_team_detect",
+            "r_team_lock",
+            "r_team_all_locked",
+            "r_team_lock_event",
+            "r_team_separation",
+        ]
+        .iter()
+        .map(|n| c[col(n)])
+        .sum();
+        let total = c[col("episode_reward")];
+        assert!((terms - total).abs() < 1e-3 * total.abs().max(1.0), "{l}");
+    }
     w.close().wait().ok();
 }
 

@@ -1,5 +1,7 @@
 //! Rollout actor: steps several simulator copies with the latest policy weights of both
-//! teams plus Gaussian exploration noise (decaying per episode), publishes transition
+//! teams plus Gaussian exploration noise (decaying with the episodes the learner has
+//! counted over every actor, so the schedule does not depend on how many actors and
+//! copies there are), publishes transition
 //! batches and per-episode metrics. A configured fraction of the copies pit the UAVs
 //! against the scripted evader instead of the learning UGVs (the opponent mix).
 //!
@@ -28,13 +30,15 @@ use usg_sim::world::STREAM_UGV_POLICY;
 use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
 use zenoh::Wait;
 
-/// Exploration noise: `σ_e = max(min_std, std · decay^e)` for the actor's e-th episode.
+/// Exploration noise: `σ_e = max(min_std, std · decay^e)` where e is the number of
+/// episodes the learner has counted, over all actors, when an episode starts.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Noise {
     /// Initial standard deviation, in action units ([-1, 1]). Default 0.3.
     pub std: f64,
-    /// Factor per episode. Default 0.99.
+    /// Factor per episode of the whole run. Default 0.9987 (σ halves in about 530
+    /// episodes and reaches the floor after about 1,370).
     pub decay: f64,
     /// Floor. Default 0.05.
     pub min_std: f64,
@@ -44,7 +48,7 @@ impl Default for Noise {
     fn default() -> Self {
         Noise {
             std: 0.3,
-            decay: 0.99,
+            decay: 0.9987,
             min_std: 0.05,
         }
     }
@@ -186,16 +190,24 @@ pub fn run(
             .map_err(|e| anyhow::anyhow!("subscribing to weights: {e}"))?
     };
     let fill_bits = Arc::new(AtomicU64::new(0f64.to_bits()));
+    // Episodes of the whole run, as the learner last counted them (the noise schedule).
+    let run_episodes = Arc::new(AtomicU64::new(0));
     let learner_stopped = Arc::new(AtomicBool::new(false));
     let learner_metrics_sub = {
-        let fill = fill_bits.clone();
+        let (fill, run_episodes) = (fill_bits.clone(), run_episodes.clone());
         session
             .declare_subscriber(keys.metrics(Role::Learner, 0))
             .callback(move |s| {
-                if let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes())
-                    && let Some(f) = m.values.get("queue_fill")
-                {
-                    fill.store(f.to_bits(), Ordering::Relaxed);
+                if let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes()) {
+                    if let Some(f) = m.values.get("queue_fill") {
+                        fill.store(f.to_bits(), Ordering::Relaxed);
+                    }
+                    if let Some(&e) = m.values.get("episodes")
+                        && e.is_finite()
+                        && e >= 0.0
+                    {
+                        run_episodes.fetch_max(e as u64, Ordering::Relaxed);
+                    }
                 }
             })
             .wait()
@@ -304,7 +316,6 @@ pub fn run(
     let mut uav_buf = Buffer::new(Team::Uav, opts.id, nu, ou, UAV_ACT_DIM);
     let mut ugv_buf = Buffer::new(Team::Ugv, opts.id, ng, og, UGV_ACT_DIM);
     let mut ep_stats = vec![EpStats::default(); n_env];
-    let mut episode = 0u64;
     let flush_at = opts.flush_steps.max(1) * n_env;
     // Publishes both teams' buffered steps as batch `seq`, counting what was sent.
     let flush = |uav: &mut Buffer,
@@ -335,7 +346,7 @@ pub fn run(
         Ok(())
     };
     'episodes: loop {
-        let sigma = opts.noise.at(episode) as f32;
+        let sigma = opts.noise.at(run_episodes.load(Ordering::Relaxed)) as f32;
         loop {
             if stop_now() {
                 break 'episodes;
@@ -437,6 +448,9 @@ pub fn run(
             let scripted = evaders[k].is_some();
             v.insert("scripted_ugvs".into(), if scripted { 1.0 } else { 0.0 });
             v.insert("weights_version".into(), uav_pol.version as f64);
+            for (name, x) in w.counters().terms.named() {
+                v.insert(format!("r_{name}"), x);
+            }
             let m = Metrics {
                 schema_version: SCHEMA_VERSION,
                 role: Role::Actor,
@@ -458,7 +472,6 @@ pub fn run(
                 e.reset(w);
             }
         }
-        episode += 1;
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }

@@ -7,7 +7,9 @@
 //! * [`replay`] — the replay pool;
 //! * [`service`] — the process around them: bus, rate limiter, publication, checkpoints;
 //! * [`checkpoint`] — the checkpoint file;
-//! * [`tensorboard`] — event files.
+//! * [`tensorboard`] — event files;
+//! * [`validate`] — evaluation during training on validation seeds, and the critic's Q
+//!   against Monte-Carlo returns.
 //!
 //! The volition share buffer pool (VSBP) of ACS-ACL arrives with that method.
 
@@ -16,6 +18,7 @@ pub mod maddpg;
 pub mod replay;
 pub mod service;
 pub mod tensorboard;
+pub mod validate;
 
 use maddpg::{CriticInput, CriticReward, Hyper, TeamSpec};
 use serde::{Deserialize, Serialize};
@@ -95,20 +98,30 @@ pub fn ugv_spec(sc: &Scenario) -> TeamSpec {
 }
 
 /// The learner's settings (`usg learner --config FILE`, TOML; every field optional).
+///
+/// A file may name a `preset` first: `"default"` (what learned best here, see
+/// docs/results.md) or `"paper"` (Table 1 as it stands); the fields it sets override the
+/// preset's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
+    /// The preset the other fields started from: `default` or `paper`.
+    pub preset: String,
     /// Minibatch size. Default 128 (Table 1).
     pub batch: usize,
-    /// Replay pool capacity per team, steps. Default 36,000 (Table 1).
+    /// Replay pool capacity per team, steps. Default 1,000,000 (every step of a 500-episode
+    /// run; about 0.8 GB for the UAVs); Table 1: 36,000, which holds 20 episodes and let
+    /// every run here forget what worked.
     pub replay_capacity: usize,
     /// Steps in a team's pool before its first update. Default 2,048. Lower starts sooner
     /// on fewer, more correlated samples.
     pub warmup_steps: usize,
     /// Gradient updates per inserted step, per team: the rate limiter's target. Default
-    /// 1/32 (each step is sampled 4 times on average at batch 128). Held whatever the number
-    /// of actors: when actors outpace the learner they are throttled, and what still
-    /// overflows the queue is dropped and counted.
+    /// 1/8 (each step is sampled 16 times on average at batch 128); the paper preset keeps
+    /// 1/32 (the paper does not say). Held whatever the number of actors: when actors
+    /// outpace the learner they are throttled, and what still overflows the queue is
+    /// dropped and counted. More updates per step learn more per episode and cost wall
+    /// time: at 1/8 the learner, not the actors, sets the pace.
     pub updates_per_step: f64,
     /// Publish weights every this many UAV updates. Default 20.
     pub publish_every: u64,
@@ -121,6 +134,17 @@ pub struct LearnerConfig {
     pub metrics_every: u64,
     /// Transition batches the subscriber queue holds before it drops. Default 64.
     pub queue_batches: usize,
+    /// Evaluate the current actors every this many UAV updates on validation seeds, against
+    /// the scripted evader and against the current UGVs (0: never). Results go to
+    /// TensorBoard (`eval/*`) and `OUT/validation.csv`; the checkpoint with the best win rate
+    /// against the scripted evader is kept as `OUT/best.usgc`. Default 5,000.
+    pub eval_every: u64,
+    /// Episodes per opponent in each evaluation. Default 100 (a 95% interval of about ±9
+    /// points at a 50% win rate). Runs on its own thread.
+    pub eval_episodes: u64,
+    /// First validation seed. Default 500,000 (training seeds start at 10⁹, the test seeds
+    /// of docs/results.md are 0–999).
+    pub eval_seed: u64,
     /// Hyper-parameters of the UAV learner.
     pub uav: Hyper,
     /// Hyper-parameters of the UGV learner.
@@ -130,30 +154,79 @@ pub struct LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
+            preset: "default".into(),
             batch: 128,
-            replay_capacity: 36_000,
+            replay_capacity: 1_000_000,
             warmup_steps: 2_048,
-            updates_per_step: 1.0 / 32.0,
+            updates_per_step: 1.0 / 8.0,
             publish_every: 20,
             checkpoint_every: 2_000,
             snapshot_every: 0,
             metrics_every: 20,
             queue_batches: 64,
+            eval_every: 5_000,
+            eval_episodes: 100,
+            eval_seed: 500_000,
             uav: Hyper::default(),
             ugv: Hyper::default(),
         }
     }
 }
 
+/// The presets a config file can start from.
+pub const PRESETS: &[&str] = &["default", "paper"];
+
 impl LearnerConfig {
-    /// Reads a TOML file; fields left out take their defaults.
+    /// Table 1 of the paper: batch 128, replay 36,000, γ 0.98, τ 0.01, actor lr 1e-3, critic
+    /// lr 1e-4, α1 = α2 = 1, no clipping; one update per 32 steps (the paper gives no rate).
+    pub fn paper() -> LearnerConfig {
+        LearnerConfig {
+            preset: "paper".into(),
+            replay_capacity: 36_000,
+            updates_per_step: 1.0 / 32.0,
+            uav: Hyper::paper(),
+            ugv: Hyper::paper(),
+            ..LearnerConfig::default()
+        }
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<LearnerConfig, String> {
+        match name {
+            "default" => Ok(LearnerConfig::default()),
+            "paper" => Ok(LearnerConfig::paper()),
+            other => Err(format!(
+                "`preset` = \"{other}\" is not a preset: expected one of {}",
+                PRESETS.join(", ")
+            )),
+        }
+    }
+
+    /// Reads a TOML file; fields left out take their preset's values.
     pub fn from_file(path: &std::path::Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("reading learner config {}: {e}", path.display()))?;
-        let c: LearnerConfig =
-            toml::from_str(&text).map_err(|e| format!("learner config {}: {e}", path.display()))?;
-        c.validate()
-            .map_err(|e| format!("learner config {}: {e}", path.display()))?;
+        Self::from_toml(&text).map_err(|e| format!("learner config {}: {e}", path.display()))
+    }
+
+    /// Parses TOML text: the `preset` (default `"default"`), then the fields given over it.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let given: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        let name = match given.get("preset") {
+            None => "default",
+            Some(toml::Value::String(s)) => s.as_str(),
+            Some(v) => return Err(format!("`preset` = {v} is not a string")),
+        };
+        let base = Self::preset(name)?;
+        let mut merged = match toml::Value::try_from(&base).map_err(|e| e.to_string())? {
+            toml::Value::Table(t) => t,
+            other => return Err(format!("the preset serialised to {other}, not a table")),
+        };
+        merge(&mut merged, given);
+        let c: LearnerConfig = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| e.to_string())?;
+        c.validate()?;
         Ok(c)
     }
 
@@ -184,6 +257,9 @@ impl LearnerConfig {
         range("checkpoint_every", self.checkpoint_every as f64, 1.0, 1e12)?;
         range("metrics_every", self.metrics_every as f64, 1.0, 1e9)?;
         range("queue_batches", self.queue_batches as f64, 1.0, 65_536.0)?;
+        range("eval_every", self.eval_every as f64, 0.0, 1e12)?;
+        range("eval_episodes", self.eval_episodes as f64, 1.0, 1e6)?;
+        Self::preset(&self.preset)?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;
             range(&format!("{team}.tau"), h.tau as f64, 0.0, 1.0)?;
@@ -197,7 +273,38 @@ impl LearnerConfig {
                 0.0,
                 1e6,
             )?;
+            range(
+                &format!("{team}.target_noise"),
+                h.target_noise as f64,
+                0.0,
+                2.0,
+            )?;
+            range(
+                &format!("{team}.target_noise_clip"),
+                h.target_noise_clip as f64,
+                0.0,
+                2.0,
+            )?;
+            range(
+                &format!("{team}.policy_delay"),
+                h.policy_delay as f64,
+                1.0,
+                1000.0,
+            )?;
+            range(&format!("{team}.action_l2"), h.action_l2 as f64, 0.0, 100.0)?;
         }
         Ok(())
+    }
+}
+
+/// `dst` with every key of `src` written over it, tables merged key by key.
+fn merge(dst: &mut toml::Table, src: toml::Table) {
+    for (k, v) in src {
+        match (dst.get_mut(&k), v) {
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s),
+            (_, v) => {
+                dst.insert(k, v);
+            }
+        }
     }
 }

@@ -10,6 +10,10 @@
 //!    loss `−(α1·Q_PB + α2·Q_PD)` (eq. 10; plain MADDPG is α1 = 1, no PD);
 //! 4. soft update of every target network with τ.
 //!
+//! Optional levers from TD3 / MATD3, all off in the paper preset: target-policy smoothing
+//! (`target_noise`), delayed actor and target updates (`policy_delay`), and an L2 penalty
+//! on the actor's pre-tanh output (`action_l2`) against tanh saturation.
+//!
 //! | setting | critic input | critic reward | PD-Critic |
 //! |---|---|---|---|
 //! | MADDPG (UAVs) | all observations and actions | whole (team) + member reward | – |
@@ -20,8 +24,9 @@
 //! Departures from the paper, and why:
 //! * The critics of all agents of a team are one [`StackedMlp`]: one batched matmul per
 //!   layer instead of one per agent. Each agent's critic still has its own parameters and
-//!   sees only its own loss; the loss is averaged over agents, which Adam's per-parameter
-//!   scaling makes equivalent to per-agent losses.
+//!   sees only its own loss: the stack's loss is the *sum* over agents of each agent's
+//!   batch-mean loss, so each agent's gradient (and its clipping norm) is the one of its own
+//!   loss, as if it were trained alone.
 //! * MADDPG's critic reward is the agent's whole reward (team + member) so that MADDPG and
 //!   PDRM-MADDPG learn from the same signal and differ only in how it is decomposed.
 //! * Episodes end only at the time limit, so targets always bootstrap (`not_done` is kept
@@ -34,6 +39,7 @@ use usg_policy::{
     ACTOR, Adam, MlpConfig, StackedMlp, WeightsError, actor_config, pb_critic_config,
     pd_critic_config, tensor_vec,
 };
+use usg_sim::rng::Rng;
 
 /// What the (PB-)critic of each agent sees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -55,37 +61,75 @@ pub enum CriticReward {
     Own,
 }
 
-/// The hyper-parameters of Table 1 that a DDPG-style learner uses.
+/// The hyper-parameters of one team's DDPG-style learner. The defaults are what learned
+/// best here (docs/results.md); [`Hyper::paper`] is Table 1.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Hyper {
-    /// Discount γ. Default 0.98 (Table 1).
+    /// Discount γ per 0.1 s step. Default 0.99 (a 10 s horizon); Table 1: 0.98 (5 s).
     pub gamma: f32,
     /// Soft-update rate τ. Default 0.01 (Table 1, "inertial update rate").
     pub tau: f32,
-    /// Actor learning rate. Default 1e-3 (Table 1).
+    /// Actor learning rate. Default 1e-4; Table 1: 1e-3.
     pub actor_lr: f32,
-    /// Critic learning rate. Default 1e-4 (Table 1).
+    /// Critic learning rate. Default 1e-3; Table 1: 1e-4. A critic slower than its actor
+    /// lets the actor chase an inaccurate Q (docs/results.md).
     pub critic_lr: f32,
-    /// PDRM's weight of the PB-Critic's gradient, α1. Default 0.5.
+    /// PDRM's weight of the PB-Critic's gradient, α1. Default 1 (the paper's choice for the
+    /// cooperative case, section 3.1).
     pub alpha1: f32,
-    /// PDRM's weight of the PD-Critic's gradient, α2. Default 0.5.
+    /// PDRM's weight of the PD-Critic's gradient, α2. Default 1 (as α1).
     pub alpha2: f32,
-    /// Clip each network's gradient to this L2 norm before Adam (0: no clipping). Default
-    /// 0 (the paper says nothing; the reference MADDPG code uses 0.5).
+    /// Clip each agent's gradient of each network to this L2 norm before Adam (0: no
+    /// clipping). Default 20; the paper says nothing (the paper preset: 0).
     pub max_grad_norm: f32,
+    /// Target-policy smoothing (TD3): standard deviation of the Gaussian noise added to the
+    /// target actions `a' = π'(o')`, in action units. Default 0 (off).
+    pub target_noise: f32,
+    /// Target-policy smoothing: the noise is clipped to ±this. Default 0.5.
+    pub target_noise_clip: f32,
+    /// Delayed policy updates (TD3): the actors and the targets are updated every this many
+    /// critic updates. Default 1 (every update).
+    pub policy_delay: u32,
+    /// L2 penalty on the actors' pre-tanh output, per agent: keeps actions off the flat
+    /// ends of tanh. Default 0 (off).
+    pub action_l2: f32,
 }
 
 impl Default for Hyper {
     fn default() -> Self {
         Hyper {
+            gamma: 0.99,
+            tau: 0.01,
+            actor_lr: 1e-4,
+            critic_lr: 1e-3,
+            alpha1: 1.0,
+            alpha2: 1.0,
+            max_grad_norm: 20.0,
+            target_noise: 0.0,
+            target_noise_clip: 0.5,
+            policy_delay: 1,
+            action_l2: 0.0,
+        }
+    }
+}
+
+impl Hyper {
+    /// Table 1 of the paper as it stands: γ 0.98, τ 0.01, actor lr 1e-3, critic lr 1e-4,
+    /// α1 = α2 = 1, no clipping, no TD3 levers.
+    pub fn paper() -> Hyper {
+        Hyper {
             gamma: 0.98,
             tau: 0.01,
             actor_lr: 1e-3,
             critic_lr: 1e-4,
-            alpha1: 0.5,
-            alpha2: 0.5,
+            alpha1: 1.0,
+            alpha2: 1.0,
             max_grad_norm: 0.0,
+            target_noise: 0.0,
+            target_noise_clip: 0.5,
+            policy_delay: 1,
+            action_l2: 0.0,
         }
     }
 }
@@ -123,13 +167,25 @@ pub struct Minibatch {
     pub not_done: Vec<f32>,
 }
 
-/// Losses of one update, for metrics.
+/// Losses and diagnostics of one update, for metrics. Losses are per agent (the mean over
+/// agents of each agent's batch-mean loss).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct UpdateStats {
     pub critic_loss: f32,
     pub pd_loss: f32,
     /// Mean of the (weighted) critic value of the actors' actions.
     pub actor_q: f32,
+    /// Mean (PB-)critic value `Q(s, a)` of the sampled transitions.
+    pub q_mean: f32,
+    /// Gradient L2 norms before clipping, mean over agents: (PB-)critic, PD-Critic, actor.
+    /// The actor's is 0 on an update that skipped the actor (`policy_delay`).
+    pub critic_grad_norm: f32,
+    pub pd_grad_norm: f32,
+    pub actor_grad_norm: f32,
+    /// Fraction of the actors' actions on the batch with |μ| > 0.99 (tanh saturation).
+    pub saturated: f32,
+    /// 1 when this update stepped the actors, else 0.
+    pub actor_stepped: f32,
 }
 
 /// A critic stack, its target and its optimiser.
@@ -166,6 +222,9 @@ pub struct TeamLearner {
     own_slot: Option<Tensor<3>>,
     /// Gradient updates taken.
     pub updates: u64,
+    /// Seed of the target-smoothing noise (drawn from `(seed, updates)`, so a restored
+    /// learner draws what the original would have).
+    seed: u64,
 }
 
 impl TeamLearner {
@@ -207,6 +266,7 @@ impl TeamLearner {
             pd,
             own_slot,
             updates: 0,
+            seed,
             spec,
             hyper,
             device: device.clone(),
@@ -237,6 +297,7 @@ impl TeamLearner {
     pub fn update(&mut self, mb: &Minibatch) -> UpdateStats {
         let (n, o, a, b) = (self.spec.n, self.spec.obs_dim, self.spec.act_dim, mb.batch);
         let dev = &self.device;
+        let h = self.hyper;
         let t3 = |v: &[f32], w: usize| {
             Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, b, w]), dev)
         };
@@ -247,10 +308,18 @@ impl TeamLearner {
         let team_r =
             Tensor::<3>::from_data(TensorData::new(mb.team_reward.clone(), [1, b, 1]), dev);
         let not_done = Tensor::<3>::from_data(TensorData::new(mb.not_done.clone(), [1, b, 1]), dev);
-        let gamma = self.hyper.gamma;
+        let gamma = h.gamma;
 
-        // 1. Target actions a' = π'(o').
-        let next_act = self.actor_target.forward(next_obs.clone());
+        // 1. Target actions a' = π'(o') (+ clipped noise with target-policy smoothing).
+        let mut next_act = self.actor_target.forward(next_obs.clone());
+        if h.target_noise > 0.0 {
+            let mut rng = Rng::new(self.seed, 0x7a59 ^ self.updates);
+            let c = h.target_noise_clip;
+            let eps: Vec<f32> = (0..n * b * a)
+                .map(|_| (h.target_noise * rng.normal() as f32).clamp(-c, c))
+                .collect();
+            next_act = (next_act + t3(&eps, a)).clamp(-1.0, 1.0);
+        }
 
         // 2. Critic (PB) regression onto y = r + γ·Q'(s', a').
         let r = match self.spec.critic_reward {
@@ -261,22 +330,43 @@ impl TeamLearner {
         let next_in = self.critic_input(next_obs.clone(), next_act.clone());
         let target_q = r + self.pb.target.forward(next_in).mul_scalar(gamma) * not_done.clone();
         let x = self.critic_input(obs.clone(), act.clone());
-        let clip = self.hyper.max_grad_norm;
-        let critic_loss = fit(&mut self.pb, x.clone(), target_q, clip);
-
-        // 2b. PD-Critic on (o_i, a_i) and the member reward.
-        let mut pd_loss = 0.0;
-        if let Some(pd) = &mut self.pd {
+        let clip = h.max_grad_norm;
+        // 2b. PD-Critic on (o_i, a_i) and the member reward. The two regressions are
+        // independent, so they run on two threads.
+        let pd_job = self.pd.as_mut().map(|pd| {
             let next_in = Tensor::cat(vec![next_obs, next_act], 2);
-            let target_q = own_r + pd.target.forward(next_in).mul_scalar(gamma) * not_done;
             let x = Tensor::cat(vec![obs.clone(), act.clone()], 2);
-            pd_loss = fit(pd, x, target_q, clip);
+            (pd, x, next_in, own_r, not_done)
+        });
+        let pb = &mut self.pb;
+        let (pb_fit, pd_fit) = rayon::join(
+            || fit(pb, x.clone(), target_q, clip),
+            || match pd_job {
+                Some((pd, x, next_in, own_r, not_done)) => {
+                    let target_q = own_r + pd.target.forward(next_in).mul_scalar(gamma) * not_done;
+                    fit(pd, x, target_q, clip)
+                }
+                None => Fit::default(),
+            },
+        );
+        self.updates += 1;
+        let mut stats = UpdateStats {
+            critic_loss: pb_fit.loss,
+            pd_loss: pd_fit.loss,
+            q_mean: pb_fit.q_mean,
+            critic_grad_norm: pb_fit.grad_norm,
+            pd_grad_norm: pd_fit.grad_norm,
+            ..Default::default()
+        };
+        if self.updates % h.policy_delay.max(1) as u64 != 0 {
+            return stats;
         }
 
         // 3. Actor: maximise α1·Q_PB(…, π_i(o_i), …) + α2·Q_PD(o_i, π_i(o_i)).
         let tracked = self.actor.tracked();
         let obs_ad = obs.clone().autodiff();
-        let mu = tracked.forward(obs_ad.clone());
+        let pre = tracked.forward_pre(obs_ad.clone());
+        let mu = tracked.activate_output(pre.clone());
         let pb_in = match (&self.own_slot, self.spec.critic_input) {
             (Some(slot), CriticInput::Joint) => {
                 // Agent i's critic sees the buffer's actions of the others and its own π_i(o_i).
@@ -289,7 +379,7 @@ impl TeamLearner {
             _ => Tensor::cat(vec![obs_ad.clone(), mu.clone()], 2),
         };
         let (alpha1, alpha2) = if self.pd.is_some() {
-            (self.hyper.alpha1, self.hyper.alpha2)
+            (h.alpha1, h.alpha2)
         } else {
             (1.0, 0.0)
         };
@@ -297,28 +387,44 @@ impl TeamLearner {
         if let Some(pd) = &self.pd {
             q = q + pd
                 .q
-                .forward(Tensor::cat(vec![obs_ad, mu], 2))
+                .forward(Tensor::cat(vec![obs_ad, mu.clone()], 2))
                 .mul_scalar(alpha2);
         }
         let actor_q = q.mean();
-        let loss = actor_q.clone().neg();
-        let grads = loss.backward();
-        let g = StackedMlp::clip_grad_norm(tracked.grads(&grads), clip);
+        // Per agent: −mean_batch(q_i) (+ λ·mean(pre²)); summed over agents.
+        let mut loss = actor_q.clone().neg();
+        if h.action_l2 > 0.0 {
+            loss = loss + (pre.clone() * pre).mean().mul_scalar(h.action_l2);
+        }
+        let grads = loss.mul_scalar(n as f32).backward();
+        let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
         self.actor_opt.step(&mut self.actor, g);
+        let mu = tensor_vec(&mu.inner());
+        stats.saturated =
+            mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
+        stats.actor_grad_norm = actor_norm;
+        stats.actor_q = scalar(actor_q.inner());
+        stats.actor_stepped = 1.0;
 
         // 4. Soft updates.
-        let tau = self.hyper.tau;
+        let tau = h.tau;
         self.actor_target.soft_update(&self.actor, tau);
         self.pb.target.soft_update(&self.pb.q, tau);
         if let Some(pd) = &mut self.pd {
             pd.target.soft_update(&pd.q, tau);
         }
-        self.updates += 1;
-        UpdateStats {
-            critic_loss,
-            pd_loss,
-            actor_q: scalar(actor_q),
-        }
+        stats
+    }
+
+    /// The (PB-)critics as bus tensors named `pb.*`, for an evaluator that compares their
+    /// values with Monte-Carlo returns.
+    pub fn critic_tensors(&self) -> Vec<bus::Tensor> {
+        self.pb.q.to_bus("pb")
+    }
+
+    /// The shape of the (PB-)critic stack.
+    pub fn critic_config(&self) -> MlpConfig {
+        self.pb.q.cfg.clone()
     }
 
     /// The actors' parameters as a weights message of `version`.
@@ -374,15 +480,34 @@ impl TeamLearner {
     }
 }
 
-/// One regression step of a critic stack onto `target` (a constant); returns the loss.
-fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> f32 {
+/// What one critic regression step reports.
+#[derive(Debug, Clone, Copy, Default)]
+struct Fit {
+    /// Per-agent mean squared error, averaged over agents.
+    loss: f32,
+    /// Mean prediction `Q(s, a)` over agents and batch.
+    q_mean: f32,
+    /// Gradient norm before clipping, mean over agents.
+    grad_norm: f32,
+}
+
+/// One regression step of a critic stack onto `target` (a constant). The loss is the sum
+/// over agents of each agent's batch-mean squared error.
+fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
+    let n = c.q.cfg.n as f32;
     let tracked = c.q.tracked();
-    let err = tracked.forward(x.autodiff()) - target.autodiff();
-    let loss = (err.clone() * err).mean();
-    let grads = loss.backward();
-    let g = StackedMlp::clip_grad_norm(tracked.grads(&grads), clip);
+    let q = tracked.forward(x.autodiff());
+    let q_mean = scalar(q.clone().inner().mean());
+    let err = q - target.autodiff();
+    let mse = (err.clone() * err).mean();
+    let grads = mse.clone().mul_scalar(n).backward();
+    let (g, grad_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
     c.opt.step(&mut c.q, g);
-    scalar(loss)
+    Fit {
+        loss: scalar(mse.inner()),
+        q_mean,
+        grad_norm,
+    }
 }
 
 fn scalar(t: Tensor<1>) -> f32 {

@@ -19,6 +19,12 @@ pub struct Replay {
     team_reward: Vec<f32>,
     next_obs: Vec<f32>,
     not_done: Vec<f32>,
+    /// Per slot: the number of steps inserted before it (its insertion stamp).
+    stamp: Vec<u64>,
+    /// Steps inserted over the pool's life.
+    inserted: u64,
+    /// Mean age of the last sample's transitions, in steps inserted since.
+    last_age: f64,
     rng: Rng,
 }
 
@@ -38,6 +44,9 @@ impl Replay {
             team_reward: vec![0.0; c],
             next_obs: vec![0.0; c * n * obs_dim],
             not_done: vec![0.0; c],
+            stamp: vec![0; c],
+            inserted: 0,
+            last_age: 0.0,
             rng: Rng::new(seed, 0x5e91a7),
         }
     }
@@ -50,6 +59,11 @@ impl Replay {
     }
     pub fn capacity(&self) -> usize {
         self.capacity
+    }
+    /// Mean age of the transitions of the last [`sample`](Self::sample), in steps inserted
+    /// after them (a diagnostic: how off-policy the learner's data is).
+    pub fn last_sample_age(&self) -> f64 {
+        self.last_age
     }
 
     /// Appends every step of a batch, validating it first. Refuses, naming the mismatch, a
@@ -87,7 +101,9 @@ impl Replay {
             block(&mut self.team_reward, &b.team_reward, 1);
             for j in 0..run {
                 self.not_done[k + j] = if b.terminal[s + j] { 0.0 } else { 1.0 };
+                self.stamp[k + j] = self.inserted + j as u64;
             }
+            self.inserted += run as u64;
             s += run;
             self.next = (k + run) % self.capacity;
             self.len = (self.len + run).min(self.capacity);
@@ -110,7 +126,9 @@ impl Replay {
         mb.reward.resize(n * batch, 0.0);
         mb.team_reward.resize(batch, 0.0);
         mb.not_done.resize(batch, 0.0);
+        let mut age = 0u64;
         for (j, &k) in idx.iter().enumerate() {
+            age += self.inserted - 1 - self.stamp[k];
             for i in 0..n {
                 let src = (k * n + i) * o;
                 let dst = (i * batch + j) * o;
@@ -123,5 +141,6 @@ impl Replay {
             mb.team_reward[j] = self.team_reward[k];
             mb.not_done[j] = self.not_done[k];
         }
+        self.last_age = age as f64 / batch.max(1) as f64;
     }
 }

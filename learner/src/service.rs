@@ -17,6 +17,7 @@ use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
 use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
+use crate::validate::{Candidate, Validation, validate};
 use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
 use std::collections::{BTreeMap, HashMap};
@@ -45,6 +46,15 @@ pub const EPISODE_COLUMNS: &[&str] = &[
     "first_lock_s",
     "scripted_ugvs",
     "noise_std",
+    "r_team_detect",
+    "r_team_lock",
+    "r_team_all_locked",
+    "r_team_lock_event",
+    "r_team_separation",
+    "r_member_approach",
+    "r_member_lock",
+    "r_member_separation",
+    "r_member_wall",
 ];
 
 /// What the learner process is told to do.
@@ -60,12 +70,35 @@ pub struct LearnerOptions {
     pub config: LearnerConfig,
 }
 
+/// The columns of `OUT/validation.csv`, one line per evaluation during training.
+pub const VALIDATION_COLUMNS: &[&str] = &[
+    "uav_updates",
+    "episodes",
+    "win_scripted",
+    "win_self",
+    "team_reward_scripted",
+    "q_pred",
+    "q_mc",
+    "q_bias",
+    "best",
+];
+
+/// The file of the checkpoint with the best validation win rate against the scripted
+/// evader.
+pub const BEST_FILE: &str = "best.usgc";
+
 /// What a finished run comes to.
 #[derive(Debug, Clone)]
 pub struct LearnerSummary {
     pub counters: Counters,
     pub resumed: bool,
     pub checkpoint: PathBuf,
+    /// The last value of every training diagnostic written to TensorBoard (`uav/…`,
+    /// `ugv/…`), and the last validation (`eval/…`).
+    pub diagnostics: BTreeMap<String, f64>,
+    /// The best validation so far (win rate against the scripted evader, and its updates),
+    /// kept as `OUT/best.usgc`.
+    pub best: Option<(f64, u64)>,
 }
 
 /// Counters the subscriber callbacks update.
@@ -270,10 +303,13 @@ pub fn run(
     );
 
     let mut mb = Minibatch::default();
+    let mut mb_ugv = Minibatch::default();
     let mut last_bus_metrics = Instant::now() - Duration::from_secs(1);
     let mut last_tb_bus = last_bus_metrics;
     let mut published_fill = 0.0f64;
     let mut stats_acc = [Acc::default(), Acc::default()];
+    let mut diagnostics = BTreeMap::new();
+    let mut evals = Evals::open(&opts.out)?;
     let started = Instant::now();
     let steps_at_start = counters.uav_steps;
     let owed = |steps: u64, updates: u64, pool: &Replay| -> bool {
@@ -291,10 +327,29 @@ pub fn run(
         }
         let uav_owed = owed(counters.uav_steps, counters.uav_updates, &uav_pool);
         let ugv_owed = owed(counters.ugv_steps, counters.ugv_updates, &ugv_pool);
+        // The two teams' updates are independent: when both are owed they run on two
+        // threads (each is deterministic, so the result is the sequential one).
         if uav_owed {
             uav_pool.sample(cfg.batch, &mut mb);
-            let s = uav.update(&mb);
-            stats_acc[0].add(&s);
+        }
+        if ugv_owed {
+            ugv_pool.sample(cfg.batch, &mut mb_ugv);
+        }
+        let (uav_stats, ugv_stats) = match (uav_owed, ugv_owed) {
+            (true, true) => {
+                let (a, b) = rayon::join(|| uav.update(&mb), || ugv.update(&mb_ugv));
+                (Some(a), Some(b))
+            }
+            (true, false) => (Some(uav.update(&mb)), None),
+            (false, true) => (None, Some(ugv.update(&mb_ugv))),
+            (false, false) => (None, None),
+        };
+        if let Some(s) = ugv_stats {
+            stats_acc[1].add(&s, ugv_pool.last_sample_age(), false);
+            counters.ugv_updates += 1;
+        }
+        if let Some(s) = uav_stats {
+            stats_acc[0].add(&s, uav_pool.last_sample_age(), uav_spec.pd_critic);
             counters.uav_updates += 1;
             let u = counters.uav_updates;
             if u % cfg.publish_every == 0 {
@@ -303,12 +358,10 @@ pub fn run(
             }
             if u % cfg.metrics_every == 0 {
                 for (k, name) in [(0, "uav"), (1, "ugv")] {
-                    if let Some(m) = stats_acc[k].take() {
-                        tb.scalar(&format!("{name}/critic_loss"), u, m.critic_loss)?;
-                        tb.scalar(&format!("{name}/actor_q"), u, m.actor_q)?;
-                        if k == 0 && uav_spec.pd_critic {
-                            tb.scalar("uav/pd_critic_loss", u, m.pd_loss)?;
-                        }
+                    for (key, v) in stats_acc[k].take() {
+                        let tag = format!("{name}/{key}");
+                        tb.scalar(&tag, u, v as f32)?;
+                        diagnostics.insert(tag, v);
                     }
                 }
                 let secs = started.elapsed().as_secs_f64().max(1e-9);
@@ -329,12 +382,16 @@ pub fn run(
                 sync_bus_counters(&mut counters, &bus_counters);
                 save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
             }
+            if cfg.eval_every > 0 && u % cfg.eval_every == 0 {
+                sync_bus_counters(&mut counters, &bus_counters);
+                let job = EvalJob::start(&opts, &counters, &uav, &ugv)?;
+                if let Some(v) = evals.replace(job) {
+                    evals.record(v, &mut tb, &mut diagnostics)?;
+                }
+            }
         }
-        if ugv_owed {
-            ugv_pool.sample(cfg.batch, &mut mb);
-            let s = ugv.update(&mb);
-            stats_acc[1].add(&s);
-            counters.ugv_updates += 1;
+        if let Some(v) = evals.poll() {
+            evals.record(v, &mut tb, &mut diagnostics)?;
         }
         if !uav_owed && !ugv_owed {
             // Nothing owed: take the next batch (waiting a little if there is none).
@@ -397,10 +454,23 @@ pub fn run(
         }
     }
 
-    // Final checkpoint and a last word on the bus.
+    // Final checkpoint, a last validation, and a last word on the bus.
     csv.flush()?;
     sync_bus_counters(&mut counters, &bus_counters);
     save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
+    if let Some(v) = evals.finish() {
+        evals.record(v, &mut tb, &mut diagnostics)?;
+    }
+    if cfg.eval_every > 0
+        && counters.uav_updates > 0
+        && evals.last_updates != Some(counters.uav_updates)
+    {
+        let job = EvalJob::start(&opts, &counters, &uav, &ugv)?;
+        evals.replace(job);
+        if let Some(v) = evals.finish() {
+            evals.record(v, &mut tb, &mut diagnostics)?;
+        }
+    }
     tb.flush()?;
     let m = learner_metrics(&counters, 0.0, started, steps_at_start);
     publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
@@ -421,6 +491,8 @@ pub fn run(
         counters,
         resumed,
         checkpoint: ckpt_path,
+        diagnostics,
+        best: evals.best,
     })
 }
 
@@ -542,6 +614,17 @@ fn save(
     uav: &TeamLearner,
     ugv: &TeamLearner,
 ) -> anyhow::Result<()> {
+    checkpoint(opts, counters, uav, ugv)
+        .save(path)
+        .map_err(anyhow::Error::msg)
+}
+
+fn checkpoint(
+    opts: &LearnerOptions,
+    counters: &Counters,
+    uav: &TeamLearner,
+    ugv: &TeamLearner,
+) -> Checkpoint {
     let team = |l: &TeamLearner| {
         let (tensors, opt_steps) = l.state();
         TeamState {
@@ -558,35 +641,220 @@ fn save(
         uav: team(uav),
         ugv: team(ugv),
     }
-    .save(path)
-    .map_err(anyhow::Error::msg)
 }
 
-/// Running mean of update statistics between metric writes.
+/// Running means of the update diagnostics between metric writes, by TensorBoard name.
 #[derive(Default)]
 struct Acc {
-    n: u32,
-    sum: UpdateStats,
+    sums: BTreeMap<&'static str, (f64, u32)>,
 }
 
 impl Acc {
-    fn add(&mut self, s: &UpdateStats) {
-        self.n += 1;
-        self.sum.critic_loss += s.critic_loss;
-        self.sum.pd_loss += s.pd_loss;
-        self.sum.actor_q += s.actor_q;
-    }
-    fn take(&mut self) -> Option<UpdateStats> {
-        if self.n == 0 {
-            return None;
-        }
-        let n = self.n as f32;
-        let s = UpdateStats {
-            critic_loss: self.sum.critic_loss / n,
-            pd_loss: self.sum.pd_loss / n,
-            actor_q: self.sum.actor_q / n,
+    fn add(&mut self, s: &UpdateStats, sample_age: f64, pd: bool) {
+        let mut put = |k: &'static str, v: f32| {
+            let e = self.sums.entry(k).or_insert((0.0, 0));
+            e.0 += v as f64;
+            e.1 += 1;
         };
-        *self = Acc::default();
-        Some(s)
+        put("critic_loss", s.critic_loss);
+        put("q_mean", s.q_mean);
+        put("critic_grad_norm", s.critic_grad_norm);
+        put("sample_age_steps", sample_age as f32);
+        if pd {
+            put("pd_critic_loss", s.pd_loss);
+            put("pd_grad_norm", s.pd_grad_norm);
+        }
+        if s.actor_stepped > 0.0 {
+            put("actor_q", s.actor_q);
+            put("actor_grad_norm", s.actor_grad_norm);
+            put("saturated_fraction", s.saturated);
+        }
+    }
+
+    /// The means since the last call, and a fresh start.
+    fn take(&mut self) -> Vec<(&'static str, f64)> {
+        std::mem::take(&mut self.sums)
+            .into_iter()
+            .map(|(k, (sum, n))| (k, sum / n.max(1) as f64))
+            .collect()
+    }
+}
+
+/// One evaluation on its own thread, and the checkpoint it would become as `best.usgc`.
+struct EvalJob {
+    handle: std::thread::JoinHandle<Validation>,
+    checkpoint: Box<Checkpoint>,
+}
+
+impl EvalJob {
+    fn start(
+        opts: &LearnerOptions,
+        counters: &Counters,
+        uav: &TeamLearner,
+        ugv: &TeamLearner,
+    ) -> anyhow::Result<EvalJob> {
+        let policy = |l: &TeamLearner, team: Team| {
+            let s = &l.spec;
+            usg_policy::TeamPolicy::from_weights(
+                &l.weights(team, counters.version),
+                (s.n, s.obs_dim, s.act_dim),
+            )
+            .map(Arc::new)
+            .map_err(|e| anyhow::anyhow!("building the {} policy to validate: {e}", team.as_str()))
+        };
+        let critic =
+            usg_policy::InferenceMlp::from_bus(&uav.critic_config(), &uav.critic_tensors(), "pb")
+                .map_err(|e| anyhow::anyhow!("copying the critic to validate: {e}"))?;
+        let cand = Candidate {
+            updates: counters.uav_updates,
+            uav: policy(uav, Team::Uav)?,
+            ugv: policy(ugv, Team::Ugv)?,
+            critic,
+            spec: uav.spec.clone(),
+            gamma: uav.hyper.gamma,
+        };
+        let (sc, n, seed) = (
+            opts.scenario.clone(),
+            opts.config.eval_episodes,
+            opts.config.eval_seed,
+        );
+        let handle = std::thread::Builder::new()
+            .name("usg-validate".into())
+            .spawn(move || validate(&sc, &cand, n, seed))
+            .context("starting the validation thread")?;
+        Ok(EvalJob {
+            handle,
+            checkpoint: Box::new(checkpoint(opts, counters, uav, ugv)),
+        })
+    }
+}
+
+/// A finished evaluation and the checkpoint of the weights it played.
+type Finished = (Validation, Box<Checkpoint>);
+
+/// The evaluations of a run: the one in flight, `validation.csv`, and the best so far.
+struct Evals {
+    job: Option<EvalJob>,
+    csv: std::io::BufWriter<std::fs::File>,
+    best_path: PathBuf,
+    best: Option<(f64, u64)>,
+    last_updates: Option<u64>,
+}
+
+impl Evals {
+    fn open(out: &std::path::Path) -> anyhow::Result<Evals> {
+        let path = out.join("validation.csv");
+        // On resume, the best so far is the best line of the existing file.
+        let mut best: Option<(f64, u64)> = None;
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            for line in text.lines().skip(1) {
+                let cells: Vec<&str> = line.split(',').collect();
+                if let (Some(Ok(u)), Some(Ok(w))) = (
+                    cells.first().map(|c| c.parse::<u64>()),
+                    cells.get(2).map(|c| c.parse::<f64>()),
+                ) && best.is_none_or(|(b, _)| w > b)
+                {
+                    best = Some((w, u));
+                }
+            }
+        }
+        let fresh = !path.exists();
+        let mut csv = std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .with_context(|| format!("opening {}", path.display()))?,
+        );
+        if fresh {
+            writeln!(csv, "{}", VALIDATION_COLUMNS.join(","))?;
+            csv.flush()?;
+        }
+        Ok(Evals {
+            job: None,
+            csv,
+            best_path: out.join(BEST_FILE),
+            best,
+            last_updates: None,
+        })
+    }
+
+    /// Starts `job`, first waiting for the one in flight; returns that one's result.
+    fn replace(&mut self, job: EvalJob) -> Option<Finished> {
+        let prev = self.finish();
+        self.job = Some(job);
+        prev
+    }
+
+    /// The result of the job in flight if it has finished.
+    fn poll(&mut self) -> Option<Finished> {
+        if self.job.as_ref().is_some_and(|j| j.handle.is_finished()) {
+            self.finish()
+        } else {
+            None
+        }
+    }
+
+    /// Waits for the job in flight, if any.
+    fn finish(&mut self) -> Option<Finished> {
+        let job = self.job.take()?;
+        match job.handle.join() {
+            Ok(v) => Some((v, job.checkpoint)),
+            Err(_) => {
+                tracing::warn!("the validation thread panicked; skipping that evaluation");
+                None
+            }
+        }
+    }
+
+    /// Writes a finished evaluation to TensorBoard and `validation.csv`, and its checkpoint
+    /// to `best.usgc` if it is the best so far.
+    fn record(
+        &mut self,
+        (v, ckpt): Finished,
+        tb: &mut EventWriter,
+        diag: &mut BTreeMap<String, f64>,
+    ) -> anyhow::Result<()> {
+        let is_best = self.best.is_none_or(|(b, _)| v.win_scripted > b);
+        if is_best {
+            ckpt.save(&self.best_path).map_err(anyhow::Error::msg)?;
+            self.best = Some((v.win_scripted, v.updates));
+        }
+        self.last_updates = Some(v.updates);
+        let u = v.updates;
+        for (k, x) in [
+            ("win_rate_scripted", v.win_scripted),
+            ("win_rate_self", v.win_self),
+            ("team_reward_scripted", v.team_reward_scripted),
+            ("q_pred", v.q_pred),
+            ("q_mc", v.q_mc),
+            ("q_bias", v.q_bias),
+        ] {
+            let tag = format!("eval/{k}");
+            tb.scalar(&tag, u, x as f32)?;
+            diag.insert(tag, x);
+        }
+        writeln!(
+            self.csv,
+            "{},{},{},{},{},{},{},{},{}",
+            u,
+            v.episodes,
+            v.win_scripted,
+            v.win_self,
+            v.team_reward_scripted,
+            v.q_pred,
+            v.q_mc,
+            v.q_bias,
+            u8::from(is_best)
+        )?;
+        self.csv.flush()?;
+        tb.flush()?;
+        tracing::info!(
+            "validation at {u} updates: {:.1}% against the scripted evader, {:.1}% against the current UGVs, Q bias {:.2}",
+            100.0 * v.win_scripted,
+            100.0 * v.win_self,
+            v.q_bias
+        );
+        Ok(())
     }
 }

@@ -214,3 +214,215 @@ fn insertion_across_the_ring_end_keeps_every_step() {
     }
     assert_eq!(seen, (15..25).collect());
 }
+
+/// A four-state chain, observed one-hot, with rewards 1, 2, 3, 4 whatever the action; after
+/// state 3 it either wraps to state 0 or ends (`not_done` = 0). The critic must learn
+/// Q(s_k) = r_k + γ·Q(s_{k+1}) through its target network and the target actor, with
+/// `next_obs` of each step the observation of the next state.
+fn chain_batch(rng: &mut Rng, steps: usize, ends: bool) -> TransitionBatch {
+    let one_hot = |k: usize| {
+        (0..4)
+            .map(|j| if j == k { 1.0 } else { 0.0 })
+            .collect::<Vec<f32>>()
+    };
+    let mut b = TransitionBatch {
+        team: Team::Ugv,
+        actor_id: 0,
+        policy_version: 0,
+        seq: 0,
+        steps: steps as u32,
+        n_agents: 1,
+        obs_dim: 4,
+        act_dim: 1,
+        obs: vec![],
+        act: vec![],
+        reward: vec![],
+        team_reward: vec![],
+        next_obs: vec![],
+        terminal: vec![],
+    };
+    for t in 0..steps {
+        let k = t % 4;
+        b.obs.extend(one_hot(k));
+        b.next_obs.extend(one_hot((k + 1) % 4));
+        b.act.push(rng.symmetric_f32());
+        b.reward.push((k + 1) as f32);
+        b.team_reward.push(0.0);
+        b.terminal.push(ends && k == 3);
+    }
+    b
+}
+
+/// The critic's value of each chain state (mean over a few actions).
+fn chain_q(l: &TeamLearner) -> Vec<f32> {
+    let critic =
+        usg_policy::InferenceMlp::from_bus(&l.critic_config(), &l.critic_tensors(), "pb").unwrap();
+    (0..4)
+        .map(|k| {
+            let mut q = 0.0;
+            for a in [-0.5f32, 0.0, 0.5] {
+                let mut x = vec![0.0f32; 5];
+                x[k] = 1.0;
+                x[4] = a;
+                let mut out = [0.0f32];
+                critic.forward(0, &x, &mut out);
+                q += out[0] / 3.0;
+            }
+            q
+        })
+        .collect()
+}
+
+#[test]
+fn critic_learns_a_known_multi_step_value_through_its_targets() {
+    let gamma = 0.8f32;
+    for ends in [false, true] {
+        // The analytic values: Q_k = r_k + γ Q_{k+1}, with Q_4 = Q_0 (wrap) or 0 (end).
+        let r = [1.0f32, 2.0, 3.0, 4.0];
+        let want: Vec<f32> = if ends {
+            let mut q = [0.0f32; 4];
+            q[3] = r[3];
+            for k in (0..3).rev() {
+                q[k] = r[k] + gamma * q[k + 1];
+            }
+            q.to_vec()
+        } else {
+            let g4 = gamma.powi(4);
+            (0..4)
+                .map(|k| {
+                    (0..4)
+                        .map(|j| gamma.powi(j) * r[(k + j as usize) % 4])
+                        .sum::<f32>()
+                        / (1.0 - g4)
+                })
+                .collect()
+        };
+        let hyper = Hyper {
+            gamma,
+            tau: 0.05,
+            critic_lr: 3e-3,
+            actor_lr: 0.0,
+            ..Hyper::default()
+        };
+        let spec = TeamSpec {
+            algo: "il-ddpg".into(),
+            n: 1,
+            obs_dim: 4,
+            act_dim: 1,
+            critic_input: CriticInput::Local,
+            critic_reward: CriticReward::Own,
+            pd_critic: false,
+        };
+        let mut l = TeamLearner::new(spec, hyper, 5, &Device::flex());
+        let mut rng = Rng::new(2, 3);
+        let mut pool = Replay::new(2048, 1, 4, 1, 4);
+        pool.insert(&chain_batch(&mut rng, 2048, ends)).unwrap();
+        let mut mb = Minibatch::default();
+        for _ in 0..3000 {
+            pool.sample(64, &mut mb);
+            l.update(&mb);
+        }
+        let got = chain_q(&l);
+        for k in 0..4 {
+            assert!(
+                (got[k] - want[k]).abs() < 0.1 * want[k],
+                "ends {ends}: Q(s{k}) = {:.3}, analytic {:.3} (all: {got:?} vs {want:?})",
+                got[k],
+                want[k]
+            );
+        }
+    }
+}
+
+/// Each agent of a stack gets the gradient of its own loss: three identical agents on
+/// identical data report the single agent's gradient norm and take its clipped step.
+#[test]
+fn stacked_agents_are_trained_and_clipped_as_if_alone() {
+    let dev = Device::flex();
+    let hyper = Hyper {
+        max_grad_norm: 0.05,
+        ..Hyper::default()
+    };
+    let spec = |n: usize| TeamSpec {
+        algo: "il-ddpg".into(),
+        n,
+        obs_dim: 3,
+        act_dim: 1,
+        critic_input: CriticInput::Local,
+        critic_reward: CriticReward::Own,
+        pd_critic: false,
+    };
+    let mut one = TeamLearner::new(spec(1), hyper, 8, &dev);
+    let mut three = TeamLearner::new(spec(3), hyper, 9, &dev);
+    // The three-agent stack starts as three copies of the single agent.
+    let (t, steps) = one.state();
+    let tiled: Vec<usg_bus_schema::Tensor> = t
+        .iter()
+        .map(|x| {
+            let mut y = x.clone();
+            y.shape[0] = 3;
+            y.data = x.data.repeat(3);
+            y
+        })
+        .collect();
+    three.load_state(&tiled, &steps).unwrap();
+    let mut rng = Rng::new(5, 5);
+    let mut pool = Replay::new(256, 1, 3, 1, 6);
+    pool.insert(&one_step_batch(1, &[0.4], &mut rng, 256))
+        .unwrap();
+    let mut mb1 = Minibatch::default();
+    pool.sample(32, &mut mb1);
+    let mb3 = Minibatch {
+        batch: 32,
+        obs: mb1.obs.repeat(3),
+        act: mb1.act.repeat(3),
+        reward: mb1.reward.repeat(3),
+        team_reward: mb1.team_reward.clone(),
+        next_obs: mb1.next_obs.repeat(3),
+        not_done: mb1.not_done.clone(),
+    };
+    let s1 = one.update(&mb1);
+    let s3 = three.update(&mb3);
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * a.abs().max(1e-3);
+    assert!(
+        close(s1.critic_grad_norm, s3.critic_grad_norm),
+        "{s1:?} {s3:?}"
+    );
+    assert!(
+        close(s1.actor_grad_norm, s3.actor_grad_norm),
+        "{s1:?} {s3:?}"
+    );
+    // Both clipped (the norms are above 0.05) and stepped alike.
+    assert!(
+        s1.critic_grad_norm > 0.05 && s1.actor_grad_norm > 0.05,
+        "{s1:?}"
+    );
+    let w1 = one.weights(Team::Ugv, 1);
+    let w3 = three.weights(Team::Ugv, 1);
+    for (a, b) in w1.tensors.iter().zip(&w3.tensors) {
+        for (k, x) in b.data.iter().enumerate() {
+            let y = a.data[k % a.data.len()];
+            assert!((x - y).abs() < 1e-5, "{}: {x} vs {y}", a.name);
+        }
+    }
+}
+
+#[test]
+fn presets_and_overrides() {
+    use usg_learner::LearnerConfig;
+    let d = LearnerConfig::from_toml("").unwrap();
+    assert_eq!(d, LearnerConfig::default());
+    let p = LearnerConfig::from_toml("preset = \"paper\"\n[uav]\nactor_lr = 0.002\n").unwrap();
+    assert_eq!(p.replay_capacity, 36_000);
+    assert_eq!(p.uav.gamma, 0.98);
+    assert_eq!(p.uav.critic_lr, 1e-4);
+    assert_eq!(p.uav.actor_lr, 0.002);
+    assert_eq!(p.ugv.actor_lr, 1e-3);
+    assert_eq!((p.uav.alpha1, p.uav.alpha2), (1.0, 1.0));
+    let e = LearnerConfig::from_toml("preset = \"fast\"\n").unwrap_err();
+    assert!(e.contains("`preset`") && e.contains("paper"), "{e}");
+    let e = LearnerConfig::from_toml("[uav]\npolicy_delay = 0\n").unwrap_err();
+    assert!(e.contains("uav.policy_delay"), "{e}");
+    let e = LearnerConfig::from_toml("[uav]\nbogus = 1\n").unwrap_err();
+    assert!(e.contains("bogus"), "{e}");
+}

@@ -118,17 +118,29 @@ impl StackedMlp {
     /// # Shapes
     /// * `x`: `[n, batch, in]` → `[n, batch, out]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let pre = self.forward_pre(x);
+        self.cfg.output.apply(pre)
+    }
+
+    /// The output layer before its activation (the pre-tanh action of an actor).
+    ///
+    /// # Shapes
+    /// * `x`: `[n, batch, in]` → `[n, batch, out]`
+    pub fn forward_pre(&self, x: Tensor<3>) -> Tensor<3> {
         let last = self.layers.len() - 1;
         let mut h = x;
         for (k, (w, b)) in self.layers.iter().enumerate() {
             h = h.matmul(w.clone()) + b.clone();
-            h = if k == last {
-                self.cfg.output.apply(h)
-            } else {
-                self.cfg.hidden.apply(h)
-            };
+            if k != last {
+                h = self.cfg.hidden.apply(h);
+            }
         }
         h
+    }
+
+    /// The output activation of this stack, applied to [`forward_pre`](Self::forward_pre).
+    pub fn activate_output(&self, pre: Tensor<3>) -> Tensor<3> {
+        self.cfg.output.apply(pre)
     }
 
     /// A copy whose parameters are autodiff leaves that keep their gradients.
@@ -182,8 +194,14 @@ impl StackedMlp {
     /// at most `max_norm`; networks of the stack are clipped separately. `max_norm` ≤ 0
     /// leaves them alone.
     pub fn clip_grad_norm(grads: Vec<Tensor<3>>, max_norm: f32) -> Vec<Tensor<3>> {
-        if max_norm <= 0.0 || grads.is_empty() {
-            return grads;
+        Self::clip_grad_norm_measured(grads, max_norm).0
+    }
+
+    /// [`clip_grad_norm`](Self::clip_grad_norm), also returning the mean over the stack's
+    /// networks of each one's gradient norm before clipping (a diagnostic).
+    pub fn clip_grad_norm_measured(grads: Vec<Tensor<3>>, max_norm: f32) -> (Vec<Tensor<3>>, f32) {
+        if grads.is_empty() {
+            return (grads, 0.0);
         }
         // Per network: Σ g² over every parameter, `[n, 1, 1]`.
         let sq = grads
@@ -191,13 +209,18 @@ impl StackedMlp {
             .map(|g| (g.clone() * g.clone()).sum_dim(2).sum_dim(1))
             .reduce(|a, b| a + b)
             .expect("non-empty");
-        let scale = sq
-            .sqrt()
+        let norm = sq.sqrt();
+        let norms = tensor_vec(&norm);
+        let mean = norms.iter().sum::<f32>() / norms.len().max(1) as f32;
+        if max_norm <= 0.0 {
+            return (grads, mean);
+        }
+        let scale = norm
             .add_scalar(1e-6)
             .recip()
             .mul_scalar(max_norm)
             .clamp_max(1.0);
-        grads.into_iter().map(|g| g * scale.clone()).collect()
+        (grads.into_iter().map(|g| g * scale.clone()).collect(), mean)
     }
 
     /// `self ← (1 − τ)·self + τ·online`, on plain tensors, one fused loop per parameter.

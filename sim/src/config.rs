@@ -248,14 +248,14 @@ impl Default for LockConfig {
 impl Default for RewardConfig {
     fn default() -> Self {
         RewardConfig {
-            team_detect: 0.1,
+            team_detect: 0.01,
             team_lock: 1.0,
             team_all_locked: 5.0,
             team_lock_event: 50.0,
-            team_separation: 0.005,
+            team_separation: 0.001,
             member_approach: 0.1,
             member_lock: 1.0,
-            member_separation: 0.05,
+            member_separation: 0.01,
             wall: 0.05,
             ugv_locked: 1.0,
             ugv_detected: 0.1,

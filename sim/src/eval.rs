@@ -98,6 +98,8 @@ pub struct EpisodeOutcome {
     /// Start times of every simultaneous lock event, seconds.
     pub lock_times: Vec<f64>,
     pub team_reward: f64,
+    /// The team and member rewards by term.
+    pub terms: crate::world::RewardTerms,
     pub uav_separation_pair_steps: u64,
     pub ugv_separation_pair_steps: u64,
 }
@@ -129,6 +131,7 @@ pub fn run_episode_with(
         win: world.uav_win(),
         lock_times: world.lock_events().to_vec(),
         team_reward: c.team_reward,
+        terms: c.terms,
         uav_separation_pair_steps: c.uav_separation_pair_steps,
         ugv_separation_pair_steps: c.ugv_separation_pair_steps,
     }
@@ -200,6 +203,9 @@ pub struct EvalSummary {
     pub lock_counts: [u64; 3],
     /// Mean over episodes of the summed team reward.
     pub mean_team_reward: f64,
+    /// Mean over episodes of each reward term (team terms, which add up to the team
+    /// reward, then member terms as the mean over UAVs).
+    pub mean_reward_terms: std::collections::BTreeMap<String, f64>,
     /// Mean over episodes of the UAV pair-steps closer than the separation.
     pub mean_uav_separation_violations: f64,
     /// The same for the UGVs.
@@ -242,6 +248,15 @@ impl EvalSummary {
             lock_times,
             lock_counts,
             mean_team_reward: outcomes.iter().map(|o| o.team_reward).sum::<f64>() / nf,
+            mean_reward_terms: {
+                let mut m = std::collections::BTreeMap::new();
+                for o in outcomes {
+                    for (k, v) in o.terms.named() {
+                        *m.entry(k.to_string()).or_insert(0.0) += v / nf;
+                    }
+                }
+                m
+            },
             mean_uav_separation_violations: outcomes
                 .iter()
                 .map(|o| o.uav_separation_pair_steps as f64)

@@ -74,11 +74,54 @@ pub struct StepInfo {
     pub done: bool,
 }
 
+/// The rewards of an episode so far, split by term (sums over steps; the member terms are
+/// the mean over UAVs). The team terms add up to `EpisodeCounters::team_reward`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RewardTerms {
+    /// Team: `team_detect` × fraction of UGVs detected.
+    pub team_detect: f64,
+    /// Team: `team_lock` × fraction of UGVs locked.
+    pub team_lock: f64,
+    /// Team: `team_all_locked` while every UGV is locked.
+    pub team_all_locked: f64,
+    /// Team: `team_lock_event` at each simultaneous lock event.
+    pub team_lock_event: f64,
+    /// Team: −`team_separation` per UAV pair inside the separation.
+    pub team_separation: f64,
+    /// Member (mean over UAVs): approach shaping.
+    pub member_approach: f64,
+    /// Member: `member_lock` while locking some UGV.
+    pub member_lock: f64,
+    /// Member: −`member_separation`.
+    pub member_separation: f64,
+    /// Member: −`wall`.
+    pub member_wall: f64,
+}
+
+impl RewardTerms {
+    /// `(name, value)` of every term, team terms first.
+    pub fn named(&self) -> [(&'static str, f64); 9] {
+        [
+            ("team_detect", self.team_detect),
+            ("team_lock", self.team_lock),
+            ("team_all_locked", self.team_all_locked),
+            ("team_lock_event", self.team_lock_event),
+            ("team_separation", self.team_separation),
+            ("member_approach", self.member_approach),
+            ("member_lock", self.member_lock),
+            ("member_separation", self.member_separation),
+            ("member_wall", self.member_wall),
+        ]
+    }
+}
+
 /// Per-episode counters, for evaluation.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct EpisodeCounters {
     /// Sum of the team reward over the episode so far.
     pub team_reward: f64,
+    /// The team and member rewards so far, by term.
+    pub terms: RewardTerms,
     /// Sum over steps of the number of UAV pairs closer than the separation.
     pub uav_separation_pair_steps: u64,
     /// The same for UGV pairs.
@@ -515,27 +558,41 @@ impl World {
         }
         self.all_locked_prev = all_locked;
         let violating_pairs = self.uav_pairs_now;
-        let team = r.team_detect * n_det as f64 / ng as f64
-            + r.team_lock * n_locked as f64 / ng as f64
-            + if all_locked { r.team_all_locked } else { 0.0 }
-            + if lock_event { r.team_lock_event } else { 0.0 }
-            - r.team_separation * violating_pairs as f64;
+        let t_detect = r.team_detect * n_det as f64 / ng as f64;
+        let t_lock = r.team_lock * n_locked as f64 / ng as f64;
+        let t_all = if all_locked { r.team_all_locked } else { 0.0 };
+        let t_event = if lock_event { r.team_lock_event } else { 0.0 };
+        let t_sep = -r.team_separation * violating_pairs as f64;
+        let team = t_detect + t_lock + t_all + t_event + t_sep;
+        let terms = &mut self.counters.terms;
+        terms.team_detect += t_detect;
+        terms.team_lock += t_lock;
+        terms.team_all_locked += t_all;
+        terms.team_lock_event += t_event;
+        terms.team_separation += t_sep;
+        let per_uav = 1.0 / nu.max(1) as f64;
 
         let uav_step = self.sc.uav.speed * dt;
         for i in 0..nu {
             let mut m = 0.0;
+            let terms = &mut self.counters.terms;
             if let Some((j, d_prev)) = self.member_track[i] {
                 let d_now = (self.intel[j].last_pos - self.uavs[i].pos).norm();
-                m += r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0);
+                let x = r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0);
+                m += x;
+                terms.member_approach += x * per_uav;
             }
             if (0..ng).any(|j| self.dist[i * ng + j] <= lr) {
                 m += r.member_lock;
+                terms.member_lock += r.member_lock * per_uav;
             }
             if self.uav_sep_violation[i] {
                 m -= r.member_separation;
+                terms.member_separation -= r.member_separation * per_uav;
             }
             if self.uav_wall[i] {
                 m -= r.wall;
+                terms.member_wall -= r.wall * per_uav;
             }
             self.member_reward[i] = m as f32;
         }

@@ -379,6 +379,13 @@ fn print_summary(s: &EvalSummary, sc: &Scenario) {
         }
     }
     println!("  mean team reward    {:.1}", s.mean_team_reward);
+    let terms: Vec<String> = s
+        .mean_reward_terms
+        .iter()
+        .filter(|(_, v)| v.abs() >= 0.05)
+        .map(|(k, v)| format!("{k} {v:.1}"))
+        .collect();
+    println!("  reward by term      {}", terms.join(", "));
     println!(
         "  separation violations per episode (pair-steps)  UAV {:.0}  UGV {:.0}",
         s.mean_uav_separation_violations, s.mean_ugv_separation_violations

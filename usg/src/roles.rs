@@ -144,6 +144,23 @@ fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
         c.lost_batches,
         s.checkpoint.display()
     );
+    if !s.diagnostics.is_empty() {
+        let line: Vec<String> = s
+            .diagnostics
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.4}"))
+            .collect();
+        eprintln!("diagnostics (last values): {}", line.join(", "));
+    }
+    if let Some((w, u)) = s.best {
+        eprintln!(
+            "best validation: {:.1}% against the scripted evader at {u} UAV updates ({})",
+            100.0 * w,
+            s.checkpoint
+                .with_file_name(usg_learner::service::BEST_FILE)
+                .display()
+        );
+    }
     println!("{}", serde_json::to_string(&c)?);
     Ok(())
 }
@@ -176,8 +193,9 @@ pub struct ActorArgs {
     /// Exploration noise: initial standard deviation (action units).
     #[arg(long, default_value_t = 0.3)]
     pub noise: f64,
-    /// Exploration noise: factor per episode.
-    #[arg(long, default_value_t = 0.99)]
+    /// Exploration noise: factor per episode of the whole run (the learner's episode count,
+    /// over all actors).
+    #[arg(long, default_value_t = 0.9987)]
     pub noise_decay: f64,
     /// Fraction of each actor's simulator copies whose UGVs are the scripted evader rather
     /// than the learning UGVs (the opponent mix).

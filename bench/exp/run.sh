@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# One training trial of docs/results.md, resumable: train (or resume) to EPISODES, then test
+# the final checkpoint and best.usgc on the held-out TEST seeds 0…999 against the scripted
+# evader, and the final one against its own final UGVs. Appends one JSON line to
+# runs/exp/trials.jsonl.
+# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS [CONFIG] [USG]
+set -euo pipefail
+NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; SCRIPTED=$6
+CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}
+D=runs/exp/$NAME
+mkdir -p "$D"
+cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
+if [ ! -f "$D/trained" ]; then
+  start=$(date +%s)
+  "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
+    --scripted-ugvs "$SCRIPTED" --out "$D" "${cfg[@]}" > "$D/train.json" 2> "$D/train.log"
+  echo $(( $(date +%s) - start )) >> "$D/train_seconds"
+  touch "$D/trained"
+fi
+"$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
+"$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
+"$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
+python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" <<'PY' >> runs/exp/trials.jsonl
+import json, sys
+d, name, algo, sc, seed, eps, scripted, config = sys.argv[1:]
+j = lambda f: json.load(open(f"{d}/{f}"))
+c = json.load(open(f"{d}/train.json"))
+secs = sum(int(x) for x in open(f"{d}/train_seconds").read().split())
+out = dict(name=name, algo=algo, scenario=sc, seed=int(seed), episodes=int(eps), scripted_ugvs=float(scripted),
+           config=config, train_s=secs, uav_updates=c["uav_updates"])
+for k in ["final-scripted", "best-scripted", "final-self"]:
+    e = j(f"test-{k}.json")
+    out[k] = dict(win=e["win_rate"], ci=e["win_ci"], team_reward=e["mean_team_reward"], lock_times=e["lock_times"],
+                  lock_counts=e["lock_counts"], terms=e["mean_reward_terms"])
+print(json.dumps(out))
+PY
+tail -1 runs/exp/trials.jsonl | python3 -c "import json,sys; t=json.load(sys.stdin); print(t['name'], t['train_s'],'s', t['uav_updates'],'upd', 'final %.1f%% best %.1f%% self %.1f%%' % tuple(100*t[k]['win'] for k in ['final-scripted','best-scripted','final-self']))"
