@@ -1,33 +1,45 @@
 //! Rollout actor: steps several simulator copies with the latest policy weights of both
 //! teams plus Gaussian exploration noise (decaying with the episodes the learner has
-//! counted over every actor, so the schedule does not depend on how many actors and
-//! copies there are), publishes transition
-//! batches and per-episode metrics. A configured fraction of the copies pit the UAVs
-//! against the scripted evader instead of the learning UGVs (the opponent mix).
+//! counted over every actor, so the schedule does not depend on how many actors and copies
+//! there are), publishes transition batches and per-episode metrics. Each copy draws its
+//! UGVs per episode from the opponent mix ([`opponents`]): the scripted evader, a frozen
+//! snapshot from the learner's pool, or the current learning UGVs.
+//!
+//! The parts, each testable without a bus: [`weights::WeightsClient`] (the newest
+//! policies), [`adder::Adder`] (transitions into numbered batches), [`opponents`] (the draw
+//! and the snapshot cache), [`episode_metrics`] (what an episode reports). [`run`] wires
+//! them to Zenoh:
 //!
 //! * On joining it asks the learner's queryable for the current weights, so a late joiner
 //!   starts at once instead of waiting for the next publication; afterwards it follows
 //!   every new version from the weights subscriber.
-//! * It reads the learner's queue fill from `metrics/learner/0` and pauses while it is above
-//!   one quarter (flow control, so that many actors do not flood one learner).
+//! * It reads the learner's queue fill and episode count from `metrics/learner/0`: it
+//!   pauses while the queue is above one quarter full or the learner has been silent for
+//!   [`LEARNER_SILENCE`] (flow control, so that many actors do not flood one learner, nor
+//!   a stalled one), and sets its noise from the count.
 //! * It stops when its shutdown is set, when it has run `max_episodes`, or when the
 //!   learner's status says `stopped`.
 
+pub mod adder;
+pub mod opponents;
+pub mod weights;
+
+use adder::Adder;
 use anyhow::Context;
+use opponents::{Draw, OpponentMix, SnapshotCache};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
-use usg_bus_schema::{
-    self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team, TransitionBatch,
-};
+use usg_bus_schema::{self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team};
 use usg_policy::TeamPolicy;
 use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
 use usg_sim::rng::Rng;
 use usg_sim::world::STREAM_UGV_POLICY;
-use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
+use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM, World};
+use weights::WeightsClient;
 use zenoh::Wait;
 
 /// Exploration noise: `σ_e = max(min_std, std · decay^e)` where e is the number of
@@ -73,10 +85,12 @@ pub struct ActorOptions {
     /// Steps per world in one published batch. Default 50 (a batch of `envs × 50`).
     pub flush_steps: usize,
     pub noise: Noise,
-    /// Fraction of the simulator copies whose UGVs are the scripted evader instead of the
-    /// learning UGVs (the opponent mix; see docs/training.md). Default 0. Their UAV
-    /// transitions are published, their UGV transitions are not.
-    pub scripted_ugvs: f64,
+    /// Who the UAVs play in each copy and episode (see [`opponents`]). Default: the
+    /// current UGVs always. Only the current UGVs' transitions are published for the
+    /// UGVs; the UAVs' are published whoever they played.
+    pub opponents: OpponentMix,
+    /// Pool snapshots held in memory at once. Default 8.
+    pub snapshot_cache: usize,
     /// Stop after this many episodes (None: until stopped).
     pub max_episodes: Option<u64>,
     /// How long to wait for the first weights before giving up.
@@ -93,7 +107,8 @@ impl ActorOptions {
             envs: 4,
             flush_steps: 50,
             noise: Noise::default(),
-            scripted_ugvs: 0.0,
+            opponents: OpponentMix::default(),
+            snapshot_cache: 8,
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
         }
@@ -124,12 +139,120 @@ pub struct ActorSummary {
     pub rejected_weights: u64,
     /// Seconds spent paused by flow control.
     pub paused_s: f64,
+    /// Episodes per opponent drawn: scripted, past snapshot, current.
+    pub opponent_draws: [u64; 3],
+    /// Pool snapshots fetched from the learner, and fetches that failed.
+    pub snapshots_fetched: u64,
+    pub snapshot_failures: u64,
 }
 
-#[derive(Default)]
-struct Latest {
-    uav: Option<Arc<TeamPolicy>>,
-    ugv: Option<Arc<TeamPolicy>>,
+/// An actor pauses when it has not heard the learner's metrics for this long: a learner
+/// that stalls (a long checkpoint, a busy machine) then stalls its actors instead of
+/// overflowing its queue. The learner publishes them every 100 ms at the slowest.
+pub const LEARNER_SILENCE: Duration = Duration::from_millis(400);
+
+/// What the actor hears from the learner besides weights.
+struct LearnerState {
+    /// Queue fill as f64 bits.
+    fill: AtomicU64,
+    /// When the learner's metrics were last heard, in ms since `t0`.
+    heard_ms: AtomicU64,
+    t0: Instant,
+    /// Episodes of the whole run.
+    episodes: AtomicU64,
+    stopped: AtomicBool,
+    /// The UGV pool's snapshot ids.
+    pool: Mutex<Vec<u64>>,
+}
+
+impl LearnerState {
+    fn new() -> LearnerState {
+        LearnerState {
+            fill: AtomicU64::new(0f64.to_bits()),
+            heard_ms: AtomicU64::new(0),
+            t0: Instant::now(),
+            episodes: AtomicU64::new(0),
+            stopped: AtomicBool::new(false),
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+
+    fn heard(&self) {
+        let ms = self.t0.elapsed().as_millis() as u64;
+        self.heard_ms.fetch_max(ms, Ordering::Relaxed);
+    }
+
+    /// Whether to hold back transitions: the learner's queue is over a quarter full, or
+    /// the learner has been silent for [`LEARNER_SILENCE`].
+    fn should_pause(&self) -> bool {
+        let silent = self.t0.elapsed().as_millis() as u64
+            > self.heard_ms.load(Ordering::Relaxed) + LEARNER_SILENCE.as_millis() as u64;
+        silent || f64::from_bits(self.fill.load(Ordering::Relaxed)) > 0.25
+    }
+}
+
+/// Per-episode sums of one copy.
+#[derive(Clone, Default)]
+struct EpStats {
+    team: f64,
+    member: f64,
+    ugv: f64,
+}
+
+/// The metrics one finished episode of one copy reports.
+pub fn episode_metrics(
+    actor: u32,
+    step: u64,
+    w: &World,
+    (team, member, ugv): (f64, f64, f64),
+    noise_std: f64,
+    opponent: Draw,
+    uav_version: u64,
+) -> Metrics {
+    let mut v = BTreeMap::new();
+    v.insert("episode_reward".into(), team);
+    v.insert("member_reward".into(), member);
+    v.insert("ugv_reward".into(), ugv);
+    v.insert("win".into(), if w.uav_win() { 1.0 } else { 0.0 });
+    v.insert("lock_events".into(), w.lock_events().len() as f64);
+    if let Some(t) = w.lock_events().first() {
+        v.insert("first_lock_s".into(), *t);
+    }
+    v.insert("noise_std".into(), noise_std);
+    let scripted = opponent == Draw::Scripted;
+    v.insert("scripted_ugvs".into(), if scripted { 1.0 } else { 0.0 });
+    v.insert("opponent".into(), opponent.code());
+    if let Draw::Past(id) = opponent {
+        v.insert("opponent_id".into(), id as f64);
+    }
+    v.insert("weights_version".into(), uav_version as f64);
+    for (name, x) in w.counters().terms.named() {
+        v.insert(format!("r_{name}"), x);
+    }
+    Metrics {
+        schema_version: SCHEMA_VERSION,
+        role: Role::Actor,
+        id: actor,
+        step,
+        values: v,
+    }
+}
+
+/// The UGVs of one copy for this episode.
+enum Opponent {
+    Scripted(Box<ScriptedEvader>),
+    Past(Arc<TeamPolicy>, u64),
+    Current,
+}
+
+impl Opponent {
+    fn draw(&self) -> Draw {
+        match self {
+            Opponent::Scripted(_) => Draw::Scripted,
+            Opponent::Past(_, id) => Draw::Past(*id),
+            Opponent::Current => Draw::Current,
+        }
+    }
 }
 
 /// Runs one actor on `session` until it is told to stop.
@@ -141,92 +264,16 @@ pub fn run(
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
     let sc = opts.scenario.clone();
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    opts.opponents.validate().map_err(anyhow::Error::msg)?;
     let (nu, ng) = (sc.uav.count, sc.ugv.count);
     let (ou, og) = (sc.uav_obs_dim(), sc.ugv_obs_dim());
     let uav_shape = (nu, ou, UAV_ACT_DIM);
     let ugv_shape = (ng, og, UGV_ACT_DIM);
 
-    let latest: Arc<Mutex<Latest>> = Arc::default();
-    let rejected = Arc::new(AtomicU64::new(0));
-    let accept = {
-        let (latest, rejected) = (latest.clone(), rejected.clone());
-        move |bytes: &[u8]| {
-            let w = match bus::decode_weights(bytes) {
-                Ok(w) => w,
-                Err(e) => {
-                    rejected.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!("dropped a weights message: {e}");
-                    return;
-                }
-            };
-            let shape = match w.team {
-                Team::Uav => uav_shape,
-                Team::Ugv => ugv_shape,
-            };
-            match TeamPolicy::from_weights(&w, shape) {
-                Ok(p) => {
-                    let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
-                    let slot = match w.team {
-                        Team::Uav => &mut l.uav,
-                        Team::Ugv => &mut l.ugv,
-                    };
-                    if slot.as_ref().is_none_or(|old| old.version < p.version) {
-                        *slot = Some(Arc::new(p));
-                    }
-                }
-                Err(e) => {
-                    rejected.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!("weights v{} do not fit this scenario: {e}", w.version);
-                }
-            }
-        }
-    };
-    let weights_sub = {
-        let accept = accept.clone();
-        session
-            .declare_subscriber(keys.all_weights())
-            .callback(move |s| accept(&s.payload().to_bytes()))
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to weights: {e}"))?
-    };
-    let fill_bits = Arc::new(AtomicU64::new(0f64.to_bits()));
-    // Episodes of the whole run, as the learner last counted them (the noise schedule).
-    let run_episodes = Arc::new(AtomicU64::new(0));
-    let learner_stopped = Arc::new(AtomicBool::new(false));
-    let learner_metrics_sub = {
-        let (fill, run_episodes) = (fill_bits.clone(), run_episodes.clone());
-        session
-            .declare_subscriber(keys.metrics(Role::Learner, 0))
-            .callback(move |s| {
-                if let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes()) {
-                    if let Some(f) = m.values.get("queue_fill") {
-                        fill.store(f.to_bits(), Ordering::Relaxed);
-                    }
-                    if let Some(&e) = m.values.get("episodes")
-                        && e.is_finite()
-                        && e >= 0.0
-                    {
-                        run_episodes.fetch_max(e as u64, Ordering::Relaxed);
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to learner metrics: {e}"))?
-    };
-    let learner_status_sub = {
-        let stopped = learner_stopped.clone();
-        session
-            .declare_subscriber(keys.status(Role::Learner, 0))
-            .callback(move |s| {
-                if let Ok(st) = bus::decode_json::<Status>(&s.payload().to_bytes())
-                    && st.state == "stopped"
-                {
-                    stopped.store(true, Ordering::SeqCst);
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to learner status: {e}"))?
-    };
+    // Bus in: weights, the learner's metrics, status and pool.
+    let client = Arc::new(WeightsClient::new(uav_shape, ugv_shape));
+    let learner = Arc::new(LearnerState::new());
+    let subs = subscribe(session, &keys, &client, &learner)?;
     let status = |state: &str, detail: String| {
         let s = Status {
             schema_version: SCHEMA_VERSION,
@@ -242,45 +289,18 @@ pub fn run(
             tracing::warn!("publishing actor status: {e}");
         }
     };
-    let stop_now = || shutdown.is_set() || learner_stopped.load(Ordering::SeqCst);
-
-    // Join: ask for the current weights until both teams' have arrived.
-    status("joining", "waiting for weights".into());
-    let t0 = Instant::now();
+    let stop_now = || shutdown.is_set() || learner.stopped.load(Ordering::SeqCst);
     let mut summary = ActorSummary {
         id: opts.id,
         ..Default::default()
     };
-    let (mut uav_pol, mut ugv_pol) = loop {
-        {
-            let l = latest.lock().unwrap_or_else(|p| p.into_inner());
-            if let (Some(u), Some(g)) = (&l.uav, &l.ugv) {
-                break (u.clone(), g.clone());
-            }
-        }
-        if stop_now() {
-            summary.rejected_weights = rejected.load(Ordering::Relaxed);
-            return Ok(summary);
-        }
-        if t0.elapsed() > opts.join_timeout {
-            anyhow::bail!(
-                "actor {}: no weights from a learner of run `{}` within {:?}",
-                opts.id,
-                opts.run,
-                opts.join_timeout
-            );
-        }
-        let replies = session
-            .get(keys.all_weights())
-            .timeout(Duration::from_millis(500))
-            .wait()
-            .map_err(|e| anyhow::anyhow!("querying weights: {e}"))?;
-        while let Ok(r) = replies.recv() {
-            if let Ok(s) = r.result() {
-                accept(&s.payload().to_bytes());
-            }
-        }
-        std::thread::sleep(Duration::from_millis(50));
+
+    // Join: ask for the current weights until both teams' have arrived.
+    status("joining", "waiting for weights".into());
+    let t0 = Instant::now();
+    let Some((mut uav_pol, mut ugv_pol)) = join(session, &keys, &client, &opts, &stop_now)? else {
+        summary.rejected_weights = client.rejected();
+        return Ok(summary);
     };
     summary.first_version = uav_pol.version;
     summary.versions_seen = 1;
@@ -294,48 +314,48 @@ pub fn run(
 
     let n_env = opts.envs.max(1);
     let mut env = BatchEnv::new(&sc, n_env, seed_base(opts.seed, opts.id));
-    // The opponent mix: the first `round(fraction × envs)` copies play the scripted evader.
-    let n_scripted = (opts.scripted_ugvs.clamp(0.0, 1.0) * n_env as f64).round() as usize;
-    let mut evaders: Vec<Option<ScriptedEvader>> = (0..n_env)
-        .map(|k| {
-            (k < n_scripted).then(|| {
-                let w = &env.worlds()[k];
-                let mut e =
-                    ScriptedEvader::new(w.seed(), STREAM_UGV_POLICY, EvaderParams::default());
-                e.reset(w);
-                e
-            })
-        })
-        .collect();
     let mut rng = Rng::new(seed_base(opts.seed, opts.id), 0xac70);
+    let mut draw_rng = Rng::new(seed_base(opts.seed, opts.id), 0x0bb0);
+    let mut cache = SnapshotCache::new(opts.snapshot_cache);
+    let fetch = |id: u64| -> Result<TeamPolicy, String> {
+        let replies = session
+            .get(keys.pool_weights(Team::Ugv, id))
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| format!("querying the pool: {e}"))?;
+        match replies.recv() {
+            Ok(r) => match r.result() {
+                Ok(s) => client
+                    .decode(&s.payload().to_bytes(), Some(Team::Ugv))
+                    .map(|x| x.1),
+                Err(e) => Err(format!("the learner answered an error: {e:?}")),
+            },
+            Err(_) => Err("no answer within 2 s".into()),
+        }
+    };
     let mut uav_obs = Vec::new();
     let mut ugv_obs = Vec::new();
     let mut uav_act = vec![0.0f32; n_env * nu * UAV_ACT_DIM];
     let mut ugv_act = vec![0.0f32; n_env * ng * UGV_ACT_DIM];
-    let mut seq = 0u64;
-    let mut uav_buf = Buffer::new(Team::Uav, opts.id, nu, ou, UAV_ACT_DIM);
-    let mut ugv_buf = Buffer::new(Team::Ugv, opts.id, ng, og, UGV_ACT_DIM);
+    let mut adder = Adder::new(
+        opts.id,
+        uav_shape,
+        ugv_shape,
+        opts.flush_steps.max(1) * n_env,
+    );
     let mut ep_stats = vec![EpStats::default(); n_env];
-    let flush_at = opts.flush_steps.max(1) * n_env;
-    // Publishes both teams' buffered steps as batch `seq`, counting what was sent.
-    let flush = |uav: &mut Buffer,
-                 ugv: &mut Buffer,
-                 seq: u64,
-                 (uav_version, ugv_version): (u64, u64),
-                 summary: &mut ActorSummary|
+    let publish = |adder: &mut Adder,
+                   versions: (u64, u64),
+                   summary: &mut ActorSummary|
      -> anyhow::Result<()> {
-        for (team, buf, ver) in [(Team::Uav, uav, uav_version), (Team::Ugv, ugv, ugv_version)] {
-            if buf.steps == 0 {
-                continue;
-            }
-            let b = buf.take(seq, ver);
-            match team {
+        for b in adder.take(versions) {
+            match b.team {
                 Team::Uav => summary.sent_uav_steps += b.steps as u64,
                 Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
             }
             session
                 .put(
-                    keys.transitions(team),
+                    keys.transitions(b.team),
                     bus::encode_bulk(&bus::Bulk::Transitions(b)),
                 )
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -346,42 +366,71 @@ pub fn run(
         Ok(())
     };
     'episodes: loop {
-        let sigma = opts.noise.at(run_episodes.load(Ordering::Relaxed)) as f32;
+        let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
+        // Each copy draws whom it plays this episode.
+        let pool = learner
+            .pool
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        let mut opponents: Vec<Opponent> = env
+            .worlds()
+            .iter()
+            .map(
+                |w| match opponents::draw(&opts.opponents, &pool, &mut draw_rng) {
+                    Draw::Scripted => {
+                        let mut e = ScriptedEvader::new(
+                            w.seed(),
+                            STREAM_UGV_POLICY,
+                            EvaderParams::default(),
+                        );
+                        e.reset(w);
+                        Opponent::Scripted(Box::new(e))
+                    }
+                    Draw::Past(id) => match cache.get(id, &fetch) {
+                        Some(p) => Opponent::Past(p, id),
+                        None => Opponent::Current,
+                    },
+                    Draw::Current => Opponent::Current,
+                },
+            )
+            .collect();
+        for o in &opponents {
+            summary.opponent_draws[o.draw().code() as usize] += 1;
+        }
         loop {
             if stop_now() {
                 break 'episodes;
             }
-            // Flow control: wait while the learner's queue is more than a quarter full.
+            // Flow control: wait while the learner's queue is more than a quarter full, or
+            // while the learner is silent.
             let pause = Instant::now();
-            while f64::from_bits(fill_bits.load(Ordering::Relaxed)) > 0.25 && !stop_now() {
+            while learner.should_pause() && !stop_now() {
                 std::thread::sleep(Duration::from_millis(2));
             }
             summary.paused_s += pause.elapsed().as_secs_f64();
             // Follow new weights.
+            let (u, g) = client.latest();
+            if let Some(u) = u
+                && u.version != uav_pol.version
             {
-                let l = latest.lock().unwrap_or_else(|p| p.into_inner());
-                if let Some(u) = &l.uav
-                    && u.version != uav_pol.version
-                {
-                    uav_pol = u.clone();
-                    summary.versions_seen += 1;
-                }
-                if let Some(g) = &l.ugv
-                    && g.version != ugv_pol.version
-                {
-                    ugv_pol = g.clone();
-                }
+                uav_pol = u;
+                summary.versions_seen += 1;
+            }
+            if let Some(g) = g {
+                ugv_pol = g;
             }
             env.gather_uav_obs(&mut uav_obs);
             env.gather_ugv_obs(&mut ugv_obs);
-            for k in 0..n_env {
+            for (k, opp) in opponents.iter_mut().enumerate() {
                 let ua = &mut uav_act[k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM];
                 uav_pol.act(&uav_obs[k * nu * ou..(k + 1) * nu * ou], ua);
                 let ga = &mut ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM];
                 let go = &ugv_obs[k * ng * og..(k + 1) * ng * og];
-                match &mut evaders[k] {
-                    Some(e) => e.act(&env.worlds()[k], go, ga),
-                    None => {
+                match opp {
+                    Opponent::Scripted(e) => e.act(&env.worlds()[k], go, ga),
+                    Opponent::Past(p, _) => p.act(go, ga),
+                    Opponent::Current => {
                         ugv_pol.act(go, ga);
                         for a in ga.iter_mut() {
                             *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
@@ -398,7 +447,7 @@ pub fn run(
                 let info = env.infos()[k];
                 let member = w.member_reward();
                 let ugv_r = w.ugv_reward();
-                uav_buf.push(
+                adder.uav.push(
                     &uav_obs[k * nu * ou..(k + 1) * nu * ou],
                     &uav_act[k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM],
                     member,
@@ -406,8 +455,8 @@ pub fn run(
                     w.uav_obs(),
                 );
                 let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
-                if evaders[k].is_none() {
-                    ugv_buf.push(
+                if matches!(opponents[k], Opponent::Current) {
+                    adder.ugv.push(
                         &ugv_obs[k * ng * og..(k + 1) * ng * og],
                         &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
                         ugv_r,
@@ -420,10 +469,8 @@ pub fn run(
                 e.member += member.iter().map(|&x| x as f64).sum::<f64>() / nu.max(1) as f64;
                 e.ugv += ugv_mean as f64;
             }
-            if uav_buf.steps >= flush_at {
-                let versions = (uav_pol.version, ugv_pol.version);
-                flush(&mut uav_buf, &mut ugv_buf, seq, versions, &mut summary)?;
-                seq += 1;
+            if adder.due() {
+                publish(&mut adder, (uav_pol.version, ugv_pol.version), &mut summary)?;
             }
             if env.worlds().iter().any(|w| w.done()) {
                 break;
@@ -435,29 +482,15 @@ pub fn run(
                 continue;
             }
             let e = std::mem::take(&mut ep_stats[k]);
-            let mut v = BTreeMap::new();
-            v.insert("episode_reward".into(), e.team);
-            v.insert("member_reward".into(), e.member);
-            v.insert("ugv_reward".into(), e.ugv);
-            v.insert("win".into(), if w.uav_win() { 1.0 } else { 0.0 });
-            v.insert("lock_events".into(), w.lock_events().len() as f64);
-            if let Some(t) = w.lock_events().first() {
-                v.insert("first_lock_s".into(), *t);
-            }
-            v.insert("noise_std".into(), sigma as f64);
-            let scripted = evaders[k].is_some();
-            v.insert("scripted_ugvs".into(), if scripted { 1.0 } else { 0.0 });
-            v.insert("weights_version".into(), uav_pol.version as f64);
-            for (name, x) in w.counters().terms.named() {
-                v.insert(format!("r_{name}"), x);
-            }
-            let m = Metrics {
-                schema_version: SCHEMA_VERSION,
-                role: Role::Actor,
-                id: opts.id,
-                step: summary.env_steps,
-                values: v,
-            };
+            let m = episode_metrics(
+                opts.id,
+                summary.env_steps,
+                w,
+                (e.team, e.member, e.ugv),
+                sigma as f64,
+                opponents[k].draw(),
+                uav_pol.version,
+            );
             session
                 .put(keys.metrics(Role::Actor, opts.id), bus::encode_json(&m))
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -466,93 +499,178 @@ pub fn run(
             summary.episodes += 1;
         }
         env.reset_done();
-        for (e, w) in evaders.iter_mut().zip(env.worlds()) {
-            if let Some(e) = e {
-                *e = ScriptedEvader::new(w.seed(), STREAM_UGV_POLICY, EvaderParams::default());
-                e.reset(w);
-            }
-        }
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }
     }
     // Whatever is buffered goes out before leaving.
-    if uav_buf.steps > 0 && !learner_stopped.load(Ordering::SeqCst) {
-        let versions = (uav_pol.version, ugv_pol.version);
-        flush(&mut uav_buf, &mut ugv_buf, seq, versions, &mut summary)
+    if !adder.is_empty() && !learner.stopped.load(Ordering::SeqCst) {
+        publish(&mut adder, (uav_pol.version, ugv_pol.version), &mut summary)
             .context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
-    summary.rejected_weights = rejected.load(Ordering::Relaxed);
+    summary.rejected_weights = client.rejected();
+    summary.snapshots_fetched = cache.fetched;
+    summary.snapshot_failures = cache.failed;
     status(
         "stopped",
         serde_json::to_string(&summary).unwrap_or_default(),
     );
-    drop((weights_sub, learner_metrics_sub, learner_status_sub));
+    drop(subs);
     Ok(summary)
 }
 
-#[derive(Clone, Default)]
-struct EpStats {
-    team: f64,
-    member: f64,
-    ugv: f64,
+/// The subscriptions an actor holds while it runs.
+type Subscribers = Vec<zenoh::pubsub::Subscriber<()>>;
+
+fn subscribe(
+    session: &zenoh::Session,
+    keys: &Keys,
+    client: &Arc<WeightsClient>,
+    learner: &Arc<LearnerState>,
+) -> anyhow::Result<Subscribers> {
+    let mut subs = Vec::new();
+    let c = client.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.all_weights())
+            .callback(move |s| {
+                if let Err(e) = c.accept(&s.payload().to_bytes()) {
+                    tracing::warn!("dropped a weights message: {e}");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to weights: {e}"))?,
+    );
+    let l = learner.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.metrics(Role::Learner, 0))
+            .callback(move |s| {
+                if let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes()) {
+                    l.heard();
+                    if let Some(f) = m.values.get("queue_fill") {
+                        l.fill.store(f.to_bits(), Ordering::Relaxed);
+                    }
+                    if let Some(&e) = m.values.get("episodes")
+                        && e.is_finite()
+                        && e >= 0.0
+                    {
+                        l.episodes.fetch_max(e as u64, Ordering::Relaxed);
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to learner metrics: {e}"))?,
+    );
+    let l = learner.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.status(Role::Learner, 0))
+            .callback(move |s| {
+                if let Ok(st) = bus::decode_json::<Status>(&s.payload().to_bytes())
+                    && st.state == "stopped"
+                {
+                    l.stopped.store(true, Ordering::SeqCst);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to learner status: {e}"))?,
+    );
+    let l = learner.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.pool(Team::Ugv))
+            .callback(
+                move |s| match bus::decode_json::<bus::Pool>(&s.payload().to_bytes()) {
+                    Ok(p) if p.team == Team::Ugv => {
+                        *l.pool.lock().unwrap_or_else(|p| p.into_inner()) = p.ids;
+                    }
+                    Ok(_) => tracing::warn!("dropped a pool message of the other team"),
+                    Err(e) => tracing::warn!("dropped a pool message: {e}"),
+                },
+            )
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to the opponent pool: {e}"))?,
+    );
+    Ok(subs)
 }
 
-/// Transitions of one team waiting to be published.
-struct Buffer {
-    batch: TransitionBatch,
-    steps: usize,
-}
-
-impl Buffer {
-    fn new(team: Team, actor_id: u32, n: usize, obs_dim: usize, act_dim: usize) -> Buffer {
-        Buffer {
-            batch: TransitionBatch {
-                team,
-                actor_id,
-                policy_version: 0,
-                seq: 0,
-                steps: 0,
-                n_agents: n as u16,
-                obs_dim: obs_dim as u16,
-                act_dim: act_dim as u16,
-                obs: Vec::new(),
-                act: Vec::new(),
-                reward: Vec::new(),
-                team_reward: Vec::new(),
-                next_obs: Vec::new(),
-                terminal: Vec::new(),
-            },
-            steps: 0,
+/// Asks for the current weights until both teams' have arrived; `None` if told to stop
+/// first.
+fn join(
+    session: &zenoh::Session,
+    keys: &Keys,
+    client: &WeightsClient,
+    opts: &ActorOptions,
+    stop_now: &dyn Fn() -> bool,
+) -> anyhow::Result<Option<(Arc<TeamPolicy>, Arc<TeamPolicy>)>> {
+    let t0 = Instant::now();
+    loop {
+        if let (Some(u), Some(g)) = client.latest() {
+            return Ok(Some((u, g)));
         }
+        if stop_now() {
+            return Ok(None);
+        }
+        if t0.elapsed() > opts.join_timeout {
+            anyhow::bail!(
+                "actor {}: no weights from a learner of run `{}` within {:?}",
+                opts.id,
+                opts.run,
+                opts.join_timeout
+            );
+        }
+        let replies = session
+            .get(keys.all_weights())
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("querying weights: {e}"))?;
+        while let Ok(r) = replies.recv() {
+            if let Ok(s) = r.result()
+                && let Err(e) = client.accept(&s.payload().to_bytes())
+            {
+                tracing::warn!("dropped a weights reply: {e}");
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn noise_follows_the_run_not_the_actor() {
+        let n = Noise::default();
+        assert_eq!(n.at(0), 0.3);
+        assert!((n.at(533) - 0.15).abs() < 0.01, "{}", n.at(533));
+        assert_eq!(n.at(100_000), 0.05);
     }
 
-    fn push(&mut self, obs: &[f32], act: &[f32], reward: &[f32], team: f32, next_obs: &[f32]) {
-        let b = &mut self.batch;
-        b.obs.extend_from_slice(obs);
-        b.act.extend_from_slice(act);
-        b.reward.extend_from_slice(reward);
-        b.team_reward.push(team);
-        b.next_obs.extend_from_slice(next_obs);
-        // Episodes end only at the time limit: never terminal.
-        b.terminal.push(false);
-        self.steps += 1;
-    }
-
-    fn take(&mut self, seq: u64, version: u64) -> TransitionBatch {
-        let empty = Buffer::new(
-            self.batch.team,
-            self.batch.actor_id,
-            self.batch.n_agents as usize,
-            self.batch.obs_dim as usize,
-            self.batch.act_dim as usize,
-        );
-        let mut b = std::mem::replace(&mut self.batch, empty.batch);
-        b.steps = self.steps as u32;
-        b.seq = seq;
-        b.policy_version = version;
-        self.steps = 0;
-        b
+    #[test]
+    fn an_episode_reports_its_opponent_and_reward_terms() {
+        let sc = Scenario::default();
+        let mut w = World::new(&sc, 3);
+        let ua = vec![0.0f32; sc.uav.count * UAV_ACT_DIM];
+        let ga = vec![0.0f32; sc.ugv.count * UGV_ACT_DIM];
+        let mut team = 0.0;
+        while !w.done() {
+            team += w.step(&ua, &ga).team_reward as f64;
+        }
+        let m = episode_metrics(2, 1800, &w, (team, 0.0, 0.0), 0.2, Draw::Past(40), 9);
+        assert_eq!(m.values["opponent"], 1.0);
+        assert_eq!(m.values["opponent_id"], 40.0);
+        assert_eq!(m.values["scripted_ugvs"], 0.0);
+        let terms: f64 = m
+            .values
+            .iter()
+            .filter(|(k, _)| k.starts_with("r_team_"))
+            .map(|(_, v)| v)
+            .sum();
+        assert!((terms - team).abs() < 1e-3, "{terms} vs {team}");
+        let back: Metrics = bus::decode_json(&bus::encode_json(&m)).unwrap();
+        assert_eq!(back, m);
     }
 }

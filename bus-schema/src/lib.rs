@@ -155,6 +155,19 @@ impl Keys {
     pub fn intentions(&self) -> String {
         format!("{}/intentions", self.root)
     }
+    /// The opponent pool of one team: which frozen snapshots it holds (JSON, [`Pool`]).
+    pub fn pool(&self, team: Team) -> String {
+        format!("{}/pool/{}", self.root, team.as_str())
+    }
+    /// One snapshot of the pool, answered on request by the learner's queryable (binary
+    /// [`Weights`], whose version is the snapshot's id).
+    pub fn pool_weights(&self, team: Team, id: u64) -> String {
+        format!("{}/pool/{}/{id}", self.root, team.as_str())
+    }
+    /// Every snapshot of one team's pool, for the learner's queryable.
+    pub fn all_pool_weights(&self, team: Team) -> String {
+        format!("{}/pool/{}/*", self.root, team.as_str())
+    }
 }
 
 /// A batch of transitions of one team from one actor. Arrays are flat and step-major:
@@ -446,6 +459,19 @@ pub struct Intention {
     pub priority: Option<u32>,
 }
 
+/// The frozen past policies of one team that actors may draw as opponents (league /
+/// fictitious self-play). Each id is the weights version the snapshot was taken at; its
+/// weights are answered on `Keys::pool_weights(team, id)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Pool {
+    pub schema_version: u16,
+    pub team: Team,
+    /// Snapshot ids, oldest first.
+    pub ids: Vec<u64>,
+    /// The team's gradient updates when each was taken.
+    pub updates: Vec<u64>,
+}
+
 /// A JSON message type. Each has a `schema_version` field, which [`decode_json`] checks
 /// before anything else.
 pub trait JsonMessage: Serialize + DeserializeOwned {}
@@ -453,6 +479,7 @@ impl JsonMessage for Metrics {}
 impl JsonMessage for Status {}
 impl JsonMessage for SituationReport {}
 impl JsonMessage for Intention {}
+impl JsonMessage for Pool {}
 
 pub fn encode_json<T: JsonMessage>(msg: &T) -> Vec<u8> {
     serde_json::to_vec(msg).expect("serialising plain data to JSON cannot fail")

@@ -13,7 +13,8 @@ use usg_bus_schema as bus;
 const MAGIC: [u8; 4] = *b"USGc";
 /// Version of the checkpoint layout.
 /// 2: tensors hold their floats as little-endian byte strings (schema version 2).
-pub const CHECKPOINT_VERSION: u16 = 2;
+/// 3: the UGVs' opponent pool.
+pub const CHECKPOINT_VERSION: u16 = 3;
 /// The checkpoint's file name inside a run folder.
 pub const FILE_NAME: &str = "checkpoint.usgc";
 
@@ -79,6 +80,8 @@ pub struct Checkpoint {
     pub counters: Counters,
     pub uav: TeamState,
     pub ugv: TeamState,
+    /// The frozen UGV snapshots actors may draw as opponents.
+    pub ugv_pool: crate::pool::OpponentPool,
 }
 
 /// The checkpoint file a POLICY argument means: the file itself, or `DIR/checkpoint.usgc`

@@ -5,7 +5,9 @@
 //!
 //! * [`maddpg`] — the algorithm, one team at a time (read it like the paper's box);
 //! * [`replay`] — the replay pool;
-//! * [`service`] — the process around them: bus, rate limiter, publication, checkpoints;
+//! * [`service`] — the process around them: the loop, the rate limiter, publication,
+//!   checkpoints; its parts [`inlet`] (the bus callbacks and queue), [`episode_log`],
+//!   [`pool`] (the UGVs' opponent pool) and [`validate`];
 //! * [`checkpoint`] — the checkpoint file;
 //! * [`tensorboard`] — event files;
 //! * [`validate`] — evaluation during training on validation seeds, and the critic's Q
@@ -14,7 +16,10 @@
 //! The volition share buffer pool (VSBP) of ACS-ACL arrives with that method.
 
 pub mod checkpoint;
+pub mod episode_log;
+pub mod inlet;
 pub mod maddpg;
+pub mod pool;
 pub mod replay;
 pub mod service;
 pub mod tensorboard;
@@ -145,6 +150,11 @@ pub struct LearnerConfig {
     /// First validation seed. Default 500,000 (training seeds start at 10⁹, the test seeds
     /// of docs/results.md are 0–999).
     pub eval_seed: u64,
+    /// Freeze a snapshot of the UGVs into the opponent pool every this many UGV updates
+    /// (0: no pool). Actors draw from it with `--past-ugvs`. Default 5,000.
+    pub pool_every: u64,
+    /// Snapshots the pool keeps, the oldest leaving first. Default 20.
+    pub pool_size: usize,
     /// Hyper-parameters of the UAV learner.
     pub uav: Hyper,
     /// Hyper-parameters of the UGV learner.
@@ -167,6 +177,8 @@ impl Default for LearnerConfig {
             eval_every: 5_000,
             eval_episodes: 100,
             eval_seed: 500_000,
+            pool_every: 5_000,
+            pool_size: 20,
             uav: Hyper::default(),
             ugv: Hyper::default(),
         }
@@ -259,6 +271,8 @@ impl LearnerConfig {
         range("queue_batches", self.queue_batches as f64, 1.0, 65_536.0)?;
         range("eval_every", self.eval_every as f64, 0.0, 1e12)?;
         range("eval_episodes", self.eval_episodes as f64, 1.0, 1e6)?;
+        range("pool_every", self.pool_every as f64, 0.0, 1e12)?;
+        range("pool_size", self.pool_size as f64, 1.0, 10_000.0)?;
         Self::preset(&self.preset)?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;

@@ -10,9 +10,10 @@
 //!    loss `−(α1·Q_PB + α2·Q_PD)` (eq. 10; plain MADDPG is α1 = 1, no PD);
 //! 4. soft update of every target network with τ.
 //!
-//! Optional levers from TD3 / MATD3, all off in the paper preset: target-policy smoothing
-//! (`target_noise`), delayed actor and target updates (`policy_delay`), and an L2 penalty
-//! on the actor's pre-tanh output (`action_l2`) against tanh saturation.
+//! Optional levers from TD3 / MATD3, all off in the paper preset: clipped double Q-learning
+//! (`twin_critics`), target-policy smoothing (`target_noise`), delayed actor and target
+//! updates (`policy_delay`), and an L2 penalty on the actor's pre-tanh output (`action_l2`)
+//! against tanh saturation.
 //!
 //! | setting | critic input | critic reward | PD-Critic |
 //! |---|---|---|---|
@@ -94,6 +95,10 @@ pub struct Hyper {
     /// L2 penalty on the actors' pre-tanh output, per agent: keeps actions off the flat
     /// ends of tanh. Default 0 (off).
     pub action_l2: f32,
+    /// Clipped double Q-learning (TD3 / MATD3): a second critic of each kind, trained on
+    /// the same targets, and the target value the smaller of the two; the actor follows the
+    /// first. Costs a second critic regression per update. Default false.
+    pub twin_critics: bool,
 }
 
 impl Default for Hyper {
@@ -110,6 +115,7 @@ impl Default for Hyper {
             target_noise_clip: 0.5,
             policy_delay: 1,
             action_l2: 0.0,
+            twin_critics: false,
         }
     }
 }
@@ -130,6 +136,7 @@ impl Hyper {
             target_noise_clip: 0.5,
             policy_delay: 1,
             action_l2: 0.0,
+            twin_critics: false,
         }
     }
 }
@@ -194,16 +201,44 @@ struct Critic {
     q: StackedMlp,
     target: StackedMlp,
     opt: Adam,
+    /// The second critic of clipped double Q-learning (TD3), if on.
+    twin: Option<Box<Critic>>,
 }
 
 impl Critic {
-    fn new(cfg: MlpConfig, seed: u64, lr: f32, device: &Device) -> Critic {
+    fn new(cfg: MlpConfig, seed: u64, lr: f32, device: &Device, twin: bool) -> Critic {
         let q = cfg.init(seed, device);
         Critic {
             target: q.clone(),
             opt: Adam::new(lr, &q.params()),
+            twin: twin.then(|| Box::new(Critic::new(cfg, seed ^ 0x7717, lr, device, false))),
             q,
         }
+    }
+
+    /// The target value `Q'(x)`: with a twin, the smaller of the two targets.
+    fn target_value(&self, x: Tensor<3>) -> Tensor<3> {
+        let q = self.target.forward(x.clone());
+        match &self.twin {
+            Some(t) => q.min_pair(t.target.forward(x)),
+            None => q,
+        }
+    }
+
+    fn soft_update(&mut self, tau: f32) {
+        self.target.soft_update(&self.q, tau);
+        if let Some(t) = &mut self.twin {
+            t.target.soft_update(&t.q, tau);
+        }
+    }
+
+    /// The critic and its twin with their checkpoint names: `name`, `{name}2`.
+    fn heads(&self, name: &str) -> Vec<(String, &Critic)> {
+        let mut v = vec![(name.to_string(), self)];
+        if let Some(t) = &self.twin {
+            v.push((format!("{name}2"), t.as_ref()));
+        }
+        v
     }
 }
 
@@ -235,11 +270,13 @@ impl TeamLearner {
             CriticInput::Joint => n * (o + a),
             CriticInput::Local => o + a,
         };
+        let twin = hyper.twin_critics;
         let pb = Critic::new(
             pb_critic_config(n, pb_in),
             seed ^ 0x9b,
             hyper.critic_lr,
             device,
+            twin,
         );
         let pd = spec.pd_critic.then(|| {
             Critic::new(
@@ -247,6 +284,7 @@ impl TeamLearner {
                 seed ^ 0xd7,
                 hyper.critic_lr,
                 device,
+                twin,
             )
         });
         let own_slot = (spec.critic_input == CriticInput::Joint).then(|| {
@@ -328,7 +366,7 @@ impl TeamLearner {
             CriticReward::Own => own_r.clone(),
         };
         let next_in = self.critic_input(next_obs.clone(), next_act.clone());
-        let target_q = r + self.pb.target.forward(next_in).mul_scalar(gamma) * not_done.clone();
+        let target_q = r + self.pb.target_value(next_in).mul_scalar(gamma) * not_done.clone();
         let x = self.critic_input(obs.clone(), act.clone());
         let clip = h.max_grad_norm;
         // 2b. PD-Critic on (o_i, a_i) and the member reward. The two regressions are
@@ -343,7 +381,7 @@ impl TeamLearner {
             || fit(pb, x.clone(), target_q, clip),
             || match pd_job {
                 Some((pd, x, next_in, own_r, not_done)) => {
-                    let target_q = own_r + pd.target.forward(next_in).mul_scalar(gamma) * not_done;
+                    let target_q = own_r + pd.target_value(next_in).mul_scalar(gamma) * not_done;
                     fit(pd, x, target_q, clip)
                 }
                 None => Fit::default(),
@@ -409,9 +447,9 @@ impl TeamLearner {
         // 4. Soft updates.
         let tau = h.tau;
         self.actor_target.soft_update(&self.actor, tau);
-        self.pb.target.soft_update(&self.pb.q, tau);
+        self.pb.soft_update(tau);
         if let Some(pd) = &mut self.pd {
-            pd.target.soft_update(&pd.q, tau);
+            pd.soft_update(tau);
         }
         stats
     }
@@ -444,9 +482,9 @@ impl TeamLearner {
         t.extend(self.actor_target.to_bus("actor_target"));
         t.extend(self.actor_opt.to_bus("actor_opt"));
         let mut steps = vec![self.actor_opt.t];
-        for (name, c) in [("pb", Some(&self.pb)), ("pd", self.pd.as_ref())] {
-            if let Some(c) = c {
-                t.extend(c.q.to_bus(name));
+        for (kind, c) in [("pb", Some(&self.pb)), ("pd", self.pd.as_ref())] {
+            for (name, c) in c.map(|c| c.heads(kind)).unwrap_or_default() {
+                t.extend(c.q.to_bus(&name));
                 t.extend(c.target.to_bus(&format!("{name}_target")));
                 t.extend(c.opt.to_bus(&format!("{name}_opt")));
                 steps.push(c.opt.t);
@@ -467,13 +505,18 @@ impl TeamLearner {
         self.actor_opt.load_bus(t, "actor_opt")?;
         let mut k = 0;
         self.actor_opt.t = steps.first().copied().unwrap_or(0);
-        for (name, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {
-            if let Some(c) = c {
+        for (kind, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {
+            let Some(c) = c else { continue };
+            let mut head = Some(c);
+            let mut name = kind.to_string();
+            while let Some(c) = head {
                 k += 1;
-                load(&mut c.q, name)?;
+                load(&mut c.q, &name)?;
                 load(&mut c.target, &format!("{name}_target"))?;
                 c.opt.load_bus(t, &format!("{name}_opt"))?;
                 c.opt.t = steps.get(k).copied().unwrap_or(0);
+                head = c.twin.as_deref_mut();
+                name = format!("{kind}2");
             }
         }
         Ok(())
@@ -491,9 +534,13 @@ struct Fit {
     grad_norm: f32,
 }
 
-/// One regression step of a critic stack onto `target` (a constant). The loss is the sum
-/// over agents of each agent's batch-mean squared error.
+/// One regression step of a critic stack (and of its twin) onto `target` (a constant).
+/// The loss is the sum over agents of each agent's batch-mean squared error; what is
+/// reported is the first critic's.
 fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
+    if let Some(t) = &mut c.twin {
+        fit(t, x.clone(), target.clone(), clip);
+    }
     let n = c.q.cfg.n as f32;
     let tracked = c.q.tracked();
     let q = tracked.forward(x.autodiff());

@@ -1,30 +1,32 @@
-//! The learner process: bus in, training, bus out.
+//! The learner process: bus in, training, bus out. The parts:
 //!
-//! * Transition batches arrive in a Zenoh subscriber callback, are decoded and validated
-//!   there, and go into a bounded queue (`queue_batches`). A full queue drops the batch;
-//!   a message that fails to decode is rejected; gaps in an actor's sequence numbers are
-//!   counted as lost. All three are counters in the metrics, never silent.
-//! * The training loop holds `updates_per_step`: it takes a batch from the queue only
-//!   when the updates owed for what it already inserted are done. It publishes its queue
-//!   fill on `metrics/learner/0`; actors pause while it is above a quarter (the flow control
-//!   that Reverb's rate limiter gets by blocking inserts).
-//! * Weights go out every `publish_every` UAV updates, and a queryable on `weights/*`
-//!   answers a late joiner with the latest ones at once.
-//! * Metrics go to TensorBoard (`OUT/tb`) and the bus; checkpoints to
-//!   `OUT/checkpoint.usgc`, every `checkpoint_every` updates and on exit.
+//! * [`Inlet`](crate::inlet::Inlet) — the subscriber callbacks: transition batches are
+//!   decoded and validated there and go into a bounded queue (`queue_batches`); drops,
+//!   rejections and gaps are counted, never silent.
+//! * [`Learners`] — both teams' learners and replay pools, and the rate limiter: the loop
+//!   takes a batch from the queue only when the updates owed for what it already inserted
+//!   (`updates_per_step`) are done. It publishes its queue fill on `metrics/learner/0`;
+//!   actors pause while it is above a quarter (the flow control that Reverb's rate limiter
+//!   gets by blocking inserts).
+//! * [`Outlet`] — weights every `publish_every` UAV updates, and queryables that answer a
+//!   late joiner with the latest weights and an actor with a pool snapshot it drew.
+//! * [`OpponentPool`] — frozen UGV snapshots every `pool_every` UGV updates.
+//! * [`EpisodeLog`] and [`Evals`] — `episodes.csv`, validation, `best.usgc`; metrics go to
+//!   TensorBoard (`OUT/tb`) and the bus; checkpoints to `OUT/checkpoint.usgc`, every
+//!   `checkpoint_every` updates and on exit.
 
 use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
+use crate::episode_log::EpisodeLog;
+use crate::inlet::Inlet;
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
+use crate::pool::OpponentPool;
 use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
-use crate::validate::{Candidate, Validation, validate};
+use crate::validate::{EvalJob, Evals};
 use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
-use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
@@ -34,28 +36,8 @@ use usg_bus_schema::{
 use usg_sim::Scenario;
 use zenoh::Wait;
 
-/// The columns of `OUT/episodes.csv` after `episode` (an empty cell: not reached).
-pub const EPISODE_COLUMNS: &[&str] = &[
-    "actor",
-    "weights_version",
-    "episode_reward",
-    "member_reward",
-    "ugv_reward",
-    "win",
-    "lock_events",
-    "first_lock_s",
-    "scripted_ugvs",
-    "noise_std",
-    "r_team_detect",
-    "r_team_lock",
-    "r_team_all_locked",
-    "r_team_lock_event",
-    "r_team_separation",
-    "r_member_approach",
-    "r_member_lock",
-    "r_member_separation",
-    "r_member_wall",
-];
+pub use crate::episode_log::EPISODE_COLUMNS;
+pub use crate::validate::{BEST_FILE, VALIDATION_COLUMNS};
 
 /// What the learner process is told to do.
 #[derive(Debug, Clone)]
@@ -69,23 +51,6 @@ pub struct LearnerOptions {
     pub episodes: Option<u64>,
     pub config: LearnerConfig,
 }
-
-/// The columns of `OUT/validation.csv`, one line per evaluation during training.
-pub const VALIDATION_COLUMNS: &[&str] = &[
-    "uav_updates",
-    "episodes",
-    "win_scripted",
-    "win_self",
-    "team_reward_scripted",
-    "q_pred",
-    "q_mc",
-    "q_bias",
-    "best",
-];
-
-/// The file of the checkpoint with the best validation win rate against the scripted
-/// evader.
-pub const BEST_FILE: &str = "best.usgc";
 
 /// What a finished run comes to.
 #[derive(Debug, Clone)]
@@ -101,20 +66,336 @@ pub struct LearnerSummary {
     pub best: Option<(f64, u64)>,
 }
 
-/// Counters the subscriber callbacks update.
-#[derive(Default)]
-struct BusCounters {
-    dropped_batches: AtomicU64,
-    dropped_steps: AtomicU64,
-    rejected: AtomicU64,
-    rejected_metrics: AtomicU64,
-    lost_batches: AtomicU64,
-    /// The last sequence number seen from each actor and team.
-    last_seq: Mutex<HashMap<(u32, Team), u64>>,
-}
-
 /// Progress as the learner sees it, for a progress bar.
 pub type Progress = Box<dyn Fn(&Counters) + Send>;
+
+/// Both teams' learners, their replay pools, the UGVs' opponent pool and the counters.
+pub struct Learners {
+    pub uav: TeamLearner,
+    pub ugv: TeamLearner,
+    pub uav_replay: Replay,
+    pub ugv_replay: Replay,
+    pub pool: OpponentPool,
+    pub counters: Counters,
+    mb_uav: Minibatch,
+    mb_ugv: Minibatch,
+}
+
+/// What one step of the loop's learning did.
+#[derive(Default)]
+pub struct Stepped {
+    pub uav: Option<UpdateStats>,
+    pub ugv: Option<UpdateStats>,
+}
+
+impl Learners {
+    /// Fresh learners for `opts`, or the ones of `OUT/checkpoint.usgc` if it exists (which
+    /// must be of the same algorithm and scenario shapes). Returns whether it resumed.
+    pub fn restore_or_new(opts: &LearnerOptions) -> anyhow::Result<(Learners, bool)> {
+        let cfg = &opts.config;
+        let device = burn::tensor::Device::flex();
+        let sc = &opts.scenario;
+        let uav_spec = uav_spec(opts.algo, sc);
+        let ugv_spec = ugv_spec(sc);
+        let mut uav = TeamLearner::new(uav_spec.clone(), cfg.uav, opts.seed, &device);
+        let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
+        let mut pool = OpponentPool::new(Team::Ugv, cfg.pool_every, cfg.pool_size);
+        let ckpt_path = opts.out.join(FILE_NAME);
+        let mut counters = Counters::default();
+        let resumed = ckpt_path.exists();
+        if resumed {
+            let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
+            if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
+                bail!(
+                    "{} was written by a `{}` learner on scenario `{}`; this one is `{}` on `{}`: use another --out",
+                    ckpt_path.display(),
+                    c.algo,
+                    c.scenario,
+                    opts.algo,
+                    sc.name
+                );
+            }
+            uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
+                .context("restoring the UAV learner")?;
+            ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+                .context("restoring the UGV learner")?;
+            counters = c.counters;
+            uav.updates = counters.uav_updates;
+            ugv.updates = counters.ugv_updates;
+            pool.members = c.ugv_pool.members;
+            while pool.members.len() > pool.capacity {
+                pool.members.pop_front();
+            }
+            tracing::info!(
+                "resumed from {} at {} updates, weights version {}, {} episodes, {} pool snapshots",
+                ckpt_path.display(),
+                counters.uav_updates,
+                counters.version,
+                counters.episodes,
+                pool.members.len()
+            );
+        } else {
+            counters.version = 1;
+        }
+        let replay = |spec: &crate::maddpg::TeamSpec, seed: u64| {
+            Replay::new(
+                cfg.replay_capacity,
+                spec.n,
+                spec.obs_dim,
+                spec.act_dim,
+                seed,
+            )
+        };
+        let uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
+        let ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
+        let l = Learners {
+            uav,
+            ugv,
+            uav_replay,
+            ugv_replay,
+            pool,
+            counters,
+            mb_uav: Minibatch::default(),
+            mb_ugv: Minibatch::default(),
+        };
+        Ok((l, resumed))
+    }
+
+    /// Whether `team` is owed an update by the rate limiter.
+    fn owed(&self, cfg: &LearnerConfig, team: Team) -> bool {
+        let c = &self.counters;
+        let (steps, updates, replay) = match team {
+            Team::Uav => (c.uav_steps, c.uav_updates, &self.uav_replay),
+            Team::Ugv => (c.ugv_steps, c.ugv_updates, &self.ugv_replay),
+        };
+        replay.len() >= cfg.warmup_steps && ((steps as f64 * cfg.updates_per_step) as u64) > updates
+    }
+
+    /// One update of each team that is owed one. The two teams' updates are independent:
+    /// when both are owed they run on two threads (each is deterministic, so the result is
+    /// the sequential one).
+    pub fn step(&mut self, cfg: &LearnerConfig) -> Stepped {
+        let (u, g) = (self.owed(cfg, Team::Uav), self.owed(cfg, Team::Ugv));
+        if u {
+            self.uav_replay.sample(cfg.batch, &mut self.mb_uav);
+        }
+        if g {
+            self.ugv_replay.sample(cfg.batch, &mut self.mb_ugv);
+        }
+        let (uav, ugv) = (&mut self.uav, &mut self.ugv);
+        let (mb_u, mb_g) = (&self.mb_uav, &self.mb_ugv);
+        let s = match (u, g) {
+            (true, true) => {
+                let (a, b) = rayon::join(|| uav.update(mb_u), || ugv.update(mb_g));
+                Stepped {
+                    uav: Some(a),
+                    ugv: Some(b),
+                }
+            }
+            (true, false) => Stepped {
+                uav: Some(uav.update(mb_u)),
+                ugv: None,
+            },
+            (false, true) => Stepped {
+                uav: None,
+                ugv: Some(ugv.update(mb_g)),
+            },
+            (false, false) => Stepped::default(),
+        };
+        if s.uav.is_some() {
+            self.counters.uav_updates += 1;
+        }
+        if s.ugv.is_some() {
+            self.counters.ugv_updates += 1;
+        }
+        s
+    }
+
+    /// Inserts a batch into its team's replay pool.
+    pub fn insert(&mut self, b: &TransitionBatch) {
+        let pool = match b.team {
+            Team::Uav => &mut self.uav_replay,
+            Team::Ugv => &mut self.ugv_replay,
+        };
+        let c = &mut self.counters;
+        match pool.insert_decoded(b) {
+            Ok(n) => {
+                c.batches += 1;
+                match b.team {
+                    Team::Uav => c.uav_steps += n as u64,
+                    Team::Ugv => c.ugv_steps += n as u64,
+                }
+            }
+            Err(e) => {
+                c.rejected += 1;
+                tracing::warn!("rejected a batch from actor {}: {e}", b.actor_id);
+            }
+        }
+    }
+
+    /// Everything a checkpoint holds.
+    pub fn checkpoint(&self, opts: &LearnerOptions) -> Checkpoint {
+        let team = |l: &TeamLearner| {
+            let (tensors, opt_steps) = l.state();
+            TeamState {
+                spec: l.spec.clone(),
+                tensors,
+                opt_steps,
+            }
+        };
+        Checkpoint {
+            algo: opts.algo.name().into(),
+            scenario: opts.scenario.name.clone(),
+            seed: opts.seed,
+            counters: self.counters.clone(),
+            uav: team(&self.uav),
+            ugv: team(&self.ugv),
+            ugv_pool: self.pool.clone(),
+        }
+    }
+}
+
+/// A key → message map served by a queryable: a query gets every held message whose key
+/// it matches.
+type Served = Arc<Mutex<BTreeMap<String, Vec<u8>>>>;
+
+/// What the learner sends: publications, and the queryables that answer joiners.
+pub struct Outlet<'a> {
+    session: &'a zenoh::Session,
+    keys: Keys,
+    weights: Served,
+    snapshots: Served,
+    _queryables: Vec<zenoh::query::Queryable<()>>,
+}
+
+impl<'a> Outlet<'a> {
+    pub fn declare(session: &'a zenoh::Session, keys: &Keys) -> anyhow::Result<Outlet<'a>> {
+        let weights: Served = Arc::default();
+        let snapshots: Served = Arc::default();
+        let mut q = Vec::new();
+        for (key, served, what) in [
+            (keys.all_weights(), &weights, "weights"),
+            (
+                keys.all_pool_weights(Team::Ugv),
+                &snapshots,
+                "pool snapshots",
+            ),
+        ] {
+            let served = served.clone();
+            q.push(
+                session
+                    .declare_queryable(key)
+                    .callback(move |query| {
+                        let held = served.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                        for (key, bytes) in held {
+                            let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key) else {
+                                continue;
+                            };
+                            if query.key_expr().intersects(&ke)
+                                && let Err(e) = query.reply(ke, bytes).wait()
+                            {
+                                tracing::warn!("answering a query: {e}");
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("declaring the {what} queryable: {e}"))?,
+            );
+        }
+        Ok(Outlet {
+            session,
+            keys: keys.clone(),
+            weights,
+            snapshots,
+            _queryables: q,
+        })
+    }
+
+    fn put(&self, key: String, bytes: Vec<u8>) {
+        if let Err(e) = self
+            .session
+            .put(&key, bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+        {
+            tracing::warn!("publishing on {key}: {e}");
+        }
+    }
+
+    /// Publishes both teams' actors as weights `version`, and serves them to joiners.
+    pub fn weights(&self, l: &Learners, version: u64) {
+        for (team, tl) in [(Team::Uav, &l.uav), (Team::Ugv, &l.ugv)] {
+            let bytes = bus::encode_bulk(&bus::Bulk::Weights(tl.weights(team, version)));
+            let key = self.keys.weights(team);
+            self.weights
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(key.clone(), bytes.clone());
+            self.put(key, bytes);
+        }
+    }
+
+    /// Serves exactly the pool's snapshots, and publishes its membership.
+    pub fn pool(&self, pool: &OpponentPool) {
+        {
+            let mut s = self.snapshots.lock().unwrap_or_else(|p| p.into_inner());
+            s.retain(|k, _| {
+                k.rsplit('/')
+                    .next()
+                    .and_then(|id| id.parse().ok())
+                    .is_some_and(|id| pool.get(id).is_some())
+            });
+            for m in &pool.members {
+                s.entry(self.keys.pool_weights(pool.team, m.updates))
+                    .or_insert_with(|| bus::encode_bulk(&bus::Bulk::Weights(m.weights.clone())));
+            }
+        }
+        self.put(self.keys.pool(pool.team), bus::encode_json(&pool.message()));
+    }
+
+    pub fn metrics(&self, m: &Metrics) {
+        self.put(self.keys.metrics(Role::Learner, 0), bus::encode_json(m));
+    }
+
+    pub fn status(&self, state: &str, detail: String) {
+        let s = Status {
+            schema_version: SCHEMA_VERSION,
+            role: Role::Learner,
+            id: 0,
+            state: state.into(),
+            detail,
+        };
+        self.put(self.keys.status(Role::Learner, 0), bus::encode_json(&s));
+    }
+}
+
+/// The inlet's subscriptions: both teams' transitions and the actors' episode reports.
+fn subscribe(
+    session: &zenoh::Session,
+    keys: &Keys,
+    inlet: &Arc<Inlet>,
+) -> anyhow::Result<Vec<zenoh::pubsub::Subscriber<()>>> {
+    let mut subs = Vec::new();
+    for team in [Team::Uav, Team::Ugv] {
+        let inlet = inlet.clone();
+        subs.push(
+            session
+                .declare_subscriber(keys.transitions(team))
+                .callback(move |s| inlet.on_transitions(team, &s.payload().to_bytes()))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?,
+        );
+    }
+    let inlet = inlet.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.role_metrics(Role::Actor))
+            .callback(move |s| inlet.on_actor_metrics(&s.payload().to_bytes()))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to actor metrics: {e}"))?,
+    );
+    Ok(subs)
+}
 
 /// Runs the learner on `session` until `shutdown` is set or the episode budget is met.
 pub fn run(
@@ -126,265 +407,91 @@ pub fn run(
     let cfg = opts.config.clone();
     cfg.validate().map_err(anyhow::Error::msg)?;
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
-    let device = burn::tensor::Device::flex();
-    let sc = &opts.scenario;
-    let uav_spec = uav_spec(opts.algo, sc);
-    let ugv_spec = ugv_spec(sc);
-    let mut uav = TeamLearner::new(uav_spec.clone(), cfg.uav, opts.seed, &device);
-    let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
+    let (mut l, resumed) = Learners::restore_or_new(&opts)?;
     let ckpt_path = opts.out.join(FILE_NAME);
-    let mut counters = Counters::default();
-    let mut resumed = false;
-    if ckpt_path.exists() {
-        let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
-        if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
-            bail!(
-                "{} was written by a `{}` learner on scenario `{}`; this one is `{}` on `{}`: use another --out",
-                ckpt_path.display(),
-                c.algo,
-                c.scenario,
-                opts.algo,
-                sc.name
-            );
-        }
-        uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
-            .context("restoring the UAV learner")?;
-        ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
-            .context("restoring the UGV learner")?;
-        counters = c.counters;
-        uav.updates = counters.uav_updates;
-        ugv.updates = counters.ugv_updates;
-        resumed = true;
-        tracing::info!(
-            "resumed from {} at {} updates, weights version {}, {} episodes",
-            ckpt_path.display(),
-            counters.uav_updates,
-            counters.version,
-            counters.episodes
-        );
-    }
-    let mut uav_pool = Replay::new(
-        cfg.replay_capacity,
-        uav_spec.n,
-        uav_spec.obs_dim,
-        uav_spec.act_dim,
-        opts.seed ^ counters.uav_updates,
-    );
-    let mut ugv_pool = Replay::new(
-        cfg.replay_capacity,
-        ugv_spec.n,
-        ugv_spec.obs_dim,
-        ugv_spec.act_dim,
-        opts.seed ^ 0xa5 ^ counters.ugv_updates,
-    );
     let mut tb =
         EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
-    // One line per episode the actors report, for `usg curves` (appended on resume).
-    let csv_path = opts.out.join("episodes.csv");
-    let fresh_csv = !csv_path.exists();
-    let mut csv = std::io::BufWriter::new(
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&csv_path)
-            .with_context(|| format!("opening {}", csv_path.display()))?,
-    );
-    if fresh_csv {
-        writeln!(csv, "episode,{}", EPISODE_COLUMNS.join(","))?;
-    }
-
-    // Bus in: transitions.
-    let bus_counters = Arc::new(BusCounters::default());
-    let (tx, rx) = std::sync::mpsc::sync_channel::<TransitionBatch>(cfg.queue_batches);
-    let queued = Arc::new(AtomicU64::new(0));
-    let mut subs = Vec::new();
-    for team in [Team::Uav, Team::Ugv] {
-        let (tx, bc, queued) = (tx.clone(), bus_counters.clone(), queued.clone());
-        let sub = session
-            .declare_subscriber(keys.transitions(team))
-            .callback(move |sample| {
-                on_transitions(team, &sample.payload().to_bytes(), &tx, &bc, &queued)
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?;
-        subs.push(sub);
-    }
-    drop(tx);
-    // Bus in: per-episode metrics of the actors.
-    let episodes: Arc<Mutex<Vec<Metrics>>> = Arc::default();
-    let metrics_sub = {
-        let (episodes, bc) = (episodes.clone(), bus_counters.clone());
-        session
-            .declare_subscriber(keys.role_metrics(Role::Actor))
-            .callback(move |sample| {
-                match bus::decode_json::<Metrics>(&sample.payload().to_bytes()) {
-                    Ok(m) if m.values.contains_key("episode_reward") => {
-                        let mut q = episodes.lock().unwrap_or_else(|p| p.into_inner());
-                        if q.len() < 65_536 {
-                            q.push(m);
-                        } else {
-                            bc.rejected_metrics.fetch_add(1, Ordering::Relaxed);
-                        }
-                    }
-                    Ok(_) => {}
-                    Err(e) => {
-                        bc.rejected_metrics.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!("dropped an actor metrics message: {e}");
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to actor metrics: {e}"))?
-    };
-
-    // Bus out: weights (published and answered to queries), metrics, status.
-    let latest: Arc<Mutex<HashMap<String, Vec<u8>>>> = Arc::default();
-    let queryable = {
-        let latest = latest.clone();
-        session
-            .declare_queryable(keys.all_weights())
-            .callback(move |query| {
-                let held = latest.lock().unwrap_or_else(|p| p.into_inner()).clone();
-                for (key, bytes) in held {
-                    let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key.clone()) else {
-                        continue;
-                    };
-                    if query.key_expr().intersects(&ke)
-                        && let Err(e) = query.reply(ke, bytes).wait()
-                    {
-                        tracing::warn!("answering a weights query: {e}");
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("declaring the weights queryable: {e}"))?
-    };
-    let publish = |key: String, bytes: Vec<u8>| {
-        if let Err(e) = session
-            .put(&key, bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-        {
-            tracing::warn!("publishing on {key}: {e}");
-        }
-    };
-    let publish_weights = |uav: &TeamLearner, ugv: &TeamLearner, version: u64| {
-        for (team, l) in [(Team::Uav, uav), (Team::Ugv, ugv)] {
-            let bytes = bus::encode_bulk(&bus::Bulk::Weights(l.weights(team, version)));
-            let key = keys.weights(team);
-            latest
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .insert(key.clone(), bytes.clone());
-            publish(key, bytes);
-        }
-    };
-    let status = |state: &str, detail: String| {
-        let s = Status {
-            schema_version: SCHEMA_VERSION,
-            role: Role::Learner,
-            id: 0,
-            state: state.into(),
-            detail,
-        };
-        publish(keys.status(Role::Learner, 0), bus::encode_json(&s));
-    };
-
-    if !resumed {
-        counters.version = 1;
-    }
-    publish_weights(&uav, &ugv, counters.version);
-    status(
+    let mut log = EpisodeLog::open(&opts.out.join("episodes.csv"))?;
+    let mut evals = Evals::open(&opts.out)?;
+    let (inlet, rx) = Inlet::new(cfg.queue_batches);
+    let subs = subscribe(session, &keys, &inlet)?;
+    let out = Outlet::declare(session, &keys)?;
+    out.weights(&l, l.counters.version);
+    out.pool(&l.pool);
+    out.status(
         "running",
         format!(
             "{} vs {} on `{}`, weights v{}",
-            opts.algo, ugv_spec.algo, sc.name, counters.version
+            opts.algo, l.ugv.spec.algo, opts.scenario.name, l.counters.version
         ),
     );
+    let save = |l: &mut Learners, path: &std::path::Path| -> anyhow::Result<()> {
+        inlet.sync(&mut l.counters);
+        l.checkpoint(&opts).save(path).map_err(anyhow::Error::msg)
+    };
+    let eval_job = |l: &mut Learners| -> anyhow::Result<EvalJob> {
+        inlet.sync(&mut l.counters);
+        EvalJob::start(
+            &opts.scenario,
+            (cfg.eval_episodes, cfg.eval_seed),
+            &l.counters,
+            &l.uav,
+            &l.ugv,
+            l.checkpoint(&opts),
+        )
+    };
 
-    let mut mb = Minibatch::default();
-    let mut mb_ugv = Minibatch::default();
     let mut last_bus_metrics = Instant::now() - Duration::from_secs(1);
     let mut last_tb_bus = last_bus_metrics;
     let mut published_fill = 0.0f64;
-    let mut stats_acc = [Acc::default(), Acc::default()];
+    let mut acc = [Acc::default(), Acc::default()];
     let mut diagnostics = BTreeMap::new();
-    let mut evals = Evals::open(&opts.out)?;
     let started = Instant::now();
-    let steps_at_start = counters.uav_steps;
-    let owed = |steps: u64, updates: u64, pool: &Replay| -> bool {
-        pool.len() >= cfg.warmup_steps && ((steps as f64 * cfg.updates_per_step) as u64) > updates
-    };
-    let goal = opts.episodes;
+    let steps_at_start = l.counters.uav_steps;
     loop {
-        if shutdown.is_set() {
+        if shutdown.is_set() || opts.episodes.is_some_and(|n| l.counters.episodes >= n) {
             break;
         }
-        if let Some(n) = goal
-            && counters.episodes >= n
-        {
-            break;
-        }
-        let uav_owed = owed(counters.uav_steps, counters.uav_updates, &uav_pool);
-        let ugv_owed = owed(counters.ugv_steps, counters.ugv_updates, &ugv_pool);
-        // The two teams' updates are independent: when both are owed they run on two
-        // threads (each is deterministic, so the result is the sequential one).
-        if uav_owed {
-            uav_pool.sample(cfg.batch, &mut mb);
-        }
-        if ugv_owed {
-            ugv_pool.sample(cfg.batch, &mut mb_ugv);
-        }
-        let (uav_stats, ugv_stats) = match (uav_owed, ugv_owed) {
-            (true, true) => {
-                let (a, b) = rayon::join(|| uav.update(&mb), || ugv.update(&mb_ugv));
-                (Some(a), Some(b))
+        let s = l.step(&cfg);
+        if let Some(s) = &s.ugv {
+            acc[1].add(s, l.ugv_replay.last_sample_age(), false);
+            if l.pool.due(l.counters.ugv_updates) {
+                let w = l.ugv.weights(Team::Ugv, 0);
+                l.pool.add(l.counters.ugv_updates, w);
+                out.pool(&l.pool);
             }
-            (true, false) => (Some(uav.update(&mb)), None),
-            (false, true) => (None, Some(ugv.update(&mb_ugv))),
-            (false, false) => (None, None),
-        };
-        if let Some(s) = ugv_stats {
-            stats_acc[1].add(&s, ugv_pool.last_sample_age(), false);
-            counters.ugv_updates += 1;
         }
-        if let Some(s) = uav_stats {
-            stats_acc[0].add(&s, uav_pool.last_sample_age(), uav_spec.pd_critic);
-            counters.uav_updates += 1;
-            let u = counters.uav_updates;
+        if let Some(s) = &s.uav {
+            acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
+            let u = l.counters.uav_updates;
             if u % cfg.publish_every == 0 {
-                counters.version += 1;
-                publish_weights(&uav, &ugv, counters.version);
+                l.counters.version += 1;
+                out.weights(&l, l.counters.version);
             }
             if u % cfg.metrics_every == 0 {
                 for (k, name) in [(0, "uav"), (1, "ugv")] {
-                    for (key, v) in stats_acc[k].take() {
+                    for (key, v) in acc[k].take() {
                         let tag = format!("{name}/{key}");
                         tb.scalar(&tag, u, v as f32)?;
                         diagnostics.insert(tag, v);
                     }
                 }
                 let secs = started.elapsed().as_secs_f64().max(1e-9);
-                tb.scalar(
-                    "throughput/env_steps_per_s",
-                    u,
-                    ((counters.uav_steps - steps_at_start) as f64 / secs) as f32,
-                )?;
+                let rate = (l.counters.uav_steps - steps_at_start) as f64 / secs;
+                tb.scalar("throughput/env_steps_per_s", u, rate as f32)?;
+                tb.scalar("pool/ugv_snapshots", u, l.pool.members.len() as f32)?;
                 tb.flush()?;
             }
             if cfg.snapshot_every > 0 && u % cfg.snapshot_every == 0 {
-                sync_bus_counters(&mut counters, &bus_counters);
                 let snap = opts.out.join("snapshots").join(format!("ckpt-{u:08}.usgc"));
-                save(&snap, &opts, &counters, &uav, &ugv)?;
+                save(&mut l, &snap)?;
             }
             if u % cfg.checkpoint_every == 0 {
-                csv.flush()?;
-                sync_bus_counters(&mut counters, &bus_counters);
-                save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
+                log.flush()?;
+                save(&mut l, &ckpt_path)?;
             }
             if cfg.eval_every > 0 && u % cfg.eval_every == 0 {
-                sync_bus_counters(&mut counters, &bus_counters);
-                let job = EvalJob::start(&opts, &counters, &uav, &ugv)?;
+                let job = eval_job(&mut l)?;
                 if let Some(v) = evals.replace(job) {
                     evals.record(v, &mut tb, &mut diagnostics)?;
                 }
@@ -393,41 +500,26 @@ pub fn run(
         if let Some(v) = evals.poll() {
             evals.record(v, &mut tb, &mut diagnostics)?;
         }
-        if !uav_owed && !ugv_owed {
+        if s.uav.is_none() && s.ugv.is_none() {
             // Nothing owed: take the next batch (waiting a little if there is none).
             match rx.recv_timeout(Duration::from_millis(20)) {
                 Ok(b) => {
-                    queued.fetch_sub(1, Ordering::Relaxed);
-                    insert(&b, &mut counters, &mut uav_pool, &mut ugv_pool);
+                    inlet.took();
+                    l.insert(&b);
                 }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
                 Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
             }
         }
-        // Episodes the actors finished.
-        let done: Vec<Metrics> =
-            std::mem::take(&mut *episodes.lock().unwrap_or_else(|p| p.into_inner()));
-        for m in done {
-            counters.episodes += 1;
-            for (k, v) in &m.values {
-                tb.scalar(&format!("episode/{k}"), counters.episodes, *v as f32)?;
-            }
-            let mut line = counters.episodes.to_string();
-            for c in EPISODE_COLUMNS {
-                line.push(',');
-                if *c == "actor" {
-                    line.push_str(&m.id.to_string());
-                } else if let Some(v) = m.values.get(*c) {
-                    line.push_str(&v.to_string());
-                }
-            }
-            writeln!(csv, "{line}")?;
+        for m in inlet.take_episodes() {
+            l.counters.episodes += 1;
+            log.record(&mut tb, l.counters.episodes, &m)?;
         }
         // Metrics on the bus every 100 ms, every 5 ms while the queue is filling (the
-        // actors' flow control reads `queue_fill` from them).
-        let fill = queued.load(Ordering::Relaxed) as f64 / cfg.queue_batches as f64;
-        // Fast while either the queue or the fill last published is high, so that actors
-        // paused on an old high value hear promptly that it has drained.
+        // actors' flow control reads `queue_fill` from them), fast while either the queue or
+        // the fill last published is high, so that paused actors hear promptly that it has
+        // drained.
+        let fill = inlet.fill();
         let every = if fill > 0.2 || published_fill > 0.2 {
             5
         } else {
@@ -435,146 +527,66 @@ pub fn run(
         };
         if last_bus_metrics.elapsed() >= Duration::from_millis(every) {
             last_bus_metrics = Instant::now();
-            sync_bus_counters(&mut counters, &bus_counters);
-            let m = learner_metrics(&counters, fill, started, steps_at_start);
-            publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
+            inlet.sync(&mut l.counters);
+            let m = learner_metrics(&l.counters, fill, started, steps_at_start);
+            out.metrics(&m);
             published_fill = fill;
-            // The bus counters go to TensorBoard once a second.
+            // The bus counters, the pool and the draws go to TensorBoard once a second.
             if last_tb_bus.elapsed() >= Duration::from_secs(1) {
                 last_tb_bus = Instant::now();
+                let u = l.counters.uav_updates;
                 for (k, v) in &m.values {
                     if let Some(name) = k.strip_prefix("bus_") {
-                        tb.scalar(&format!("bus/{name}"), counters.uav_updates, *v as f32)?;
+                        tb.scalar(&format!("bus/{name}"), u, *v as f32)?;
                     }
                 }
+                for (k, n) in ["scripted", "past", "current"].iter().zip(log.draws) {
+                    tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
+                }
+                out.pool(&l.pool);
             }
             if let Some(p) = &progress {
-                p(&counters);
+                p(&l.counters);
             }
         }
     }
 
     // Final checkpoint, a last validation, and a last word on the bus.
-    csv.flush()?;
-    sync_bus_counters(&mut counters, &bus_counters);
-    save(&ckpt_path, &opts, &counters, &uav, &ugv)?;
+    log.flush()?;
+    save(&mut l, &ckpt_path)?;
     if let Some(v) = evals.finish() {
         evals.record(v, &mut tb, &mut diagnostics)?;
     }
-    if cfg.eval_every > 0
-        && counters.uav_updates > 0
-        && evals.last_updates != Some(counters.uav_updates)
-    {
-        let job = EvalJob::start(&opts, &counters, &uav, &ugv)?;
+    let u = l.counters.uav_updates;
+    if cfg.eval_every > 0 && u > 0 && evals.last_updates != Some(u) {
+        let job = eval_job(&mut l)?;
         evals.replace(job);
         if let Some(v) = evals.finish() {
             evals.record(v, &mut tb, &mut diagnostics)?;
         }
     }
     tb.flush()?;
-    let m = learner_metrics(&counters, 0.0, started, steps_at_start);
-    publish(keys.metrics(Role::Learner, 0), bus::encode_json(&m));
-    status(
+    out.metrics(&learner_metrics(&l.counters, 0.0, started, steps_at_start));
+    out.status(
         "stopped",
         format!(
             "{} updates, {} episodes, checkpoint {}",
-            counters.uav_updates,
-            counters.episodes,
+            u,
+            l.counters.episodes,
             ckpt_path.display()
         ),
     );
     if let Some(p) = &progress {
-        p(&counters);
+        p(&l.counters);
     }
-    drop((subs, metrics_sub, queryable));
+    drop(subs);
     Ok(LearnerSummary {
-        counters,
+        counters: l.counters,
         resumed,
         checkpoint: ckpt_path,
         diagnostics,
         best: evals.best,
     })
-}
-
-fn on_transitions(
-    team: Team,
-    bytes: &[u8],
-    tx: &SyncSender<TransitionBatch>,
-    bc: &BusCounters,
-    queued: &AtomicU64,
-) {
-    match bus::decode_transitions(bytes) {
-        Ok(b) if b.team == team => {
-            let steps = b.steps as u64;
-            {
-                let mut seen = bc.last_seq.lock().unwrap_or_else(|p| p.into_inner());
-                let key = (b.actor_id, b.team);
-                if let Some(&prev) = seen.get(&key)
-                    && b.seq > prev + 1
-                {
-                    bc.lost_batches
-                        .fetch_add(b.seq - prev - 1, Ordering::Relaxed);
-                }
-                let last = seen.entry(key).or_insert(b.seq);
-                *last = (*last).max(b.seq);
-            }
-            queued.fetch_add(1, Ordering::Relaxed);
-            match tx.try_send(b) {
-                Ok(()) => {}
-                Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
-                    queued.fetch_sub(1, Ordering::Relaxed);
-                    bc.dropped_batches.fetch_add(1, Ordering::Relaxed);
-                    bc.dropped_steps.fetch_add(steps, Ordering::Relaxed);
-                }
-            }
-        }
-        Ok(b) => {
-            bc.rejected.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(
-                "rejected a {} batch on the {} transitions key",
-                b.team.as_str(),
-                team.as_str()
-            );
-        }
-        Err(e) => {
-            bc.rejected.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(
-                "rejected a message on the {} transitions key: {e}",
-                team.as_str()
-            );
-        }
-    }
-}
-
-fn insert(b: &TransitionBatch, c: &mut Counters, uav_pool: &mut Replay, ugv_pool: &mut Replay) {
-    let pool = match b.team {
-        Team::Uav => uav_pool,
-        Team::Ugv => ugv_pool,
-    };
-    match pool.insert_decoded(b) {
-        Ok(n) => {
-            c.batches += 1;
-            match b.team {
-                Team::Uav => c.uav_steps += n as u64,
-                Team::Ugv => c.ugv_steps += n as u64,
-            }
-        }
-        Err(e) => {
-            c.rejected += 1;
-            tracing::warn!("rejected a batch from actor {}: {e}", b.actor_id);
-        }
-    }
-}
-
-fn sync_bus_counters(c: &mut Counters, bc: &BusCounters) {
-    // The bus counters count from this process's start; add what they gained since the
-    // last sync.
-    let take = |a: &AtomicU64| a.swap(0, Ordering::Relaxed);
-    c.dropped_batches += take(&bc.dropped_batches);
-    c.dropped_steps += take(&bc.dropped_steps);
-    c.rejected += take(&bc.rejected);
-    c.rejected_metrics += take(&bc.rejected_metrics);
-    c.lost_batches += take(&bc.lost_batches);
 }
 
 fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Metrics {
@@ -604,42 +616,6 @@ fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Me
         id: 0,
         step: c.uav_updates,
         values: v,
-    }
-}
-
-fn save(
-    path: &std::path::Path,
-    opts: &LearnerOptions,
-    counters: &Counters,
-    uav: &TeamLearner,
-    ugv: &TeamLearner,
-) -> anyhow::Result<()> {
-    checkpoint(opts, counters, uav, ugv)
-        .save(path)
-        .map_err(anyhow::Error::msg)
-}
-
-fn checkpoint(
-    opts: &LearnerOptions,
-    counters: &Counters,
-    uav: &TeamLearner,
-    ugv: &TeamLearner,
-) -> Checkpoint {
-    let team = |l: &TeamLearner| {
-        let (tensors, opt_steps) = l.state();
-        TeamState {
-            spec: l.spec.clone(),
-            tensors,
-            opt_steps,
-        }
-    };
-    Checkpoint {
-        algo: opts.algo.name().into(),
-        scenario: opts.scenario.name.clone(),
-        seed: opts.seed,
-        counters: counters.clone(),
-        uav: team(uav),
-        ugv: team(ugv),
     }
 }
 
@@ -677,184 +653,5 @@ impl Acc {
             .into_iter()
             .map(|(k, (sum, n))| (k, sum / n.max(1) as f64))
             .collect()
-    }
-}
-
-/// One evaluation on its own thread, and the checkpoint it would become as `best.usgc`.
-struct EvalJob {
-    handle: std::thread::JoinHandle<Validation>,
-    checkpoint: Box<Checkpoint>,
-}
-
-impl EvalJob {
-    fn start(
-        opts: &LearnerOptions,
-        counters: &Counters,
-        uav: &TeamLearner,
-        ugv: &TeamLearner,
-    ) -> anyhow::Result<EvalJob> {
-        let policy = |l: &TeamLearner, team: Team| {
-            let s = &l.spec;
-            usg_policy::TeamPolicy::from_weights(
-                &l.weights(team, counters.version),
-                (s.n, s.obs_dim, s.act_dim),
-            )
-            .map(Arc::new)
-            .map_err(|e| anyhow::anyhow!("building the {} policy to validate: {e}", team.as_str()))
-        };
-        let critic =
-            usg_policy::InferenceMlp::from_bus(&uav.critic_config(), &uav.critic_tensors(), "pb")
-                .map_err(|e| anyhow::anyhow!("copying the critic to validate: {e}"))?;
-        let cand = Candidate {
-            updates: counters.uav_updates,
-            uav: policy(uav, Team::Uav)?,
-            ugv: policy(ugv, Team::Ugv)?,
-            critic,
-            spec: uav.spec.clone(),
-            gamma: uav.hyper.gamma,
-        };
-        let (sc, n, seed) = (
-            opts.scenario.clone(),
-            opts.config.eval_episodes,
-            opts.config.eval_seed,
-        );
-        let handle = std::thread::Builder::new()
-            .name("usg-validate".into())
-            .spawn(move || validate(&sc, &cand, n, seed))
-            .context("starting the validation thread")?;
-        Ok(EvalJob {
-            handle,
-            checkpoint: Box::new(checkpoint(opts, counters, uav, ugv)),
-        })
-    }
-}
-
-/// A finished evaluation and the checkpoint of the weights it played.
-type Finished = (Validation, Box<Checkpoint>);
-
-/// The evaluations of a run: the one in flight, `validation.csv`, and the best so far.
-struct Evals {
-    job: Option<EvalJob>,
-    csv: std::io::BufWriter<std::fs::File>,
-    best_path: PathBuf,
-    best: Option<(f64, u64)>,
-    last_updates: Option<u64>,
-}
-
-impl Evals {
-    fn open(out: &std::path::Path) -> anyhow::Result<Evals> {
-        let path = out.join("validation.csv");
-        // On resume, the best so far is the best line of the existing file.
-        let mut best: Option<(f64, u64)> = None;
-        if let Ok(text) = std::fs::read_to_string(&path) {
-            for line in text.lines().skip(1) {
-                let cells: Vec<&str> = line.split(',').collect();
-                if let (Some(Ok(u)), Some(Ok(w))) = (
-                    cells.first().map(|c| c.parse::<u64>()),
-                    cells.get(2).map(|c| c.parse::<f64>()),
-                ) && best.is_none_or(|(b, _)| w > b)
-                {
-                    best = Some((w, u));
-                }
-            }
-        }
-        let fresh = !path.exists();
-        let mut csv = std::io::BufWriter::new(
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&path)
-                .with_context(|| format!("opening {}", path.display()))?,
-        );
-        if fresh {
-            writeln!(csv, "{}", VALIDATION_COLUMNS.join(","))?;
-            csv.flush()?;
-        }
-        Ok(Evals {
-            job: None,
-            csv,
-            best_path: out.join(BEST_FILE),
-            best,
-            last_updates: None,
-        })
-    }
-
-    /// Starts `job`, first waiting for the one in flight; returns that one's result.
-    fn replace(&mut self, job: EvalJob) -> Option<Finished> {
-        let prev = self.finish();
-        self.job = Some(job);
-        prev
-    }
-
-    /// The result of the job in flight if it has finished.
-    fn poll(&mut self) -> Option<Finished> {
-        if self.job.as_ref().is_some_and(|j| j.handle.is_finished()) {
-            self.finish()
-        } else {
-            None
-        }
-    }
-
-    /// Waits for the job in flight, if any.
-    fn finish(&mut self) -> Option<Finished> {
-        let job = self.job.take()?;
-        match job.handle.join() {
-            Ok(v) => Some((v, job.checkpoint)),
-            Err(_) => {
-                tracing::warn!("the validation thread panicked; skipping that evaluation");
-                None
-            }
-        }
-    }
-
-    /// Writes a finished evaluation to TensorBoard and `validation.csv`, and its checkpoint
-    /// to `best.usgc` if it is the best so far.
-    fn record(
-        &mut self,
-        (v, ckpt): Finished,
-        tb: &mut EventWriter,
-        diag: &mut BTreeMap<String, f64>,
-    ) -> anyhow::Result<()> {
-        let is_best = self.best.is_none_or(|(b, _)| v.win_scripted > b);
-        if is_best {
-            ckpt.save(&self.best_path).map_err(anyhow::Error::msg)?;
-            self.best = Some((v.win_scripted, v.updates));
-        }
-        self.last_updates = Some(v.updates);
-        let u = v.updates;
-        for (k, x) in [
-            ("win_rate_scripted", v.win_scripted),
-            ("win_rate_self", v.win_self),
-            ("team_reward_scripted", v.team_reward_scripted),
-            ("q_pred", v.q_pred),
-            ("q_mc", v.q_mc),
-            ("q_bias", v.q_bias),
-        ] {
-            let tag = format!("eval/{k}");
-            tb.scalar(&tag, u, x as f32)?;
-            diag.insert(tag, x);
-        }
-        writeln!(
-            self.csv,
-            "{},{},{},{},{},{},{},{},{}",
-            u,
-            v.episodes,
-            v.win_scripted,
-            v.win_self,
-            v.team_reward_scripted,
-            v.q_pred,
-            v.q_mc,
-            v.q_bias,
-            u8::from(is_best)
-        )?;
-        self.csv.flush()?;
-        tb.flush()?;
-        tracing::info!(
-            "validation at {u} updates: {:.1}% against the scripted evader, {:.1}% against the current UGVs, Q bias {:.2}",
-            100.0 * v.win_scripted,
-            100.0 * v.win_self,
-            v.q_bias
-        );
-        Ok(())
     }
 }

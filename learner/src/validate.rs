@@ -3,12 +3,19 @@
 //! value of the states those episodes visit against the discounted return that followed
 //! (Monte-Carlo), the over-estimation diagnostic of TD3's Fig. 1.
 //!
-//! Runs on its own thread from [`crate::service`], with plain-Rust copies of the networks,
-//! so the learner keeps training while it plays.
+//! [`EvalJob`] runs it on its own thread with plain-Rust copies of the networks, so the
+//! learner keeps training while it plays; [`Evals`] records the results in TensorBoard and
+//! `validation.csv` and keeps the best checkpoint as `best.usgc`.
 
-use crate::maddpg::{CriticInput, CriticReward, TeamSpec};
-use rayon::prelude::*;
+use crate::checkpoint::{Checkpoint, Counters};
+use crate::maddpg::{CriticInput, CriticReward, TeamLearner, TeamSpec};
+use crate::tensorboard::EventWriter;
+use anyhow::Context;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
 use std::sync::Arc;
+use usg_bus_schema::Team;
 use usg_policy::{InferenceMlp, TeamPolicy};
 use usg_sim::config::{UAV_ACT_DIM, UGV_ACT_DIM};
 use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
@@ -48,12 +55,12 @@ pub struct Validation {
 
 /// Plays `episodes` validation episodes from `seed0` against each opponent.
 pub fn validate(sc: &Scenario, c: &Candidate, episodes: u64, seed0: u64) -> Validation {
+    // Sequential, on the caller's thread: the learner's updates use the rayon pool, and
+    // this should take the other core rather than queue in front of them.
     let scripted: Vec<Episode> = (0..episodes)
-        .into_par_iter()
         .map(|k| play(sc, c, seed0 + k, true))
         .collect();
     let own: Vec<Episode> = (0..episodes)
-        .into_par_iter()
         .map(|k| play(sc, c, seed0 + k, false))
         .collect();
     let n = episodes.max(1) as f64;
@@ -172,5 +179,207 @@ fn play(sc: &Scenario, c: &Candidate, seed: u64, scripted: bool) -> Episode {
         q_pred: qp,
         q_mc: qm,
         q_count: cnt,
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Validation during training: a job on its own thread, `validation.csv`, `best.usgc`.
+
+/// The columns of `OUT/validation.csv`, one line per evaluation during training.
+pub const VALIDATION_COLUMNS: &[&str] = &[
+    "uav_updates",
+    "episodes",
+    "win_scripted",
+    "win_self",
+    "team_reward_scripted",
+    "q_pred",
+    "q_mc",
+    "q_bias",
+    "best",
+];
+
+/// The file of the checkpoint with the best validation win rate against the scripted
+/// evader.
+pub const BEST_FILE: &str = "best.usgc";
+
+/// One evaluation on its own thread, and the checkpoint it would become as `best.usgc`.
+pub struct EvalJob {
+    handle: std::thread::JoinHandle<Validation>,
+    checkpoint: Box<Checkpoint>,
+}
+
+impl EvalJob {
+    /// Starts validating the current actors of `uav` and `ugv` on `episodes` episodes per
+    /// opponent from `seed`; `checkpoint` is the learner's state at this point, kept in
+    /// case it becomes the best.
+    pub fn start(
+        sc: &Scenario,
+        (episodes, seed): (u64, u64),
+        counters: &Counters,
+        uav: &TeamLearner,
+        ugv: &TeamLearner,
+        checkpoint: Checkpoint,
+    ) -> anyhow::Result<EvalJob> {
+        let policy = |l: &TeamLearner, team: Team| {
+            let s = &l.spec;
+            usg_policy::TeamPolicy::from_weights(
+                &l.weights(team, counters.version),
+                (s.n, s.obs_dim, s.act_dim),
+            )
+            .map(Arc::new)
+            .map_err(|e| anyhow::anyhow!("building the {} policy to validate: {e}", team.as_str()))
+        };
+        let critic =
+            usg_policy::InferenceMlp::from_bus(&uav.critic_config(), &uav.critic_tensors(), "pb")
+                .map_err(|e| anyhow::anyhow!("copying the critic to validate: {e}"))?;
+        let cand = Candidate {
+            updates: counters.uav_updates,
+            uav: policy(uav, Team::Uav)?,
+            ugv: policy(ugv, Team::Ugv)?,
+            critic,
+            spec: uav.spec.clone(),
+            gamma: uav.hyper.gamma,
+        };
+        let sc = sc.clone();
+        let handle = std::thread::Builder::new()
+            .name("usg-validate".into())
+            .spawn(move || validate(&sc, &cand, episodes, seed))
+            .context("starting the validation thread")?;
+        Ok(EvalJob {
+            handle,
+            checkpoint: Box::new(checkpoint),
+        })
+    }
+}
+
+/// A finished evaluation and the checkpoint of the weights it played.
+pub type Finished = (Validation, Box<Checkpoint>);
+
+/// The evaluations of a run: the one in flight, `validation.csv`, and the best so far.
+pub struct Evals {
+    job: Option<EvalJob>,
+    csv: std::io::BufWriter<std::fs::File>,
+    best_path: PathBuf,
+    /// The best win rate against the scripted evader so far, and its updates.
+    pub best: Option<(f64, u64)>,
+    /// The updates of the last validation recorded.
+    pub last_updates: Option<u64>,
+}
+
+impl Evals {
+    pub fn open(out: &std::path::Path) -> anyhow::Result<Evals> {
+        let path = out.join("validation.csv");
+        // On resume, the best so far is the best line of the existing file.
+        let mut best: Option<(f64, u64)> = None;
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            for line in text.lines().skip(1) {
+                let cells: Vec<&str> = line.split(',').collect();
+                if let (Some(Ok(u)), Some(Ok(w))) = (
+                    cells.first().map(|c| c.parse::<u64>()),
+                    cells.get(2).map(|c| c.parse::<f64>()),
+                ) && best.is_none_or(|(b, _)| w > b)
+                {
+                    best = Some((w, u));
+                }
+            }
+        }
+        let fresh = !path.exists();
+        let mut csv = std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .with_context(|| format!("opening {}", path.display()))?,
+        );
+        if fresh {
+            writeln!(csv, "{}", VALIDATION_COLUMNS.join(","))?;
+            csv.flush()?;
+        }
+        Ok(Evals {
+            job: None,
+            csv,
+            best_path: out.join(BEST_FILE),
+            best,
+            last_updates: None,
+        })
+    }
+
+    /// Starts `job`, first waiting for the one in flight; returns that one's result.
+    pub fn replace(&mut self, job: EvalJob) -> Option<Finished> {
+        let prev = self.finish();
+        self.job = Some(job);
+        prev
+    }
+
+    /// The result of the job in flight if it has finished.
+    pub fn poll(&mut self) -> Option<Finished> {
+        if self.job.as_ref().is_some_and(|j| j.handle.is_finished()) {
+            self.finish()
+        } else {
+            None
+        }
+    }
+
+    /// Waits for the job in flight, if any.
+    pub fn finish(&mut self) -> Option<Finished> {
+        let job = self.job.take()?;
+        match job.handle.join() {
+            Ok(v) => Some((v, job.checkpoint)),
+            Err(_) => {
+                tracing::warn!("the validation thread panicked; skipping that evaluation");
+                None
+            }
+        }
+    }
+
+    /// Writes a finished evaluation to TensorBoard and `validation.csv`, and its checkpoint
+    /// to `best.usgc` if it is the best so far.
+    pub fn record(
+        &mut self,
+        (v, ckpt): Finished,
+        tb: &mut EventWriter,
+        diag: &mut BTreeMap<String, f64>,
+    ) -> anyhow::Result<()> {
+        let is_best = self.best.is_none_or(|(b, _)| v.win_scripted > b);
+        if is_best {
+            ckpt.save(&self.best_path).map_err(anyhow::Error::msg)?;
+            self.best = Some((v.win_scripted, v.updates));
+        }
+        self.last_updates = Some(v.updates);
+        let u = v.updates;
+        for (k, x) in [
+            ("win_rate_scripted", v.win_scripted),
+            ("win_rate_self", v.win_self),
+            ("team_reward_scripted", v.team_reward_scripted),
+            ("q_pred", v.q_pred),
+            ("q_mc", v.q_mc),
+            ("q_bias", v.q_bias),
+        ] {
+            let tag = format!("eval/{k}");
+            tb.scalar(&tag, u, x as f32)?;
+            diag.insert(tag, x);
+        }
+        writeln!(
+            self.csv,
+            "{},{},{},{},{},{},{},{},{}",
+            u,
+            v.episodes,
+            v.win_scripted,
+            v.win_self,
+            v.team_reward_scripted,
+            v.q_pred,
+            v.q_mc,
+            v.q_bias,
+            u8::from(is_best)
+        )?;
+        self.csv.flush()?;
+        tb.flush()?;
+        tracing::info!(
+            "validation at {u} updates: {:.1}% against the scripted evader, {:.1}% against the current UGVs, Q bias {:.2}",
+            100.0 * v.win_scripted,
+            100.0 * v.win_self,
+            v.q_bias
+        );
+        Ok(())
     }
 }

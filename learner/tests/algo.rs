@@ -340,7 +340,7 @@ fn critic_learns_a_known_multi_step_value_through_its_targets() {
 fn stacked_agents_are_trained_and_clipped_as_if_alone() {
     let dev = Device::flex();
     let hyper = Hyper {
-        max_grad_norm: 0.05,
+        max_grad_norm: 0.01,
         ..Hyper::default()
     };
     let spec = |n: usize| TeamSpec {
@@ -392,9 +392,9 @@ fn stacked_agents_are_trained_and_clipped_as_if_alone() {
         close(s1.actor_grad_norm, s3.actor_grad_norm),
         "{s1:?} {s3:?}"
     );
-    // Both clipped (the norms are above 0.05) and stepped alike.
+    // Both clipped (the norms are above 0.01) and stepped alike.
     assert!(
-        s1.critic_grad_norm > 0.05 && s1.actor_grad_norm > 0.05,
+        s1.critic_grad_norm > 0.01 && s1.actor_grad_norm > 0.01,
         "{s1:?}"
     );
     let w1 = one.weights(Team::Ugv, 1);
@@ -425,4 +425,57 @@ fn presets_and_overrides() {
     assert!(e.contains("uav.policy_delay"), "{e}");
     let e = LearnerConfig::from_toml("[uav]\nbogus = 1\n").unwrap_err();
     assert!(e.contains("bogus"), "{e}");
+}
+
+#[test]
+fn td3_levers_round_trip_and_learn_the_one_step_game() {
+    let dev = Device::flex();
+    let s = spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true);
+    let hyper = Hyper {
+        twin_critics: true,
+        target_noise: 0.2,
+        policy_delay: 2,
+        action_l2: 0.01,
+        gamma: 0.0,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        ..Hyper::default()
+    };
+    let targets = [0.5, -0.3, 0.1];
+    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
+    let mut rng = Rng::new(4, 4);
+    let mut pool = Replay::new(4096, 3, 3, 1, 5);
+    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
+        .unwrap();
+    let mut mb = Minibatch::default();
+    let mut stepped = 0.0;
+    for _ in 0..1200 {
+        pool.sample(64, &mut mb);
+        stepped += a.update(&mb).actor_stepped;
+    }
+    assert_eq!(stepped, 600.0, "the actor steps every second update");
+    let (t, steps) = a.state();
+    // Actor, PB, PB twin, PD, PD twin.
+    assert_eq!(steps, vec![600, 1200, 1200, 1200, 1200]);
+    assert!(t.iter().any(|x| x.name.starts_with("pb2_target.")));
+    let mut b = TeamLearner::new(s, hyper, 1, &dev);
+    b.load_state(&t, &steps).unwrap();
+    b.updates = a.updates;
+    pool.sample(32, &mut mb);
+    let (sa, sb) = (a.update(&mb), b.update(&mb));
+    assert_eq!(sa.critic_loss, sb.critic_loss);
+    assert_eq!(a.weights(Team::Uav, 1), b.weights(Team::Uav, 1));
+    let p = TeamPolicy::from_weights(&a.weights(Team::Uav, 1), (3, 3, 1)).unwrap();
+    let mut out = [0.0f32; 3];
+    let mut mean = [0.0f32; 3];
+    for _ in 0..200 {
+        let obs: Vec<f32> = (0..9).map(|_| rng.symmetric_f32()).collect();
+        p.act(&obs, &mut out);
+        for i in 0..3 {
+            mean[i] += out[i] / 200.0;
+        }
+    }
+    for i in 0..3 {
+        assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
+    }
 }

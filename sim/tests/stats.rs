@@ -26,6 +26,10 @@ fn outcome(seed: u64, locks: &[f64], reward: f64) -> EpisodeOutcome {
         win: !locks.is_empty(),
         lock_times: locks.to_vec(),
         team_reward: reward,
+        terms: usg_sim::world::RewardTerms {
+            team_detect: reward,
+            ..Default::default()
+        },
         uav_separation_pair_steps: 10 * seed,
         ugv_separation_pair_steps: seed,
     }
@@ -47,6 +51,8 @@ fn the_summary_averages_lock_times_over_the_episodes_that_reach_them() {
     assert_eq!(s.lock_counts, [2, 1, 0]);
     assert_eq!(s.lock_times, [Some(20.0), Some(20.0), None]);
     assert_eq!(s.mean_team_reward, 3.0);
+    assert_eq!(s.mean_reward_terms["team_detect"], 3.0);
+    assert_eq!(s.mean_reward_terms["member_lock"], 0.0);
     assert_eq!(s.mean_uav_separation_violations, 15.0);
     let (lo, hi) = wilson_interval(2, 4);
     assert_eq!(s.win_ci, [lo, hi]);

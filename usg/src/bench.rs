@@ -731,8 +731,9 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
         let a = crate::roles::ActorArgs {
             envs: 4,
             noise: 0.3,
-            noise_decay: 0.99,
+            noise_decay: 0.9987,
             scripted_ugvs: 0.0,
+            past_ugvs: 0.0,
         };
         eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
         let h =

@@ -197,20 +197,38 @@ pub struct ActorArgs {
     /// over all actors).
     #[arg(long, default_value_t = 0.9987)]
     pub noise_decay: f64,
-    /// Fraction of each actor's simulator copies whose UGVs are the scripted evader rather
-    /// than the learning UGVs (the opponent mix).
+    /// Opponent mix: probability that a simulator copy plays the scripted evader in an
+    /// episode rather than the learning UGVs.
     #[arg(long, default_value_t = 0.0)]
     pub scripted_ugvs: f64,
+    /// Opponent mix: probability that a copy plays a frozen past UGV snapshot from the
+    /// learner's pool (the current UGVs while the pool is empty). The current UGVs get
+    /// what `--scripted-ugvs` and this leave.
+    #[arg(long, default_value_t = 0.0)]
+    pub past_ugvs: f64,
 }
 
 impl ActorArgs {
+    /// Refuses an opponent mix that is not a distribution, naming the flag.
+    fn check(&self) -> Result<()> {
+        usg_actor::opponents::OpponentMix {
+            scripted: self.scripted_ugvs,
+            past: self.past_ugvs,
+        }
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs: {e}"))
+    }
+
     /// The options of actor `id` of `run`, with these settings.
     fn options(&self, run: &str, id: u32, sc: Scenario, seed: u64) -> ActorOptions {
         let mut o = ActorOptions::new(run, id, sc, seed);
         o.envs = self.envs;
         o.noise.std = self.noise;
         o.noise.decay = self.noise_decay;
-        o.scripted_ugvs = self.scripted_ugvs;
+        o.opponents = usg_actor::opponents::OpponentMix {
+            scripted: self.scripted_ugvs,
+            past: self.past_ugvs,
+        };
         o
     }
 }
@@ -228,6 +246,7 @@ pub fn actor(
     let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
+    a.check()?;
     let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
     let s = usg_actor::run(&session, o, shutdown)?;
@@ -241,6 +260,7 @@ pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
     }
+    a.check()?;
     let opts = t.learner_options(&run, Some(episodes))?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
