@@ -63,26 +63,30 @@ fn learner(d: &Path, run: &str, port: u16, extra: &[&str]) -> Child {
 }
 
 fn actor(d: &Path, run: &str, port: u16, id: u32, episodes: u32) -> Child {
-    spawn(
-        &[
-            "actor",
-            "--id",
-            &id.to_string(),
-            "--scenario",
-            d.join("short.toml").to_str().unwrap(),
-            "--envs",
-            "2",
-            "--episodes",
-            &episodes.to_string(),
-            "--run",
-            run,
-            "--connect",
-            &format!("tcp/127.0.0.1:{port}"),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect::<Vec<_>>(),
-    )
+    actor_with(d, run, port, id, episodes, &[])
+}
+
+fn actor_with(d: &Path, run: &str, port: u16, id: u32, episodes: u32, extra: &[&str]) -> Child {
+    let mut a: Vec<String> = [
+        "actor",
+        "--id",
+        &id.to_string(),
+        "--scenario",
+        d.join("short.toml").to_str().unwrap(),
+        "--envs",
+        "2",
+        "--episodes",
+        &episodes.to_string(),
+        "--run",
+        run,
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    spawn(&a)
 }
 
 /// Waits for a process to exit (killing it at the deadline) and returns its last stdout
@@ -389,4 +393,69 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         "{e}"
     );
     assert_eq!(e["episodes"], 4);
+}
+
+/// The opponent pool over the bus: the learner freezes UGV snapshots, an actor draws the
+/// scripted evader, past snapshots (fetched from the learner on demand) and the current
+/// UGVs, and every draw is in the episode log.
+#[test]
+fn actors_draw_past_snapshots_from_the_learners_pool() {
+    let d = dir("pool");
+    std::fs::write(
+        d.join("learner.toml"),
+        format!("{CONFIG}pool_every = 10\npool_size = 3\n"),
+    )
+    .unwrap();
+    let run = "t-pool";
+    let (port, l, w, sub, keys) = learner_watched(&d, run);
+    // A stock subscriber sees the pool's membership as JSON.
+    let pool_sub = w.declare_subscriber(keys.pool(Team::Ugv)).wait().unwrap();
+    let a = actor_with(
+        &d,
+        run,
+        port,
+        0,
+        30,
+        &["--scripted-ugvs", "0.2", "--past-ugvs", "0.6"],
+    );
+    let s = finish(a, Duration::from_secs(180), "actor");
+    let draws: Vec<u64> = s["opponent_draws"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
+    assert_eq!(draws.iter().sum::<u64>(), 30, "{s}");
+    assert!(draws.iter().all(|&n| n > 0), "every kind drawn: {s}");
+    assert!(s["snapshots_fetched"].as_u64().unwrap() >= 1, "{s}");
+    assert_eq!(s["snapshot_failures"], 0, "{s}");
+    let p: bus::Pool = loop {
+        let sample = pool_sub
+            .recv_timeout(Duration::from_secs(10))
+            .unwrap()
+            .expect("a pool message within 10 s");
+        let p: bus::Pool = bus::decode_json(&sample.payload().to_bytes()).unwrap();
+        if !p.ids.is_empty() {
+            break p;
+        }
+    };
+    assert!(
+        p.ids.len() <= 3 && p.ids.iter().all(|id| id % 10 == 0),
+        "{p:?}"
+    );
+    wait_metrics(&sub, Duration::from_secs(30), "30 episodes", |m| {
+        v(m, "episodes") >= 30.0
+    });
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
+    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
+    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "opponent").unwrap();
+    let mut seen = [0u64; 3];
+    for l in eps.lines().skip(1) {
+        let o: f64 = l.split(',').nth(col).unwrap().parse().unwrap();
+        seen[o as usize] += 1;
+    }
+    assert_eq!(seen.to_vec(), draws, "the log holds the actor's draws");
+    w.close().wait().ok();
 }

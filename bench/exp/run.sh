@@ -28,6 +28,13 @@ c = json.load(open(f"{d}/train.json"))
 secs = sum(int(x) for x in open(f"{d}/train_seconds").read().split())
 out = dict(name=name, algo=algo, scenario=sc, seed=int(seed), episodes=int(eps), scripted_ugvs=float(scripted),
            config=config, train_s=secs, uav_updates=c["uav_updates"])
+diag = {}
+for l in open(f"{d}/train.log", errors="replace"):
+    if l.startswith("diagnostics (last values): "):
+        for kv in l.split(": ", 1)[1].split(", "):
+            k, v = kv.rsplit(" ", 1)
+            diag[k] = float(v)
+out["diagnostics"] = diag
 for k in ["final-scripted", "best-scripted", "final-self"]:
     e = j(f"test-{k}.json")
     out[k] = dict(win=e["win_rate"], ci=e["win_ci"], team_reward=e["mean_team_reward"], lock_times=e["lock_times"],

@@ -96,6 +96,10 @@ pub struct UavConfig {
     /// Radius of the reconnaissance footprint on the ground, metres: a UGV within this
     /// horizontal distance of a UAV is detected.
     pub footprint_radius: f64,
+    /// Also observe each UGV's velocity when last detected (2 more values per UGV, after
+    /// the paper's 15), as the scripted searcher uses it to intercept. Ours; default false
+    /// (the paper's 15 inputs).
+    pub observe_velocity: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -216,6 +220,7 @@ impl Default for UavConfig {
             separation: 32.0,
             altitude: 800.0,
             footprint_radius: 30.0,
+            observe_velocity: false,
         }
     }
 }
@@ -407,7 +412,12 @@ impl Scenario {
     /// Width of one UAV's observation vector: own state (5), per UGV (4), nearest other
     /// UAV (2). 15 for the paper's 6 vs 2, which is the paper's Actor input width.
     pub fn uav_obs_dim(&self) -> usize {
-        5 + 4 * self.ugv.count + 2
+        let velocity = if self.uav.observe_velocity {
+            2 * self.ugv.count
+        } else {
+            0
+        };
+        5 + 4 * self.ugv.count + 2 + velocity
     }
 
     /// Width of one UGV's observation vector: own state (6), the two nearest sensed UAVs

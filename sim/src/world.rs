@@ -678,6 +678,20 @@ impl World {
                     o[b + 1] = 0.0;
                 }
             }
+            if self.sc.uav.observe_velocity {
+                // Per UGV: its velocity when last detected, in this UAV's body frame, as a
+                // fraction of the UGVs' top speed (zeros for a UGV never seen).
+                let vmax = self.sc.ugv.max_speed.max(1e-9);
+                for (j, it) in self.intel.iter().enumerate() {
+                    let b = 7 + 4 * ng + 2 * j;
+                    let (f, l) = match it.last_seen_step {
+                        Some(_) => body(it.last_vel, cs),
+                        None => (0.0, 0.0),
+                    };
+                    o[b] = (f / vmax).clamp(-1.0, 1.0) as f32;
+                    o[b + 1] = (l / vmax).clamp(-1.0, 1.0) as f32;
+                }
+            }
         }
         let gd = self.sc.ugv_obs_dim();
         let cr = self.sc.ugv.sensing_radius;

@@ -362,6 +362,31 @@ fn observation_widths_follow_the_counts() {
     let w = World::new(&sc, 1);
     assert_eq!(w.uav_obs().len(), 6 * 15);
     assert_eq!(w.ugv_obs().len(), 2 * 14);
+    // With the UGVs' velocities: two more inputs per UGV, after the paper's 15, zero until
+    // a UGV is seen, then its last-known velocity in the UAV's frame.
+    let mut sc = sc;
+    sc.uav.observe_velocity = true;
+    assert_eq!(sc.uav_obs_dim(), 19);
+    let mut w = World::new(&sc, 1);
+    assert!(w.uav_obs()[15..19].iter().all(|&x| x == 0.0));
+    let ua = vec![0.0f32; 6];
+    let ga = vec![1.0f32; 4];
+    let mut seen = false;
+    for _ in 0..1800 {
+        w.step(&ua, &ga);
+        let o = w.uav_obs();
+        assert!(o.iter().all(|x| (-1.0..=1.0).contains(x)));
+        for i in 0..6 {
+            let v = &o[i * 19 + 15..i * 19 + 17];
+            let norm = (v[0] * v[0] + v[1] * v[1]).sqrt();
+            // A detected UGV at top speed reads a unit vector.
+            if o[i * 19 + 8] == 0.0 {
+                assert!((norm - 1.0).abs() < 1e-4, "{v:?}");
+                seen = true;
+            }
+        }
+    }
+    assert!(seen, "some UAV saw UGV 0 in 180 s");
 }
 
 #[test]

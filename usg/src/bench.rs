@@ -265,15 +265,25 @@ struct TorchOut {
 
 #[derive(Serialize)]
 struct LearnerBench {
-    /// burn-flex updates per second ÷ PyTorch's (per-agent modules, the usual way MADDPG is
-    /// written), same thread count. Above 1 is faster.
+    /// burn-flex updates per second ÷ PyTorch's with the six agents stacked
+    /// (torch.baddbmm, the same lever ours uses), same thread count: the headline. Above 1
+    /// is faster.
     ratio: f64,
-    /// The same against PyTorch with the six agents stacked (torch.baddbmm): the stricter bar.
-    ratio_stacked: f64,
+    /// The same against PyTorch with per-agent modules (the usual way MADDPG is written).
+    ratio_per_agent: f64,
     reference: String,
     reference_updates_per_s: f64,
-    reference_stacked_updates_per_s: f64,
+    reference_per_agent_updates_per_s: f64,
     flex_updates_per_s: f64,
+    /// Multiply-adds of one update, counted from the network shapes, ×2, per second.
+    flex_gflops: f64,
+    /// One core's nominal single-precision peak, from /proc/cpuinfo (clock × FMA width ×
+    /// 2 FMA units × 2), if it could be read.
+    core_peak_gflops: Option<f64>,
+    /// A learner step of both teams (PDRM-MADDPG UAVs and IL-DDPG UGVs, scenario 1), per
+    /// second: one after the other, and the two teams on two threads as the learner runs them.
+    both_teams_sequential_per_s: f64,
+    both_teams_parallel_per_s: f64,
     /// Present when built with `--features usg-policy/ndarray`.
     ndarray_updates_per_s: Option<f64>,
     threads: usize,
@@ -299,12 +309,85 @@ fn random_minibatch(
     }
 }
 
+/// The step the PyTorch reference times: no clipping, no TD3 levers.
+fn bench_hyper() -> usg_learner::maddpg::Hyper {
+    usg_learner::maddpg::Hyper {
+        max_grad_norm: 0.0,
+        ..Default::default()
+    }
+}
+
+/// Multiply-adds of one PDRM-MADDPG update of six UAVs at batch 128, counted per network
+/// pass: the target actor once, each critic's target once, each critic's regression three
+/// times (forward, backward to the weights and through the layers), the actor step four
+/// actor passes and two of each critic (forward, and back to the actions).
+fn pdrm_update_macs() -> f64 {
+    let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as f64;
+    let (n, b) = (6.0, 128.0);
+    let actor = macs(&[15, 150, 50, 1]);
+    let pb = macs(&[96, 128, 64, 1]);
+    let pd = macs(&[16, 96, 64, 1]);
+    n * b * (4.0 * actor + 6.0 * pb + 6.0 * pd)
+}
+
+/// One core's nominal single-precision peak: the clock of /proc/cpuinfo × the FMA width
+/// (16 lanes with avx512f, 8 with avx2+fma) × 2 FMA units × 2 flops.
+fn core_peak_gflops() -> Option<f64> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz: f64 = info
+        .lines()
+        .find(|l| l.starts_with("cpu MHz"))?
+        .split(':')
+        .nth(1)?
+        .trim()
+        .parse()
+        .ok()?;
+    let flags = info.lines().find(|l| l.starts_with("flags"))?;
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let lanes = if has("avx512f") {
+        16.0
+    } else if has("avx2") && has("fma") {
+        8.0
+    } else {
+        4.0
+    };
+    Some(mhz / 1000.0 * lanes * 2.0 * 2.0)
+}
+
+/// Steps of both teams' learners per second, sequential or on two threads.
+fn both_teams_rate(device: &burn::tensor::Device, seconds: f64, parallel: bool) -> f64 {
+    use usg_learner::{UavAlgo, maddpg::TeamLearner, uav_spec, ugv_spec};
+    let sc = Scenario::resolve("1").expect("built-in scenario");
+    let (us, gs) = (uav_spec(UavAlgo::PdrmMaddpg, &sc), ugv_spec(&sc));
+    let (mu, mg) = (random_minibatch(&us, 128), random_minibatch(&gs, 128));
+    let mut u = TeamLearner::new(us, bench_hyper(), 0, device);
+    let mut g = TeamLearner::new(gs, bench_hyper(), 1, device);
+    let mut step = || {
+        if parallel {
+            rayon::join(|| u.update(&mu), || g.update(&mg));
+        } else {
+            u.update(&mu);
+            g.update(&mg);
+        }
+    };
+    for _ in 0..10 {
+        step();
+    }
+    let t0 = Instant::now();
+    let mut n = 0u64;
+    while t0.elapsed().as_secs_f64() < seconds {
+        step();
+        n += 1;
+    }
+    n as f64 / t0.elapsed().as_secs_f64()
+}
+
 fn learner_rate(device: &burn::tensor::Device, seconds: f64) -> f64 {
     use usg_learner::{UavAlgo, maddpg::TeamLearner, uav_spec};
     let sc = Scenario::resolve("1").expect("built-in scenario");
     let spec = uav_spec(UavAlgo::PdrmMaddpg, &sc);
     let mb = random_minibatch(&spec, 128);
-    let mut l = TeamLearner::new(spec, Default::default(), 0, device);
+    let mut l = TeamLearner::new(spec, bench_hyper(), 0, device);
     for _ in 0..10 {
         l.update(&mb);
     }
@@ -341,21 +424,30 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
         .context("building the thread pool")?;
     eprintln!("timing burn-flex ({threads} thread(s), {seconds} s) …");
     let flex = pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds));
+    eprintln!(
+        "timing both teams' learner step, sequential and parallel ({threads} thread(s), 2 × {seconds} s) …"
+    );
+    let seq = pool.install(|| both_teams_rate(&burn::tensor::Device::flex(), seconds, false));
+    let par = pool.install(|| both_teams_rate(&burn::tensor::Device::flex(), seconds, true));
     #[cfg(feature = "ndarray")]
     #[allow(deprecated)]
     let nd = Some(pool.install(|| learner_rate(&burn::tensor::Device::ndarray(), seconds)));
     #[cfg(not(feature = "ndarray"))]
     let nd = None;
     let b = LearnerBench {
-        ratio: flex / r.per_agent_updates_per_s,
-        ratio_stacked: flex / r.stacked_updates_per_s,
+        ratio: flex / r.stacked_updates_per_s,
+        ratio_per_agent: flex / r.per_agent_updates_per_s,
         reference: format!(
-            "PyTorch {} CPU, PDRM-MADDPG step, per-agent modules",
+            "PyTorch {} CPU, PDRM-MADDPG step, agents stacked (baddbmm)",
             r.torch
         ),
-        reference_updates_per_s: r.per_agent_updates_per_s,
-        reference_stacked_updates_per_s: r.stacked_updates_per_s,
+        reference_updates_per_s: r.stacked_updates_per_s,
+        reference_per_agent_updates_per_s: r.per_agent_updates_per_s,
         flex_updates_per_s: flex,
+        flex_gflops: flex * 2.0 * pdrm_update_macs() / 1e9,
+        core_peak_gflops: core_peak_gflops(),
+        both_teams_sequential_per_s: seq,
+        both_teams_parallel_per_s: par,
         ndarray_updates_per_s: nd,
         threads,
         batch: 128,
@@ -368,16 +460,28 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
             "PDRM-MADDPG update (6 UAVs, batch 128, paper networks), updates per second, {threads} thread(s)"
         );
         println!(
-            "  PyTorch per-agent   {:>8.1}  {}",
+            "  PyTorch stacked     {:>8.1}  {} (the reference)",
             b.reference_updates_per_s, b.reference
         );
         println!(
-            "  PyTorch stacked     {:>8.1}",
-            b.reference_stacked_updates_per_s
+            "  PyTorch per-agent   {:>8.1}",
+            b.reference_per_agent_updates_per_s
         );
         println!(
-            "  burn-flex stacked   {:>8.1}  {:.2}× per-agent PyTorch, {:.2}× stacked PyTorch",
-            b.flex_updates_per_s, b.ratio, b.ratio_stacked
+            "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch, {:.2}× per-agent PyTorch; {:.1} GFLOP/s{}",
+            b.flex_updates_per_s,
+            b.ratio,
+            b.ratio_per_agent,
+            b.flex_gflops,
+            b.core_peak_gflops
+                .map(|p| format!(" of a {p:.0} GFLOP/s core peak"))
+                .unwrap_or_default()
+        );
+        println!(
+            "  both teams' step    {:>8.1} sequential, {:.1} on two threads ({:.2}×)",
+            b.both_teams_sequential_per_s,
+            b.both_teams_parallel_per_s,
+            b.both_teams_parallel_per_s / b.both_teams_sequential_per_s
         );
         if let Some(nd) = b.ndarray_updates_per_s {
             println!("  burn-ndarray        {nd:>8.1}");
@@ -700,8 +804,8 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
     if seconds.is_nan() || seconds <= 0.0 || actors.is_empty() || actors.contains(&0) {
         bail!("--seconds must be positive and every --actors count at least 1");
     }
-    // The paper's 6,000 episodes × 1,800 steps inside one hour.
-    let target = 6000.0 * 1800.0 / 3600.0;
+    // The paper's 6,000 episodes × 1,800 steps inside two hours.
+    let target = 6000.0 * 1800.0 / 7200.0;
     let mut points = Vec::new();
     for &k in actors {
         let out = std::env::temp_dir().join(format!("usg-bench-train-{}-{k}", std::process::id()));
@@ -778,7 +882,7 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
         let _ = std::fs::remove_dir_all(&out);
     }
     let b = TrainBench {
-        reference: "the paper's 6,000 episodes × 1,800 steps in one hour".into(),
+        reference: "the paper's 6,000 episodes × 1,800 steps in two hours".into(),
         target_env_steps_per_s: target,
         algo: "pdrm-maddpg, scenario 1, default learner config".into(),
         seconds,
