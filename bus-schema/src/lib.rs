@@ -466,10 +466,8 @@ pub struct Intention {
 pub struct Pool {
     pub schema_version: u16,
     pub team: Team,
-    /// Snapshot ids, oldest first.
+    /// Snapshot ids, oldest first: the team's gradient updates when each was taken.
     pub ids: Vec<u64>,
-    /// The team's gradient updates when each was taken.
-    pub updates: Vec<u64>,
 }
 
 /// A JSON message type. Each has a `schema_version` field, which [`decode_json`] checks

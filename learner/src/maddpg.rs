@@ -126,17 +126,10 @@ impl Hyper {
     pub fn paper() -> Hyper {
         Hyper {
             gamma: 0.98,
-            tau: 0.01,
             actor_lr: 1e-3,
             critic_lr: 1e-4,
-            alpha1: 1.0,
-            alpha2: 1.0,
             max_grad_norm: 0.0,
-            target_noise: 0.0,
-            target_noise_clip: 0.5,
-            policy_delay: 1,
-            action_l2: 0.0,
-            twin_critics: false,
+            ..Hyper::default()
         }
     }
 }

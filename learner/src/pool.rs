@@ -58,7 +58,6 @@ impl OpponentPool {
             schema_version: SCHEMA_VERSION,
             team: self.team,
             ids: self.members.iter().map(|s| s.updates).collect(),
-            updates: self.members.iter().map(|s| s.updates).collect(),
         }
     }
 

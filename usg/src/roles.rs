@@ -209,14 +209,19 @@ pub struct ActorArgs {
 }
 
 impl ActorArgs {
-    /// Refuses an opponent mix that is not a distribution, naming the flag.
-    fn check(&self) -> Result<()> {
+    /// The opponent mix the flags give.
+    fn mix(&self) -> usg_actor::opponents::OpponentMix {
         usg_actor::opponents::OpponentMix {
             scripted: self.scripted_ugvs,
             past: self.past_ugvs,
         }
-        .validate()
-        .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs: {e}"))
+    }
+
+    /// Refuses an opponent mix that is not a distribution, naming the flag.
+    fn check(&self) -> Result<()> {
+        self.mix()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs: {e}"))
     }
 
     /// The options of actor `id` of `run`, with these settings.
@@ -225,10 +230,7 @@ impl ActorArgs {
         o.envs = self.envs;
         o.noise.std = self.noise;
         o.noise.decay = self.noise_decay;
-        o.opponents = usg_actor::opponents::OpponentMix {
-            scripted: self.scripted_ugvs,
-            past: self.past_ugvs,
-        };
+        o.opponents = self.mix();
         o
     }
 }
