@@ -206,13 +206,13 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         seq: 0,
         steps: 1,
         n_agents: 6,
-        obs_dim: 15,
+        obs_dim: 19,
         act_dim: 1,
-        obs: vec![0.0; 90],
+        obs: vec![0.0; 6 * 19],
         act: vec![0.0; 6],
         reward: vec![0.0; 6],
         team_reward: vec![0.0],
-        next_obs: vec![0.0; 90],
+        next_obs: vec![0.0; 6 * 19],
         terminal: vec![false],
     };
     nan.obs[3] = f32::NAN;
@@ -224,9 +224,9 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     .wait()
     .unwrap();
     let mut narrow = nan;
-    narrow.obs = vec![0.0; 84];
-    narrow.next_obs = vec![0.0; 84];
-    narrow.obs_dim = 14;
+    narrow.obs = vec![0.0; 6 * 15];
+    narrow.next_obs = vec![0.0; 6 * 15];
+    narrow.obs_dim = 15; // the paper's width, not scenario 1's
     w.put(&tkey, bus::encode_bulk(&bus::Bulk::Transitions(narrow)))
         .wait()
         .unwrap();

@@ -97,8 +97,9 @@ pub struct UavConfig {
     /// horizontal distance of a UAV is detected.
     pub footprint_radius: f64,
     /// Also observe each UGV's velocity when last detected (2 more values per UGV, after
-    /// the paper's 15), as the scripted searcher uses it to intercept. Ours; default false
-    /// (the paper's 15 inputs).
+    /// the paper's 15), as the scripted searcher uses it to intercept. Ours; default true:
+    /// without it the UAVs won 8% against the scripted evader where with it they won
+    /// 55–57% (docs/results.md). `false` gives the paper's 15 inputs.
     pub observe_velocity: bool,
 }
 
@@ -220,7 +221,7 @@ impl Default for UavConfig {
             separation: 32.0,
             altitude: 800.0,
             footprint_radius: 30.0,
-            observe_velocity: false,
+            observe_velocity: true,
         }
     }
 }

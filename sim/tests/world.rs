@@ -357,16 +357,19 @@ fn detection_feeds_the_group_and_scenario_2_ugvs_share_sensing() {
 #[test]
 fn observation_widths_follow_the_counts() {
     let sc = Scenario::resolve("1").unwrap();
-    assert_eq!(sc.uav_obs_dim(), 15, "the paper's Actor input width");
+    // Scenario 1 observes the UGVs' velocities: two inputs per UGV after the paper's 15.
+    assert_eq!(sc.uav_obs_dim(), 19);
     assert_eq!(sc.ugv_obs_dim(), 14);
     let w = World::new(&sc, 1);
-    assert_eq!(w.uav_obs().len(), 6 * 15);
+    assert_eq!(w.uav_obs().len(), 6 * 19);
     assert_eq!(w.ugv_obs().len(), 2 * 14);
-    // With the UGVs' velocities: two more inputs per UGV, after the paper's 15, zero until
-    // a UGV is seen, then its last-known velocity in the UAV's frame.
-    let mut sc = sc;
-    sc.uav.observe_velocity = true;
-    assert_eq!(sc.uav_obs_dim(), 19);
+    // Without them, the paper's Actor input width.
+    let mut paper = sc.clone();
+    paper.uav.observe_velocity = false;
+    assert_eq!(paper.uav_obs_dim(), 15, "the paper's Actor input width");
+    assert_eq!(World::new(&paper, 1).uav_obs().len(), 6 * 15);
+    // The velocity inputs are zero until a UGV is seen, then its last-known velocity in
+    // the UAV's frame.
     let mut w = World::new(&sc, 1);
     assert!(w.uav_obs()[15..19].iter().all(|&x| x == 0.0));
     let ua = vec![0.0f32; 6];

@@ -1,0 +1,48 @@
+"""Cross-play of trained runs: every run's final UAVs against every run's final UGVs (and
+the scripted evader), on the held-out test seeds 0…999, as a markdown table with 95%
+intervals. Results are cached in each UAV run's folder (crossplay-<ugv run>.json), so a
+rerun only plays what is new.
+
+Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--usg PATH] [--episodes N]
+"""
+import argparse
+import json
+import os
+import subprocess
+
+ap = argparse.ArgumentParser()
+ap.add_argument("scenario")
+ap.add_argument("runs", nargs="+")
+ap.add_argument("--usg", default=os.environ.get("USG", "target/release/usg"))
+ap.add_argument("--episodes", type=int, default=1000)
+a = ap.parse_args()
+
+
+def play(uav, ugv):
+    tag = "scripted" if ugv == "scripted" else os.path.basename(ugv.rstrip("/"))
+    cache = os.path.join(uav, f"crossplay-{tag}-{a.episodes}.json")
+    if not os.path.exists(cache):
+        out = subprocess.run(
+            [a.usg, "eval", "--uav", uav, "--ugv", ugv, "--scenario", a.scenario,
+             "--episodes", str(a.episodes), "--seed", "0", "--json"],
+            check=True, capture_output=True, text=True).stdout
+        json.loads(out)  # refuse to cache anything but a summary
+        open(cache, "w").write(out)
+    return json.load(open(cache))
+
+
+pct = lambda e: f"{100 * e['win_rate']:.1f}% [{100 * e['win_ci'][0]:.1f}–{100 * e['win_ci'][1]:.1f}]"
+names = [os.path.basename(r.rstrip("/")) for r in a.runs]
+print("| UAVs of ↓ against UGVs of → | scripted | " + " | ".join(names) + " |")
+print("|---" * (len(names) + 2) + "|")
+diag, off = [], []
+for r, n in zip(a.runs, names):
+    cells = [pct(play(r, "scripted"))]
+    for u in a.runs:
+        e = play(r, u)
+        cells.append(pct(e))
+        (diag if u == r else off).append(e["win_rate"])
+    print(f"| {n} | " + " | ".join(cells) + " |")
+print()
+mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
+print(f"Mean win rate against their own UGVs {mean(diag):.1f}%, against the other runs' UGVs {mean(off):.1f}%.")
