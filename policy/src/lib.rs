@@ -395,13 +395,11 @@ impl Adam {
             let mut p = tensor_vec(&p);
             let g = tensor_vec(&g);
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
-            for i in 0..p.len() {
-                let gi = g[i];
-                let mi = b1 * m[i] + (1.0 - b1) * gi;
-                let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
-                m[i] = mi;
-                v[i] = vi;
-                p[i] -= step * mi / ((vi * inv_c2).sqrt() + eps);
+            // Zipped, so the loop has no bounds checks and vectorises.
+            for (((pi, &gi), mi), vi) in p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *mi = b1 * *mi + (1.0 - b1) * gi;
+                *vi = b2 * *vi + (1.0 - b2) * gi * gi;
+                *pi -= step * *mi / ((*vi * inv_c2).sqrt() + eps);
             }
             out.push(Tensor::from_data(TensorData::new(p, self.dims[k]), &device));
         }
