@@ -363,6 +363,13 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     assert!(c2["version"].as_u64().unwrap() > c1.version, "{c2}");
     assert!(c2["episodes"].as_u64().unwrap() >= c1.episodes + 12, "{c2}");
     assert!(c2["uav_steps"].as_u64().unwrap() > c1.uav_steps, "{c2}");
+    // The clean exit wrote the UAVs' replay pool: every step inserted since the restart
+    // (the killed learner left none), for the next resume to read.
+    let replay = std::fs::read(d.join("out/replay-uav.bin")).unwrap();
+    assert_eq!(&replay[..4], b"USGr");
+    let count = u64::from_le_bytes(replay[30..38].try_into().unwrap());
+    let since = c2["uav_steps"].as_u64().unwrap() - c1.uav_steps;
+    assert_eq!(count, since.min(20_000), "{c2}");
     // The checkpoint on disk is the final one and evaluates as a policy.
     let out = Command::new(env!("CARGO_BIN_EXE_usg"))
         .args([
@@ -447,7 +454,10 @@ fn actors_draw_past_snapshots_from_the_learners_pool() {
         v(m, "episodes") >= 30.0
     });
     sigterm(&l);
-    finish(l, Duration::from_secs(60), "learner");
+    let c = finish(l, Duration::from_secs(60), "learner");
+    // Flushes in which every copy played a scripted or frozen opponent carry no UGV
+    // batch; that must not read as lost batches.
+    assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
     let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
     let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
     let col = head.iter().position(|h| *h == "opponent").unwrap();

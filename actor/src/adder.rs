@@ -1,5 +1,7 @@
 //! The adder (Acme's name): collects each team's transitions step by step and hands them
-//! out as numbered batches, both teams under one sequence number.
+//! out as numbered batches. Each team numbers its own batches, so that a team with nothing
+//! to send (every copy playing a scripted or frozen opponent) leaves no gap that the
+//! learner would count as lost.
 
 use usg_bus_schema::{Team, TransitionBatch};
 
@@ -71,7 +73,8 @@ pub struct Adder {
     pub uav: Buffer,
     pub ugv: Buffer,
     flush_at: usize,
-    seq: u64,
+    /// The next sequence number of each team's batches: UAVs, UGVs.
+    seq: [u64; 2],
 }
 
 impl Adder {
@@ -86,7 +89,7 @@ impl Adder {
             uav: Buffer::new(Team::Uav, actor_id, uav.0, uav.1, uav.2),
             ugv: Buffer::new(Team::Ugv, actor_id, ugv.0, ugv.1, ugv.2),
             flush_at: flush_at.max(1),
-            seq: 0,
+            seq: [0, 0],
         }
     }
 
@@ -100,15 +103,15 @@ impl Adder {
         self.uav.steps == 0 && self.ugv.steps == 0
     }
 
-    /// Both teams' non-empty batches under the next sequence number, with the weights
-    /// versions `(uav, ugv)` they were acted with.
+    /// Both teams' non-empty batches, each under its team's next sequence number, with the
+    /// weights versions `(uav, ugv)` they were acted with.
     pub fn take(&mut self, versions: (u64, u64)) -> Vec<TransitionBatch> {
-        let seq = self.seq;
-        self.seq += 1;
         let mut out = Vec::with_capacity(2);
-        for (buf, v) in [(&mut self.uav, versions.0), (&mut self.ugv, versions.1)] {
+        let bufs = [(&mut self.uav, versions.0), (&mut self.ugv, versions.1)];
+        for ((buf, v), seq) in bufs.into_iter().zip(self.seq.iter_mut()) {
             if buf.steps > 0 {
-                out.push(buf.take(seq, v));
+                out.push(buf.take(*seq, v));
+                *seq += 1;
             }
         }
         out
@@ -154,5 +157,17 @@ mod tests {
         assert_eq!((b[0].steps, b[0].seq), (2, 1));
         assert_eq!((b[1].steps, b[1].seq), (1, 1));
         assert!(a.is_empty());
+        // A flush with no UGV steps (their copies played a scripted or frozen opponent)
+        // sends no UGV batch and leaves the UGVs' numbering without a gap.
+        a.uav
+            .push(&[0.0; 4], &[0.5; 2], &[1.0, 2.0], 3.0, &[0.0; 4]);
+        let b = a.take((10, 10));
+        assert_eq!(b.len(), 1);
+        assert_eq!((b[0].team, b[0].seq), (Team::Uav, 2));
+        a.uav
+            .push(&[0.0; 4], &[0.5; 2], &[1.0, 2.0], 3.0, &[0.0; 4]);
+        a.ugv.push(&[0.0; 3], &[0.1; 2], &[-1.0], -1.0, &[0.0; 3]);
+        let b = a.take((11, 11));
+        assert_eq!((b[0].seq, b[1].team, b[1].seq), (3, Team::Ugv, 2));
     }
 }

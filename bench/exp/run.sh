@@ -15,7 +15,7 @@ cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
 if [ ! -f "$D/trained" ]; then
   start=$(date +%s)
   "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
-    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --out "$D" "${cfg[@]}" > "$D/train.json" 2> "$D/train.log"
+    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --out "$D" "${cfg[@]}" > "$D/train.json" 2>> "$D/train.log"
   echo $(( $(date +%s) - start )) >> "$D/train_seconds"
   touch "$D/trained"
 fi

@@ -118,6 +118,13 @@ pub struct LearnerConfig {
     /// run; about 0.8 GB for the UAVs); Table 1: 36,000, which holds 20 episodes and let
     /// every run here forget what worked.
     pub replay_capacity: usize,
+    /// Write each team's replay pool to `OUT/replay-uav.bin` / `replay-ugv.bin` on exit,
+    /// and read them back on resume, so that a stopped and resumed run goes on from the
+    /// data it had (without them a resumed run refills from one episode, and one here lost
+    /// most of what it had learned within 12,000 updates). Default true; about 1 KB per UAV
+    /// step held (0.7 GB after 400 episodes). A process killed without its final
+    /// checkpoint resumes from the file of its last clean exit, if any.
+    pub save_replay: bool,
     /// Steps in a team's pool before its first update. Default 2,048. Lower starts sooner
     /// on fewer, more correlated samples.
     pub warmup_steps: usize,
@@ -167,6 +174,7 @@ impl Default for LearnerConfig {
             preset: "default".into(),
             batch: 128,
             replay_capacity: 1_000_000,
+            save_replay: true,
             warmup_steps: 2_048,
             updates_per_step: 1.0 / 8.0,
             publish_every: 20,

@@ -1,9 +1,22 @@
 //! The replay pool (the paper's REBP) of one team: a ring of the last `capacity` steps,
-//! sampled uniformly into agent-major minibatches.
+//! sampled uniformly into agent-major minibatches. The pool can be written to a file on
+//! exit and read back on resume ([`Replay::save`], [`Replay::restore`]), so that a resumed
+//! run goes on learning from what it had, not from one fresh episode.
+//!
+//! File format (little-endian): the magic `USGr`, a u16 version, then u64 agents, obs
+//! width, act width, the number of records and the pool's lifetime insert count; then the
+//! records, oldest first, each `obs (n·o) | next_obs (n·o) | act (n·a) | reward (n) |
+//! team_reward | not_done` as f32 and its insertion stamp as u64.
+
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::Path;
 
 use crate::maddpg::Minibatch;
 use usg_bus_schema::TransitionBatch;
 use usg_sim::rng::Rng;
+
+const MAGIC: &[u8; 4] = b"USGr";
+const VERSION: u16 = 1;
 
 #[derive(Debug, Clone)]
 pub struct Replay {
@@ -109,6 +122,148 @@ impl Replay {
             self.len = (self.len + run).min(self.capacity);
         }
         Ok(steps)
+    }
+
+    /// The slots in insertion order, oldest first.
+    fn slots_in_order(&self) -> impl Iterator<Item = usize> + '_ {
+        let start = if self.len < self.capacity {
+            0
+        } else {
+            self.next
+        };
+        (0..self.len).map(move |j| (start + j) % self.capacity)
+    }
+
+    fn floats_per_record(&self) -> usize {
+        let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
+        2 * n * o + n * a + n + 2
+    }
+
+    /// Writes every step held to `path` (through a temporary file renamed over it, so a
+    /// crash mid-write leaves the previous file). Returns the steps written.
+    pub fn save(&self, path: &Path) -> Result<usize, String> {
+        let tmp = path.with_extension("tmp");
+        let err = |e: std::io::Error| format!("writing {}: {e}", tmp.display());
+        let f = std::fs::File::create(&tmp).map_err(err)?;
+        let mut w = BufWriter::with_capacity(1 << 20, f);
+        w.write_all(MAGIC).map_err(err)?;
+        w.write_all(&VERSION.to_le_bytes()).map_err(err)?;
+        for x in [self.n, self.obs_dim, self.act_dim, self.len] {
+            w.write_all(&(x as u64).to_le_bytes()).map_err(err)?;
+        }
+        w.write_all(&self.inserted.to_le_bytes()).map_err(err)?;
+        let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
+        let mut rec = Vec::with_capacity(self.floats_per_record() * 4 + 8);
+        for k in self.slots_in_order() {
+            rec.clear();
+            let parts: [&[f32]; 6] = [
+                &self.obs[k * n * o..(k + 1) * n * o],
+                &self.next_obs[k * n * o..(k + 1) * n * o],
+                &self.act[k * n * a..(k + 1) * n * a],
+                &self.reward[k * n..(k + 1) * n],
+                std::slice::from_ref(&self.team_reward[k]),
+                std::slice::from_ref(&self.not_done[k]),
+            ];
+            for x in parts.iter().flat_map(|p| p.iter()) {
+                rec.extend_from_slice(&x.to_le_bytes());
+            }
+            rec.extend_from_slice(&self.stamp[k].to_le_bytes());
+            w.write_all(&rec).map_err(err)?;
+        }
+        let f = w.into_inner().map_err(|e| err(e.into_error()))?;
+        f.sync_all().map_err(err)?;
+        std::fs::rename(&tmp, path)
+            .map_err(|e| format!("renaming {} to {}: {e}", tmp.display(), path.display()))?;
+        Ok(self.len)
+    }
+
+    /// Appends the steps of a file written by [`save`](Self::save) to this pool, oldest
+    /// first (only the newest `capacity` stay if the file holds more). Refuses, naming what
+    /// is wrong and inserting nothing, a file of another shape, a truncated or padded one,
+    /// or one holding a non-finite value. Returns the steps restored.
+    pub fn restore(&mut self, path: &Path) -> Result<usize, String> {
+        let name = path.display();
+        let f = std::fs::File::open(path).map_err(|e| format!("opening {name}: {e}"))?;
+        let size = f.metadata().map_err(|e| format!("{name}: {e}"))?.len();
+        let mut r = BufReader::with_capacity(1 << 20, f);
+        let mut head = [0u8; 4 + 2 + 5 * 8];
+        r.read_exact(&mut head)
+            .map_err(|e| format!("{name}: no replay header ({e})"))?;
+        if &head[..4] != MAGIC {
+            return Err(format!("{name} is not a replay file (no USGr magic)"));
+        }
+        let version = u16::from_le_bytes([head[4], head[5]]);
+        if version != VERSION {
+            return Err(format!(
+                "{name} has replay format {version}, this build reads {VERSION}"
+            ));
+        }
+        let u = |i: usize| u64::from_le_bytes(head[6 + 8 * i..14 + 8 * i].try_into().unwrap());
+        let shape = (u(0), u(1), u(2));
+        let want = (self.n as u64, self.obs_dim as u64, self.act_dim as u64);
+        if shape != want {
+            return Err(format!(
+                "{name} holds (agents, obs, act) = {shape:?}, this learner's pool holds {want:?}"
+            ));
+        }
+        let (count, inserted) = (u(3), u(4));
+        let rec_bytes = self.floats_per_record() as u64 * 4 + 8;
+        let expect = count
+            .checked_mul(rec_bytes)
+            .and_then(|b| b.checked_add(head.len() as u64));
+        if expect != Some(size) {
+            return Err(format!(
+                "{name} is {size} bytes; {count} records of {rec_bytes} bytes need {}",
+                expect.map_or("more than u64".to_string(), |b| b.to_string())
+            ));
+        }
+        // Read everything first, so that a bad value leaves the pool untouched.
+        let fl = self.floats_per_record();
+        let keep = count.min(self.capacity as u64) as usize;
+        let skip = count as usize - keep;
+        let mut floats = Vec::with_capacity(keep * fl);
+        let mut stamps = Vec::with_capacity(keep);
+        let mut rec = vec![0u8; rec_bytes as usize];
+        for j in 0..count as usize {
+            r.read_exact(&mut rec)
+                .map_err(|e| format!("{name}: record {j}: {e}"))?;
+            if j < skip {
+                continue;
+            }
+            for c in rec[..fl * 4].chunks_exact(4) {
+                let x = f32::from_le_bytes(c.try_into().unwrap());
+                if !x.is_finite() {
+                    return Err(format!("{name}: record {j} holds a non-finite value"));
+                }
+                floats.push(x);
+            }
+            let stamp = u64::from_le_bytes(rec[fl * 4..].try_into().unwrap());
+            if stamp >= inserted {
+                return Err(format!(
+                    "{name}: record {j} is stamped {stamp}, past the {inserted} steps inserted"
+                ));
+            }
+            stamps.push(stamp);
+        }
+        let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
+        for (rec, &stamp) in floats.chunks_exact(fl).zip(&stamps) {
+            let k = self.next;
+            let (obs, rest) = rec.split_at(n * o);
+            let (next_obs, rest) = rest.split_at(n * o);
+            let (act, rest) = rest.split_at(n * a);
+            let (reward, rest) = rest.split_at(n);
+            self.obs[k * n * o..(k + 1) * n * o].copy_from_slice(obs);
+            self.next_obs[k * n * o..(k + 1) * n * o].copy_from_slice(next_obs);
+            self.act[k * n * a..(k + 1) * n * a].copy_from_slice(act);
+            self.reward[k * n..(k + 1) * n].copy_from_slice(reward);
+            self.team_reward[k] = rest[0];
+            self.not_done[k] = rest[1];
+            self.stamp[k] = stamp;
+            self.next = (k + 1) % self.capacity;
+            self.len = (self.len + 1).min(self.capacity);
+        }
+        self.inserted = self.inserted.max(inserted);
+        Ok(keep)
     }
 
     /// Draws `batch` steps uniformly (with replacement) into `mb`, agent-major.

@@ -146,8 +146,24 @@ impl Learners {
                 seed,
             )
         };
-        let uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
-        let ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
+        let mut uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
+        let mut ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
+        if resumed && cfg.save_replay {
+            for (team, pool) in [(Team::Uav, &mut uav_replay), (Team::Ugv, &mut ugv_replay)] {
+                let path = replay_path(&opts.out, team);
+                if !path.exists() {
+                    continue;
+                }
+                // The networks are restored either way; a bad replay file only costs data.
+                match pool.restore(&path) {
+                    Ok(n) => tracing::info!(
+                        "replay: restored {n} {team:?} steps from {}",
+                        path.display()
+                    ),
+                    Err(e) => tracing::warn!("replay: starting empty for the {team:?}s: {e}"),
+                }
+            }
+        }
         let l = Learners {
             uav,
             ugv,
@@ -551,9 +567,23 @@ pub fn run(
         }
     }
 
-    // Final checkpoint, a last validation, and a last word on the bus.
+    // Final checkpoint (and the replay pools), a last validation, and a last word on the bus.
     log.flush()?;
     save(&mut l, &ckpt_path)?;
+    if cfg.save_replay {
+        for (team, pool) in [(Team::Uav, &l.uav_replay), (Team::Ugv, &l.ugv_replay)] {
+            let path = replay_path(&opts.out, team);
+            let t0 = Instant::now();
+            match pool.save(&path) {
+                Ok(n) => tracing::info!(
+                    "replay: wrote {n} {team:?} steps to {} in {:.1} s",
+                    path.display(),
+                    t0.elapsed().as_secs_f64()
+                ),
+                Err(e) => tracing::warn!("replay: not saved: {e}"),
+            }
+        }
+    }
     if let Some(v) = evals.finish() {
         evals.record(v, &mut tb, &mut diagnostics)?;
     }
@@ -586,6 +616,14 @@ pub fn run(
         checkpoint: ckpt_path,
         diagnostics,
         best: evals.best,
+    })
+}
+
+/// Where a team's replay pool is kept between runs: `OUT/replay-uav.bin`, `replay-ugv.bin`.
+pub fn replay_path(out: &std::path::Path, team: Team) -> PathBuf {
+    out.join(match team {
+        Team::Uav => "replay-uav.bin",
+        Team::Ugv => "replay-ugv.bin",
     })
 }
 

@@ -215,6 +215,62 @@ fn insertion_across_the_ring_end_keeps_every_step() {
     assert_eq!(seen, (15..25).collect());
 }
 
+#[test]
+fn replay_survives_a_save_and_restore_and_refuses_bad_files() {
+    let dir = std::env::temp_dir().join(format!("usg-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("replay-uav.bin");
+    let mut rng = Rng::new(9, 9);
+    // 130 steps through a ring of 100: it wraps, and the file must hold the newest 100
+    // in insertion order.
+    let mut pool = Replay::new(100, 3, 3, 1, 1);
+    for _ in 0..13 {
+        pool.insert(&one_step_batch(3, &[0.2, -0.1, 0.5], &mut rng, 10))
+            .unwrap();
+    }
+    assert_eq!(pool.save(&path).unwrap(), 100);
+    let bytes = std::fs::read(&path).unwrap();
+    let mut back = Replay::new(100, 3, 3, 1, 1);
+    assert_eq!(back.restore(&path).unwrap(), 100);
+    assert_eq!(back.len(), 100);
+    // The restored pool writes the same file: same steps, same order, same stamps.
+    let again = dir.join("again.bin");
+    back.save(&again).unwrap();
+    assert_eq!(std::fs::read(&again).unwrap(), bytes);
+    // A smaller pool keeps the newest steps: the tail of the file.
+    let mut small = Replay::new(40, 3, 3, 1, 1);
+    assert_eq!(small.restore(&path).unwrap(), 40);
+    small.save(&again).unwrap();
+    let small_bytes = std::fs::read(&again).unwrap();
+    let head = 4 + 2 + 5 * 8;
+    let rec = (bytes.len() - head) / 100;
+    assert_eq!(small_bytes[head..], bytes[bytes.len() - 40 * rec..]);
+    // Refused, naming the fault, and nothing inserted: another shape, a truncated file,
+    // a non-finite value, not a replay file at all.
+    let mut other = Replay::new(100, 2, 3, 1, 1);
+    let e = other.restore(&path).unwrap_err();
+    assert!(e.contains("(2, 3, 1)") && e.contains("(3, 3, 1)"), "{e}");
+    let bad = dir.join("bad.bin");
+    std::fs::write(&bad, &bytes[..bytes.len() - 3]).unwrap();
+    let mut fresh = Replay::new(100, 3, 3, 1, 1);
+    let e = fresh.restore(&bad).unwrap_err();
+    assert!(e.contains("bytes"), "{e}");
+    let mut nan = bytes.clone();
+    nan[head + 4 * 5..head + 4 * 6].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&bad, &nan).unwrap();
+    let e = fresh.restore(&bad).unwrap_err();
+    assert!(e.contains("non-finite"), "{e}");
+    std::fs::write(
+        &bad,
+        b"not a replay file, not at all, no, not one bit of it",
+    )
+    .unwrap();
+    let e = fresh.restore(&bad).unwrap_err();
+    assert!(e.contains("magic"), "{e}");
+    assert_eq!(fresh.len(), 0);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A four-state chain, observed one-hot, with rewards 1, 2, 3, 4 whatever the action; after
 /// state 3 it either wraps to state 0 or ends (`not_done` = 0). The critic must learn
 /// Q(s_k) = r_k + γ·Q(s_{k+1}) through its target network and the target actor, with
