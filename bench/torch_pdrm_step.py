@@ -1,10 +1,11 @@
 """PyTorch reference for `usg bench learner`: one PDRM-MADDPG update of six UAVs.
 
 The same step as usg's learner: target actions, the PB-Critic regression on the joint
-observation-action (6x15 + 6 = 96 inputs, 128/64 ReLU), the PD-Critic regression on the
-agent's own (15 + 1 = 16 inputs, 96/64 ReLU), the actor step on
-alpha1*Q_PB + alpha2*Q_PD (actor 15 -> 150 -> 50 -> 1, ReLU, tanh), Adam, soft updates
-with tau = 0.01. Batch 128.
+observation-action (6 x (OBS + 1) inputs, 128/64 ReLU), the PD-Critic regression on the
+agent's own (OBS + 1 inputs, 96/64 ReLU), the actor step on
+alpha1*Q_PB + alpha2*Q_PD (actor OBS -> 150 -> 50 -> 1, ReLU, tanh), Adam, soft updates
+with tau = 0.01. Batch 128. OBS is `--obs` (default 15, the paper's width; usg passes the
+width of its scenario 1, 19 with the UGVs' velocities).
 
 Two forms are timed:
   * `per_agent`: six separate nn.Modules per role, looped over, as MADDPG code is usually
@@ -169,12 +170,16 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--obs", type=int, default=15)
     a = ap.parse_args()
+    global OBS
+    OBS = a.obs
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     out = {
         "torch": torch.__version__,
         "threads": a.threads,
+        "obs": OBS,
         "per_agent_updates_per_s": rate(PerAgent(), a.seconds),
         "stacked_updates_per_s": rate(StackedAll(), a.seconds),
     }

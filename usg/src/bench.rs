@@ -405,7 +405,12 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
         bail!("--seconds must be positive and --threads at least 1");
     }
     let py = torch_python()?;
-    eprintln!("timing the reference (PyTorch, {threads} thread(s), 2 × {seconds} s) …");
+    // The reference runs the shapes ours does: scenario 1's observation width.
+    let obs =
+        usg_learner::uav_spec(usg_learner::UavAlgo::PdrmMaddpg, &Scenario::resolve("1")?).obs_dim;
+    eprintln!(
+        "timing the reference (PyTorch, {threads} thread(s), 2 × {seconds} s, {obs} inputs) …"
+    );
     let r: TorchOut = run_reference(
         &py,
         "PyTorch",
@@ -415,6 +420,8 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
             seconds.to_string(),
             "--threads".into(),
             threads.to_string(),
+            "--obs".into(),
+            obs.to_string(),
         ],
         &[("OMP_NUM_THREADS", threads.to_string())],
     )?;
