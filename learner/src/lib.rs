@@ -120,10 +120,11 @@ pub struct LearnerConfig {
     pub replay_capacity: usize,
     /// Write each team's replay pool to `OUT/replay-uav.bin` / `replay-ugv.bin` on exit,
     /// and read them back on resume, so that a stopped and resumed run goes on from the
-    /// data it had (without them a resumed run refills from one episode, and one here lost
-    /// most of what it had learned within 12,000 updates). Default true; about 1 KB per UAV
-    /// step held (0.7 GB after 400 episodes). A process killed without its final
-    /// checkpoint resumes from the file of its last clean exit, if any.
+    /// data it had (without them a resumed run refills from one episode: resumed for
+    /// 32,000 updates, one run held a mean validation win rate of 41% with its pools, 9%
+    /// without). Default true; about 1 KB per UAV step held (0.7 GB after 400 episodes).
+    /// A process killed without its final checkpoint resumes from the file of its last
+    /// clean exit, if any.
     pub save_replay: bool,
     /// Steps in a team's pool before its first update. Default 2,048. Lower starts sooner
     /// on fewer, more correlated samples.
