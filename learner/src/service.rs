@@ -146,25 +146,9 @@ impl Learners {
                 seed,
             )
         };
-        let mut uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
-        let mut ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
-        if resumed && cfg.save_replay {
-            for (team, pool) in [(Team::Uav, &mut uav_replay), (Team::Ugv, &mut ugv_replay)] {
-                let path = replay_path(&opts.out, team);
-                if !path.exists() {
-                    continue;
-                }
-                // The networks are restored either way; a bad replay file only costs data.
-                match pool.restore(&path) {
-                    Ok(n) => tracing::info!(
-                        "replay: restored {n} {team:?} steps from {}",
-                        path.display()
-                    ),
-                    Err(e) => tracing::warn!("replay: starting empty for the {team:?}s: {e}"),
-                }
-            }
-        }
-        let l = Learners {
+        let uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
+        let ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
+        let mut l = Learners {
             uav,
             ugv,
             uav_replay,
@@ -174,7 +158,47 @@ impl Learners {
             mb_uav: Minibatch::default(),
             mb_ugv: Minibatch::default(),
         };
+        if resumed && cfg.save_replay {
+            l.restore_replays(&opts.out);
+        }
         Ok((l, resumed))
+    }
+
+    /// Reads the replay pools a clean exit left in `out`, where there are some. The
+    /// networks are restored either way; a bad file only costs data, and says why.
+    fn restore_replays(&mut self, out: &std::path::Path) {
+        for (team, pool) in [
+            (Team::Uav, &mut self.uav_replay),
+            (Team::Ugv, &mut self.ugv_replay),
+        ] {
+            let path = replay_path(out, team);
+            if !path.exists() {
+                continue;
+            }
+            match pool.restore(&path) {
+                Ok(n) => tracing::info!(
+                    "replay: restored {n} {team:?} steps from {}",
+                    path.display()
+                ),
+                Err(e) => tracing::warn!("replay: starting empty for the {team:?}s: {e}"),
+            }
+        }
+    }
+
+    /// Writes both replay pools to `out` for the next resume; a failure is logged, not fatal.
+    fn save_replays(&self, out: &std::path::Path) {
+        for (team, pool) in [(Team::Uav, &self.uav_replay), (Team::Ugv, &self.ugv_replay)] {
+            let path = replay_path(out, team);
+            let t0 = Instant::now();
+            match pool.save(&path) {
+                Ok(n) => tracing::info!(
+                    "replay: wrote {n} {team:?} steps to {} in {:.1} s",
+                    path.display(),
+                    t0.elapsed().as_secs_f64()
+                ),
+                Err(e) => tracing::warn!("replay: not saved: {e}"),
+            }
+        }
     }
 
     /// Whether `team` is owed an update by the rate limiter.
@@ -571,18 +595,7 @@ pub fn run(
     log.flush()?;
     save(&mut l, &ckpt_path)?;
     if cfg.save_replay {
-        for (team, pool) in [(Team::Uav, &l.uav_replay), (Team::Ugv, &l.ugv_replay)] {
-            let path = replay_path(&opts.out, team);
-            let t0 = Instant::now();
-            match pool.save(&path) {
-                Ok(n) => tracing::info!(
-                    "replay: wrote {n} {team:?} steps to {} in {:.1} s",
-                    path.display(),
-                    t0.elapsed().as_secs_f64()
-                ),
-                Err(e) => tracing::warn!("replay: not saved: {e}"),
-            }
-        }
+        l.save_replays(&opts.out);
     }
     if let Some(v) = evals.finish() {
         evals.record(v, &mut tb, &mut diagnostics)?;
