@@ -27,6 +27,7 @@ pub mod validate;
 
 use maddpg::{CriticInput, CriticReward, Hyper, TeamSpec};
 use serde::{Deserialize, Serialize};
+use usg_bus_schema::Team;
 use usg_sim::config::UgvLearner;
 use usg_sim::{Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
 
@@ -136,6 +137,13 @@ pub struct LearnerConfig {
     /// dropped and counted. More updates per step learn more per episode and cost wall
     /// time: at 1/8 the learner, not the actors, sets the pace.
     pub updates_per_step: f64,
+    /// The UGV learner's own rate, gradient updates per inserted UGV step, where it should
+    /// differ from `updates_per_step` (left out: the same). A UGV team slower than its
+    /// searchers keeps the target they chase from moving as fast as they learn, and frees
+    /// the core the UGV update takes. `pool_every` still counts UGV updates, so a slower
+    /// rate also spaces the snapshots out. Default: left out.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ugv_updates_per_step: Option<f64>,
     /// Publish weights every this many UAV updates. Default 20.
     pub publish_every: u64,
     /// Checkpoint every this many UAV updates (and always on exit). Default 2,000.
@@ -178,6 +186,7 @@ impl Default for LearnerConfig {
             save_replay: true,
             warmup_steps: 2_048,
             updates_per_step: 1.0 / 8.0,
+            ugv_updates_per_step: None,
             publish_every: 20,
             checkpoint_every: 2_000,
             snapshot_every: 0,
@@ -251,6 +260,14 @@ impl LearnerConfig {
         Ok(c)
     }
 
+    /// Gradient updates per inserted step for `team`'s learner.
+    pub fn updates_per_step_of(&self, team: Team) -> f64 {
+        match team {
+            Team::Uav => self.updates_per_step,
+            Team::Ugv => self.ugv_updates_per_step.unwrap_or(self.updates_per_step),
+        }
+    }
+
     /// Checks every field against its range; the error names the field.
     pub fn validate(&self) -> Result<(), String> {
         let range = |name: &str, v: f64, lo: f64, hi: f64| {
@@ -274,6 +291,9 @@ impl LearnerConfig {
             self.replay_capacity as f64,
         )?;
         range("updates_per_step", self.updates_per_step, 1e-6, 64.0)?;
+        if let Some(r) = self.ugv_updates_per_step {
+            range("ugv_updates_per_step", r, 1e-6, 64.0)?;
+        }
         range("publish_every", self.publish_every as f64, 1.0, 1e9)?;
         range("checkpoint_every", self.checkpoint_every as f64, 1.0, 1e12)?;
         range("metrics_every", self.metrics_every as f64, 1.0, 1e9)?;

@@ -208,7 +208,8 @@ impl Learners {
             Team::Uav => (c.uav_steps, c.uav_updates, &self.uav_replay),
             Team::Ugv => (c.ugv_steps, c.ugv_updates, &self.ugv_replay),
         };
-        replay.len() >= cfg.warmup_steps && ((steps as f64 * cfg.updates_per_step) as u64) > updates
+        replay.len() >= cfg.warmup_steps
+            && ((steps as f64 * cfg.updates_per_step_of(team)) as u64) > updates
     }
 
     /// One update of each team that is owed one. The two teams' updates are independent:

@@ -481,6 +481,14 @@ fn presets_and_overrides() {
     assert!(e.contains("uav.policy_delay"), "{e}");
     let e = LearnerConfig::from_toml("[uav]\nbogus = 1\n").unwrap_err();
     assert!(e.contains("bogus"), "{e}");
+    // The UGVs' own update rate: the shared one unless given.
+    use usg_bus_schema::Team;
+    assert_eq!(d.updates_per_step_of(Team::Ugv), d.updates_per_step);
+    let r = LearnerConfig::from_toml("ugv_updates_per_step = 0.03125\n").unwrap();
+    assert_eq!(r.updates_per_step_of(Team::Ugv), 0.03125);
+    assert_eq!(r.updates_per_step_of(Team::Uav), 0.125);
+    let e = LearnerConfig::from_toml("ugv_updates_per_step = 0\n").unwrap_err();
+    assert!(e.contains("ugv_updates_per_step"), "{e}");
 }
 
 #[test]
