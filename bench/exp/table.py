@@ -20,6 +20,11 @@ def mix(t):
     return f"learning ({100 * s:.0f}% scripted, {100 * p:.0f}% past)"
 
 
+def settings(t):
+    c = t.get("config") or "default.toml"
+    return c.rsplit("/", 1)[-1].removesuffix(".toml")
+
+
 if "--locks" in sys.argv:
     print("| trial | 1st lock (s) | 2nd | 3rd | episodes with 1 / 2 / 3 locks (of 1000) |")
     print("|---|---|---|---|---|")
@@ -29,8 +34,8 @@ if "--locks" in sys.argv:
         print(f"| {t['name']} | " + " | ".join("–" if x is None else f"{x:.1f}" for x in lt) + f" | {' / '.join(map(str, lc))} |")
     sys.exit()
 
-print("| trial | algo | scenario | seed | opponent | episodes | UAV updates | train (s) | final vs scripted | best.usgc vs scripted | final vs own final UGVs | final: team reward (detect / lock / events) | saturated / critic Q vs MC return (last validation) |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+print("| trial | algo | scenario | settings | seed | opponent | episodes | UAV updates | train (s) | final vs scripted | best.usgc vs scripted | final vs own final UGVs | final: team reward (detect / lock / events) | saturated / critic Q vs MC return (last validation) |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 for t in trials:
     f = t["final-scripted"]
     terms = f["terms"]
@@ -40,7 +45,7 @@ for t in trials:
         sat += f" / {dg['eval/q_pred']:.1f} vs {dg['eval/q_mc']:.1f}"
     own = pct(t["final-self"]) if t.get("scripted_ugvs", 0) < 1 else "(untrained UGVs)"
     print(
-        f"| {t['name']} | {t['algo']} | {t['scenario']} | {t['seed']} | {mix(t)} | {t['episodes']} | {t['uav_updates']} | {t['train_s']} "
+        f"| {t['name']} | {t['algo']} | {t['scenario']} | {settings(t)} | {t['seed']} | {mix(t)} | {t['episodes']} | {t['uav_updates']} | {t['train_s']} "
         f"| {pct(f)} | {pct(t['best-scripted'])} | {own} "
         f"| {f['team_reward']:.1f} ({terms['team_detect']:.1f} / {terms['team_lock']:.1f} / {terms['team_lock_event']:.1f}) | {sat} |"
     )

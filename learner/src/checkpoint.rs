@@ -53,9 +53,16 @@ pub struct TeamState {
 }
 
 impl TeamState {
-    /// The team's actors as a weights message, for evaluation.
+    /// The team's policy as a weights message, for evaluation: the averaged actors where
+    /// the checkpoint holds them (`actor_average`), else the actors.
     pub fn weights(&self, team: bus::Team, version: u64) -> bus::Weights {
-        let prefix = format!("{}.", usg_policy::ACTOR);
+        let avg = format!("{}.", crate::maddpg::ACTOR_AVG);
+        let from = if self.tensors.iter().any(|t| t.name.starts_with(&avg)) {
+            avg
+        } else {
+            format!("{}.", usg_policy::ACTOR)
+        };
+        let to = format!("{}.", usg_policy::ACTOR);
         bus::Weights {
             team,
             version,
@@ -63,8 +70,13 @@ impl TeamState {
             tensors: self
                 .tensors
                 .iter()
-                .filter(|t| t.name.starts_with(&prefix))
-                .cloned()
+                .filter_map(|t| {
+                    let rest = t.name.strip_prefix(&from)?;
+                    Some(bus::Tensor {
+                        name: format!("{to}{rest}"),
+                        ..t.clone()
+                    })
+                })
                 .collect(),
         }
     }

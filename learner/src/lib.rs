@@ -335,6 +335,12 @@ impl LearnerConfig {
                 1000.0,
             )?;
             range(&format!("{team}.action_l2"), h.action_l2 as f64, 0.0, 100.0)?;
+            range(
+                &format!("{team}.actor_average"),
+                h.actor_average as f64,
+                0.0,
+                1.0,
+            )?;
         }
         Ok(())
     }

@@ -13,7 +13,10 @@
 //! Optional levers from TD3 / MATD3, all off in the paper preset: clipped double Q-learning
 //! (`twin_critics`), target-policy smoothing (`target_noise`), delayed actor and target
 //! updates (`policy_delay`), and an L2 penalty on the actor's pre-tanh output (`action_l2`)
-//! against tanh saturation.
+//! against tanh saturation. And one from weight averaging: `actor_average`, a Polyak average
+//! of the actors' parameters that becomes the team's deployed policy, so that a run's final
+//! policy is the mean of its last few thousand updates rather than wherever the last one
+//! landed.
 //!
 //! | setting | critic input | critic reward | PD-Critic |
 //! |---|---|---|---|
@@ -41,6 +44,10 @@ use usg_policy::{
     pd_critic_config, tensor_vec,
 };
 use usg_sim::rng::Rng;
+
+/// The checkpoint name of the averaged actors (`actor_average`): the deployed policy
+/// where a checkpoint holds it.
+pub const ACTOR_AVG: &str = "actor_avg";
 
 /// What the (PB-)critic of each agent sees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -99,6 +106,14 @@ pub struct Hyper {
     /// the same targets, and the target value the smaller of the two; the actor follows the
     /// first. Costs a second critic regression per update. Default false.
     pub twin_critics: bool,
+    /// Polyak rate of an averaged copy of the actors, per actor step: `θ̄ ← θ̄ + rate·(θ − θ̄)`
+    /// (0: off). When on, the averaged actors are the team's policy everywhere outside the
+    /// gradient step: published to the rollout actors, validated, frozen into the opponent
+    /// pool and loaded by `usg eval` from a checkpoint; the online actors (what the gradient
+    /// moves, and what the target actors follow) stay in the checkpoint for resuming.
+    /// 0.001 averages over about the last 1,000 updates (4 episodes at 1/8 updates per
+    /// step); smaller is smoother and lags more. Default 0.
+    pub actor_average: f32,
 }
 
 impl Default for Hyper {
@@ -116,6 +131,7 @@ impl Default for Hyper {
             policy_delay: 1,
             action_l2: 0.0,
             twin_critics: false,
+            actor_average: 0.0,
         }
     }
 }
@@ -244,6 +260,8 @@ pub struct TeamLearner {
     actor: StackedMlp,
     actor_target: StackedMlp,
     actor_opt: Adam,
+    /// The Polyak-averaged actors (`actor_average` > 0): the deployed policy.
+    actor_avg: Option<StackedMlp>,
     pb: Critic,
     pd: Option<Critic>,
     /// `[n, 1, n·act_dim]`: 1 where column j belongs to agent i (joint critics only).
@@ -292,6 +310,7 @@ impl TeamLearner {
         TeamLearner {
             actor_target: actor.clone(),
             actor_opt: Adam::new(hyper.actor_lr, &actor.params()),
+            actor_avg: (hyper.actor_average > 0.0).then(|| actor.clone()),
             actor,
             pb,
             pd,
@@ -430,6 +449,9 @@ impl TeamLearner {
         let grads = loss.mul_scalar(n as f32).backward();
         let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
         self.actor_opt.step(&mut self.actor, g);
+        if let Some(avg) = &mut self.actor_avg {
+            avg.soft_update(&self.actor, h.actor_average);
+        }
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
@@ -458,13 +480,14 @@ impl TeamLearner {
         self.pb.q.cfg.clone()
     }
 
-    /// The actors' parameters as a weights message of `version`.
+    /// The team's policy as a weights message of `version`: the averaged actors when
+    /// `actor_average` is on, else the actors.
     pub fn weights(&self, team: bus::Team, version: u64) -> bus::Weights {
         bus::Weights {
             team,
             version,
             algo: self.spec.algo.clone(),
-            tensors: self.actor.to_bus(ACTOR),
+            tensors: self.actor_avg.as_ref().unwrap_or(&self.actor).to_bus(ACTOR),
         }
     }
 
@@ -474,6 +497,9 @@ impl TeamLearner {
         let mut t = self.actor.to_bus(ACTOR);
         t.extend(self.actor_target.to_bus("actor_target"));
         t.extend(self.actor_opt.to_bus("actor_opt"));
+        if let Some(avg) = &self.actor_avg {
+            t.extend(avg.to_bus(ACTOR_AVG));
+        }
         let mut steps = vec![self.actor_opt.t];
         for (kind, c) in [("pb", Some(&self.pb)), ("pd", self.pd.as_ref())] {
             for (name, c) in c.map(|c| c.heads(kind)).unwrap_or_default() {
@@ -496,6 +522,17 @@ impl TeamLearner {
         load(&mut self.actor, ACTOR)?;
         load(&mut self.actor_target, "actor_target")?;
         self.actor_opt.load_bus(t, "actor_opt")?;
+        if let Some(avg) = &mut self.actor_avg {
+            // A checkpoint written without averaging starts the average at its actors.
+            let held = t
+                .iter()
+                .any(|x| x.name.starts_with(&format!("{ACTOR_AVG}.")));
+            *avg = if held {
+                StackedMlp::from_bus(&avg.cfg.clone(), t, ACTOR_AVG, &dev)?
+            } else {
+                self.actor.clone()
+            };
+        }
         let mut k = 0;
         self.actor_opt.t = steps.first().copied().unwrap_or(0);
         for (kind, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {

@@ -543,3 +543,100 @@ fn td3_levers_round_trip_and_learn_the_one_step_game() {
         assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
     }
 }
+
+#[test]
+fn averaged_actors_are_the_deployed_policy_and_survive_a_checkpoint() {
+    use usg_learner::checkpoint::TeamState;
+    let dev = Device::flex();
+    let s = spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true);
+    let rate = 0.01;
+    let hyper = Hyper {
+        actor_average: rate,
+        gamma: 0.0,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        ..Hyper::default()
+    };
+    let targets = [0.5, -0.3, 0.1];
+    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
+    let mut rng = Rng::new(4, 4);
+    let mut pool = Replay::new(4096, 3, 3, 1, 5);
+    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
+        .unwrap();
+    let mut mb = Minibatch::default();
+    let online = |l: &TeamLearner| -> Vec<Vec<f32>> {
+        let (t, _) = l.state();
+        t.into_iter()
+            .filter(|x| x.name.starts_with("actor."))
+            .map(|x| x.data)
+            .collect()
+    };
+    let deployed = |l: &TeamLearner| -> Vec<Vec<f32>> {
+        l.weights(Team::Uav, 1)
+            .tensors
+            .into_iter()
+            .map(|x| x.data)
+            .collect()
+    };
+    // Before any update the average is the actors; after one it has moved by `rate` of
+    // the actors' step: θ̄₁ = θ₀ + rate·(θ₁ − θ₀).
+    let theta0 = online(&a);
+    assert_eq!(deployed(&a), theta0);
+    pool.sample(64, &mut mb);
+    a.update(&mb);
+    let theta1 = online(&a);
+    let avg1 = deployed(&a);
+    let mut moved = 0.0f32;
+    for ((t0, t1), m) in theta0.iter().zip(&theta1).zip(&avg1) {
+        for ((x0, x1), y) in t0.iter().zip(t1).zip(m) {
+            let want = x0 + rate * (x1 - x0);
+            assert!((y - want).abs() < 1e-6, "average {y}, expected {want}");
+            moved = moved.max((x1 - x0).abs());
+        }
+    }
+    assert!(moved > 0.0, "the actors did not move");
+    for _ in 0..1500 {
+        pool.sample(64, &mut mb);
+        a.update(&mb);
+    }
+    assert_ne!(
+        deployed(&a),
+        online(&a),
+        "the deployed policy is the average"
+    );
+    // A checkpoint's policy (what `usg eval` loads) is the average; a resumed learner
+    // deploys the same one.
+    let (t, steps) = a.state();
+    let state = TeamState {
+        spec: s.clone(),
+        tensors: t.clone(),
+        opt_steps: steps.clone(),
+    };
+    assert_eq!(state.weights(Team::Uav, 1), a.weights(Team::Uav, 1));
+    let mut b = TeamLearner::new(s.clone(), hyper, 7, &dev);
+    b.load_state(&t, &steps).unwrap();
+    assert_eq!(b.weights(Team::Uav, 1), a.weights(Team::Uav, 1));
+    // Without averaging, a checkpoint's policy is the actors themselves.
+    let plain = TeamLearner::new(s.clone(), Hyper::default(), 1, &dev);
+    let (t, steps) = plain.state();
+    let state = TeamState {
+        spec: s,
+        tensors: t,
+        opt_steps: steps,
+    };
+    assert_eq!(state.weights(Team::Uav, 1), plain.weights(Team::Uav, 1));
+    // And the average has learned the game.
+    let p = TeamPolicy::from_weights(&a.weights(Team::Uav, 1), (3, 3, 1)).unwrap();
+    let mut out = [0.0f32; 3];
+    let mut mean = [0.0f32; 3];
+    for _ in 0..200 {
+        let obs: Vec<f32> = (0..9).map(|_| rng.symmetric_f32()).collect();
+        p.act(&obs, &mut out);
+        for i in 0..3 {
+            mean[i] += out[i] / 200.0;
+        }
+    }
+    for i in 0..3 {
+        assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
+    }
+}
