@@ -6,9 +6,9 @@ rerun only plays what is new.
 Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--usg PATH] [--episodes N]
 """
 import argparse
-import json
 import os
-import subprocess
+
+from evalcache import pct, play as eval_cached
 
 ap = argparse.ArgumentParser()
 ap.add_argument("scenario")
@@ -21,17 +21,9 @@ a = ap.parse_args()
 def play(uav, ugv):
     tag = "scripted" if ugv == "scripted" else os.path.basename(ugv.rstrip("/"))
     cache = os.path.join(uav, f"crossplay-{tag}-{a.episodes}.json")
-    if not os.path.exists(cache):
-        out = subprocess.run(
-            [a.usg, "eval", "--uav", uav, "--ugv", ugv, "--scenario", a.scenario,
-             "--episodes", str(a.episodes), "--seed", "0", "--json"],
-            check=True, capture_output=True, text=True).stdout
-        json.loads(out)  # refuse to cache anything but a summary
-        open(cache, "w").write(out)
-    return json.load(open(cache))
+    return eval_cached(a.usg, a.scenario, a.episodes, uav, ugv, cache)
 
 
-pct = lambda e: f"{100 * e['win_rate']:.1f}% [{100 * e['win_ci'][0]:.1f}–{100 * e['win_ci'][1]:.1f}]"
 names = [os.path.basename(r.rstrip("/")) for r in a.runs]
 print("| UAVs of ↓ against UGVs of → | scripted | " + " | ".join(names) + " |")
 print("|---" * (len(names) + 2) + "|")

@@ -3,7 +3,7 @@
 # resumed against the same fixed opponent to 540 episodes, with its replay pools (R1) and
 # without (R0).
 set -uo pipefail
-cd /work/main
+cd "$(dirname "$0")/../.."
 U=${USG:-target/release/usg}; S=runs/exp/CC1-s1-pdrm-0
 for v in R1 R0; do
   D=runs/exp/$v-s1-pdrm-0; rm -rf $D; mkdir -p $D

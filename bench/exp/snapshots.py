@@ -9,9 +9,9 @@ Usage: python3 bench/exp/snapshots.py SCENARIO RUN_DIR [--usg PATH] [--episodes 
 """
 import argparse
 import glob
-import json
 import os
-import subprocess
+
+from evalcache import pct, play as eval_cached
 
 ap = argparse.ArgumentParser()
 ap.add_argument("scenario")
@@ -23,15 +23,7 @@ a = ap.parse_args()
 
 
 def play(ckpt, ugv, cache):
-    if os.path.exists(cache) and os.path.getmtime(cache) >= os.path.getmtime(ckpt):
-        return json.load(open(cache))
-    out = subprocess.run(
-        [a.usg, "eval", "--uav", ckpt, "--ugv", ugv, "--scenario", a.scenario,
-         "--episodes", str(a.episodes), "--seed", "0", "--json"],
-        check=True, capture_output=True, text=True).stdout
-    e = json.loads(out)  # refuse to cache anything but a summary
-    open(cache, "w").write(out)
-    return e
+    return eval_cached(a.usg, a.scenario, a.episodes, ckpt, ugv, cache, newer_than=ckpt)
 
 
 snaps = sorted(glob.glob(os.path.join(a.run, "snapshots", "ckpt-*.usgc")))
@@ -39,7 +31,6 @@ rows = [(int(os.path.basename(p)[5:-5]), p, p[:-5]) for p in snaps]
 if a.final:
     ck = os.path.join(a.run, "checkpoint.usgc")
     rows.append((None, ck, os.path.join(a.run, "snapshots", "final")))
-pct = lambda e: f"{100 * e['win_rate']:.1f}% [{100 * e['win_ci'][0]:.1f}–{100 * e['win_ci'][1]:.1f}]"
 print("| UAV updates | against the scripted evader | against the same checkpoint's UGVs | 1st / 2nd / 3rd lock against the scripted evader, s (episodes) |")
 print("|---|---|---|---|")
 lock = lambda e: " / ".join("–" if t is None else f"{t:.1f} ({c})" for t, c in zip(e["lock_times"], e["lock_counts"]))

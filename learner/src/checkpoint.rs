@@ -56,12 +56,7 @@ impl TeamState {
     /// The team's policy as a weights message, for evaluation: the averaged actors where
     /// the checkpoint holds them (`actor_average`), else the actors.
     pub fn weights(&self, team: bus::Team, version: u64) -> bus::Weights {
-        let avg = format!("{}.", crate::maddpg::ACTOR_AVG);
-        let from = if self.tensors.iter().any(|t| t.name.starts_with(&avg)) {
-            avg
-        } else {
-            format!("{}.", usg_policy::ACTOR)
-        };
+        let from = format!("{}.", crate::maddpg::policy_prefix(&self.tensors));
         let to = format!("{}.", usg_policy::ACTOR);
         bus::Weights {
             team,

@@ -49,6 +49,17 @@ use usg_sim::rng::Rng;
 /// where a checkpoint holds it.
 pub const ACTOR_AVG: &str = "actor_avg";
 
+/// The name the deployed policy has among a team's checkpoint tensors: [`ACTOR_AVG`]
+/// where they hold averaged actors, else [`ACTOR`].
+pub fn policy_prefix(tensors: &[bus::Tensor]) -> &'static str {
+    let avg = format!("{ACTOR_AVG}.");
+    if tensors.iter().any(|t| t.name.starts_with(&avg)) {
+        ACTOR_AVG
+    } else {
+        ACTOR
+    }
+}
+
 /// What the (PB-)critic of each agent sees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum CriticInput {
@@ -449,9 +460,6 @@ impl TeamLearner {
         let grads = loss.mul_scalar(n as f32).backward();
         let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
         self.actor_opt.step(&mut self.actor, g);
-        if let Some(avg) = &mut self.actor_avg {
-            avg.soft_update(&self.actor, h.actor_average);
-        }
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
@@ -460,13 +468,22 @@ impl TeamLearner {
         stats.actor_stepped = 1.0;
 
         // 4. Soft updates.
-        let tau = h.tau;
+        self.soft_updates();
+        stats
+    }
+
+    /// The Polyak averages that follow an actor step: every target network with τ, and
+    /// the averaged actors (`actor_average`) with their own rate.
+    fn soft_updates(&mut self) {
+        let tau = self.hyper.tau;
         self.actor_target.soft_update(&self.actor, tau);
         self.pb.soft_update(tau);
         if let Some(pd) = &mut self.pd {
             pd.soft_update(tau);
         }
-        stats
+        if let Some(avg) = &mut self.actor_avg {
+            avg.soft_update(&self.actor, self.hyper.actor_average);
+        }
     }
 
     /// The (PB-)critics as bus tensors named `pb.*`, for an evaluator that compares their
@@ -524,10 +541,7 @@ impl TeamLearner {
         self.actor_opt.load_bus(t, "actor_opt")?;
         if let Some(avg) = &mut self.actor_avg {
             // A checkpoint written without averaging starts the average at its actors.
-            let held = t
-                .iter()
-                .any(|x| x.name.starts_with(&format!("{ACTOR_AVG}.")));
-            *avg = if held {
+            *avg = if policy_prefix(t) == ACTOR_AVG {
                 StackedMlp::from_bus(&avg.cfg.clone(), t, ACTOR_AVG, &dev)?
             } else {
                 self.actor.clone()

@@ -65,8 +65,13 @@ fn learned_actions(spec: TeamSpec, targets: &[f32]) -> Vec<f32> {
         let s = l.update(&mb);
         assert!(s.critic_loss.is_finite() && s.actor_q.is_finite());
     }
-    let p = TeamPolicy::from_weights(&l.weights(Team::Uav, 1), (n, 3, 1)).unwrap();
-    // Mean action over random observations.
+    mean_actions(&l.weights(Team::Uav, 1), n, &mut rng)
+}
+
+/// Each agent's mean action over 200 random observations of the one-step game, for the
+/// policy in `w`.
+fn mean_actions(w: &usg_bus_schema::Weights, n: usize, rng: &mut Rng) -> Vec<f32> {
+    let p = TeamPolicy::from_weights(w, (n, 3, 1)).unwrap();
     let mut mean = vec![0.0; n];
     let mut out = vec![0.0; n];
     for _ in 0..200 {
@@ -529,16 +534,7 @@ fn td3_levers_round_trip_and_learn_the_one_step_game() {
     let (sa, sb) = (a.update(&mb), b.update(&mb));
     assert_eq!(sa.critic_loss, sb.critic_loss);
     assert_eq!(a.weights(Team::Uav, 1), b.weights(Team::Uav, 1));
-    let p = TeamPolicy::from_weights(&a.weights(Team::Uav, 1), (3, 3, 1)).unwrap();
-    let mut out = [0.0f32; 3];
-    let mut mean = [0.0f32; 3];
-    for _ in 0..200 {
-        let obs: Vec<f32> = (0..9).map(|_| rng.symmetric_f32()).collect();
-        p.act(&obs, &mut out);
-        for i in 0..3 {
-            mean[i] += out[i] / 200.0;
-        }
-    }
+    let mean = mean_actions(&a.weights(Team::Uav, 1), 3, &mut rng);
     for i in 0..3 {
         assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
     }
@@ -626,16 +622,7 @@ fn averaged_actors_are_the_deployed_policy_and_survive_a_checkpoint() {
     };
     assert_eq!(state.weights(Team::Uav, 1), plain.weights(Team::Uav, 1));
     // And the average has learned the game.
-    let p = TeamPolicy::from_weights(&a.weights(Team::Uav, 1), (3, 3, 1)).unwrap();
-    let mut out = [0.0f32; 3];
-    let mut mean = [0.0f32; 3];
-    for _ in 0..200 {
-        let obs: Vec<f32> = (0..9).map(|_| rng.symmetric_f32()).collect();
-        p.act(&obs, &mut out);
-        for i in 0..3 {
-            mean[i] += out[i] / 200.0;
-        }
-    }
+    let mean = mean_actions(&a.weights(Team::Uav, 1), 3, &mut rng);
     for i in 0..3 {
         assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
     }
