@@ -342,6 +342,18 @@ pub fn tensor_vec<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
         .expect("float tensors hold f32")
 }
 
+/// Gradients smaller than this in magnitude count as zero in [`Adam::step`], and moments
+/// smaller than [`TINY_MOMENT`] are set to zero. Without it, the moments of a weight whose
+/// gradient is zero (a dead ReLU, a saturated tanh) decay geometrically into subnormal
+/// floats, where x86 arithmetic takes a microcode assist per operation (about 20–40× the
+/// loop's cost, measured). After some 100,000 updates a long run's learner spent a quarter
+/// of its CPU time in this loop. The step these values would have made is below
+/// `lr · 1e-7` (ε = 1e-8 bounds the denominator), so dropping them changes nothing that
+/// matters.
+pub const TINY_GRAD: f32 = 1e-15;
+/// See [`TINY_GRAD`]; `TINY_GRAD²` is this, so `(1 − β2)·g²` stays normal.
+pub const TINY_MOMENT: f32 = 1e-30;
+
 /// Adam (Kingma & Ba), PyTorch's defaults (β1 0.9, β2 0.999, ε 1e-8). The moments live in
 /// plain vectors and the update is one fused loop per parameter (reading the parameter
 /// and its gradient out of burn once, writing the result back once), rather than a dozen
@@ -395,11 +407,15 @@ impl Adam {
             let mut p = tensor_vec(&p);
             let g = tensor_vec(&g);
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
-            // Zipped, so the loop has no bounds checks and vectorises.
+            // Zipped, so the loop has no bounds checks and vectorises. Nothing in it may
+            // become subnormal (see `TINY_GRAD`): the selects keep every value normal or zero.
             for (((pi, &gi), mi), vi) in p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                *mi = b1 * *mi + (1.0 - b1) * gi;
-                *vi = b2 * *vi + (1.0 - b2) * gi * gi;
-                *pi -= step * *mi / ((*vi * inv_c2).sqrt() + eps);
+                let gi = if gi.abs() < TINY_GRAD { 0.0 } else { gi };
+                let mn = b1 * *mi + (1.0 - b1) * gi;
+                let vn = b2 * *vi + (1.0 - b2) * gi * gi;
+                *mi = if mn.abs() < TINY_MOMENT { 0.0 } else { mn };
+                *vi = if vn < TINY_MOMENT { 0.0 } else { vn };
+                *pi -= *mi / ((*vi * inv_c2).sqrt() + eps) * step;
             }
             out.push(Tensor::from_data(TensorData::new(p, self.dims[k]), &device));
         }

@@ -117,6 +117,49 @@ fn adam_fits_each_stacked_network() {
     assert!(last < first * 0.05, "loss {first} -> {last}");
 }
 
+/// A weight whose gradient falls to zero (a dead unit) must not leave subnormal moments:
+/// they would slow every later step by an order of magnitude (see `usg_policy::TINY_GRAD`).
+/// The parameters still move as Adam moves them while the gradient is non-zero.
+#[test]
+fn adam_moments_never_go_subnormal() {
+    let dev = Device::flex();
+    let cfg = MlpConfig {
+        n: 1,
+        sizes: vec![2, 3],
+        hidden: Act::Relu,
+        output: Act::Linear,
+    };
+    let mut net = cfg.init(3, &dev);
+    let mut opt = Adam::new(1e-3, &net.params());
+    let grads = |g: f32| -> Vec<Tensor<3>> {
+        vec![
+            Tensor::from_data(TensorData::new(vec![g; 6], [1, 2, 3]), &dev),
+            Tensor::from_data(TensorData::new(vec![g; 3], [1, 1, 3]), &dev),
+        ]
+    };
+    let w0 = tensor_vec(&net.params()[0]);
+    opt.step(&mut net, grads(0.5));
+    let w1 = tensor_vec(&net.params()[0]);
+    // The first Adam step moves every weight by lr against the gradient's sign.
+    for (a, b) in w0.iter().zip(&w1) {
+        assert!((a - b - 1e-3).abs() < 1e-6, "{a} -> {b}");
+    }
+    // 2,000 steps at zero gradient take 0.9^t·m far below f32's smallest normal, and
+    // 2,000 more at a gradient whose square underflows.
+    for k in 0..4000 {
+        opt.step(&mut net, grads(if k < 2000 { 0.0 } else { 1e-22 }));
+        let bad = opt
+            .m
+            .iter()
+            .chain(&opt.v)
+            .flatten()
+            .filter(|x| x.is_subnormal())
+            .count();
+        assert_eq!(bad, 0, "{bad} subnormal moments after step {}", k + 2);
+    }
+    assert!(tensor_vec(&net.params()[0]).iter().all(|w| w.is_finite()));
+}
+
 /// The soft update moves a target by τ of the way.
 #[test]
 fn soft_update_is_a_convex_step() {

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 use usg_sim::rng::Rng;
@@ -286,6 +286,11 @@ struct LearnerBench {
     both_teams_parallel_per_s: f64,
     /// Present when built with `--features usg-policy/ndarray`.
     ndarray_updates_per_s: Option<f64>,
+    /// With `--from`: the checkpoint whose UAV learner (networks and Adam moments, as a
+    /// long run left them) was timed on the same minibatch, and its updates per second.
+    /// It should run level with the fresh learner (`flex_updates_per_s`).
+    restored_from: Option<String>,
+    restored_updates_per_s: Option<f64>,
     threads: usize,
     batch: usize,
     agents: usize,
@@ -382,12 +387,27 @@ fn both_teams_rate(device: &burn::tensor::Device, seconds: f64, parallel: bool) 
     n as f64 / t0.elapsed().as_secs_f64()
 }
 
-fn learner_rate(device: &burn::tensor::Device, seconds: f64) -> f64 {
+/// Updates per second of the six UAVs' PDRM-MADDPG learner, fresh or restored from a
+/// checkpoint's UAV team (its networks and Adam moments as a long run left them).
+fn learner_rate(
+    device: &burn::tensor::Device,
+    seconds: f64,
+    from: Option<&usg_learner::checkpoint::TeamState>,
+) -> Result<f64> {
     use usg_learner::{UavAlgo, maddpg::TeamLearner, uav_spec};
     let sc = Scenario::resolve("1").expect("built-in scenario");
     let spec = uav_spec(UavAlgo::PdrmMaddpg, &sc);
     let mb = random_minibatch(&spec, 128);
-    let mut l = TeamLearner::new(spec, bench_hyper(), 0, device);
+    let mut l = TeamLearner::new(spec.clone(), bench_hyper(), 0, device);
+    if let Some(state) = from {
+        if state.spec != spec {
+            bail!(
+                "--from must be a PDRM-MADDPG checkpoint of scenario 1 (its UAV networks differ)"
+            );
+        }
+        l.load_state(&state.tensors, &state.opt_steps)
+            .context("restoring the checkpoint's UAV learner")?;
+    }
     for _ in 0..10 {
         l.update(&mb);
     }
@@ -397,13 +417,20 @@ fn learner_rate(device: &burn::tensor::Device, seconds: f64) -> f64 {
         l.update(&mb);
         n += 1;
     }
-    n as f64 / t0.elapsed().as_secs_f64()
+    Ok(n as f64 / t0.elapsed().as_secs_f64())
 }
 
-pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
+pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) -> Result<()> {
     if seconds.is_nan() || seconds <= 0.0 || threads == 0 {
         bail!("--seconds must be positive and --threads at least 1");
     }
+    let restored = from
+        .map(|p| {
+            usg_learner::checkpoint::Checkpoint::load(p)
+                .map_err(anyhow::Error::msg)
+                .map(|c| (p.display().to_string(), c.counters.uav_updates, c.uav))
+        })
+        .transpose()?;
     let py = torch_python()?;
     // The reference runs the shapes ours does: scenario 1's observation width.
     let obs =
@@ -430,7 +457,16 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
         .build()
         .context("building the thread pool")?;
     eprintln!("timing burn-flex ({threads} thread(s), {seconds} s) …");
-    let flex = pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds));
+    let flex = pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds, None))?;
+    let restored_rate = match &restored {
+        Some((path, updates, state)) => {
+            eprintln!("timing burn-flex restored from {path} ({updates} updates, {seconds} s) …");
+            Some(
+                pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds, Some(state)))?,
+            )
+        }
+        None => None,
+    };
     eprintln!(
         "timing both teams' learner step, sequential and parallel ({threads} thread(s), 2 × {seconds} s) …"
     );
@@ -438,7 +474,7 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
     let par = pool.install(|| both_teams_rate(&burn::tensor::Device::flex(), seconds, true));
     #[cfg(feature = "ndarray")]
     #[allow(deprecated)]
-    let nd = Some(pool.install(|| learner_rate(&burn::tensor::Device::ndarray(), seconds)));
+    let nd = Some(pool.install(|| learner_rate(&burn::tensor::Device::ndarray(), seconds, None))?);
     #[cfg(not(feature = "ndarray"))]
     let nd = None;
     let b = LearnerBench {
@@ -456,6 +492,8 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
         both_teams_sequential_per_s: seq,
         both_teams_parallel_per_s: par,
         ndarray_updates_per_s: nd,
+        restored_from: restored.as_ref().map(|r| r.0.clone()),
+        restored_updates_per_s: restored_rate,
         threads,
         batch: 128,
         agents: 6,
@@ -490,6 +528,12 @@ pub fn learner(seconds: f64, threads: usize, json: bool) -> Result<()> {
             b.both_teams_parallel_per_s,
             b.both_teams_parallel_per_s / b.both_teams_sequential_per_s
         );
+        if let (Some(r), Some(path)) = (b.restored_updates_per_s, &b.restored_from) {
+            println!(
+                "  restored learner    {r:>8.1}  {:.2}× the fresh one ({path})",
+                r / b.flex_updates_per_s
+            );
+        }
         if let Some(nd) = b.ndarray_updates_per_s {
             println!("  burn-ndarray        {nd:>8.1}");
         }

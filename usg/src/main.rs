@@ -187,6 +187,10 @@ enum BenchCmd {
         seconds: f64,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Also time the UAV learner restored from this checkpoint (a PDRM-MADDPG run of
+        /// scenario 1, file or run folder): a long run's weights and optimiser state.
+        #[arg(long)]
+        from: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -332,8 +336,9 @@ fn main() -> Result<()> {
             BenchCmd::Learner {
                 seconds,
                 threads,
+                from,
                 json,
-            } => bench::learner(seconds, threads, json)?,
+            } => bench::learner(seconds, threads, from.as_deref(), json)?,
             BenchCmd::Bus {
                 seconds,
                 steps,
