@@ -456,13 +456,25 @@ impl Adam {
 }
 
 /// A stack of networks evaluated in plain Rust, one agent and one input at a time: what an
-/// actor runs at every simulator step. Built from the same bus tensors as [`StackedMlp`].
+/// actor runs at every simulator step, and validation and `usg eval` at every step of every
+/// episode. Built from the same bus tensors as [`StackedMlp`].
+///
+/// Each layer is `y = b + Σ_r h_r·W_r` with the sum taken over the input rows in order, one
+/// multiply and one add per term (no fused multiply-add), so every CPU gives the same bits,
+/// and the same as the row-by-row loop this replaced. The kernel keeps blocks of 64, 32 or
+/// 16 outputs in registers across the whole sum (the output dimension is padded with zero
+/// columns to a multiple of 16 for it), and runs with AVX2 where the CPU has it.
 #[derive(Debug, Clone)]
 pub struct InferenceMlp {
     pub cfg: MlpConfig,
-    /// Per layer: weights `[n][in][out]` and biases `[n][out]`, flat.
+    /// Per layer: weights `[n][in][out_padded]` and biases `[n][out_padded]`, flat.
     layers: Vec<(Vec<f32>, Vec<f32>)>,
+    /// Per layer: the output width rounded up to a multiple of [`BLOCK`].
+    padded: Vec<usize>,
 }
+
+/// The narrowest output block of [`InferenceMlp`]'s kernel.
+const BLOCK: usize = 16;
 
 impl InferenceMlp {
     pub fn from_bus(
@@ -470,47 +482,138 @@ impl InferenceMlp {
         tensors: &[bus::Tensor],
         prefix: &str,
     ) -> Result<Self, WeightsError> {
-        let layers = layer_tensors(cfg, tensors, prefix)?
-            .into_iter()
-            .map(|(w, b)| (w.data.clone(), b.data.clone()))
-            .collect();
+        let pairs = layer_tensors(cfg, tensors, prefix)?;
+        let mut layers = Vec::with_capacity(pairs.len());
+        let mut padded = Vec::with_capacity(pairs.len());
+        for (k, (w, b)) in pairs.into_iter().enumerate() {
+            let (i, o) = (cfg.sizes[k], cfg.sizes[k + 1]);
+            let op = o.div_ceil(BLOCK) * BLOCK;
+            let mut wp = vec![0.0; cfg.n * i * op];
+            let mut bp = vec![0.0; cfg.n * op];
+            for a in 0..cfg.n {
+                for r in 0..i {
+                    let src = (a * i + r) * o;
+                    let dst = (a * i + r) * op;
+                    wp[dst..dst + o].copy_from_slice(&w.data[src..src + o]);
+                }
+                bp[a * op..a * op + o].copy_from_slice(&b.data[a * o..(a + 1) * o]);
+            }
+            layers.push((wp, bp));
+            padded.push(op);
+        }
         Ok(InferenceMlp {
             cfg: cfg.clone(),
             layers,
+            padded,
         })
     }
 
     /// Network `agent` applied to one input `x` (`sizes[0]` values); writes `sizes.last()`
     /// values to `out`.
     pub fn forward(&self, agent: usize, x: &[f32], out: &mut [f32]) {
+        let widest = self
+            .padded
+            .iter()
+            .copied()
+            .chain([self.cfg.sizes[0]])
+            .max()
+            .unwrap_or(0);
+        SCRATCH.with(|s| {
+            let mut s = s.borrow_mut();
+            if s.len() < 2 * widest {
+                s.resize(2 * widest, 0.0);
+            }
+            let (a, b) = s.split_at_mut(widest);
+            self.forward_in(agent, x, out, a, &mut b[..widest]);
+        });
+    }
+
+    fn forward_in(&self, agent: usize, x: &[f32], out: &mut [f32], a: &mut [f32], b: &mut [f32]) {
         let sizes = &self.cfg.sizes;
         let last = self.layers.len() - 1;
-        let mut h: Vec<f32> = x.to_vec();
-        for (k, (w, b)) in self.layers.iter().enumerate() {
-            let (i, o) = (sizes[k], sizes[k + 1]);
-            let w = &w[agent * i * o..(agent + 1) * i * o];
-            let mut y = b[agent * o..(agent + 1) * o].to_vec();
-            for (r, &hr) in h.iter().enumerate() {
-                if hr == 0.0 {
-                    continue;
-                }
-                let row = &w[r * o..(r + 1) * o];
-                for (yc, &wc) in y.iter_mut().zip(row) {
-                    *yc += hr * wc;
-                }
-            }
+        a[..sizes[0]].copy_from_slice(x);
+        let (mut h, mut y) = (a, b);
+        for (k, (w, bias)) in self.layers.iter().enumerate() {
+            let (i, o, op) = (sizes[k], sizes[k + 1], self.padded[k]);
+            dense(
+                &h[..i],
+                &w[agent * i * op..(agent + 1) * i * op],
+                &bias[agent * op..(agent + 1) * op],
+                &mut y[..op],
+            );
             let act = if k == last {
                 self.cfg.output
             } else {
                 self.cfg.hidden
             };
-            for v in &mut y {
+            for v in &mut y[..o] {
                 *v = act.apply_f32(*v);
             }
-            h = y;
+            std::mem::swap(&mut h, &mut y);
         }
-        out.copy_from_slice(&h);
+        out.copy_from_slice(&h[..sizes[sizes.len() - 1]]);
     }
+}
+
+thread_local! {
+    /// [`InferenceMlp::forward`]'s two activation buffers, per thread, so that a forward
+    /// pass allocates nothing.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `y = bias + Σ_r h[r]·w[r]`, `w` row-major `[h.len()][y.len()]`, `y.len()` a multiple of
+/// [`BLOCK`]. The AVX2 build of the same code where the CPU has it.
+fn dense(h: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked on the line above.
+        return unsafe { dense_avx2(h, w, bias, y) };
+    }
+    dense_blocks(h, w, bias, y)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn dense_avx2(h: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    dense_blocks(h, w, bias, y)
+}
+
+#[inline(always)]
+fn dense_blocks(h: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    let width = y.len();
+    let mut j = 0;
+    while width - j >= 64 {
+        dense_block::<64>(h, w, width, j, bias, y);
+        j += 64;
+    }
+    if width - j >= 32 {
+        dense_block::<32>(h, w, width, j, bias, y);
+        j += 32;
+    }
+    if width - j >= BLOCK {
+        dense_block::<BLOCK>(h, w, width, j, bias, y);
+    }
+}
+
+/// Outputs `j..j + B`: `B` accumulators, live in registers through the sum over the rows.
+#[inline(always)]
+fn dense_block<const B: usize>(
+    h: &[f32],
+    w: &[f32],
+    width: usize,
+    j: usize,
+    bias: &[f32],
+    y: &mut [f32],
+) {
+    let mut acc = [0.0f32; B];
+    acc.copy_from_slice(&bias[j..j + B]);
+    for (r, &hr) in h.iter().enumerate() {
+        let row = &w[r * width + j..r * width + j + B];
+        for (a, &wv) in acc.iter_mut().zip(row) {
+            *a += hr * wv;
+        }
+    }
+    y[j..j + B].copy_from_slice(&acc);
 }
 
 /// SplitMix64, for weight initialisation.

@@ -49,6 +49,83 @@ fn inference_copy_matches_the_learner() {
     }
 }
 
+/// The actors' copy gives the same bits as the plain definition, `b + Σ_r h_r·W_r` summed
+/// over the rows in order with one multiply and one add per term, whatever the widths (none
+/// here is a multiple of the kernel's blocks but the PB-Critic's 128 and 64) and whichever
+/// kernel the CPU runs: evaluations are reproducible across machines.
+#[test]
+fn inference_copy_is_the_plain_sum_bit_for_bit() {
+    let dev = Device::flex();
+    for cfg in [
+        actor_config(6, 19, 1),
+        MlpConfig {
+            n: 2,
+            sizes: vec![120, 128, 64, 1],
+            hidden: Act::Relu,
+            output: Act::Linear,
+        },
+        MlpConfig {
+            n: 3,
+            sizes: vec![7, 33, 17, 2],
+            hidden: Act::LeakyRelu(0.01),
+            output: Act::Tanh,
+        },
+    ] {
+        let net = cfg.init(9, &dev);
+        let tensors = net.to_bus("p");
+        let copy = InferenceMlp::from_bus(&cfg, &tensors, "p").unwrap();
+        let layer = |k: usize, part: &str| -> Vec<f32> {
+            let name = format!("p.{k}.{part}");
+            tensors
+                .iter()
+                .find(|t| t.name == name)
+                .unwrap()
+                .data
+                .clone()
+        };
+        let (i0, last) = (cfg.sizes[0], cfg.sizes.len() - 2);
+        let x = input(cfg.n, 4, i0, 17);
+        let mut out = vec![0.0; *cfg.sizes.last().unwrap()];
+        for a in 0..cfg.n {
+            for j in 0..4 {
+                let xs = &x[(a * 4 + j) * i0..(a * 4 + j + 1) * i0];
+                let mut h = xs.to_vec();
+                for k in 0..=last {
+                    let (i, o) = (cfg.sizes[k], cfg.sizes[k + 1]);
+                    let (w, b) = (layer(k, "w"), layer(k, "b"));
+                    let mut y: Vec<f32> = b[a * o..(a + 1) * o].to_vec();
+                    for (r, &hr) in h.iter().enumerate() {
+                        for c in 0..o {
+                            y[c] += hr * w[(a * i + r) * o + c];
+                        }
+                    }
+                    let act = if k == last { cfg.output } else { cfg.hidden };
+                    h = y.into_iter().map(|v| apply(act, v)).collect();
+                }
+                copy.forward(a, xs, &mut out);
+                let same = out.iter().zip(&h).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(same, "{cfg:?} agent {a} input {j}: {out:?} against {h:?}");
+            }
+        }
+    }
+}
+
+fn apply(act: Act, x: f32) -> f32 {
+    match act {
+        Act::Relu => x.max(0.0),
+        Act::LeakyRelu(s) => {
+            if x >= 0.0 {
+                x
+            } else {
+                s * x
+            }
+        }
+        Act::Tanh => x.tanh(),
+        Act::Linear => x,
+        Act::Softplus => unreachable!("not among this test's networks"),
+    }
+}
+
 /// A weights message round-trips through the bus encoding into an identical policy.
 #[test]
 fn weights_round_trip_over_the_wire() {
