@@ -402,28 +402,37 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     assert_eq!(e["episodes"], 4);
 }
 
-/// The opponent pool over the bus: the learner freezes UGV snapshots, an actor draws the
-/// scripted evader, past snapshots (fetched from the learner on demand) and the current
-/// UGVs, and every draw is in the episode log.
+/// The opponent pools over the bus: the learner freezes UGV and UAV snapshots, an actor
+/// draws the scripted evader, past UGV snapshots, past UAV snapshots (both fetched from the
+/// learner on demand) and the current teams, every draw is in the episode log, and a team
+/// playing a frozen snapshot sends no transitions for it.
 #[test]
 fn actors_draw_past_snapshots_from_the_learners_pool() {
     let d = dir("pool");
     std::fs::write(
         d.join("learner.toml"),
-        format!("{CONFIG}pool_every = 10\npool_size = 3\n"),
+        format!("{CONFIG}pool_every = 10\npool_size = 3\nuav_pool_every = 10\n"),
     )
     .unwrap();
     let run = "t-pool";
     let (port, l, w, sub, keys) = learner_watched(&d, run);
     // A stock subscriber sees the pool's membership as JSON.
     let pool_sub = w.declare_subscriber(keys.pool(Team::Ugv)).wait().unwrap();
+    let uav_pool_sub = w.declare_subscriber(keys.pool(Team::Uav)).wait().unwrap();
     let a = actor_with(
         &d,
         run,
         port,
         0,
         30,
-        &["--scripted-ugvs", "0.2", "--past-ugvs", "0.6"],
+        &[
+            "--scripted-ugvs",
+            "0.2",
+            "--past-ugvs",
+            "0.4",
+            "--past-uavs",
+            "0.2",
+        ],
     );
     let s = finish(a, Duration::from_secs(180), "actor");
     let draws: Vec<u64> = s["opponent_draws"]
@@ -434,22 +443,39 @@ fn actors_draw_past_snapshots_from_the_learners_pool() {
         .collect();
     assert_eq!(draws.iter().sum::<u64>(), 30, "{s}");
     assert!(draws.iter().all(|&n| n > 0), "every kind drawn: {s}");
-    assert!(s["snapshots_fetched"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["snapshots_fetched"].as_u64().unwrap() >= 2, "{s}");
     assert_eq!(s["snapshot_failures"], 0, "{s}");
-    let p: bus::Pool = loop {
-        let sample = pool_sub
-            .recv_timeout(Duration::from_secs(10))
-            .unwrap()
-            .expect("a pool message within 10 s");
-        let p: bus::Pool = bus::decode_json(&sample.payload().to_bytes()).unwrap();
-        if !p.ids.is_empty() {
-            break p;
-        }
-    };
-    assert!(
-        p.ids.len() <= 3 && p.ids.iter().all(|id| id % 10 == 0),
-        "{p:?}"
+    // Every episode has one length: a team sends the steps of the copies it played live.
+    let steps = s["env_steps"].as_u64().unwrap();
+    let len = steps / 30;
+    assert_eq!(len * 30, steps, "{s}");
+    assert_eq!(
+        s["sent_uav_steps"].as_u64().unwrap(),
+        steps - draws[3] * len,
+        "{s}"
     );
+    assert_eq!(
+        s["sent_ugv_steps"].as_u64().unwrap(),
+        steps - (draws[0] + draws[1]) * len,
+        "{s}"
+    );
+    for (sub, team) in [(&pool_sub, Team::Ugv), (&uav_pool_sub, Team::Uav)] {
+        let p: bus::Pool = loop {
+            let sample = sub
+                .recv_timeout(Duration::from_secs(10))
+                .unwrap()
+                .expect("a pool message within 10 s");
+            let p: bus::Pool = bus::decode_json(&sample.payload().to_bytes()).unwrap();
+            if !p.ids.is_empty() {
+                break p;
+            }
+        };
+        assert_eq!(p.team, team);
+        assert!(
+            p.ids.len() <= 3 && p.ids.iter().all(|id| id % 10 == 0),
+            "{p:?}"
+        );
+    }
     wait_metrics(&sub, Duration::from_secs(30), "30 episodes", |m| {
         v(m, "episodes") >= 30.0
     });
@@ -461,7 +487,7 @@ fn actors_draw_past_snapshots_from_the_learners_pool() {
     let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
     let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
     let col = head.iter().position(|h| *h == "opponent").unwrap();
-    let mut seen = [0u64; 3];
+    let mut seen = [0u64; 4];
     for l in eps.lines().skip(1) {
         let o: f64 = l.split(',').nth(col).unwrap().parse().unwrap();
         seen[o as usize] += 1;

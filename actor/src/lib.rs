@@ -139,8 +139,8 @@ pub struct ActorSummary {
     pub rejected_weights: u64,
     /// Seconds spent paused by flow control.
     pub paused_s: f64,
-    /// Episodes per opponent drawn: scripted, past snapshot, current.
-    pub opponent_draws: [u64; 3],
+    /// Episodes per opponent drawn: scripted, past UGVs, current, past UAVs.
+    pub opponent_draws: [u64; 4],
     /// Pool snapshots fetched from the learner, and fetches that failed.
     pub snapshots_fetched: u64,
     pub snapshot_failures: u64,
@@ -161,8 +161,8 @@ struct LearnerState {
     /// Episodes of the whole run.
     episodes: AtomicU64,
     stopped: AtomicBool,
-    /// The UGV pool's snapshot ids.
-    pool: Mutex<Vec<u64>>,
+    /// The pools' snapshot ids, UAVs first.
+    pools: [Mutex<Vec<u64>>; 2],
 }
 
 impl LearnerState {
@@ -173,7 +173,7 @@ impl LearnerState {
             t0: Instant::now(),
             episodes: AtomicU64::new(0),
             stopped: AtomicBool::new(false),
-            pool: Mutex::new(Vec::new()),
+            pools: Default::default(),
         }
     }
 
@@ -222,7 +222,7 @@ pub fn episode_metrics(
     let scripted = opponent == Draw::Scripted;
     v.insert("scripted_ugvs".into(), if scripted { 1.0 } else { 0.0 });
     v.insert("opponent".into(), opponent.code());
-    if let Draw::Past(id) = opponent {
+    if let Draw::Past(id) | Draw::PastUavs(id) = opponent {
         v.insert("opponent_id".into(), id as f64);
     }
     v.insert("weights_version".into(), uav_version as f64);
@@ -238,11 +238,15 @@ pub fn episode_metrics(
     }
 }
 
-/// The UGVs of one copy for this episode.
+/// Who plays in one copy this episode, besides the current policies.
 enum Opponent {
+    /// The scripted evader as the UGVs.
     Scripted(Box<ScriptedEvader>),
+    /// A UGV pool snapshot as the UGVs.
     Past(Arc<TeamPolicy>, u64),
     Current,
+    /// A UAV pool snapshot as the UAVs (against the current UGVs).
+    PastUavs(Arc<TeamPolicy>, u64),
 }
 
 impl Opponent {
@@ -251,6 +255,7 @@ impl Opponent {
             Opponent::Scripted(_) => Draw::Scripted,
             Opponent::Past(_, id) => Draw::Past(*id),
             Opponent::Current => Draw::Current,
+            Opponent::PastUavs(_, id) => Draw::PastUavs(*id),
         }
     }
 }
@@ -317,16 +322,17 @@ pub fn run(
     let mut rng = Rng::new(seed_base(opts.seed, opts.id), 0xac70);
     let mut draw_rng = Rng::new(seed_base(opts.seed, opts.id), 0x0bb0);
     let mut cache = SnapshotCache::new(opts.snapshot_cache);
-    let fetch = |id: u64| -> Result<TeamPolicy, String> {
+    let mut uav_cache = SnapshotCache::new(opts.snapshot_cache);
+    let fetch = |team: Team, id: u64| -> Result<TeamPolicy, String> {
         let replies = session
-            .get(keys.pool_weights(Team::Ugv, id))
+            .get(keys.pool_weights(team, id))
             .timeout(Duration::from_secs(2))
             .wait()
             .map_err(|e| format!("querying the pool: {e}"))?;
         match replies.recv() {
             Ok(r) => match r.result() {
                 Ok(s) => client
-                    .decode(&s.payload().to_bytes(), Some(Team::Ugv))
+                    .decode(&s.payload().to_bytes(), Some(team))
                     .map(|x| x.1),
                 Err(e) => Err(format!("the learner answered an error: {e:?}")),
             },
@@ -368,16 +374,17 @@ pub fn run(
     'episodes: loop {
         let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
         // Each copy draws whom it plays this episode.
-        let pool = learner
-            .pool
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone();
+        let [uav_pool, pool] = [0, 1].map(|k| {
+            learner.pools[k]
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone()
+        });
         let mut opponents: Vec<Opponent> = env
             .worlds()
             .iter()
             .map(
-                |w| match opponents::draw(&opts.opponents, &pool, &mut draw_rng) {
+                |w| match opponents::draw(&opts.opponents, &pool, &uav_pool, &mut draw_rng) {
                     Draw::Scripted => {
                         let mut e = ScriptedEvader::new(
                             w.seed(),
@@ -387,8 +394,12 @@ pub fn run(
                         e.reset(w);
                         Opponent::Scripted(Box::new(e))
                     }
-                    Draw::Past(id) => match cache.get(id, &fetch) {
+                    Draw::Past(id) => match cache.get(id, |id| fetch(Team::Ugv, id)) {
                         Some(p) => Opponent::Past(p, id),
+                        None => Opponent::Current,
+                    },
+                    Draw::PastUavs(id) => match uav_cache.get(id, |id| fetch(Team::Uav, id)) {
+                        Some(p) => Opponent::PastUavs(p, id),
                         None => Opponent::Current,
                     },
                     Draw::Current => Opponent::Current,
@@ -422,15 +433,20 @@ pub fn run(
             }
             env.gather_uav_obs(&mut uav_obs);
             env.gather_ugv_obs(&mut ugv_obs);
+            let uav_span = |k: usize| k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM;
             for (k, opp) in opponents.iter_mut().enumerate() {
-                let ua = &mut uav_act[k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM];
-                uav_pol.act(&uav_obs[k * nu * ou..(k + 1) * nu * ou], ua);
+                let ua = &mut uav_act[uav_span(k)];
+                let uo = &uav_obs[k * nu * ou..(k + 1) * nu * ou];
+                match opp {
+                    Opponent::PastUavs(p, _) => p.act(uo, ua),
+                    _ => uav_pol.act(uo, ua),
+                }
                 let ga = &mut ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM];
                 let go = &ugv_obs[k * ng * og..(k + 1) * ng * og];
                 match opp {
                     Opponent::Scripted(e) => e.act(&env.worlds()[k], go, ga),
                     Opponent::Past(p, _) => p.act(go, ga),
-                    Opponent::Current => {
+                    Opponent::Current | Opponent::PastUavs(..) => {
                         ugv_pol.act(go, ga);
                         for a in ga.iter_mut() {
                             *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
@@ -438,8 +454,14 @@ pub fn run(
                     }
                 }
             }
-            for a in uav_act.iter_mut() {
-                *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
+            // Exploration noise on the learning UAVs (a frozen snapshot plays as it is).
+            for (k, opp) in opponents.iter().enumerate() {
+                if matches!(opp, Opponent::PastUavs(..)) {
+                    continue;
+                }
+                for a in uav_act[uav_span(k)].iter_mut() {
+                    *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
+                }
             }
             env.step(&uav_act, &ugv_act);
             summary.env_steps += n_env as u64;
@@ -447,15 +469,17 @@ pub fn run(
                 let info = env.infos()[k];
                 let member = w.member_reward();
                 let ugv_r = w.ugv_reward();
-                adder.uav.push(
-                    &uav_obs[k * nu * ou..(k + 1) * nu * ou],
-                    &uav_act[k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM],
-                    member,
-                    info.team_reward,
-                    w.uav_obs(),
-                );
+                if !matches!(opponents[k], Opponent::PastUavs(..)) {
+                    adder.uav.push(
+                        &uav_obs[k * nu * ou..(k + 1) * nu * ou],
+                        &uav_act[uav_span(k)],
+                        member,
+                        info.team_reward,
+                        w.uav_obs(),
+                    );
+                }
                 let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
-                if matches!(opponents[k], Opponent::Current) {
+                if matches!(opponents[k], Opponent::Current | Opponent::PastUavs(..)) {
                     adder.ugv.push(
                         &ugv_obs[k * ng * og..(k + 1) * ng * og],
                         &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
@@ -510,8 +534,8 @@ pub fn run(
     }
     summary.last_version = uav_pol.version;
     summary.rejected_weights = client.rejected();
-    summary.snapshots_fetched = cache.fetched;
-    summary.snapshot_failures = cache.failed;
+    summary.snapshots_fetched = cache.fetched + uav_cache.fetched;
+    summary.snapshot_failures = cache.failed + uav_cache.failed;
     status(
         "stopped",
         serde_json::to_string(&summary).unwrap_or_default(),
@@ -577,22 +601,24 @@ fn subscribe(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to learner status: {e}"))?,
     );
-    let l = learner.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.pool(Team::Ugv))
-            .callback(
-                move |s| match bus::decode_json::<bus::Pool>(&s.payload().to_bytes()) {
-                    Ok(p) if p.team == Team::Ugv => {
-                        *l.pool.lock().unwrap_or_else(|p| p.into_inner()) = p.ids;
-                    }
-                    Ok(_) => tracing::warn!("dropped a pool message of the other team"),
-                    Err(e) => tracing::warn!("dropped a pool message: {e}"),
-                },
-            )
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to the opponent pool: {e}"))?,
-    );
+    for (k, team) in [(0, Team::Uav), (1, Team::Ugv)] {
+        let l = learner.clone();
+        subs.push(
+            session
+                .declare_subscriber(keys.pool(team))
+                .callback(
+                    move |s| match bus::decode_json::<bus::Pool>(&s.payload().to_bytes()) {
+                        Ok(p) if p.team == team => {
+                            *l.pools[k].lock().unwrap_or_else(|p| p.into_inner()) = p.ids;
+                        }
+                        Ok(_) => tracing::warn!("dropped a pool message of the other team"),
+                        Err(e) => tracing::warn!("dropped a pool message: {e}"),
+                    },
+                )
+                .wait()
+                .map_err(|e| anyhow::anyhow!("subscribing to the {team:?} pool: {e}"))?,
+        );
+    }
     Ok(subs)
 }
 

@@ -4,10 +4,13 @@
 //! * the **scripted** evader (a fixed opponent that never changes),
 //! * a **past** UGV policy: a frozen snapshot from the learner's opponent pool, fetched over
 //!   the bus on first use and cached,
-//! * the **current** learning UGVs (the paper's setting; the only draw whose UGV
-//!   transitions are trained on).
+//! * the **current** learning UGVs (the paper's setting),
+//! * or, the other way round, a **past UAV** policy from the learner's UAV pool playing the
+//!   current UGVs, so that the UGVs too meet more than the UAVs of the moment.
 //!
-//! so that what the UAVs learned against an earlier opponent keeps being asked of them.
+//! so that what each side learned against an earlier opponent keeps being asked of it. A
+//! team's transitions are trained on only where it plays its current, learning policy:
+//! the UGVs' in the current and past-UAV draws, the UAVs' in all but the past-UAV draw.
 
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -23,6 +26,10 @@ pub struct OpponentMix {
     /// Probability of a past snapshot from the pool (uniform over its members; the current
     /// UGVs while the pool is empty). Default 0.
     pub past: f64,
+    /// Probability that the UAVs are a past snapshot from the UAV pool, against the current
+    /// UGVs (uniform over its members; the current UAVs while it is empty). Default 0.
+    #[serde(default)]
+    pub past_uavs: f64,
 }
 
 impl Default for OpponentMix {
@@ -30,6 +37,7 @@ impl Default for OpponentMix {
         OpponentMix {
             scripted: 0.0,
             past: 0.0,
+            past_uavs: 0.0,
         }
     }
 }
@@ -37,15 +45,19 @@ impl Default for OpponentMix {
 impl OpponentMix {
     /// Checks the probabilities; the error names the one that is wrong.
     pub fn validate(&self) -> Result<(), String> {
-        for (name, v) in [("scripted", self.scripted), ("past", self.past)] {
+        for (name, v) in [
+            ("scripted", self.scripted),
+            ("past", self.past),
+            ("past_uavs", self.past_uavs),
+        ] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
                 return Err(format!("opponent mix `{name}` = {v} is outside [0, 1]"));
             }
         }
-        if self.scripted + self.past > 1.0 + 1e-9 {
+        if self.scripted + self.past + self.past_uavs > 1.0 + 1e-9 {
             return Err(format!(
-                "opponent mix: scripted {} + past {} is more than 1",
-                self.scripted, self.past
+                "opponent mix: scripted {} + past {} + past UAVs {} is more than 1",
+                self.scripted, self.past, self.past_uavs
             ));
         }
         Ok(())
@@ -56,30 +68,41 @@ impl OpponentMix {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Draw {
     Scripted,
-    /// A pool snapshot, by id.
+    /// A UGV pool snapshot, by id.
     Past(u64),
     Current,
+    /// A UAV pool snapshot, by id, against the current UGVs.
+    PastUavs(u64),
 }
 
 impl Draw {
-    /// 0 scripted, 1 past, 2 current: the `opponent` value of episode metrics.
+    /// 0 scripted, 1 past, 2 current, 3 past UAVs: the `opponent` value of episode metrics.
     pub fn code(self) -> f64 {
         match self {
             Draw::Scripted => 0.0,
             Draw::Past(_) => 1.0,
             Draw::Current => 2.0,
+            Draw::PastUavs(_) => 3.0,
         }
     }
 }
 
-/// Draws an opponent: scripted with `mix.scripted`, a uniform member of `pool` with
-/// `mix.past` (the current UGVs when the pool is empty), else the current UGVs.
-pub fn draw(mix: &OpponentMix, pool: &[u64], rng: &mut Rng) -> Draw {
+/// Draws an opponent: scripted with `mix.scripted`, a uniform member of `pool` (the UGV
+/// pool) with `mix.past`, a uniform member of `uav_pool` with `mix.past_uavs`, else the
+/// current teams; a draw from an empty pool gives the current teams.
+pub fn draw(mix: &OpponentMix, pool: &[u64], uav_pool: &[u64], rng: &mut Rng) -> Draw {
     let u = rng.uniform();
+    let pick = |p: &[u64], rng: &mut Rng| p[(rng.next_u64() % p.len() as u64) as usize];
     if u < mix.scripted {
         Draw::Scripted
-    } else if u < mix.scripted + mix.past && !pool.is_empty() {
-        Draw::Past(pool[(rng.next_u64() % pool.len() as u64) as usize])
+    } else if u < mix.scripted + mix.past {
+        if pool.is_empty() {
+            Draw::Current
+        } else {
+            Draw::Past(pick(pool, rng))
+        }
+    } else if u < mix.scripted + mix.past + mix.past_uavs && !uav_pool.is_empty() {
+        Draw::PastUavs(pick(uav_pool, rng))
     } else {
         Draw::Current
     }
@@ -129,7 +152,7 @@ impl SnapshotCache {
             }
             Err(e) => {
                 self.failed += 1;
-                tracing::warn!("opponent snapshot {id}: {e}; playing the current UGVs instead");
+                tracing::warn!("pool snapshot {id}: {e}; playing the current teams instead");
                 None
             }
         }
@@ -144,47 +167,44 @@ mod tests {
     fn draws_follow_the_mix() {
         let mix = OpponentMix {
             scripted: 0.2,
-            past: 0.5,
+            past: 0.4,
+            past_uavs: 0.1,
         };
         let mut rng = Rng::new(1, 1);
-        let pool = [10, 20];
-        let mut counts = [0usize; 3];
+        let (pool, uav_pool) = ([10, 20], [7]);
+        let mut counts = [0usize; 4];
         let mut ids = std::collections::BTreeSet::new();
         for _ in 0..20_000 {
-            match draw(&mix, &pool, &mut rng) {
-                Draw::Scripted => counts[0] += 1,
+            let d = draw(&mix, &pool, &uav_pool, &mut rng);
+            counts[d.code() as usize] += 1;
+            match d {
                 Draw::Past(id) => {
-                    counts[1] += 1;
                     ids.insert(id);
                 }
-                Draw::Current => counts[2] += 1,
+                Draw::PastUavs(id) => assert_eq!(id, 7),
+                _ => {}
             }
         }
         let f = |c: usize| c as f64 / 20_000.0;
         assert!((f(counts[0]) - 0.2).abs() < 0.02, "{counts:?}");
-        assert!((f(counts[1]) - 0.5).abs() < 0.02, "{counts:?}");
+        assert!((f(counts[1]) - 0.4).abs() < 0.02, "{counts:?}");
+        assert!((f(counts[3]) - 0.1).abs() < 0.02, "{counts:?}");
         assert_eq!(ids.into_iter().collect::<Vec<_>>(), vec![10, 20]);
-        // An empty pool gives the current UGVs instead.
+        // An empty pool gives the current teams instead.
         for _ in 0..100 {
-            assert_ne!(draw(&mix, &[], &mut rng), Draw::Past(0));
-            assert!(!matches!(draw(&mix, &[], &mut rng), Draw::Past(_)));
+            let d = draw(&mix, &[], &[], &mut rng);
+            assert!(!matches!(d, Draw::Past(_) | Draw::PastUavs(_)), "{d:?}");
         }
-        assert!(
-            OpponentMix {
-                scripted: 0.6,
-                past: 0.5
-            }
-            .validate()
-            .is_err()
-        );
-        assert!(
-            OpponentMix {
-                scripted: f64::NAN,
-                past: 0.0
-            }
-            .validate()
-            .is_err()
-        );
+        let mix = |scripted, past, past_uavs| OpponentMix {
+            scripted,
+            past,
+            past_uavs,
+        };
+        assert!(mix(0.6, 0.5, 0.0).validate().is_err());
+        assert!(mix(0.5, 0.3, 0.3).validate().is_err());
+        assert!(mix(0.5, 0.3, 0.2).validate().is_ok());
+        assert!(mix(0.0, 0.0, -0.1).validate().is_err());
+        assert!(mix(f64::NAN, 0.0, 0.0).validate().is_err());
     }
 
     #[test]

@@ -14,7 +14,8 @@ const MAGIC: [u8; 4] = *b"USGc";
 /// Version of the checkpoint layout.
 /// 2: tensors hold their floats as little-endian byte strings (schema version 2).
 /// 3: the UGVs' opponent pool.
-pub const CHECKPOINT_VERSION: u16 = 3;
+/// 4: the UAVs' opponent pool (for the UGVs). Version 3 files still load, with an empty one.
+pub const CHECKPOINT_VERSION: u16 = 4;
 /// The checkpoint's file name inside a run folder.
 pub const FILE_NAME: &str = "checkpoint.usgc";
 
@@ -89,6 +90,20 @@ pub struct Checkpoint {
     pub ugv: TeamState,
     /// The frozen UGV snapshots actors may draw as opponents.
     pub ugv_pool: crate::pool::OpponentPool,
+    /// The frozen UAV snapshots the UGVs may meet (`uav_pool_every`).
+    pub uav_pool: crate::pool::OpponentPool,
+}
+
+/// Version 3's layout: no UAV pool.
+#[derive(Deserialize)]
+struct CheckpointV3 {
+    algo: String,
+    scenario: String,
+    seed: u64,
+    counters: Counters,
+    uav: TeamState,
+    ugv: TeamState,
+    ugv_pool: crate::pool::OpponentPool,
 }
 
 /// The checkpoint file a POLICY argument means: the file itself, or `DIR/checkpoint.usgc`
@@ -133,17 +148,31 @@ impl Checkpoint {
             return Err(format!("{} is not a USG checkpoint", file.display()));
         }
         let v = u16::from_le_bytes([bytes[4], bytes[5]]);
+        let config = bincode::config::standard().with_limit::<{ 1 << 30 }>();
+        let corrupt =
+            |e: bincode::error::DecodeError| format!("{} is corrupt: {e}", file.display());
+        if v == 3 {
+            let (c, _): (CheckpointV3, usize) =
+                bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
+            return Ok(Checkpoint {
+                algo: c.algo,
+                scenario: c.scenario,
+                seed: c.seed,
+                counters: c.counters,
+                uav: c.uav,
+                ugv: c.ugv,
+                ugv_pool: c.ugv_pool,
+                uav_pool: crate::pool::OpponentPool::new(bus::Team::Uav, 0, 1),
+            });
+        }
         if v != CHECKPOINT_VERSION {
             return Err(format!(
                 "{} has checkpoint version {v}, this build reads version {CHECKPOINT_VERSION}",
                 file.display()
             ));
         }
-        let (c, _): (Checkpoint, usize) = bincode::serde::decode_from_slice(
-            &bytes[6..],
-            bincode::config::standard().with_limit::<{ 1 << 30 }>(),
-        )
-        .map_err(|e| format!("{} is corrupt: {e}", file.display()))?;
+        let (c, _): (Checkpoint, usize) =
+            bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
         Ok(c)
     }
 }
@@ -227,5 +256,83 @@ impl CheckpointPolicy {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pool::OpponentPool;
+
+    fn sample() -> Checkpoint {
+        let sc = usg_sim::Scenario::resolve("1").unwrap();
+        let team = |spec: TeamSpec| TeamState {
+            spec,
+            tensors: vec![bus::Tensor {
+                name: "actor.0.w".into(),
+                shape: vec![1, 2],
+                data: vec![0.5, -1.5],
+            }],
+            opt_steps: vec![7],
+        };
+        let mut ugv_pool = OpponentPool::new(bus::Team::Ugv, 10, 3);
+        let mut uav_pool = OpponentPool::new(bus::Team::Uav, 20, 3);
+        let w = |team| bus::Weights {
+            team,
+            version: 0,
+            algo: "x".into(),
+            tensors: vec![],
+        };
+        ugv_pool.add(10, w(bus::Team::Ugv));
+        uav_pool.add(20, w(bus::Team::Uav));
+        Checkpoint {
+            algo: "pdrm-maddpg".into(),
+            scenario: sc.name.clone(),
+            seed: 3,
+            counters: Counters {
+                uav_updates: 20,
+                ..Counters::default()
+            },
+            uav: team(crate::uav_spec(crate::UavAlgo::PdrmMaddpg, &sc)),
+            ugv: team(crate::ugv_spec(&sc)),
+            ugv_pool,
+            uav_pool,
+        }
+    }
+
+    /// A checkpoint round-trips, and one written before the UAV pool existed (version 3:
+    /// the same fields without it) still loads, with an empty UAV pool.
+    #[test]
+    fn round_trips_and_reads_version_3() {
+        let dir = std::env::temp_dir().join(format!("usg-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let c = sample();
+        let path = dir.join("now.usgc");
+        c.save(&path).unwrap();
+        assert_eq!(Checkpoint::load(&path).unwrap(), c);
+
+        let cfg = bincode::config::standard();
+        let all = bincode::serde::encode_to_vec(&c, cfg).unwrap();
+        let tail = bincode::serde::encode_to_vec(&c.uav_pool, cfg).unwrap();
+        let mut v3 = MAGIC.to_vec();
+        v3.extend_from_slice(&3u16.to_le_bytes());
+        v3.extend_from_slice(&all[..all.len() - tail.len()]);
+        let old = dir.join("v3.usgc");
+        std::fs::write(&old, &v3).unwrap();
+        let got = Checkpoint::load(&old).unwrap();
+        assert!(got.uav_pool.members.is_empty());
+        assert_eq!(got.ugv_pool, c.ugv_pool);
+        assert_eq!((got.uav, got.counters), (c.uav.clone(), c.counters.clone()));
+
+        // Other versions and truncated files are refused with the reason.
+        let mut v2 = v3.clone();
+        v2[4..6].copy_from_slice(&2u16.to_le_bytes());
+        std::fs::write(&old, &v2).unwrap();
+        let e = Checkpoint::load(&old).unwrap_err();
+        assert!(e.contains("version 2"), "{e}");
+        std::fs::write(&old, &v3[..v3.len() / 2]).unwrap();
+        let e = Checkpoint::load(&old).unwrap_err();
+        assert!(e.contains("corrupt"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -33,8 +33,9 @@ pub const EPISODE_COLUMNS: &[&str] = &[
 
 pub struct EpisodeLog {
     csv: std::io::BufWriter<std::fs::File>,
-    /// Episodes per opponent kind (scripted, past, current) since the start of this process.
-    pub draws: [u64; 3],
+    /// Episodes per opponent kind (scripted, past UGVs, current, past UAVs against the
+    /// current UGVs) since the start of this process.
+    pub draws: [u64; 4],
 }
 
 impl EpisodeLog {
@@ -51,7 +52,7 @@ impl EpisodeLog {
         if fresh {
             writeln!(csv, "episode,{}", EPISODE_COLUMNS.join(","))?;
         }
-        Ok(EpisodeLog { csv, draws: [0; 3] })
+        Ok(EpisodeLog { csv, draws: [0; 4] })
     }
 
     /// Records episode number `episode`.
@@ -65,7 +66,7 @@ impl EpisodeLog {
             tb.scalar(&format!("episode/{k}"), episode, *v as f32)?;
         }
         if let Some(&o) = m.values.get("opponent")
-            && (0.0..3.0).contains(&o)
+            && (0.0..4.0).contains(&o)
         {
             self.draws[o as usize] += 1;
         }

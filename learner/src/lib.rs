@@ -169,8 +169,14 @@ pub struct LearnerConfig {
     /// Freeze a snapshot of the UGVs into the opponent pool every this many UGV updates
     /// (0: no pool). Actors draw from it with `--past-ugvs`. Default 5,000.
     pub pool_every: u64,
-    /// Snapshots the pool keeps, the oldest leaving first. Default 20.
+    /// Snapshots the pool keeps, the oldest leaving first (each pool). Default 20.
     pub pool_size: usize,
+    /// Freeze a snapshot of the UAVs into the UGVs' opponent pool every this many UAV
+    /// updates (0: no pool). Actors draw from it with `--past-uavs`: the frozen UAVs play
+    /// the current UGVs, and only the UGVs' transitions of such an episode are trained on.
+    /// Without it the UGVs only ever meet the current UAVs and may learn to counter exactly
+    /// them. Default 0.
+    pub uav_pool_every: u64,
     /// Hyper-parameters of the UAV learner.
     pub uav: Hyper,
     /// Hyper-parameters of the UGV learner.
@@ -197,6 +203,7 @@ impl Default for LearnerConfig {
             eval_seed: 500_000,
             pool_every: 5_000,
             pool_size: 20,
+            uav_pool_every: 0,
             uav: Hyper::default(),
             ugv: Hyper::default(),
         }
@@ -302,6 +309,7 @@ impl LearnerConfig {
         range("eval_episodes", self.eval_episodes as f64, 1.0, 1e6)?;
         range("pool_every", self.pool_every as f64, 0.0, 1e12)?;
         range("pool_size", self.pool_size as f64, 1.0, 10_000.0)?;
+        range("uav_pool_every", self.uav_pool_every as f64, 0.0, 1e12)?;
         Self::preset(&self.preset)?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;

@@ -69,13 +69,16 @@ pub struct LearnerSummary {
 /// Progress as the learner sees it, for a progress bar.
 pub type Progress = Box<dyn Fn(&Counters) + Send>;
 
-/// Both teams' learners, their replay pools, the UGVs' opponent pool and the counters.
+/// Both teams' learners, their replay pools, the opponent pools and the counters.
 pub struct Learners {
     pub uav: TeamLearner,
     pub ugv: TeamLearner,
     pub uav_replay: Replay,
     pub ugv_replay: Replay,
+    /// Frozen UGVs, for the UAVs to meet.
     pub pool: OpponentPool,
+    /// Frozen UAVs, for the UGVs to meet (empty unless `uav_pool_every` is set).
+    pub uav_pool: OpponentPool,
     pub counters: Counters,
     mb_uav: Minibatch,
     mb_ugv: Minibatch,
@@ -100,6 +103,7 @@ impl Learners {
         let mut uav = TeamLearner::new(uav_spec.clone(), cfg.uav, opts.seed, &device);
         let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
         let mut pool = OpponentPool::new(Team::Ugv, cfg.pool_every, cfg.pool_size);
+        let mut uav_pool = OpponentPool::new(Team::Uav, cfg.uav_pool_every, cfg.pool_size);
         let ckpt_path = opts.out.join(FILE_NAME);
         let mut counters = Counters::default();
         let resumed = ckpt_path.exists();
@@ -123,16 +127,20 @@ impl Learners {
             uav.updates = counters.uav_updates;
             ugv.updates = counters.ugv_updates;
             pool.members = c.ugv_pool.members;
-            while pool.members.len() > pool.capacity {
-                pool.members.pop_front();
+            uav_pool.members = c.uav_pool.members;
+            for p in [&mut pool, &mut uav_pool] {
+                while p.members.len() > p.capacity {
+                    p.members.pop_front();
+                }
             }
             tracing::info!(
-                "resumed from {} at {} updates, weights version {}, {} episodes, {} pool snapshots",
+                "resumed from {} at {} updates, weights version {}, {} episodes, {} UGV and {} UAV pool snapshots",
                 ckpt_path.display(),
                 counters.uav_updates,
                 counters.version,
                 counters.episodes,
-                pool.members.len()
+                pool.members.len(),
+                uav_pool.members.len()
             );
         } else {
             counters.version = 1;
@@ -154,6 +162,7 @@ impl Learners {
             uav_replay,
             ugv_replay,
             pool,
+            uav_pool,
             counters,
             mb_uav: Minibatch::default(),
             mb_ugv: Minibatch::default(),
@@ -292,6 +301,7 @@ impl Learners {
             uav: team(&self.uav),
             ugv: team(&self.ugv),
             ugv_pool: self.pool.clone(),
+            uav_pool: self.uav_pool.clone(),
         }
     }
 }
@@ -305,21 +315,27 @@ pub struct Outlet<'a> {
     session: &'a zenoh::Session,
     keys: Keys,
     weights: Served,
-    snapshots: Served,
+    /// Each team's pool snapshots, UAVs first.
+    snapshots: [Served; 2],
     _queryables: Vec<zenoh::query::Queryable<()>>,
 }
 
 impl<'a> Outlet<'a> {
     pub fn declare(session: &'a zenoh::Session, keys: &Keys) -> anyhow::Result<Outlet<'a>> {
         let weights: Served = Arc::default();
-        let snapshots: Served = Arc::default();
+        let snapshots: [Served; 2] = Default::default();
         let mut q = Vec::new();
         for (key, served, what) in [
             (keys.all_weights(), &weights, "weights"),
             (
+                keys.all_pool_weights(Team::Uav),
+                &snapshots[0],
+                "UAV pool snapshots",
+            ),
+            (
                 keys.all_pool_weights(Team::Ugv),
-                &snapshots,
-                "pool snapshots",
+                &snapshots[1],
+                "UGV pool snapshots",
             ),
         ] {
             let served = served.clone();
@@ -379,7 +395,11 @@ impl<'a> Outlet<'a> {
     /// Serves exactly the pool's snapshots, and publishes its membership.
     pub fn pool(&self, pool: &OpponentPool) {
         {
-            let mut s = self.snapshots.lock().unwrap_or_else(|p| p.into_inner());
+            let served = &self.snapshots[match pool.team {
+                Team::Uav => 0,
+                Team::Ugv => 1,
+            }];
+            let mut s = served.lock().unwrap_or_else(|p| p.into_inner());
             s.retain(|k, _| {
                 k.rsplit('/')
                     .next()
@@ -459,6 +479,7 @@ pub fn run(
     let out = Outlet::declare(session, &keys)?;
     out.weights(&l, l.counters.version);
     out.pool(&l.pool);
+    out.pool(&l.uav_pool);
     out.status(
         "running",
         format!(
@@ -505,6 +526,11 @@ pub fn run(
         if let Some(s) = &s.uav {
             acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
             let u = l.counters.uav_updates;
+            if l.uav_pool.due(u) {
+                let w = l.uav.weights(Team::Uav, 0);
+                l.uav_pool.add(u, w);
+                out.pool(&l.uav_pool);
+            }
             if u % cfg.publish_every == 0 {
                 l.counters.version += 1;
                 out.weights(&l, l.counters.version);
@@ -521,6 +547,7 @@ pub fn run(
                 let rate = (l.counters.uav_steps - steps_at_start) as f64 / secs;
                 tb.scalar("throughput/env_steps_per_s", u, rate as f32)?;
                 tb.scalar("pool/ugv_snapshots", u, l.pool.members.len() as f32)?;
+                tb.scalar("pool/uav_snapshots", u, l.uav_pool.members.len() as f32)?;
                 tb.flush()?;
             }
             if cfg.snapshot_every > 0 && u % cfg.snapshot_every == 0 {
@@ -581,10 +608,14 @@ pub fn run(
                         tb.scalar(&format!("bus/{name}"), u, *v as f32)?;
                     }
                 }
-                for (k, n) in ["scripted", "past", "current"].iter().zip(log.draws) {
+                for (k, n) in ["scripted", "past", "current", "past_uavs"]
+                    .iter()
+                    .zip(log.draws)
+                {
                     tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
                 }
                 out.pool(&l.pool);
+                out.pool(&l.uav_pool);
             }
             if let Some(p) = &progress {
                 p(&l.counters);

@@ -889,6 +889,7 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
             noise_decay: 0.9987,
             scripted_ugvs: 0.0,
             past_ugvs: 0.0,
+            past_uavs: 0.0,
         };
         eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
         let h =

@@ -206,6 +206,11 @@ pub struct ActorArgs {
     /// what `--scripted-ugvs` and this leave.
     #[arg(long, default_value_t = 0.0)]
     pub past_ugvs: f64,
+    /// Opponent mix, the other way round: probability that a copy's UAVs are a frozen past
+    /// UAV snapshot (the learner's `uav_pool_every`) playing the current UGVs; only the
+    /// UGVs' transitions of such an episode are trained on.
+    #[arg(long, default_value_t = 0.0)]
+    pub past_uavs: f64,
 }
 
 impl ActorArgs {
@@ -214,6 +219,7 @@ impl ActorArgs {
         usg_actor::opponents::OpponentMix {
             scripted: self.scripted_ugvs,
             past: self.past_ugvs,
+            past_uavs: self.past_uavs,
         }
     }
 
@@ -221,7 +227,7 @@ impl ActorArgs {
     fn check(&self) -> Result<()> {
         self.mix()
             .validate()
-            .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs: {e}"))
+            .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs / --past-uavs: {e}"))
     }
 
     /// The options of actor `id` of `run`, with these settings.
