@@ -176,6 +176,20 @@ pub struct RewardConfig {
     pub ugv_flee: f64,
     /// UGV penalty per step while closer than the separation to another UGV.
     pub ugv_separation: f64,
+    /// How `team_lock` and `member_lock` pay. 0 (the default): per step, while locked.
+    /// Above 0: as a potential-based shaping term of height `lock_potential` steps (Ng,
+    /// Harada & Russell 1999): with Φ = coefficient × `lock_potential` × (fraction of UGVs
+    /// locked, for the team; 1 while this UAV locks some UGV, for a member), a step pays
+    /// `shaping_gamma`·Φ(now) − Φ(before). Gaining a lock then pays what holding it for
+    /// `lock_potential` steps did, losing it costs as much, and holding it pays nothing
+    /// (a little less than nothing, (γ − 1)·Φ), so a policy can no longer collect the
+    /// per-step lock terms by holding one UGV for the whole episode without ever locking
+    /// both; what remains to be collected is the simultaneous lock (`team_all_locked`,
+    /// `team_lock_event`). Steps.
+    pub lock_potential: f64,
+    /// The discount γ of the potential-based terms; the learner's γ (0.99 by default)
+    /// keeps them exactly policy-invariant.
+    pub shaping_gamma: f64,
 }
 
 impl Default for Scenario {
@@ -267,6 +281,8 @@ impl Default for RewardConfig {
             ugv_detected: 0.1,
             ugv_flee: 0.1,
             ugv_separation: 0.05,
+            lock_potential: 0.0,
+            shaping_gamma: 0.99,
         }
     }
 }
@@ -401,9 +417,11 @@ impl Scenario {
             ("reward.ugv_detected", r.ugv_detected),
             ("reward.ugv_flee", r.ugv_flee),
             ("reward.ugv_separation", r.ugv_separation),
+            ("reward.lock_potential", r.lock_potential),
         ] {
             c.range(field, v, 0.0, 10_000.0, "");
         }
+        c.range("reward.shaping_gamma", r.shaping_gamma, 0.0, 1.0, "");
         match c.err {
             Some(e) => Err(e),
             None => Ok(()),

@@ -157,6 +157,10 @@ pub struct World {
     /// Shaping memory: per UGV, (UAV index, distance).
     ugv_track: Vec<Option<(usize, f64)>>,
     all_locked_prev: bool,
+    /// The lock potentials' state at the last step (`reward.lock_potential`): the fraction
+    /// of UGVs locked, and whether each UAV locked some UGV.
+    locked_fraction_prev: f64,
+    member_locking_prev: Vec<bool>,
     last_event_step: Option<u32>,
     lock_events: Vec<f64>,
     counters: EpisodeCounters,
@@ -300,6 +304,8 @@ impl World {
             member_track: vec![None; nu],
             ugv_track: vec![None; ng],
             all_locked_prev: false,
+            locked_fraction_prev: 0.0,
+            member_locking_prev: vec![false; nu],
             last_event_step: None,
             lock_events: Vec::new(),
             counters: EpisodeCounters::default(),
@@ -366,6 +372,12 @@ impl World {
         self.update_trig();
         self.sense();
         self.all_locked_prev = self.locked.iter().all(|&l| l);
+        let ng = self.ugvs.len();
+        self.locked_fraction_prev =
+            self.locked.iter().filter(|&&l| l).count() as f64 / ng.max(1) as f64;
+        for i in 0..self.uavs.len() {
+            self.member_locking_prev[i] = self.member_locking(i);
+        }
         self.init_tracks();
         self.observe();
     }
@@ -506,6 +518,12 @@ impl World {
         self.counters.ugv_separation_pair_steps += if self.step > 0 { gpairs } else { 0 };
     }
 
+    /// Whether UAV i is within the lock radius of some UGV (from this step's distances).
+    fn member_locking(&self, i: usize) -> bool {
+        let ng = self.ugvs.len();
+        (0..ng).any(|j| self.dist[i * ng + j] <= self.sc.lock.radius)
+    }
+
     /// The UGV whose last-known position is nearest to UAV i, with that distance.
     fn nearest_known_ugv(&self, i: usize) -> Option<(usize, f64)> {
         let p = self.uavs[i].pos;
@@ -541,7 +559,6 @@ impl World {
         let nu = self.uavs.len();
         let ng = self.ugvs.len();
         let dt = self.sc.episode.dt;
-        let lr = self.sc.lock.radius;
         let all_locked = self.locked.iter().all(|&l| l);
         let n_locked = self.locked.iter().filter(|&&l| l).count();
         let n_det = self.intel.iter().filter(|it| it.detected).count();
@@ -559,7 +576,14 @@ impl World {
         self.all_locked_prev = all_locked;
         let violating_pairs = self.uav_pairs_now;
         let t_detect = r.team_detect * n_det as f64 / ng as f64;
-        let t_lock = r.team_lock * n_locked as f64 / ng as f64;
+        let locked_fraction = n_locked as f64 / ng as f64;
+        let t_lock = if r.lock_potential > 0.0 {
+            let h = r.team_lock * r.lock_potential;
+            h * (r.shaping_gamma * locked_fraction - self.locked_fraction_prev)
+        } else {
+            r.team_lock * locked_fraction
+        };
+        self.locked_fraction_prev = locked_fraction;
         let t_all = if all_locked { r.team_all_locked } else { 0.0 };
         let t_event = if lock_event { r.team_lock_event } else { 0.0 };
         let t_sep = -r.team_separation * violating_pairs as f64;
@@ -575,6 +599,7 @@ impl World {
         let uav_step = self.sc.uav.speed * dt;
         for i in 0..nu {
             let mut m = 0.0;
+            let locking = self.member_locking(i);
             let terms = &mut self.counters.terms;
             if let Some((j, d_prev)) = self.member_track[i] {
                 let d_now = (self.intel[j].last_pos - self.uavs[i].pos).norm();
@@ -582,10 +607,18 @@ impl World {
                 m += x;
                 terms.member_approach += x * per_uav;
             }
-            if (0..ng).any(|j| self.dist[i * ng + j] <= lr) {
-                m += r.member_lock;
-                terms.member_lock += r.member_lock * per_uav;
-            }
+            let x = if r.lock_potential > 0.0 {
+                let h = r.member_lock * r.lock_potential;
+                let phi = |on: bool| if on { h } else { 0.0 };
+                r.shaping_gamma * phi(locking) - phi(self.member_locking_prev[i])
+            } else if locking {
+                r.member_lock
+            } else {
+                0.0
+            };
+            self.member_locking_prev[i] = locking;
+            m += x;
+            terms.member_lock += x * per_uav;
             if self.uav_sep_violation[i] {
                 m -= r.member_separation;
                 terms.member_separation -= r.member_separation * per_uav;

@@ -304,6 +304,60 @@ fn locks_pay_the_team_and_the_locking_member_and_cost_the_ugv() {
     assert!(w.ugv_reward()[1] <= -(r.ugv_locked as f32));
 }
 
+/// With `lock_potential`, holding one UGV locked pays once, on gaining the lock, and a
+/// little less than nothing per step after; per step (the default), it pays every step.
+/// Losing the lock costs what gaining it paid.
+#[test]
+fn a_lock_potential_pays_for_gaining_a_lock_not_for_holding_it() {
+    let hold = |potential: f64, steps: usize| -> (f64, f64, World) {
+        let mut sc = formation_scenario();
+        sc.reward.lock_potential = potential;
+        sc.validate().unwrap();
+        let mut w = World::new(&sc, 0);
+        for _ in 0..steps {
+            let (u, g) = formation(60.0, false);
+            w.set_state(&u, &g);
+            w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+            assert_eq!(w.locked(), &[true, false]);
+        }
+        let t = &w.counters().terms;
+        (t.team_lock, t.member_lock, w)
+    };
+    let sc = formation_scenario();
+    let (r, g) = (&sc.reward, sc.reward.shaping_gamma);
+    // Per step: 0.5 of team_lock each step, member_lock for UAV 0 (1/6 of the mean).
+    let (team, member, _) = hold(0.0, 200);
+    assert!((team - 200.0 * 0.5 * r.team_lock).abs() < 1e-6, "{team}");
+    assert!(
+        (member - 200.0 * r.member_lock / 6.0).abs() < 1e-6,
+        "{member}"
+    );
+    // Potential of height 50 steps: +γ·Φ once, then (γ − 1)·Φ per held step.
+    let h = 50.0;
+    let (team1, member1, _) = hold(h, 1);
+    assert!((team1 - g * 0.5 * h * r.team_lock).abs() < 1e-6, "{team1}");
+    assert!(
+        (member1 - g * h * r.member_lock / 6.0).abs() < 1e-6,
+        "{member1}"
+    );
+    let (team, member, mut w) = hold(h, 200);
+    let phi = 0.5 * h * r.team_lock;
+    let want = g * phi + 199.0 * (g - 1.0) * phi;
+    assert!((team - want).abs() < 1e-6, "{team} against {want}");
+    assert!(
+        team < team1 && member < member1,
+        "holding pays less than nothing"
+    );
+    // Losing the lock: −Φ.
+    let (mut u, gv) = formation(60.0, false);
+    u[0] = veh(60.0, 60.0, 0.0, 8.6);
+    w.set_state(&u, &gv);
+    w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+    assert_eq!(w.locked(), &[false, false]);
+    let lost = w.counters().terms.team_lock - team;
+    assert!((lost + phi).abs() < 1e-6, "{lost}");
+}
+
 #[test]
 fn close_uavs_are_separation_violations() {
     let sc = formation_scenario();
