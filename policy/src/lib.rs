@@ -41,7 +41,8 @@ impl Act {
             Act::Linear => x,
         }
     }
-    fn apply_f32(self, x: f32) -> f32 {
+    /// The activation of one value, as the actors' plain-Rust networks apply it.
+    pub fn apply_f32(self, x: f32) -> f32 {
         match self {
             Act::Relu => x.max(0.0),
             Act::LeakyRelu(s) => {

@@ -100,29 +100,13 @@ fn inference_copy_is_the_plain_sum_bit_for_bit() {
                         }
                     }
                     let act = if k == last { cfg.output } else { cfg.hidden };
-                    h = y.into_iter().map(|v| apply(act, v)).collect();
+                    h = y.into_iter().map(|v| act.apply_f32(v)).collect();
                 }
                 copy.forward(a, xs, &mut out);
                 let same = out.iter().zip(&h).all(|(p, q)| p.to_bits() == q.to_bits());
                 assert!(same, "{cfg:?} agent {a} input {j}: {out:?} against {h:?}");
             }
         }
-    }
-}
-
-fn apply(act: Act, x: f32) -> f32 {
-    match act {
-        Act::Relu => x.max(0.0),
-        Act::LeakyRelu(s) => {
-            if x >= 0.0 {
-                x
-            } else {
-                s * x
-            }
-        }
-        Act::Tanh => x.tanh(),
-        Act::Linear => x,
-        Act::Softplus => unreachable!("not among this test's networks"),
     }
 }
 
