@@ -3,11 +3,13 @@
 # the final checkpoint and best.usgc on the held-out TEST seeds 0…999 against the scripted
 # evader, and the final one against its own final UGVs. Appends one JSON line to
 # runs/exp/trials.jsonl.
-# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS] [CONFIG] [USG]
-# (the opponent mix: probabilities of the scripted evader and of a past UGV snapshot per episode)
+# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG]
+# (the opponent mix: probabilities of the scripted evader, of a past UGV snapshot and of a
+# past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
 set -euo pipefail
 NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
-SCRIPTED=${MIX%%:*}; PAST=0; [[ "$MIX" == *:* ]] && PAST=${MIX#*:}
+IFS=: read -r SCRIPTED PAST PAST_UAVS <<< "$MIX"
+PAST=${PAST:-0}; PAST_UAVS=${PAST_UAVS:-0}
 CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}
 D=runs/exp/$NAME
 mkdir -p "$D"
@@ -15,20 +17,20 @@ cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
 if [ ! -f "$D/trained" ]; then
   start=$(date +%s)
   "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
-    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --out "$D" "${cfg[@]}" > "$D/train.json" 2>> "$D/train.log"
+    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" > "$D/train.json" 2>> "$D/train.log"
   echo $(( $(date +%s) - start )) >> "$D/train_seconds"
   touch "$D/trained"
 fi
 "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
-python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" <<'PY' >> runs/exp/trials.jsonl
+python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" <<'PY' >> runs/exp/trials.jsonl
 import json, sys
-d, name, algo, sc, seed, eps, scripted, config, past = sys.argv[1:]
+d, name, algo, sc, seed, eps, scripted, config, past, past_uavs = sys.argv[1:]
 j = lambda f: json.load(open(f"{d}/{f}"))
 c = json.load(open(f"{d}/train.json"))
 secs = sum(int(x) for x in open(f"{d}/train_seconds").read().split())
-out = dict(name=name, algo=algo, scenario=sc, seed=int(seed), episodes=int(eps), scripted_ugvs=float(scripted), past_ugvs=float(past),
+out = dict(name=name, algo=algo, scenario=sc, seed=int(seed), episodes=int(eps), scripted_ugvs=float(scripted), past_ugvs=float(past), past_uavs=float(past_uavs),
            config=config, train_s=secs, uav_updates=c["uav_updates"])
 diag = {}
 for l in open(f"{d}/train.log", errors="replace"):

@@ -17,7 +17,9 @@ def mix(t):
     s, p = t.get("scripted_ugvs", 0), t.get("past_ugvs", 0)
     if s == 1:
         return "scripted (fixed)"
-    return f"learning ({100 * s:.0f}% scripted, {100 * p:.0f}% past)"
+    u = t.get("past_uavs", 0)
+    extra = f", {100 * u:.0f}% past UAVs" if u else ""
+    return f"learning ({100 * s:.0f}% scripted, {100 * p:.0f}% past{extra})"
 
 
 def settings(t):
