@@ -161,7 +161,7 @@ struct LearnerState {
     /// Episodes of the whole run.
     episodes: AtomicU64,
     stopped: AtomicBool,
-    /// The pools' snapshot ids, UAVs first.
+    /// The pools' snapshot ids, by [`Team::index`].
     pools: [Mutex<Vec<u64>>; 2],
 }
 
@@ -256,6 +256,15 @@ impl Opponent {
             Opponent::Past(_, id) => Draw::Past(*id),
             Opponent::Current => Draw::Current,
             Opponent::PastUavs(_, id) => Draw::PastUavs(*id),
+        }
+    }
+
+    /// Whether `team` plays its current, learning policy in this copy: it then explores
+    /// and its transitions are trained on.
+    fn live(&self, team: Team) -> bool {
+        match team {
+            Team::Uav => !matches!(self, Opponent::PastUavs(..)),
+            Team::Ugv => matches!(self, Opponent::Current | Opponent::PastUavs(..)),
         }
     }
 }
@@ -374,8 +383,8 @@ pub fn run(
     'episodes: loop {
         let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
         // Each copy draws whom it plays this episode.
-        let [uav_pool, pool] = [0, 1].map(|k| {
-            learner.pools[k]
+        let [uav_pool, pool] = Team::ALL.map(|t| {
+            learner.pools[t.index()]
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .clone()
@@ -456,7 +465,7 @@ pub fn run(
             }
             // Exploration noise on the learning UAVs (a frozen snapshot plays as it is).
             for (k, opp) in opponents.iter().enumerate() {
-                if matches!(opp, Opponent::PastUavs(..)) {
+                if !opp.live(Team::Uav) {
                     continue;
                 }
                 for a in uav_act[uav_span(k)].iter_mut() {
@@ -469,7 +478,7 @@ pub fn run(
                 let info = env.infos()[k];
                 let member = w.member_reward();
                 let ugv_r = w.ugv_reward();
-                if !matches!(opponents[k], Opponent::PastUavs(..)) {
+                if opponents[k].live(Team::Uav) {
                     adder.uav.push(
                         &uav_obs[k * nu * ou..(k + 1) * nu * ou],
                         &uav_act[uav_span(k)],
@@ -479,7 +488,7 @@ pub fn run(
                     );
                 }
                 let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
-                if matches!(opponents[k], Opponent::Current | Opponent::PastUavs(..)) {
+                if opponents[k].live(Team::Ugv) {
                     adder.ugv.push(
                         &ugv_obs[k * ng * og..(k + 1) * ng * og],
                         &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
@@ -601,7 +610,7 @@ fn subscribe(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to learner status: {e}"))?,
     );
-    for (k, team) in [(0, Team::Uav), (1, Team::Ugv)] {
+    for team in Team::ALL {
         let l = learner.clone();
         subs.push(
             session
@@ -609,7 +618,9 @@ fn subscribe(
                 .callback(
                     move |s| match bus::decode_json::<bus::Pool>(&s.payload().to_bytes()) {
                         Ok(p) if p.team == team => {
-                            *l.pools[k].lock().unwrap_or_else(|p| p.into_inner()) = p.ids;
+                            *l.pools[team.index()]
+                                .lock()
+                                .unwrap_or_else(|p| p.into_inner()) = p.ids;
                         }
                         Ok(_) => tracing::warn!("dropped a pool message of the other team"),
                         Err(e) => tracing::warn!("dropped a pool message: {e}"),

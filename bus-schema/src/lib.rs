@@ -76,6 +76,14 @@ pub enum Team {
 }
 
 impl Team {
+    /// Both teams, UAVs first: the order of arrays indexed by [`Team::index`].
+    pub const ALL: [Team; 2] = [Team::Uav, Team::Ugv];
+
+    /// 0 for the UAVs, 1 for the UGVs.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Team::Uav => "uav",

@@ -315,7 +315,7 @@ pub struct Outlet<'a> {
     session: &'a zenoh::Session,
     keys: Keys,
     weights: Served,
-    /// Each team's pool snapshots, UAVs first.
+    /// Each team's pool snapshots, by [`Team::index`].
     snapshots: [Served; 2],
     _queryables: Vec<zenoh::query::Queryable<()>>,
 }
@@ -395,11 +395,9 @@ impl<'a> Outlet<'a> {
     /// Serves exactly the pool's snapshots, and publishes its membership.
     pub fn pool(&self, pool: &OpponentPool) {
         {
-            let served = &self.snapshots[match pool.team {
-                Team::Uav => 0,
-                Team::Ugv => 1,
-            }];
-            let mut s = served.lock().unwrap_or_else(|p| p.into_inner());
+            let mut s = self.snapshots[pool.team.index()]
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             s.retain(|k, _| {
                 k.rsplit('/')
                     .next()
@@ -412,6 +410,12 @@ impl<'a> Outlet<'a> {
             }
         }
         self.put(self.keys.pool(pool.team), bus::encode_json(&pool.message()));
+    }
+
+    /// [`pool`](Self::pool) for both teams' pools.
+    pub fn pools(&self, l: &Learners) {
+        self.pool(&l.pool);
+        self.pool(&l.uav_pool);
     }
 
     pub fn metrics(&self, m: &Metrics) {
@@ -478,8 +482,7 @@ pub fn run(
     let subs = subscribe(session, &keys, &inlet)?;
     let out = Outlet::declare(session, &keys)?;
     out.weights(&l, l.counters.version);
-    out.pool(&l.pool);
-    out.pool(&l.uav_pool);
+    out.pools(&l);
     out.status(
         "running",
         format!(
@@ -614,8 +617,7 @@ pub fn run(
                 {
                     tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
                 }
-                out.pool(&l.pool);
-                out.pool(&l.uav_pool);
+                out.pools(&l);
             }
             if let Some(p) = &progress {
                 p(&l.counters);

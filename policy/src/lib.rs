@@ -472,6 +472,9 @@ pub struct InferenceMlp {
     layers: Vec<(Vec<f32>, Vec<f32>)>,
     /// Per layer: the output width rounded up to a multiple of [`BLOCK`].
     padded: Vec<usize>,
+    /// The widest activation a pass holds (the input or a padded layer output): the
+    /// length of each of its two scratch buffers.
+    widest: usize,
 }
 
 /// The narrowest output block of [`InferenceMlp`]'s kernel.
@@ -502,23 +505,24 @@ impl InferenceMlp {
             layers.push((wp, bp));
             padded.push(op);
         }
+        let widest = padded
+            .iter()
+            .copied()
+            .chain([cfg.sizes[0]])
+            .max()
+            .unwrap_or(0);
         Ok(InferenceMlp {
             cfg: cfg.clone(),
             layers,
             padded,
+            widest,
         })
     }
 
     /// Network `agent` applied to one input `x` (`sizes[0]` values); writes `sizes.last()`
     /// values to `out`.
     pub fn forward(&self, agent: usize, x: &[f32], out: &mut [f32]) {
-        let widest = self
-            .padded
-            .iter()
-            .copied()
-            .chain([self.cfg.sizes[0]])
-            .max()
-            .unwrap_or(0);
+        let widest = self.widest;
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
             if s.len() < 2 * widest {

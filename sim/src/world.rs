@@ -170,6 +170,17 @@ pub struct World {
     ugv_reward: Vec<f32>,
 }
 
+/// A lock term with coefficient `coef` for a lock state `now` (the fraction of UGVs locked,
+/// or 1/0 for whether a UAV locks), `before` the last step's: per step `coef · now`, or with
+/// `reward.lock_potential` the potential-based `coef · H · (γ · now − before)`.
+fn lock_pay(r: &crate::config::RewardConfig, coef: f64, now: f64, before: f64) -> f64 {
+    if r.lock_potential > 0.0 {
+        coef * r.lock_potential * (r.shaping_gamma * now - before)
+    } else {
+        coef * now
+    }
+}
+
 #[inline]
 fn wrap_angle(a: f64) -> f64 {
     let mut a = a % TAU;
@@ -372,9 +383,7 @@ impl World {
         self.update_trig();
         self.sense();
         self.all_locked_prev = self.locked.iter().all(|&l| l);
-        let ng = self.ugvs.len();
-        self.locked_fraction_prev =
-            self.locked.iter().filter(|&&l| l).count() as f64 / ng.max(1) as f64;
+        self.locked_fraction_prev = self.locked_fraction();
         for i in 0..self.uavs.len() {
             self.member_locking_prev[i] = self.member_locking(i);
         }
@@ -518,6 +527,11 @@ impl World {
         self.counters.ugv_separation_pair_steps += if self.step > 0 { gpairs } else { 0 };
     }
 
+    /// The fraction of UGVs locked at this step.
+    fn locked_fraction(&self) -> f64 {
+        self.locked.iter().filter(|&&l| l).count() as f64 / self.ugvs.len().max(1) as f64
+    }
+
     /// Whether UAV i is within the lock radius of some UGV (from this step's distances).
     fn member_locking(&self, i: usize) -> bool {
         let ng = self.ugvs.len();
@@ -560,7 +574,7 @@ impl World {
         let ng = self.ugvs.len();
         let dt = self.sc.episode.dt;
         let all_locked = self.locked.iter().all(|&l| l);
-        let n_locked = self.locked.iter().filter(|&&l| l).count();
+        let locked_fraction = self.locked_fraction();
         let n_det = self.intel.iter().filter(|it| it.detected).count();
         let mut lock_event = false;
         if all_locked && !self.all_locked_prev {
@@ -576,13 +590,7 @@ impl World {
         self.all_locked_prev = all_locked;
         let violating_pairs = self.uav_pairs_now;
         let t_detect = r.team_detect * n_det as f64 / ng as f64;
-        let locked_fraction = n_locked as f64 / ng as f64;
-        let t_lock = if r.lock_potential > 0.0 {
-            let h = r.team_lock * r.lock_potential;
-            h * (r.shaping_gamma * locked_fraction - self.locked_fraction_prev)
-        } else {
-            r.team_lock * locked_fraction
-        };
+        let t_lock = lock_pay(r, r.team_lock, locked_fraction, self.locked_fraction_prev);
         self.locked_fraction_prev = locked_fraction;
         let t_all = if all_locked { r.team_all_locked } else { 0.0 };
         let t_event = if lock_event { r.team_lock_event } else { 0.0 };
@@ -607,15 +615,13 @@ impl World {
                 m += x;
                 terms.member_approach += x * per_uav;
             }
-            let x = if r.lock_potential > 0.0 {
-                let h = r.member_lock * r.lock_potential;
-                let phi = |on: bool| if on { h } else { 0.0 };
-                r.shaping_gamma * phi(locking) - phi(self.member_locking_prev[i])
-            } else if locking {
-                r.member_lock
-            } else {
-                0.0
-            };
+            let indicator = |on: bool| if on { 1.0 } else { 0.0 };
+            let x = lock_pay(
+                r,
+                r.member_lock,
+                indicator(locking),
+                indicator(self.member_locking_prev[i]),
+            );
             self.member_locking_prev[i] = locking;
             m += x;
             terms.member_lock += x * per_uav;
