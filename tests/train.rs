@@ -351,7 +351,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         &d,
         run,
         port,
-        &["--episodes", &(c1.episodes + 12).to_string()],
+        &["--episodes", &(c1.episodes + 24).to_string()],
     );
     let a = actor(&d, run, port, 0, 100);
     let c2 = finish(l, Duration::from_secs(120), "restarted learner");
@@ -360,8 +360,15 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         c2["uav_updates"].as_u64().unwrap() > c1.uav_updates,
         "{c2} after {c1:?}"
     );
-    assert!(c2["version"].as_u64().unwrap() > c1.version, "{c2}");
-    assert!(c2["episodes"].as_u64().unwrap() >= c1.episodes + 12, "{c2}");
+    // Weights go out every `publish_every` (4) updates and each publication is one version:
+    // the restored version carries on by exactly the publications since the checkpoint.
+    let u2 = c2["uav_updates"].as_u64().unwrap();
+    assert_eq!(
+        c2["version"].as_u64().unwrap(),
+        c1.version + u2 / 4 - c1.uav_updates / 4,
+        "{c2} after {c1:?}"
+    );
+    assert!(c2["episodes"].as_u64().unwrap() >= c1.episodes + 24, "{c2}");
     assert!(c2["uav_steps"].as_u64().unwrap() > c1.uav_steps, "{c2}");
     // The clean exit wrote the UAVs' replay pool: every step inserted since the restart
     // (the killed learner left none), for the next resume to read.
