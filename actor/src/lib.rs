@@ -7,8 +7,9 @@
 //!
 //! The parts, each testable without a bus: [`weights::WeightsClient`] (the newest
 //! policies), [`adder::Adder`] (transitions into numbered batches), [`opponents`] (the draw
-//! and the snapshot cache), [`episode_metrics`] (what an episode reports). [`run`] wires
-//! them to Zenoh:
+//! and the snapshot cache), [`rollout::Rollout`] (the simulator copies: the draw of whom
+//! each plays, acting with noise on the teams that learn, the hand-over to the adder),
+//! [`episode_metrics`] (what an episode reports). [`run`] wires them to Zenoh:
 //!
 //! * On joining it asks the learner's queryable for the current weights, so a late joiner
 //!   starts at once instead of waiting for the next publication; afterwards it follows
@@ -22,11 +23,13 @@
 
 pub mod adder;
 pub mod opponents;
+pub mod rollout;
 pub mod weights;
 
 use adder::Adder;
 use anyhow::Context;
 use opponents::{Draw, OpponentMix, SnapshotCache};
+use rollout::Rollout;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -35,10 +38,7 @@ use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
 use usg_bus_schema::{self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team};
 use usg_policy::TeamPolicy;
-use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
-use usg_sim::rng::Rng;
-use usg_sim::world::STREAM_UGV_POLICY;
-use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM, World};
+use usg_sim::{Scenario, UAV_ACT_DIM, UGV_ACT_DIM, World};
 use weights::WeightsClient;
 use zenoh::Wait;
 
@@ -191,14 +191,6 @@ impl LearnerState {
     }
 }
 
-/// Per-episode sums of one copy.
-#[derive(Clone, Default)]
-struct EpStats {
-    team: f64,
-    member: f64,
-    ugv: f64,
-}
-
 /// The metrics one finished episode of one copy reports.
 pub fn episode_metrics(
     actor: u32,
@@ -235,37 +227,6 @@ pub fn episode_metrics(
         id: actor,
         step,
         values: v,
-    }
-}
-
-/// Who plays in one copy this episode, besides the current policies.
-enum Opponent {
-    /// The scripted evader as the UGVs.
-    Scripted(Box<ScriptedEvader>),
-    /// A UGV pool snapshot as the UGVs.
-    Past(Arc<TeamPolicy>, u64),
-    Current,
-    /// A UAV pool snapshot as the UAVs (against the current UGVs).
-    PastUavs(Arc<TeamPolicy>, u64),
-}
-
-impl Opponent {
-    fn draw(&self) -> Draw {
-        match self {
-            Opponent::Scripted(_) => Draw::Scripted,
-            Opponent::Past(_, id) => Draw::Past(*id),
-            Opponent::Current => Draw::Current,
-            Opponent::PastUavs(_, id) => Draw::PastUavs(*id),
-        }
-    }
-
-    /// Whether `team` plays its current, learning policy in this copy: it then explores
-    /// and its transitions are trained on.
-    fn live(&self, team: Team) -> bool {
-        match team {
-            Team::Uav => !matches!(self, Opponent::PastUavs(..)),
-            Team::Ugv => matches!(self, Opponent::Current | Opponent::PastUavs(..)),
-        }
     }
 }
 
@@ -326,99 +287,30 @@ pub fn run(
         t0.elapsed().as_secs_f64()
     );
 
-    let n_env = opts.envs.max(1);
-    let mut env = BatchEnv::new(&sc, n_env, seed_base(opts.seed, opts.id));
-    let mut rng = Rng::new(seed_base(opts.seed, opts.id), 0xac70);
-    let mut draw_rng = Rng::new(seed_base(opts.seed, opts.id), 0x0bb0);
-    let mut cache = SnapshotCache::new(opts.snapshot_cache);
-    let mut uav_cache = SnapshotCache::new(opts.snapshot_cache);
-    let fetch = |team: Team, id: u64| -> Result<TeamPolicy, String> {
-        let replies = session
-            .get(keys.pool_weights(team, id))
-            .timeout(Duration::from_secs(2))
-            .wait()
-            .map_err(|e| format!("querying the pool: {e}"))?;
-        match replies.recv() {
-            Ok(r) => match r.result() {
-                Ok(s) => client
-                    .decode(&s.payload().to_bytes(), Some(team))
-                    .map(|x| x.1),
-                Err(e) => Err(format!("the learner answered an error: {e:?}")),
-            },
-            Err(_) => Err("no answer within 2 s".into()),
-        }
-    };
-    let mut uav_obs = Vec::new();
-    let mut ugv_obs = Vec::new();
-    let mut uav_act = vec![0.0f32; n_env * nu * UAV_ACT_DIM];
-    let mut ugv_act = vec![0.0f32; n_env * ng * UGV_ACT_DIM];
+    let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id));
+    let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
     let mut adder = Adder::new(
         opts.id,
         uav_shape,
         ugv_shape,
-        opts.flush_steps.max(1) * n_env,
+        opts.flush_steps.max(1) * rollout.copies(),
     );
-    let mut ep_stats = vec![EpStats::default(); n_env];
-    let publish = |adder: &mut Adder,
-                   versions: (u64, u64),
-                   summary: &mut ActorSummary|
-     -> anyhow::Result<()> {
-        for b in adder.take(versions) {
-            match b.team {
-                Team::Uav => summary.sent_uav_steps += b.steps as u64,
-                Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
-            }
-            session
-                .put(
-                    keys.transitions(b.team),
-                    bus::encode_bulk(&bus::Bulk::Transitions(b)),
-                )
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
-            summary.sent_batches += 1;
-        }
-        Ok(())
-    };
     'episodes: loop {
         let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
         // Each copy draws whom it plays this episode.
-        let [uav_pool, pool] = Team::ALL.map(|t| {
+        let pools = Team::ALL.map(|t| {
             learner.pools[t.index()]
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .clone()
         });
-        let mut opponents: Vec<Opponent> = env
-            .worlds()
-            .iter()
-            .map(
-                |w| match opponents::draw(&opts.opponents, &pool, &uav_pool, &mut draw_rng) {
-                    Draw::Scripted => {
-                        let mut e = ScriptedEvader::new(
-                            w.seed(),
-                            STREAM_UGV_POLICY,
-                            EvaderParams::default(),
-                        );
-                        e.reset(w);
-                        Opponent::Scripted(Box::new(e))
-                    }
-                    Draw::Past(id) => match cache.get(id, |id| fetch(Team::Ugv, id)) {
-                        Some(p) => Opponent::Past(p, id),
-                        None => Opponent::Current,
-                    },
-                    Draw::PastUavs(id) => match uav_cache.get(id, |id| fetch(Team::Uav, id)) {
-                        Some(p) => Opponent::PastUavs(p, id),
-                        None => Opponent::Current,
-                    },
-                    Draw::Current => Opponent::Current,
-                },
-            )
-            .collect();
-        for o in &opponents {
-            summary.opponent_draws[o.draw().code() as usize] += 1;
+        let draws = rollout.draw(&opts.opponents, [&pools[0], &pools[1]], |team, id| {
+            caches[team.index()].get(id, |id| fetch_snapshot(session, &keys, &client, team, id))
+        });
+        for d in draws {
+            summary.opponent_draws[d.code() as usize] += 1;
         }
-        loop {
+        while !rollout.done() {
             if stop_now() {
                 break 'episodes;
             }
@@ -440,90 +332,19 @@ pub fn run(
             if let Some(g) = g {
                 ugv_pol = g;
             }
-            env.gather_uav_obs(&mut uav_obs);
-            env.gather_ugv_obs(&mut ugv_obs);
-            let uav_span = |k: usize| k * nu * UAV_ACT_DIM..(k + 1) * nu * UAV_ACT_DIM;
-            for (k, opp) in opponents.iter_mut().enumerate() {
-                let ua = &mut uav_act[uav_span(k)];
-                let uo = &uav_obs[k * nu * ou..(k + 1) * nu * ou];
-                match opp {
-                    Opponent::PastUavs(p, _) => p.act(uo, ua),
-                    _ => uav_pol.act(uo, ua),
-                }
-                let ga = &mut ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM];
-                let go = &ugv_obs[k * ng * og..(k + 1) * ng * og];
-                match opp {
-                    Opponent::Scripted(e) => e.act(&env.worlds()[k], go, ga),
-                    Opponent::Past(p, _) => p.act(go, ga),
-                    Opponent::Current | Opponent::PastUavs(..) => {
-                        ugv_pol.act(go, ga);
-                        for a in ga.iter_mut() {
-                            *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
-                        }
-                    }
-                }
-            }
-            // Exploration noise on the learning UAVs (a frozen snapshot plays as it is).
-            for (k, opp) in opponents.iter().enumerate() {
-                if !opp.live(Team::Uav) {
-                    continue;
-                }
-                for a in uav_act[uav_span(k)].iter_mut() {
-                    *a = (*a + sigma * rng.normal() as f32).clamp(-1.0, 1.0);
-                }
-            }
-            env.step(&uav_act, &ugv_act);
-            summary.env_steps += n_env as u64;
-            for (k, w) in env.worlds().iter().enumerate() {
-                let info = env.infos()[k];
-                let member = w.member_reward();
-                let ugv_r = w.ugv_reward();
-                if opponents[k].live(Team::Uav) {
-                    adder.uav.push(
-                        &uav_obs[k * nu * ou..(k + 1) * nu * ou],
-                        &uav_act[uav_span(k)],
-                        member,
-                        info.team_reward,
-                        w.uav_obs(),
-                    );
-                }
-                let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
-                if opponents[k].live(Team::Ugv) {
-                    adder.ugv.push(
-                        &ugv_obs[k * ng * og..(k + 1) * ng * og],
-                        &ugv_act[k * ng * UGV_ACT_DIM..(k + 1) * ng * UGV_ACT_DIM],
-                        ugv_r,
-                        ugv_mean,
-                        w.ugv_obs(),
-                    );
-                }
-                let e = &mut ep_stats[k];
-                e.team += info.team_reward as f64;
-                e.member += member.iter().map(|&x| x as f64).sum::<f64>() / nu.max(1) as f64;
-                e.ugv += ugv_mean as f64;
-            }
+            rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
+            summary.env_steps += rollout.copies() as u64;
             if adder.due() {
-                publish(&mut adder, (uav_pol.version, ugv_pol.version), &mut summary)?;
-            }
-            if env.worlds().iter().any(|w| w.done()) {
-                break;
+                publish(
+                    session,
+                    &keys,
+                    &mut adder,
+                    (uav_pol.version, ugv_pol.version),
+                    &mut summary,
+                )?;
             }
         }
-        // Every world ends together (episodes have one length): report each.
-        for (k, w) in env.worlds().iter().enumerate() {
-            if !w.done() {
-                continue;
-            }
-            let e = std::mem::take(&mut ep_stats[k]);
-            let m = episode_metrics(
-                opts.id,
-                summary.env_steps,
-                w,
-                (e.team, e.member, e.ugv),
-                sigma as f64,
-                opponents[k].draw(),
-                uav_pol.version,
-            );
+        for m in rollout.finish(opts.id, summary.env_steps, sigma as f64, uav_pol.version) {
             session
                 .put(keys.metrics(Role::Actor, opts.id), bus::encode_json(&m))
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -531,26 +352,81 @@ pub fn run(
                 .map_err(|e| anyhow::anyhow!("publishing episode metrics: {e}"))?;
             summary.episodes += 1;
         }
-        env.reset_done();
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }
     }
     // Whatever is buffered goes out before leaving.
     if !adder.is_empty() && !learner.stopped.load(Ordering::SeqCst) {
-        publish(&mut adder, (uav_pol.version, ugv_pol.version), &mut summary)
-            .context("flushing the last batch")?;
+        publish(
+            session,
+            &keys,
+            &mut adder,
+            (uav_pol.version, ugv_pol.version),
+            &mut summary,
+        )
+        .context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
     summary.rejected_weights = client.rejected();
-    summary.snapshots_fetched = cache.fetched + uav_cache.fetched;
-    summary.snapshot_failures = cache.failed + uav_cache.failed;
+    summary.snapshots_fetched = caches.iter().map(|c| c.fetched).sum();
+    summary.snapshot_failures = caches.iter().map(|c| c.failed).sum();
     status(
         "stopped",
         serde_json::to_string(&summary).unwrap_or_default(),
     );
     drop(subs);
     Ok(summary)
+}
+
+/// Sends the adder's batches (both teams', acted with weights `versions`) and counts them.
+fn publish(
+    session: &zenoh::Session,
+    keys: &Keys,
+    adder: &mut Adder,
+    versions: (u64, u64),
+    summary: &mut ActorSummary,
+) -> anyhow::Result<()> {
+    for b in adder.take(versions) {
+        match b.team {
+            Team::Uav => summary.sent_uav_steps += b.steps as u64,
+            Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
+        }
+        session
+            .put(
+                keys.transitions(b.team),
+                bus::encode_bulk(&bus::Bulk::Transitions(b)),
+            )
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
+        summary.sent_batches += 1;
+    }
+    Ok(())
+}
+
+/// Asks the learner's pool queryable for `team`'s snapshot `id`.
+fn fetch_snapshot(
+    session: &zenoh::Session,
+    keys: &Keys,
+    client: &WeightsClient,
+    team: Team,
+    id: u64,
+) -> Result<TeamPolicy, String> {
+    let replies = session
+        .get(keys.pool_weights(team, id))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .map_err(|e| format!("querying the pool: {e}"))?;
+    match replies.recv() {
+        Ok(r) => match r.result() {
+            Ok(s) => client
+                .decode(&s.payload().to_bytes(), Some(team))
+                .map(|x| x.1),
+            Err(e) => Err(format!("the learner answered an error: {e:?}")),
+        },
+        Err(_) => Err("no answer within 2 s".into()),
+    }
 }
 
 /// The subscriptions an actor holds while it runs.

@@ -1,0 +1,323 @@
+//! The simulator side of one actor, without a bus: its copies of the world, whom each copy
+//! plays this episode, the acting (policies plus exploration noise on the teams that learn)
+//! and the hand-over of every step to the [`Adder`]. [`crate::run`] feeds it policies and
+//! publishes what it produces.
+
+use crate::adder::Adder;
+use crate::episode_metrics;
+use crate::opponents::{self, Draw, OpponentMix};
+use std::sync::Arc;
+use usg_bus_schema::{Metrics, Team};
+use usg_policy::TeamPolicy;
+use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
+use usg_sim::rng::Rng;
+use usg_sim::world::STREAM_UGV_POLICY;
+use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
+
+/// Who plays in one copy this episode, besides the current policies.
+pub enum Opponent {
+    /// The scripted evader as the UGVs.
+    Scripted(Box<ScriptedEvader>),
+    /// A UGV pool snapshot as the UGVs.
+    Past(Arc<TeamPolicy>, u64),
+    Current,
+    /// A UAV pool snapshot as the UAVs (against the current UGVs).
+    PastUavs(Arc<TeamPolicy>, u64),
+}
+
+impl Opponent {
+    pub fn draw(&self) -> Draw {
+        match self {
+            Opponent::Scripted(_) => Draw::Scripted,
+            Opponent::Past(_, id) => Draw::Past(*id),
+            Opponent::Current => Draw::Current,
+            Opponent::PastUavs(_, id) => Draw::PastUavs(*id),
+        }
+    }
+
+    /// Whether `team` plays its current, learning policy in this copy: it then explores
+    /// and its transitions are trained on.
+    pub fn live(&self, team: Team) -> bool {
+        match team {
+            Team::Uav => !matches!(self, Opponent::PastUavs(..)),
+            Team::Ugv => matches!(self, Opponent::Current | Opponent::PastUavs(..)),
+        }
+    }
+}
+
+/// Per-episode sums of one copy.
+#[derive(Clone, Default)]
+struct EpStats {
+    team: f64,
+    member: f64,
+    ugv: f64,
+}
+
+/// `n_env` copies of the scenario, stepped together.
+pub struct Rollout {
+    env: BatchEnv,
+    /// UAVs, UAV observation width, UGVs, UGV observation width.
+    dims: (usize, usize, usize, usize),
+    noise_rng: Rng,
+    draw_rng: Rng,
+    opponents: Vec<Opponent>,
+    uav_obs: Vec<f32>,
+    ugv_obs: Vec<f32>,
+    uav_act: Vec<f32>,
+    ugv_act: Vec<f32>,
+    stats: Vec<EpStats>,
+}
+
+impl Rollout {
+    /// Copies seeded from `seed_base` (see [`crate::seed_base`]); every copy plays the
+    /// current teams until the first [`draw`](Self::draw).
+    pub fn new(sc: &Scenario, n_env: usize, seed_base: u64) -> Rollout {
+        let n_env = n_env.max(1);
+        let (nu, ng) = (sc.uav.count, sc.ugv.count);
+        Rollout {
+            env: BatchEnv::new(sc, n_env, seed_base),
+            dims: (nu, sc.uav_obs_dim(), ng, sc.ugv_obs_dim()),
+            noise_rng: Rng::new(seed_base, 0xac70),
+            draw_rng: Rng::new(seed_base, 0x0bb0),
+            opponents: (0..n_env).map(|_| Opponent::Current).collect(),
+            uav_obs: Vec::new(),
+            ugv_obs: Vec::new(),
+            uav_act: vec![0.0; n_env * nu * UAV_ACT_DIM],
+            ugv_act: vec![0.0; n_env * ng * UGV_ACT_DIM],
+            stats: vec![EpStats::default(); n_env],
+        }
+    }
+
+    pub fn copies(&self) -> usize {
+        self.opponents.len()
+    }
+
+    /// Each copy draws whom it plays this episode from `mix`, given the pools' snapshot
+    /// ids `[uav_pool, ugv_pool]`; `snapshot(team, id)` supplies a pool member's policy
+    /// (a copy whose snapshot cannot be had plays the current teams). Returns the draws.
+    pub fn draw(
+        &mut self,
+        mix: &OpponentMix,
+        [uav_pool, ugv_pool]: [&[u64]; 2],
+        mut snapshot: impl FnMut(Team, u64) -> Option<Arc<TeamPolicy>>,
+    ) -> Vec<Draw> {
+        let worlds = self.env.worlds();
+        for (k, w) in worlds.iter().enumerate() {
+            self.opponents[k] = match opponents::draw(mix, ugv_pool, uav_pool, &mut self.draw_rng) {
+                Draw::Scripted => {
+                    let mut e =
+                        ScriptedEvader::new(w.seed(), STREAM_UGV_POLICY, EvaderParams::default());
+                    e.reset(w);
+                    Opponent::Scripted(Box::new(e))
+                }
+                Draw::Past(id) => match snapshot(Team::Ugv, id) {
+                    Some(p) => Opponent::Past(p, id),
+                    None => Opponent::Current,
+                },
+                Draw::PastUavs(id) => match snapshot(Team::Uav, id) {
+                    Some(p) => Opponent::PastUavs(p, id),
+                    None => Opponent::Current,
+                },
+                Draw::Current => Opponent::Current,
+            };
+        }
+        self.opponents.iter().map(Opponent::draw).collect()
+    }
+
+    /// One step of every copy: the current policies (or each copy's opponent) act on the
+    /// observations, the teams that play live add Gaussian noise of `sigma` (clamped to
+    /// [−1, 1]), the copies step, and the live teams' transitions go to `adder`.
+    pub fn step(&mut self, uav: &TeamPolicy, ugv: &TeamPolicy, sigma: f32, adder: &mut Adder) {
+        let (nu, ou, ng, og) = self.dims;
+        let ua_n = nu * UAV_ACT_DIM;
+        let ga_n = ng * UGV_ACT_DIM;
+        self.env.gather_uav_obs(&mut self.uav_obs);
+        self.env.gather_ugv_obs(&mut self.ugv_obs);
+        for (k, opp) in self.opponents.iter_mut().enumerate() {
+            let ua = &mut self.uav_act[k * ua_n..(k + 1) * ua_n];
+            let uo = &self.uav_obs[k * nu * ou..(k + 1) * nu * ou];
+            match opp {
+                Opponent::PastUavs(p, _) => p.act(uo, ua),
+                _ => uav.act(uo, ua),
+            }
+            let ga = &mut self.ugv_act[k * ga_n..(k + 1) * ga_n];
+            let go = &self.ugv_obs[k * ng * og..(k + 1) * ng * og];
+            match opp {
+                Opponent::Scripted(e) => e.act(&self.env.worlds()[k], go, ga),
+                Opponent::Past(p, _) => p.act(go, ga),
+                Opponent::Current | Opponent::PastUavs(..) => {
+                    ugv.act(go, ga);
+                    for a in ga.iter_mut() {
+                        *a = (*a + sigma * self.noise_rng.normal() as f32).clamp(-1.0, 1.0);
+                    }
+                }
+            }
+        }
+        // Exploration noise on the learning UAVs (a frozen snapshot plays as it is).
+        for (k, opp) in self.opponents.iter().enumerate() {
+            if !opp.live(Team::Uav) {
+                continue;
+            }
+            for a in self.uav_act[k * ua_n..(k + 1) * ua_n].iter_mut() {
+                *a = (*a + sigma * self.noise_rng.normal() as f32).clamp(-1.0, 1.0);
+            }
+        }
+        self.env.step(&self.uav_act, &self.ugv_act);
+        for (k, w) in self.env.worlds().iter().enumerate() {
+            let info = self.env.infos()[k];
+            let member = w.member_reward();
+            let ugv_r = w.ugv_reward();
+            if self.opponents[k].live(Team::Uav) {
+                adder.uav.push(
+                    &self.uav_obs[k * nu * ou..(k + 1) * nu * ou],
+                    &self.uav_act[k * ua_n..(k + 1) * ua_n],
+                    member,
+                    info.team_reward,
+                    w.uav_obs(),
+                );
+            }
+            let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
+            if self.opponents[k].live(Team::Ugv) {
+                adder.ugv.push(
+                    &self.ugv_obs[k * ng * og..(k + 1) * ng * og],
+                    &self.ugv_act[k * ga_n..(k + 1) * ga_n],
+                    ugv_r,
+                    ugv_mean,
+                    w.ugv_obs(),
+                );
+            }
+            let e = &mut self.stats[k];
+            e.team += info.team_reward as f64;
+            e.member += member.iter().map(|&x| x as f64).sum::<f64>() / nu.max(1) as f64;
+            e.ugv += ugv_mean as f64;
+        }
+    }
+
+    /// Whether an episode has ended (every copy's episode has one length, so all end
+    /// together).
+    pub fn done(&self) -> bool {
+        self.env.worlds().iter().any(|w| w.done())
+    }
+
+    /// The metrics of every finished copy's episode (see [`episode_metrics`]), after which
+    /// those copies start fresh episodes on new seeds.
+    pub fn finish(&mut self, actor: u32, step: u64, sigma: f64, uav_version: u64) -> Vec<Metrics> {
+        let mut out = Vec::new();
+        for (k, w) in self.env.worlds().iter().enumerate() {
+            if !w.done() {
+                continue;
+            }
+            let e = std::mem::take(&mut self.stats[k]);
+            out.push(episode_metrics(
+                actor,
+                step,
+                w,
+                (e.team, e.member, e.ugv),
+                sigma,
+                self.opponents[k].draw(),
+                uav_version,
+            ));
+        }
+        self.env.reset_done();
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use usg_bus_schema as bus;
+
+    fn policy(team: Team, (n, obs, act): (usize, usize, usize), seed: u64) -> TeamPolicy {
+        let w = bus::Weights {
+            team,
+            version: 1,
+            algo: "test".into(),
+            tensors: usg_policy::actor_config(n, obs, act)
+                .init(seed, &burn::tensor::Device::flex())
+                .to_bus(usg_policy::ACTOR),
+        };
+        TeamPolicy::from_weights(&w, (n, obs, act)).unwrap()
+    }
+
+    /// The largest gap between the recorded actions and what `p` does on the recorded
+    /// observations.
+    fn off_policy(b: &bus::TransitionBatch, p: &TeamPolicy) -> f32 {
+        let (o, a) = (p.n * p.obs_dim, p.n * p.act_dim);
+        let mut out = vec![0.0; a];
+        (0..b.steps as usize)
+            .map(|t| {
+                p.act(&b.obs[t * o..(t + 1) * o], &mut out);
+                let rec = &b.act[t * a..(t + 1) * a];
+                rec.iter()
+                    .zip(&out)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max)
+            })
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn only_the_live_teams_explore_and_are_recorded() {
+        let mut sc = Scenario::default();
+        sc.episode.steps = 20;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let snap = Arc::new(policy(Team::Uav, us, 3));
+        let mut r = Rollout::new(&sc, 4, 7);
+        let mut adder = Adder::new(0, us, gs, 1 << 20);
+
+        // Against the scripted evader: every copy records the UAVs, none the UGVs; the
+        // UAVs' recorded actions are the policy's plus the noise.
+        let scripted = OpponentMix {
+            scripted: 1.0,
+            ..Default::default()
+        };
+        assert_eq!(
+            r.draw(&scripted, [&[], &[]], |_, _| None),
+            vec![Draw::Scripted; 4]
+        );
+        r.step(&uav, &ugv, 0.3, &mut adder);
+        assert_eq!((adder.uav.steps, adder.ugv.steps), (4, 0));
+        assert!(off_policy(&adder.take((1, 1))[0], &uav) > 0.05);
+        r.step(&uav, &ugv, 0.0, &mut adder);
+        assert_eq!(off_policy(&adder.take((1, 1))[0], &uav), 0.0);
+
+        // Past UAVs against the current UGVs: the UGVs learn (with noise), the frozen UAVs
+        // are neither recorded nor asked for more than their draw.
+        let past_uavs = OpponentMix {
+            past_uavs: 1.0,
+            ..Default::default()
+        };
+        let mut asked = Vec::new();
+        let d = r.draw(&past_uavs, [&[5], &[9]], |t, id| {
+            asked.push((t, id));
+            Some(snap.clone())
+        });
+        assert_eq!(d, vec![Draw::PastUavs(5); 4]);
+        assert_eq!(asked, vec![(Team::Uav, 5); 4]);
+        r.step(&uav, &ugv, 0.3, &mut adder);
+        assert_eq!((adder.uav.steps, adder.ugv.steps), (0, 4));
+        let b = adder.take((1, 1));
+        assert_eq!(b[0].team, Team::Ugv);
+        assert!(off_policy(&b[0], &ugv) > 0.05);
+
+        // A snapshot that cannot be had: the current teams, both live, to the episode's end.
+        assert_eq!(
+            r.draw(&past_uavs, [&[5], &[9]], |_, _| None),
+            vec![Draw::Current; 4]
+        );
+        let mut steps = 3;
+        while !r.done() {
+            r.step(&uav, &ugv, 0.0, &mut adder);
+            steps += 1;
+        }
+        assert_eq!(steps, 20);
+        assert_eq!((adder.uav.steps, adder.ugv.steps), (4 * 17, 4 * 17));
+        let m = r.finish(3, 80, 0.0, 2);
+        assert_eq!(m.len(), 4);
+        assert!(m.iter().all(|m| m.id == 3 && m.values["opponent"] == 2.0));
+        assert!(!r.done(), "finished copies start again");
+    }
+}
