@@ -14,6 +14,9 @@
 //! * [`EpisodeLog`] and [`Evals`] — `episodes.csv`, validation, `best.usgc`; metrics go to
 //!   TensorBoard (`OUT/tb`) and the bus; checkpoints to `OUT/checkpoint.usgc`, every
 //!   `checkpoint_every` updates and on exit.
+//!
+//! [`run`] is the loop (stop, update, take a batch, log episodes, talk on the bus); a
+//! private `Service` holds the run between turns, one method per chore.
 
 use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
 use crate::episode_log::EpisodeLog;
@@ -22,7 +25,7 @@ use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
 use crate::pool::OpponentPool;
 use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
-use crate::validate::{EvalJob, Evals};
+use crate::validate::{EvalJob, Evals, Finished};
 use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
 use std::collections::BTreeMap;
@@ -469,201 +472,313 @@ pub fn run(
     shutdown: Shutdown,
     progress: Option<Progress>,
 ) -> anyhow::Result<LearnerSummary> {
-    let cfg = opts.config.clone();
-    cfg.validate().map_err(anyhow::Error::msg)?;
+    opts.config.validate().map_err(anyhow::Error::msg)?;
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
-    let (mut l, resumed) = Learners::restore_or_new(&opts)?;
-    let ckpt_path = opts.out.join(FILE_NAME);
-    let mut tb =
-        EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
-    let mut log = EpisodeLog::open(&opts.out.join("episodes.csv"))?;
-    let mut evals = Evals::open(&opts.out)?;
-    let (inlet, rx) = Inlet::new(cfg.queue_batches);
+    let (l, resumed) = Learners::restore_or_new(&opts)?;
+    let (inlet, rx) = Inlet::new(opts.config.queue_batches);
     let subs = subscribe(session, &keys, &inlet)?;
-    let out = Outlet::declare(session, &keys)?;
-    out.weights(&l, l.counters.version);
-    out.pools(&l);
-    out.status(
-        "running",
-        format!(
-            "{} vs {} on `{}`, weights v{}",
-            opts.algo, l.ugv.spec.algo, opts.scenario.name, l.counters.version
-        ),
-    );
-    let save = |l: &mut Learners, path: &std::path::Path| -> anyhow::Result<()> {
-        inlet.sync(&mut l.counters);
-        l.checkpoint(&opts).save(path).map_err(anyhow::Error::msg)
-    };
-    let eval_job = |l: &mut Learners| -> anyhow::Result<EvalJob> {
-        inlet.sync(&mut l.counters);
-        EvalJob::start(
-            &opts.scenario,
-            (cfg.eval_episodes, cfg.eval_seed),
-            &l.counters,
-            &l.uav,
-            &l.ugv,
-            l.checkpoint(&opts),
-        )
-    };
-
-    let mut last_bus_metrics = Instant::now() - Duration::from_secs(1);
-    let mut last_tb_bus = last_bus_metrics;
-    let mut published_fill = 0.0f64;
-    let mut acc = [Acc::default(), Acc::default()];
-    let mut diagnostics = BTreeMap::new();
-    let started = Instant::now();
-    let steps_at_start = l.counters.uav_steps;
+    let mut svc = Service::start(session, &keys, &opts, l, inlet)?;
     loop {
-        if shutdown.is_set() || opts.episodes.is_some_and(|n| l.counters.episodes >= n) {
+        if shutdown.is_set() || opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
             break;
         }
-        let s = l.step(&cfg);
-        if let Some(s) = &s.ugv {
-            acc[1].add(s, l.ugv_replay.last_sample_age(), false);
-            if l.pool.due(l.counters.ugv_updates) {
-                let w = l.ugv.weights(Team::Ugv, 0);
-                l.pool.add(l.counters.ugv_updates, w);
-                out.pool(&l.pool);
-            }
-        }
-        if let Some(s) = &s.uav {
-            acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
-            let u = l.counters.uav_updates;
-            if l.uav_pool.due(u) {
-                let w = l.uav.weights(Team::Uav, 0);
-                l.uav_pool.add(u, w);
-                out.pool(&l.uav_pool);
-            }
-            if u % cfg.publish_every == 0 {
-                l.counters.version += 1;
-                out.weights(&l, l.counters.version);
-            }
-            if u % cfg.metrics_every == 0 {
-                for (k, name) in [(0, "uav"), (1, "ugv")] {
-                    for (key, v) in acc[k].take() {
-                        let tag = format!("{name}/{key}");
-                        tb.scalar(&tag, u, v as f32)?;
-                        diagnostics.insert(tag, v);
-                    }
-                }
-                let secs = started.elapsed().as_secs_f64().max(1e-9);
-                let rate = (l.counters.uav_steps - steps_at_start) as f64 / secs;
-                tb.scalar("throughput/env_steps_per_s", u, rate as f32)?;
-                tb.scalar("pool/ugv_snapshots", u, l.pool.members.len() as f32)?;
-                tb.scalar("pool/uav_snapshots", u, l.uav_pool.members.len() as f32)?;
-                tb.flush()?;
-            }
-            if cfg.snapshot_every > 0 && u % cfg.snapshot_every == 0 {
-                let snap = opts.out.join("snapshots").join(format!("ckpt-{u:08}.usgc"));
-                save(&mut l, &snap)?;
-            }
-            if u % cfg.checkpoint_every == 0 {
-                log.flush()?;
-                save(&mut l, &ckpt_path)?;
-            }
-            if cfg.eval_every > 0 && u % cfg.eval_every == 0 {
-                let job = eval_job(&mut l)?;
-                if let Some(v) = evals.replace(job) {
-                    evals.record(v, &mut tb, &mut diagnostics)?;
-                }
-            }
-        }
-        if let Some(v) = evals.poll() {
-            evals.record(v, &mut tb, &mut diagnostics)?;
+        let s = svc.l.step(&opts.config);
+        svc.after_step(&s)?;
+        if let Some(v) = svc.evals.poll() {
+            svc.record_eval(v)?;
         }
         if s.uav.is_none() && s.ugv.is_none() {
             // Nothing owed: take the next batch (waiting a little if there is none).
             match rx.recv_timeout(Duration::from_millis(20)) {
                 Ok(b) => {
-                    inlet.took();
-                    l.insert(&b);
+                    svc.inlet.took();
+                    svc.l.insert(&b);
                 }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
                 Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
             }
         }
-        for m in inlet.take_episodes() {
-            l.counters.episodes += 1;
-            log.record(&mut tb, l.counters.episodes, &m)?;
+        svc.log_episodes()?;
+        svc.bus_tick(progress.as_ref())?;
+    }
+    let summary = svc.finish(resumed, progress.as_ref())?;
+    drop(subs);
+    Ok(summary)
+}
+
+/// One learner run between its loop's turns: the learners, what it sends and records, and
+/// the clocks of its periodic work. [`run`] is the loop; each method is one of its chores.
+struct Service<'a> {
+    opts: &'a LearnerOptions,
+    cfg: &'a LearnerConfig,
+    l: Learners,
+    inlet: Arc<Inlet>,
+    out: Outlet<'a>,
+    tb: EventWriter,
+    log: EpisodeLog,
+    evals: Evals,
+    /// Update diagnostics since the last write, by [`Team::index`].
+    acc: [Acc; 2],
+    /// The last value of every diagnostic written.
+    diagnostics: BTreeMap<String, f64>,
+    ckpt_path: PathBuf,
+    started: Instant,
+    steps_at_start: u64,
+    last_bus_metrics: Instant,
+    last_tb_bus: Instant,
+    published_fill: f64,
+}
+
+impl<'a> Service<'a> {
+    /// Opens the run's records and outlet, and announces the current weights and pools.
+    fn start(
+        session: &'a zenoh::Session,
+        keys: &Keys,
+        opts: &'a LearnerOptions,
+        l: Learners,
+        inlet: Arc<Inlet>,
+    ) -> anyhow::Result<Service<'a>> {
+        let tb =
+            EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
+        let log = EpisodeLog::open(&opts.out.join("episodes.csv"))?;
+        let evals = Evals::open(&opts.out)?;
+        let out = Outlet::declare(session, keys)?;
+        out.weights(&l, l.counters.version);
+        out.pools(&l);
+        out.status(
+            "running",
+            format!(
+                "{} vs {} on `{}`, weights v{}",
+                opts.algo, l.ugv.spec.algo, opts.scenario.name, l.counters.version
+            ),
+        );
+        let long_ago = Instant::now() - Duration::from_secs(1);
+        Ok(Service {
+            opts,
+            cfg: &opts.config,
+            steps_at_start: l.counters.uav_steps,
+            l,
+            inlet,
+            out,
+            tb,
+            log,
+            evals,
+            acc: Default::default(),
+            diagnostics: BTreeMap::new(),
+            ckpt_path: opts.out.join(FILE_NAME),
+            started: Instant::now(),
+            last_bus_metrics: long_ago,
+            last_tb_bus: long_ago,
+            published_fill: 0.0,
+        })
+    }
+
+    /// Writes a checkpoint to `path`, with the inlet's counters brought up to date.
+    fn save(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        self.inlet.sync(&mut self.l.counters);
+        self.l
+            .checkpoint(self.opts)
+            .save(path)
+            .map_err(anyhow::Error::msg)
+    }
+
+    /// Starts a validation of the current policies in the background; records the one it
+    /// replaces if that had not been recorded yet.
+    fn start_eval(&mut self) -> anyhow::Result<()> {
+        self.inlet.sync(&mut self.l.counters);
+        let job = EvalJob::start(
+            &self.opts.scenario,
+            (self.cfg.eval_episodes, self.cfg.eval_seed),
+            &self.l.counters,
+            &self.l.uav,
+            &self.l.ugv,
+            self.l.checkpoint(self.opts),
+        )?;
+        if let Some(v) = self.evals.replace(job) {
+            self.record_eval(v)?;
         }
-        // Metrics on the bus every 100 ms, every 5 ms while the queue is filling (the
-        // actors' flow control reads `queue_fill` from them), fast while either the queue or
-        // the fill last published is high, so that paused actors hear promptly that it has
-        // drained.
-        let fill = inlet.fill();
-        let every = if fill > 0.2 || published_fill > 0.2 {
+        Ok(())
+    }
+
+    fn record_eval(&mut self, v: Finished) -> anyhow::Result<()> {
+        self.evals.record(v, &mut self.tb, &mut self.diagnostics)
+    }
+
+    /// The periodic work that follows an update: pool snapshots of either team, and after
+    /// a UAV update the weights (`publish_every`), diagnostics (`metrics_every`),
+    /// snapshots, the checkpoint and validation.
+    fn after_step(&mut self, s: &Stepped) -> anyhow::Result<()> {
+        let l = &mut self.l;
+        if let Some(s) = &s.ugv {
+            self.acc[1].add(s, l.ugv_replay.last_sample_age(), false);
+            if l.pool.due(l.counters.ugv_updates) {
+                let w = l.ugv.weights(Team::Ugv, 0);
+                l.pool.add(l.counters.ugv_updates, w);
+                self.out.pool(&l.pool);
+            }
+        }
+        let Some(s) = &s.uav else {
+            return Ok(());
+        };
+        self.acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
+        let u = l.counters.uav_updates;
+        if l.uav_pool.due(u) {
+            let w = l.uav.weights(Team::Uav, 0);
+            l.uav_pool.add(u, w);
+            self.out.pool(&l.uav_pool);
+        }
+        if u % self.cfg.publish_every == 0 {
+            l.counters.version += 1;
+            self.out.weights(l, l.counters.version);
+        }
+        if u % self.cfg.metrics_every == 0 {
+            self.write_diagnostics(u)?;
+        }
+        if self.cfg.snapshot_every > 0 && u % self.cfg.snapshot_every == 0 {
+            let snap = self
+                .opts
+                .out
+                .join("snapshots")
+                .join(format!("ckpt-{u:08}.usgc"));
+            self.save(&snap)?;
+        }
+        if u % self.cfg.checkpoint_every == 0 {
+            self.log.flush()?;
+            let path = self.ckpt_path.clone();
+            self.save(&path)?;
+        }
+        if self.cfg.eval_every > 0 && u % self.cfg.eval_every == 0 {
+            self.start_eval()?;
+        }
+        Ok(())
+    }
+
+    /// The update diagnostics' means since the last write, the throughput and the pools'
+    /// sizes, to TensorBoard at UAV update `u`.
+    fn write_diagnostics(&mut self, u: u64) -> anyhow::Result<()> {
+        for (k, name) in [(0, "uav"), (1, "ugv")] {
+            for (key, v) in self.acc[k].take() {
+                let tag = format!("{name}/{key}");
+                self.tb.scalar(&tag, u, v as f32)?;
+                self.diagnostics.insert(tag, v);
+            }
+        }
+        let secs = self.started.elapsed().as_secs_f64().max(1e-9);
+        let rate = (self.l.counters.uav_steps - self.steps_at_start) as f64 / secs;
+        self.tb
+            .scalar("throughput/env_steps_per_s", u, rate as f32)?;
+        let pools = [
+            ("pool/ugv_snapshots", &self.l.pool),
+            ("pool/uav_snapshots", &self.l.uav_pool),
+        ];
+        for (tag, p) in pools {
+            self.tb.scalar(tag, u, p.members.len() as f32)?;
+        }
+        self.tb.flush()?;
+        Ok(())
+    }
+
+    /// Counts and logs the episodes the actors reported since the last call.
+    fn log_episodes(&mut self) -> anyhow::Result<()> {
+        for m in self.inlet.take_episodes() {
+            self.l.counters.episodes += 1;
+            self.log
+                .record(&mut self.tb, self.l.counters.episodes, &m)?;
+        }
+        Ok(())
+    }
+
+    /// Metrics on the bus every 100 ms, every 5 ms while the queue is filling (the actors'
+    /// flow control reads `queue_fill` from them), fast while either the queue or the fill
+    /// last published is high, so that paused actors hear promptly that it has drained.
+    /// Once a second, the bus counters, the pools and the draws go to TensorBoard.
+    fn bus_tick(&mut self, progress: Option<&Progress>) -> anyhow::Result<()> {
+        let fill = self.inlet.fill();
+        let every = if fill > 0.2 || self.published_fill > 0.2 {
             5
         } else {
             100
         };
-        if last_bus_metrics.elapsed() >= Duration::from_millis(every) {
-            last_bus_metrics = Instant::now();
-            inlet.sync(&mut l.counters);
-            let m = learner_metrics(&l.counters, fill, started, steps_at_start);
-            out.metrics(&m);
-            published_fill = fill;
-            // The bus counters, the pool and the draws go to TensorBoard once a second.
-            if last_tb_bus.elapsed() >= Duration::from_secs(1) {
-                last_tb_bus = Instant::now();
-                let u = l.counters.uav_updates;
-                for (k, v) in &m.values {
-                    if let Some(name) = k.strip_prefix("bus_") {
-                        tb.scalar(&format!("bus/{name}"), u, *v as f32)?;
-                    }
-                }
-                for (k, n) in ["scripted", "past", "current", "past_uavs"]
-                    .iter()
-                    .zip(log.draws)
-                {
-                    tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
-                }
-                out.pools(&l);
-            }
-            if let Some(p) = &progress {
-                p(&l.counters);
-            }
+        if self.last_bus_metrics.elapsed() < Duration::from_millis(every) {
+            return Ok(());
         }
+        self.last_bus_metrics = Instant::now();
+        self.inlet.sync(&mut self.l.counters);
+        let m = learner_metrics(&self.l.counters, fill, self.started, self.steps_at_start);
+        self.out.metrics(&m);
+        self.published_fill = fill;
+        if self.last_tb_bus.elapsed() >= Duration::from_secs(1) {
+            self.last_tb_bus = Instant::now();
+            let u = self.l.counters.uav_updates;
+            for (k, v) in &m.values {
+                if let Some(name) = k.strip_prefix("bus_") {
+                    self.tb.scalar(&format!("bus/{name}"), u, *v as f32)?;
+                }
+            }
+            for (k, n) in ["scripted", "past", "current", "past_uavs"]
+                .iter()
+                .zip(self.log.draws)
+            {
+                self.tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
+            }
+            self.out.pools(&self.l);
+        }
+        if let Some(p) = progress {
+            p(&self.l.counters);
+        }
+        Ok(())
     }
 
-    // Final checkpoint (and the replay pools), a last validation, and a last word on the bus.
-    log.flush()?;
-    save(&mut l, &ckpt_path)?;
-    if cfg.save_replay {
-        l.save_replays(&opts.out);
-    }
-    if let Some(v) = evals.finish() {
-        evals.record(v, &mut tb, &mut diagnostics)?;
-    }
-    let u = l.counters.uav_updates;
-    if cfg.eval_every > 0 && u > 0 && evals.last_updates != Some(u) {
-        let job = eval_job(&mut l)?;
-        evals.replace(job);
-        if let Some(v) = evals.finish() {
-            evals.record(v, &mut tb, &mut diagnostics)?;
+    /// The final checkpoint (and the replay pools), a last validation, and a last word on
+    /// the bus.
+    fn finish(
+        mut self,
+        resumed: bool,
+        progress: Option<&Progress>,
+    ) -> anyhow::Result<LearnerSummary> {
+        self.log.flush()?;
+        let path = self.ckpt_path.clone();
+        self.save(&path)?;
+        if self.cfg.save_replay {
+            self.l.save_replays(&self.opts.out);
         }
+        if let Some(v) = self.evals.finish() {
+            self.record_eval(v)?;
+        }
+        let u = self.l.counters.uav_updates;
+        if self.cfg.eval_every > 0 && u > 0 && self.evals.last_updates != Some(u) {
+            self.start_eval()?;
+            if let Some(v) = self.evals.finish() {
+                self.record_eval(v)?;
+            }
+        }
+        self.tb.flush()?;
+        self.out.metrics(&learner_metrics(
+            &self.l.counters,
+            0.0,
+            self.started,
+            self.steps_at_start,
+        ));
+        self.out.status(
+            "stopped",
+            format!(
+                "{} updates, {} episodes, checkpoint {}",
+                u,
+                self.l.counters.episodes,
+                self.ckpt_path.display()
+            ),
+        );
+        if let Some(p) = progress {
+            p(&self.l.counters);
+        }
+        Ok(LearnerSummary {
+            counters: self.l.counters,
+            resumed,
+            checkpoint: self.ckpt_path,
+            diagnostics: self.diagnostics,
+            best: self.evals.best,
+        })
     }
-    tb.flush()?;
-    out.metrics(&learner_metrics(&l.counters, 0.0, started, steps_at_start));
-    out.status(
-        "stopped",
-        format!(
-            "{} updates, {} episodes, checkpoint {}",
-            u,
-            l.counters.episodes,
-            ckpt_path.display()
-        ),
-    );
-    if let Some(p) = &progress {
-        p(&l.counters);
-    }
-    drop(subs);
-    Ok(LearnerSummary {
-        counters: l.counters,
-        resumed,
-        checkpoint: ckpt_path,
-        diagnostics,
-        best: evals.best,
-    })
 }
 
 /// Where a team's replay pool is kept between runs: `OUT/replay-uav.bin`, `replay-ugv.bin`.
