@@ -284,15 +284,29 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         "{val}"
     );
     assert!(lines.len() >= 3, "{val}");
+    // `win_self` is empty while the UGVs have never been updated, and only then.
     for l in &lines[1..] {
-        let cells: Vec<f64> = l.split(',').map(|c| c.parse().unwrap()).collect();
+        let cells: Vec<f64> = l
+            .split(',')
+            .map(|c| {
+                if c.is_empty() {
+                    f64::NAN
+                } else {
+                    c.parse().unwrap()
+                }
+            })
+            .collect();
         assert_eq!(cells[1], 3.0, "{l}");
-        assert!(
-            (0.0..=1.0).contains(&cells[2]) && (0.0..=1.0).contains(&cells[3]),
-            "{l}"
-        );
+        assert!((0.0..=1.0).contains(&cells[2]), "{l}");
         assert!(cells[5].is_finite() && cells[6].is_finite(), "{l}");
     }
+    let last: Vec<&str> = lines.last().unwrap().split(',').collect();
+    assert!(
+        last[3]
+            .parse::<f64>()
+            .is_ok_and(|w| (0.0..=1.0).contains(&w)),
+        "the UGVs have learned by the end: {val}"
+    );
     assert!(d.join("out/best.usgc").exists());
     // The episode log holds the reward split by term, and its team terms add up.
     let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();

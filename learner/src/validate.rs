@@ -28,6 +28,9 @@ pub struct Candidate {
     pub updates: u64,
     pub uav: Arc<TeamPolicy>,
     pub ugv: Arc<TeamPolicy>,
+    /// Whether to play the current UGVs too: not while they have never been updated (a
+    /// run against fixed opponents only), where the games would measure untrained UGVs.
+    pub play_self: bool,
     /// The UAVs' (PB-)critic and what it learns.
     pub critic: InferenceMlp,
     pub spec: TeamSpec,
@@ -39,9 +42,10 @@ pub struct Candidate {
 pub struct Validation {
     pub updates: u64,
     pub episodes: u64,
-    /// Win rate against the scripted evader, and against the current UGVs.
+    /// Win rate against the scripted evader, and against the current UGVs (`None`: not
+    /// played, see [`Candidate::play_self`]).
     pub win_scripted: f64,
-    pub win_self: f64,
+    pub win_self: Option<f64>,
     /// Mean team reward of the episodes against the scripted evader.
     pub team_reward_scripted: f64,
     /// Mean over sampled steps and agents of the critic's `Q(s, μ(s))`, of the discounted
@@ -60,9 +64,13 @@ pub fn validate(sc: &Scenario, c: &Candidate, episodes: u64, seed0: u64) -> Vali
     let scripted: Vec<Episode> = (0..episodes)
         .map(|k| play(sc, c, seed0 + k, true))
         .collect();
-    let own: Vec<Episode> = (0..episodes)
-        .map(|k| play(sc, c, seed0 + k, false))
-        .collect();
+    let own: Vec<Episode> = if c.play_self {
+        (0..episodes)
+            .map(|k| play(sc, c, seed0 + k, false))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let n = episodes.max(1) as f64;
     let rate = |v: &[Episode]| v.iter().filter(|e| e.win).count() as f64 / n;
     let (mut qp, mut qm, mut count) = (0.0, 0.0, 0u64);
@@ -76,7 +84,7 @@ pub fn validate(sc: &Scenario, c: &Candidate, episodes: u64, seed0: u64) -> Vali
         updates: c.updates,
         episodes,
         win_scripted: rate(&scripted),
-        win_self: rate(&own),
+        win_self: c.play_self.then(|| rate(&own)),
         team_reward_scripted: scripted.iter().map(|e| e.team_reward).sum::<f64>() / n,
         q_pred: qp / cnt,
         q_mc: qm / cnt,
@@ -236,6 +244,7 @@ impl EvalJob {
             updates: counters.uav_updates,
             uav: policy(uav, Team::Uav)?,
             ugv: policy(ugv, Team::Ugv)?,
+            play_self: counters.ugv_updates > 0,
             critic,
             spec: uav.spec.clone(),
             gamma: uav.hyper.gamma,
@@ -348,13 +357,14 @@ impl Evals {
         self.last_updates = Some(v.updates);
         let u = v.updates;
         for (k, x) in [
-            ("win_rate_scripted", v.win_scripted),
+            ("win_rate_scripted", Some(v.win_scripted)),
             ("win_rate_self", v.win_self),
-            ("team_reward_scripted", v.team_reward_scripted),
-            ("q_pred", v.q_pred),
-            ("q_mc", v.q_mc),
-            ("q_bias", v.q_bias),
+            ("team_reward_scripted", Some(v.team_reward_scripted)),
+            ("q_pred", Some(v.q_pred)),
+            ("q_mc", Some(v.q_mc)),
+            ("q_bias", Some(v.q_bias)),
         ] {
+            let Some(x) = x else { continue };
             let tag = format!("eval/{k}");
             tb.scalar(&tag, u, x as f32)?;
             diag.insert(tag, x);
@@ -365,7 +375,7 @@ impl Evals {
             u,
             v.episodes,
             v.win_scripted,
-            v.win_self,
+            v.win_self.map(|w| w.to_string()).unwrap_or_default(),
             v.team_reward_scripted,
             v.q_pred,
             v.q_mc,
@@ -374,10 +384,13 @@ impl Evals {
         )?;
         self.csv.flush()?;
         tb.flush()?;
+        let own = match v.win_self {
+            Some(w) => format!("{:.1}% against the current UGVs", 100.0 * w),
+            None => "the current UGVs not played (never updated)".into(),
+        };
         tracing::info!(
-            "validation at {u} updates: {:.1}% against the scripted evader, {:.1}% against the current UGVs, Q bias {:.2}",
+            "validation at {u} updates: {:.1}% against the scripted evader, {own}, Q bias {:.2}",
             100.0 * v.win_scripted,
-            100.0 * v.win_self,
             v.q_bias
         );
         Ok(())

@@ -627,3 +627,51 @@ fn averaged_actors_are_the_deployed_policy_and_survive_a_checkpoint() {
         assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
     }
 }
+
+#[test]
+fn validation_plays_the_current_ugvs_only_once_they_have_learned() {
+    use std::sync::Arc;
+    use usg_learner::validate::{Candidate, validate};
+    let dev = Device::flex();
+    let mut sc = usg_sim::Scenario::default();
+    sc.episode.steps = 30;
+    let uav = TeamLearner::new(
+        usg_learner::uav_spec(usg_learner::UavAlgo::PdrmMaddpg, &sc),
+        Hyper::default(),
+        1,
+        &dev,
+    );
+    let ugv = TeamLearner::new(usg_learner::ugv_spec(&sc), Hyper::default(), 2, &dev);
+    let policy = |l: &TeamLearner, team| {
+        let s = &l.spec;
+        Arc::new(
+            TeamPolicy::from_weights(&l.weights(team, 1), (s.n, s.obs_dim, s.act_dim)).unwrap(),
+        )
+    };
+    let candidate = |play_self| Candidate {
+        updates: 7,
+        uav: policy(&uav, Team::Uav),
+        ugv: policy(&ugv, Team::Ugv),
+        play_self,
+        critic: usg_policy::InferenceMlp::from_bus(
+            &uav.critic_config(),
+            &uav.critic_tensors(),
+            "pb",
+        )
+        .unwrap(),
+        spec: uav.spec.clone(),
+        gamma: 0.99,
+    };
+    let fixed = validate(&sc, &candidate(false), 4, 100);
+    assert_eq!(fixed.win_self, None, "{fixed:?}");
+    let both = validate(&sc, &candidate(true), 4, 100);
+    assert!(
+        both.win_self.is_some_and(|w| (0.0..=1.0).contains(&w)),
+        "{both:?}"
+    );
+    // The games against the scripted evader are the same either way.
+    assert_eq!(
+        (fixed.win_scripted, fixed.q_pred),
+        (both.win_scripted, both.q_pred)
+    );
+}
