@@ -1,7 +1,7 @@
 """Cross-play of trained runs: every run's final UAVs against every run's final UGVs (and
 the scripted evader), on the held-out test seeds 0…999, as a markdown table with 95%
 intervals. Results are cached in each UAV run's folder (crossplay-<ugv run>.json), so a
-rerun only plays what is new.
+rerun only plays what is new; a run trained further since is played again.
 
 Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--usg PATH] [--episodes N]
 """
@@ -21,7 +21,9 @@ a = ap.parse_args()
 def play(uav, ugv):
     tag = "scripted" if ugv == "scripted" else os.path.basename(ugv.rstrip("/"))
     cache = os.path.join(uav, f"crossplay-{tag}-{a.episodes}.json")
-    return eval_cached(a.usg, a.scenario, a.episodes, uav, ugv, cache)
+    # A cached result counts only while it is newer than both runs' final checkpoints.
+    ckpts = [os.path.join(d, "checkpoint.usgc") for d in (uav, ugv) if d != "scripted"]
+    return eval_cached(a.usg, a.scenario, a.episodes, uav, ugv, cache, newer_than=ckpts)
 
 
 names = [os.path.basename(r.rstrip("/")) for r in a.runs]

@@ -7,9 +7,12 @@ import subprocess
 
 def play(usg, scenario, episodes, uav, ugv, cache, newer_than=None):
     """The summary of `usg eval --uav UAV --ugv UGV`, read from `cache` where it exists (and,
-    with `newer_than`, is no older than that file), else played and written there."""
-    if os.path.exists(cache) and (
-            newer_than is None or os.path.getmtime(cache) >= os.path.getmtime(newer_than)):
+    with `newer_than`, a file or a list of files, is no older than any of them), else played
+    and written there."""
+    if isinstance(newer_than, str):
+        newer_than = [newer_than]
+    if os.path.exists(cache) and all(
+            os.path.getmtime(cache) >= os.path.getmtime(f) for f in newer_than or []):
         return json.load(open(cache))
     out = subprocess.run(
         [usg, "eval", "--uav", uav, "--ugv", ugv, "--scenario", scenario,
