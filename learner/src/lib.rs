@@ -158,7 +158,11 @@ pub struct LearnerConfig {
     /// Evaluate the current actors every this many UAV updates on validation seeds, against
     /// the scripted evader and against the current UGVs (0: never). Results go to
     /// TensorBoard (`eval/*`) and `OUT/validation.csv`; the checkpoint with the best win rate
-    /// against the scripted evader is kept as `OUT/best.usgc`. Default 5,000.
+    /// against the scripted evader is kept as `OUT/best.usgc`. Default 10,000: a
+    /// validation plays 2 × `eval_episodes` episodes, at 1/8 updates per step about 9× the
+    /// env steps training collects in 5,000 updates, and at 5,000 it took 20% of a long
+    /// run's CPU (perf, two cores); smaller picks `best.usgc` more finely and costs
+    /// training throughput.
     pub eval_every: u64,
     /// Episodes per opponent in each evaluation. Default 100 (a 95% interval of about ±9
     /// points at a 50% win rate). Runs on its own thread.
@@ -198,7 +202,7 @@ impl Default for LearnerConfig {
             snapshot_every: 0,
             metrics_every: 20,
             queue_batches: 64,
-            eval_every: 5_000,
+            eval_every: 10_000,
             eval_episodes: 100,
             eval_seed: 500_000,
             pool_every: 5_000,
