@@ -835,6 +835,8 @@ struct TrainPoint {
     updates_per_s: f64,
     /// env_steps_per_s ÷ the target.
     ratio: f64,
+    /// 6,000 episodes of the scenario's length at this rate.
+    hours_for_6000_episodes: f64,
     dropped_steps: u64,
 }
 
@@ -847,9 +849,16 @@ struct TrainBench {
     points: Vec<TrainPoint>,
 }
 
-/// End-to-end `usg train` throughput: learner and K actors in one process, default config,
-/// PDRM-MADDPG on scenario 1, for `seconds` each (after the first weights are out).
-pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
+/// End-to-end `usg train` throughput: learner and K actors in one process, PDRM-MADDPG with
+/// the learner settings of `config` (default: the defaults) on `scenario`, for `seconds`
+/// each (after the first weights are out).
+pub fn train(
+    seconds: f64,
+    actors: &[u32],
+    config: Option<std::path::PathBuf>,
+    scenario: &str,
+    json: bool,
+) -> Result<()> {
     use std::sync::{Arc, Mutex};
     use usg_bus_schema::session::Shutdown;
     if seconds.is_nan() || seconds <= 0.0 || actors.is_empty() || actors.contains(&0) {
@@ -857,16 +866,17 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
     }
     // The paper's 6,000 episodes × 1,800 steps inside two hours.
     let target = 6000.0 * 1800.0 / 7200.0;
+    let episode_steps = Scenario::resolve(scenario)?.episode.steps as f64;
     let mut points = Vec::new();
     for &k in actors {
         let out = std::env::temp_dir().join(format!("usg-bench-train-{}-{k}", std::process::id()));
         let _ = std::fs::remove_dir_all(&out);
         let t = crate::roles::TrainArgs {
             algo: usg_learner::UavAlgo::PdrmMaddpg,
-            scenario: "1".into(),
+            scenario: scenario.into(),
             seed: 0,
             out: out.clone(),
-            config: None,
+            config: config.clone(),
         };
         let opts = t.learner_options("bench-train", None)?;
         let shutdown = Shutdown::new();
@@ -929,6 +939,7 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
             env_steps_per_s: sps,
             updates_per_s: (last.2 - first.2) as f64 / el,
             ratio: sps / target,
+            hours_for_6000_episodes: 6000.0 * episode_steps / sps.max(1e-9) / 3600.0,
             dropped_steps: last.3,
         });
         let _ = std::fs::remove_dir_all(&out);
@@ -936,7 +947,12 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
     let b = TrainBench {
         reference: "the paper's 6,000 episodes × 1,800 steps in two hours".into(),
         target_env_steps_per_s: target,
-        algo: "pdrm-maddpg, scenario 1, default learner config".into(),
+        algo: format!(
+            "pdrm-maddpg, scenario {scenario}, learner config {}",
+            config
+                .as_ref()
+                .map_or("default".into(), |p| p.display().to_string())
+        ),
         seconds,
         points,
     };
@@ -949,8 +965,13 @@ pub fn train(seconds: f64, actors: &[u32], json: bool) -> Result<()> {
         );
         for p in &b.points {
             println!(
-                "  {} actor(s)  {:>8.0} steps/s  {:>6.1} updates/s  {:.2}× target  ({} steps dropped)",
-                p.actors, p.env_steps_per_s, p.updates_per_s, p.ratio, p.dropped_steps
+                "  {} actor(s)  {:>8.0} steps/s  {:>6.1} UAV updates/s  {:.2}× target  6,000 episodes in {:.1} h  ({} steps dropped)",
+                p.actors,
+                p.env_steps_per_s,
+                p.updates_per_s,
+                p.ratio,
+                p.hours_for_6000_episodes,
+                p.dropped_steps
             );
         }
     }

@@ -211,6 +211,12 @@ enum BenchCmd {
         seconds: f64,
         #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
         actors: Vec<u32>,
+        /// Learner settings to time (TOML, as `usg train --config`); default: the defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Built-in scenario `1` or `2`, or a TOML file.
+        #[arg(long, default_value = "1")]
+        scenario: String,
         #[arg(long)]
         json: bool,
     },
@@ -347,8 +353,10 @@ fn main() -> Result<()> {
             BenchCmd::Train {
                 seconds,
                 actors,
+                config,
+                scenario,
                 json,
-            } => bench::train(seconds, &actors, json)?,
+            } => bench::train(seconds, &actors, config, &scenario, json)?,
         },
     }
     Ok(())
