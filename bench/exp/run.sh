@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One training trial of docs/results.md, resumable: train (or resume) to EPISODES, then test
+# One training trial of docs/results.md, resumable and extendable: train (or resume) to
+# EPISODES, then test
 # the final checkpoint and best.usgc on the held-out TEST seeds 0…999 against the scripted
 # evader, and the final one against its own final UGVs. Appends one JSON line to
 # runs/exp/trials.jsonl.
@@ -14,7 +15,13 @@ CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}
 D=runs/exp/$NAME
 mkdir -p "$D"
 cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
-if [ ! -f "$D/trained" ]; then
+# Trained already to EPISODES or more: only the tests run again. A larger EPISODES than the
+# last training reached extends the trial from its checkpoint.
+done_eps=0
+if [ -f "$D/trained" ]; then
+  done_eps=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["episodes"])' "$D/train.json" 2>/dev/null || echo 0)
+fi
+if [ "$done_eps" -lt "$EPISODES" ]; then
   start=$(date +%s)
   "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
     --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" > "$D/train.json" 2>> "$D/train.log"
