@@ -275,39 +275,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     assert_eq!(tb.len(), 1);
     let len = tb[0].as_ref().unwrap().metadata().unwrap().len();
     assert!(len > 1000, "event file has {len} bytes");
-    // Validation during training: a line per evaluation (every 40 updates and at the
-    // end), win rates in [0, 1], and the best one kept as a checkpoint.
-    let val = std::fs::read_to_string(d.join("out/validation.csv")).unwrap();
-    let lines: Vec<&str> = val.lines().collect();
-    assert!(
-        lines[0].starts_with("uav_updates,episodes,win_scripted"),
-        "{val}"
-    );
-    assert!(lines.len() >= 3, "{val}");
-    // `win_self` is empty while the UGVs have never been updated, and only then.
-    for l in &lines[1..] {
-        let cells: Vec<f64> = l
-            .split(',')
-            .map(|c| {
-                if c.is_empty() {
-                    f64::NAN
-                } else {
-                    c.parse().unwrap()
-                }
-            })
-            .collect();
-        assert_eq!(cells[1], 3.0, "{l}");
-        assert!((0.0..=1.0).contains(&cells[2]), "{l}");
-        assert!(cells[5].is_finite() && cells[6].is_finite(), "{l}");
-    }
-    let last: Vec<&str> = lines.last().unwrap().split(',').collect();
-    assert!(
-        last[3]
-            .parse::<f64>()
-            .is_ok_and(|w| (0.0..=1.0).contains(&w)),
-        "the UGVs have learned by the end: {val}"
-    );
-    assert!(d.join("out/best.usgc").exists());
+    check_validation(&d.join("out"));
     // The episode log holds the reward split by term, and its team terms add up.
     let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
     let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
@@ -331,6 +299,43 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         assert!((terms - total).abs() < 1e-3 * total.abs().max(1.0), "{l}");
     }
     w.close().wait().ok();
+}
+
+/// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
+fn check_validation(out: &Path) {
+    // Validation during training: a line per evaluation (every 40 updates and at the
+    // end), win rates in [0, 1], and the best one kept as a checkpoint.
+    let val = std::fs::read_to_string(out.join("validation.csv")).unwrap();
+    let lines: Vec<&str> = val.lines().collect();
+    assert!(
+        lines[0].starts_with("uav_updates,episodes,win_scripted"),
+        "{val}"
+    );
+    assert!(lines.len() >= 3, "{val}");
+    // `win_self` may be empty while the UGVs have never been updated; by the end they have.
+    for l in &lines[1..] {
+        let cells: Vec<f64> = l
+            .split(',')
+            .map(|c| {
+                if c.is_empty() {
+                    f64::NAN
+                } else {
+                    c.parse().unwrap()
+                }
+            })
+            .collect();
+        assert_eq!(cells[1], 3.0, "{l}");
+        assert!((0.0..=1.0).contains(&cells[2]), "{l}");
+        assert!(cells[5].is_finite() && cells[6].is_finite(), "{l}");
+    }
+    let last: Vec<&str> = lines.last().unwrap().split(',').collect();
+    assert!(
+        last[3]
+            .parse::<f64>()
+            .is_ok_and(|w| (0.0..=1.0).contains(&w)),
+        "the UGVs have learned by the end: {val}"
+    );
+    assert!(out.join("best.usgc").exists());
 }
 
 #[test]

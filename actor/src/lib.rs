@@ -240,30 +240,15 @@ pub fn run(
     let sc = opts.scenario.clone();
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     opts.opponents.validate().map_err(anyhow::Error::msg)?;
-    let (nu, ng) = (sc.uav.count, sc.ugv.count);
-    let (ou, og) = (sc.uav_obs_dim(), sc.ugv_obs_dim());
-    let uav_shape = (nu, ou, UAV_ACT_DIM);
-    let ugv_shape = (ng, og, UGV_ACT_DIM);
+    let uav_shape = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+    let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
     // Bus in: weights, the learner's metrics, status and pool.
     let client = Arc::new(WeightsClient::new(uav_shape, ugv_shape));
     let learner = Arc::new(LearnerState::new());
     let subs = subscribe(session, &keys, &client, &learner)?;
-    let status = |state: &str, detail: String| {
-        let s = Status {
-            schema_version: SCHEMA_VERSION,
-            role: Role::Actor,
-            id: opts.id,
-            state: state.into(),
-            detail,
-        };
-        if let Err(e) = session
-            .put(keys.status(Role::Actor, opts.id), bus::encode_json(&s))
-            .wait()
-        {
-            tracing::warn!("publishing actor status: {e}");
-        }
-    };
+    let status =
+        |state: &str, detail: String| publish_status(session, &keys, opts.id, state, detail);
     let stop_now = || shutdown.is_set() || learner.stopped.load(Ordering::SeqCst);
     let mut summary = ActorSummary {
         id: opts.id,
@@ -321,17 +306,7 @@ pub fn run(
                 std::thread::sleep(Duration::from_millis(2));
             }
             summary.paused_s += pause.elapsed().as_secs_f64();
-            // Follow new weights.
-            let (u, g) = client.latest();
-            if let Some(u) = u
-                && u.version != uav_pol.version
-            {
-                uav_pol = u;
-                summary.versions_seen += 1;
-            }
-            if let Some(g) = g {
-                ugv_pol = g;
-            }
+            follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
             rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
             summary.env_steps += rollout.copies() as u64;
             if adder.due() {
@@ -377,6 +352,41 @@ pub fn run(
     );
     drop(subs);
     Ok(summary)
+}
+
+/// Publishes the actor's status (`joining`, `running`, `stopped`); a failure is logged.
+fn publish_status(session: &zenoh::Session, keys: &Keys, id: u32, state: &str, detail: String) {
+    let s = Status {
+        schema_version: SCHEMA_VERSION,
+        role: Role::Actor,
+        id,
+        state: state.into(),
+        detail,
+    };
+    if let Err(e) = session
+        .put(keys.status(Role::Actor, id), bus::encode_json(&s))
+        .wait()
+    {
+        tracing::warn!("publishing actor status: {e}");
+    }
+}
+
+/// Moves to the newest weights the client holds, counting new UAV versions.
+fn follow(
+    client: &WeightsClient,
+    (uav, ugv): (&mut Arc<TeamPolicy>, &mut Arc<TeamPolicy>),
+    summary: &mut ActorSummary,
+) {
+    let (u, g) = client.latest();
+    if let Some(u) = u
+        && u.version != uav.version
+    {
+        *uav = u;
+        summary.versions_seen += 1;
+    }
+    if let Some(g) = g {
+        *ugv = g;
+    }
 }
 
 /// Sends the adder's batches (both teams', acted with weights `versions`) and counts them.

@@ -510,7 +510,6 @@ pub fn run(
 /// the clocks of its periodic work. [`run`] is the loop; each method is one of its chores.
 struct Service<'a> {
     opts: &'a LearnerOptions,
-    cfg: &'a LearnerConfig,
     l: Learners,
     inlet: Arc<Inlet>,
     out: Outlet<'a>,
@@ -555,7 +554,6 @@ impl<'a> Service<'a> {
         let long_ago = Instant::now() - Duration::from_secs(1);
         Ok(Service {
             opts,
-            cfg: &opts.config,
             steps_at_start: l.counters.uav_steps,
             l,
             inlet,
@@ -588,7 +586,7 @@ impl<'a> Service<'a> {
         self.inlet.sync(&mut self.l.counters);
         let job = EvalJob::start(
             &self.opts.scenario,
-            (self.cfg.eval_episodes, self.cfg.eval_seed),
+            (self.opts.config.eval_episodes, self.opts.config.eval_seed),
             &self.l.counters,
             &self.l.uav,
             &self.l.ugv,
@@ -608,6 +606,7 @@ impl<'a> Service<'a> {
     /// a UAV update the weights (`publish_every`), diagnostics (`metrics_every`),
     /// snapshots, the checkpoint and validation.
     fn after_step(&mut self, s: &Stepped) -> anyhow::Result<()> {
+        let cfg = &self.opts.config;
         let l = &mut self.l;
         if let Some(s) = &s.ugv {
             self.acc[1].add(s, l.ugv_replay.last_sample_age(), false);
@@ -627,14 +626,14 @@ impl<'a> Service<'a> {
             l.uav_pool.add(u, w);
             self.out.pool(&l.uav_pool);
         }
-        if u % self.cfg.publish_every == 0 {
+        if u % cfg.publish_every == 0 {
             l.counters.version += 1;
             self.out.weights(l, l.counters.version);
         }
-        if u % self.cfg.metrics_every == 0 {
+        if u % cfg.metrics_every == 0 {
             self.write_diagnostics(u)?;
         }
-        if self.cfg.snapshot_every > 0 && u % self.cfg.snapshot_every == 0 {
+        if cfg.snapshot_every > 0 && u % cfg.snapshot_every == 0 {
             let snap = self
                 .opts
                 .out
@@ -642,12 +641,12 @@ impl<'a> Service<'a> {
                 .join(format!("ckpt-{u:08}.usgc"));
             self.save(&snap)?;
         }
-        if u % self.cfg.checkpoint_every == 0 {
+        if u % cfg.checkpoint_every == 0 {
             self.log.flush()?;
             let path = self.ckpt_path.clone();
             self.save(&path)?;
         }
-        if self.cfg.eval_every > 0 && u % self.cfg.eval_every == 0 {
+        if cfg.eval_every > 0 && u % cfg.eval_every == 0 {
             self.start_eval()?;
         }
         Ok(())
@@ -739,14 +738,14 @@ impl<'a> Service<'a> {
         self.log.flush()?;
         let path = self.ckpt_path.clone();
         self.save(&path)?;
-        if self.cfg.save_replay {
+        if self.opts.config.save_replay {
             self.l.save_replays(&self.opts.out);
         }
         if let Some(v) = self.evals.finish() {
             self.record_eval(v)?;
         }
         let u = self.l.counters.uav_updates;
-        if self.cfg.eval_every > 0 && u > 0 && self.evals.last_updates != Some(u) {
+        if self.opts.config.eval_every > 0 && u > 0 && self.evals.last_updates != Some(u) {
             self.start_eval()?;
             if let Some(v) = self.evals.finish() {
                 self.record_eval(v)?;

@@ -859,8 +859,6 @@ pub fn train(
     scenario: &str,
     json: bool,
 ) -> Result<()> {
-    use std::sync::{Arc, Mutex};
-    use usg_bus_schema::session::Shutdown;
     if seconds.is_nan() || seconds <= 0.0 || actors.is_empty() || actors.contains(&0) {
         bail!("--seconds must be positive and every --actors count at least 1");
     }
@@ -869,80 +867,15 @@ pub fn train(
     let episode_steps = Scenario::resolve(scenario)?.episode.steps as f64;
     let mut points = Vec::new();
     for &k in actors {
-        let out = std::env::temp_dir().join(format!("usg-bench-train-{}-{k}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&out);
-        let t = crate::roles::TrainArgs {
-            algo: usg_learner::UavAlgo::PdrmMaddpg,
-            scenario: scenario.into(),
-            seed: 0,
-            out: out.clone(),
-            config: config.clone(),
-        };
-        let opts = t.learner_options("bench-train", None)?;
-        let shutdown = Shutdown::new();
-        // (when, steps in, updates, steps dropped), at every progress report.
-        type Seen = Vec<(Instant, u64, u64, u64)>;
-        let seen: Arc<Mutex<Seen>> = Arc::default();
-        let s2 = seen.clone();
-        let progress: usg_learner::service::Progress = Box::new(move |c| {
-            s2.lock().unwrap_or_else(|p| p.into_inner()).push((
-                Instant::now(),
-                c.uav_steps,
-                c.uav_updates,
-                c.dropped_steps,
-            ));
-        });
-        let sd = shutdown.clone();
-        let a = crate::roles::ActorArgs {
-            envs: 4,
-            noise: 0.3,
-            noise_decay: 0.9987,
-            scripted_ugvs: 0.0,
-            past_ugvs: 0.0,
-            past_uavs: 0.0,
-        };
-        eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
-        let h =
-            std::thread::spawn(move || crate::roles::run_local(opts, k, &a, sd, Some(progress)));
-        // Measure from the first steps in to `seconds` later.
-        let t0 = Instant::now();
-        loop {
-            std::thread::sleep(std::time::Duration::from_millis(100));
-            let first = seen
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .iter()
-                .find(|x| x.1 > 0)
-                .copied();
-            if let Some(f) = first
-                && f.0.elapsed().as_secs_f64() >= seconds
-            {
-                break;
-            }
-            if t0.elapsed().as_secs_f64() > seconds + 120.0 {
-                break;
-            }
-        }
-        shutdown.trigger();
-        h.join().map_err(|_| anyhow::anyhow!("train panicked"))??;
-        let v = seen.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        let first = v
-            .iter()
-            .find(|x| x.1 > 0)
-            .copied()
-            .context("no steps arrived")?;
-        let last = *v.last().expect("non-empty");
-        let el = (last.0 - first.0).as_secs_f64().max(1e-9);
-        let sps = (last.1 - first.1) as f64 / el;
+        let (sps, ups, dropped) = time_train(k, seconds, scenario, &config)?;
         points.push(TrainPoint {
             actors: k,
             env_steps_per_s: sps,
-            updates_per_s: (last.2 - first.2) as f64 / el,
+            updates_per_s: ups,
             ratio: sps / target,
             hours_for_6000_episodes: 6000.0 * episode_steps / sps.max(1e-9) / 3600.0,
-            dropped_steps: last.3,
+            dropped_steps: dropped,
         });
-        let _ = std::fs::remove_dir_all(&out);
     }
     let b = TrainBench {
         reference: "the paper's 6,000 episodes × 1,800 steps in two hours".into(),
@@ -976,4 +909,82 @@ pub fn train(
         }
     }
     Ok(())
+}
+
+/// `usg train` with `k` actors for `seconds` after the first steps arrive: env steps per
+/// second into the UAVs' pool, UAV updates per second, and the steps dropped.
+fn time_train(
+    k: u32,
+    seconds: f64,
+    scenario: &str,
+    config: &Option<std::path::PathBuf>,
+) -> Result<(f64, f64, u64)> {
+    use std::sync::{Arc, Mutex};
+    use usg_bus_schema::session::Shutdown;
+    let out = std::env::temp_dir().join(format!("usg-bench-train-{}-{k}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let t = crate::roles::TrainArgs {
+        algo: usg_learner::UavAlgo::PdrmMaddpg,
+        scenario: scenario.into(),
+        seed: 0,
+        out: out.clone(),
+        config: config.clone(),
+    };
+    let opts = t.learner_options("bench-train", None)?;
+    let shutdown = Shutdown::new();
+    // (when, steps in, updates, steps dropped), at every progress report.
+    type Seen = Vec<(Instant, u64, u64, u64)>;
+    let seen: Arc<Mutex<Seen>> = Arc::default();
+    let s2 = seen.clone();
+    let progress: usg_learner::service::Progress = Box::new(move |c| {
+        s2.lock().unwrap_or_else(|p| p.into_inner()).push((
+            Instant::now(),
+            c.uav_steps,
+            c.uav_updates,
+            c.dropped_steps,
+        ));
+    });
+    let sd = shutdown.clone();
+    let a = crate::roles::ActorArgs {
+        envs: 4,
+        noise: 0.3,
+        noise_decay: 0.9987,
+        scripted_ugvs: 0.0,
+        past_ugvs: 0.0,
+        past_uavs: 0.0,
+    };
+    eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
+    let h = std::thread::spawn(move || crate::roles::run_local(opts, k, &a, sd, Some(progress)));
+    // Measure from the first steps in to `seconds` later.
+    let t0 = Instant::now();
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let first = seen
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .find(|x| x.1 > 0)
+            .copied();
+        if let Some(f) = first
+            && f.0.elapsed().as_secs_f64() >= seconds
+        {
+            break;
+        }
+        if t0.elapsed().as_secs_f64() > seconds + 120.0 {
+            break;
+        }
+    }
+    shutdown.trigger();
+    h.join().map_err(|_| anyhow::anyhow!("train panicked"))??;
+    let v = seen.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let first = v
+        .iter()
+        .find(|x| x.1 > 0)
+        .copied()
+        .context("no steps arrived")?;
+    let last = *v.last().expect("non-empty");
+    let el = (last.0 - first.0).as_secs_f64().max(1e-9);
+    let sps = (last.1 - first.1) as f64 / el;
+    let _ = std::fs::remove_dir_all(&out);
+    Ok((sps, (last.2 - first.2) as f64 / el, last.3))
 }
