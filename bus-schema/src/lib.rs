@@ -15,14 +15,22 @@
 //! * [`session`] opens a Zenoh session from the options every role takes on its command
 //!   line (`--mode`, `--connect`, `--listen`).
 
+pub mod command;
 pub mod session;
+
+pub use command::{
+    GroundTruth, Intention, Order, Requester, SituationReport, Source, Supplement, TrueUgv,
+    UavOrder, UavPose, UgvBelief,
+};
 
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use std::collections::BTreeMap;
 
 /// Version of the wire schema. Bumped whenever any message layout changes.
 /// 2: float arrays of bulk messages travel as little-endian byte strings.
-pub const SCHEMA_VERSION: u16 = 2;
+/// 3: the commander's messages ([`command`]): situation reports with beliefs and requests,
+/// intentions with supplements and orders, and the oracle's ground truth.
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// Four bytes that open every bulk message: "USG" and a format byte.
 const BULK_MAGIC: [u8; 4] = *b"USGb";
@@ -152,16 +160,30 @@ impl Keys {
     pub fn status(&self, role: Role, id: u32) -> String {
         format!("{}/status/{}/{id}", self.root, role.as_str())
     }
-    /// Situation reports from one actor to the commander (JSON).
+    /// Situation reports from one actor to the commander (JSON, [`SituationReport`]).
     pub fn report(&self, actor: u32) -> String {
         format!("{}/reports/{actor}", self.root)
     }
+    /// Every actor's situation reports, for the commander.
     pub fn all_reports(&self) -> String {
         format!("{}/reports/*", self.root)
     }
-    /// Intention corrections from the commander (JSON).
-    pub fn intentions(&self) -> String {
-        format!("{}/intentions", self.root)
+    /// The commander's answers to one actor (JSON, [`Intention`]).
+    pub fn intention(&self, actor: u32) -> String {
+        format!("{}/intentions/{actor}", self.root)
+    }
+    /// Every answer, for a person watching.
+    pub fn all_intentions(&self) -> String {
+        format!("{}/intentions/*", self.root)
+    }
+    /// Ground truth of one actor's simulator copies, for an oracle commander only (JSON,
+    /// [`GroundTruth`]). Published only in oracle mode; no policy reads it.
+    pub fn truth(&self, actor: u32) -> String {
+        format!("{}/truth/{actor}", self.root)
+    }
+    /// Every actor's ground truth, for the oracle commander.
+    pub fn all_truth(&self) -> String {
+        format!("{}/truth/*", self.root)
     }
     /// The opponent pool of one team: which frozen snapshots it holds (JSON, [`Pool`]).
     pub fn pool(&self, team: Team) -> String {
@@ -441,32 +463,6 @@ pub struct Status {
     pub detail: String,
 }
 
-/// What a UAV group reports to the commander: where it believes the UGVs are.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SituationReport {
-    pub schema_version: u16,
-    pub actor_id: u32,
-    pub env: u32,
-    /// Simulated time, seconds.
-    pub t: f64,
-    /// Per UGV: believed position (metres) and the age of that belief (seconds); null if
-    /// never seen.
-    pub ugvs: Vec<Option<[f64; 3]>>,
-}
-
-/// The commander's correction and intention, sent back to the actors.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Intention {
-    pub schema_version: u16,
-    pub actor_id: u32,
-    pub env: u32,
-    pub t: f64,
-    /// Per UGV: corrected position (metres), or null where the commander knows no better.
-    pub ugvs: Vec<Option<[f64; 2]>>,
-    /// Which UGV the commander wants locked first, if any.
-    pub priority: Option<u32>,
-}
-
 /// The frozen past policies of one team that actors may draw as opponents (league /
 /// fictitious self-play). Each id is the weights version the snapshot was taken at; its
 /// weights are answered on `Keys::pool_weights(team, id)`.
@@ -479,13 +475,31 @@ pub struct Pool {
 }
 
 /// A JSON message type. Each has a `schema_version` field, which [`decode_json`] checks
-/// before anything else.
-pub trait JsonMessage: Serialize + DeserializeOwned {}
+/// before anything else, and a [`validate`](JsonMessage::validate) that it runs after.
+pub trait JsonMessage: Serialize + DeserializeOwned {
+    /// Checks what the layout cannot: ranges, finite numbers, indices.
+    fn validate(&self) -> Result<(), DecodeError> {
+        Ok(())
+    }
+}
 impl JsonMessage for Metrics {}
 impl JsonMessage for Status {}
-impl JsonMessage for SituationReport {}
-impl JsonMessage for Intention {}
 impl JsonMessage for Pool {}
+impl JsonMessage for SituationReport {
+    fn validate(&self) -> Result<(), DecodeError> {
+        SituationReport::validate(self)
+    }
+}
+impl JsonMessage for Intention {
+    fn validate(&self) -> Result<(), DecodeError> {
+        Intention::validate(self)
+    }
+}
+impl JsonMessage for GroundTruth {
+    fn validate(&self) -> Result<(), DecodeError> {
+        GroundTruth::validate(self)
+    }
+}
 
 pub fn encode_json<T: JsonMessage>(msg: &T) -> Vec<u8> {
     serde_json::to_vec(msg).expect("serialising plain data to JSON cannot fail")
@@ -510,5 +524,8 @@ pub fn decode_json<T: JsonMessage>(bytes: &[u8]) -> Result<T, DecodeError> {
         }
         None => return Err(DecodeError::Malformed("no `schema_version` field".into())),
     }
-    serde_json::from_slice(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))
+    let msg: T =
+        serde_json::from_slice(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    msg.validate()?;
+    Ok(msg)
 }

@@ -169,23 +169,6 @@ fn json_messages_round_trip_and_check_the_version_first() {
         decode_json::<Status>(b"not json"),
         Err(DecodeError::Malformed(_))
     ));
-    let r = SituationReport {
-        schema_version: SCHEMA_VERSION,
-        actor_id: 1,
-        env: 2,
-        t: 3.5,
-        ugvs: vec![Some([10.0, 20.0, 0.0]), None],
-    };
-    assert_eq!(decode_json::<SituationReport>(&encode_json(&r)).unwrap(), r);
-    let i = Intention {
-        schema_version: SCHEMA_VERSION,
-        actor_id: 1,
-        env: 2,
-        t: 3.5,
-        ugvs: vec![None, Some([1.0, 2.0])],
-        priority: Some(1),
-    };
-    assert_eq!(decode_json::<Intention>(&encode_json(&i)).unwrap(), i);
 }
 
 #[test]
@@ -197,8 +180,183 @@ fn keys_live_under_the_run_namespace() {
     assert_eq!(k.all_metrics(), "usg/exp-1/metrics/**");
     assert_eq!(k.status(Role::Learner, 0), "usg/exp-1/status/learner/0");
     assert_eq!(k.report(2), "usg/exp-1/reports/2");
-    assert_eq!(k.intentions(), "usg/exp-1/intentions");
+    assert_eq!(k.all_reports(), "usg/exp-1/reports/*");
+    assert_eq!(k.intention(2), "usg/exp-1/intentions/2");
+    assert_eq!(k.all_intentions(), "usg/exp-1/intentions/*");
+    assert_eq!(k.truth(2), "usg/exp-1/truth/2");
     for bad in ["", "a/b", "x*", "$y", "a b", &"r".repeat(65)] {
         assert!(Keys::new(bad).is_err(), "{bad:?} accepted");
+    }
+}
+
+fn report() -> SituationReport {
+    SituationReport {
+        schema_version: SCHEMA_VERSION,
+        actor_id: 1,
+        env: 2,
+        episode: 1_000_000_007,
+        request: 3,
+        t: 42.5,
+        requesters: vec![Requester {
+            uav: 4,
+            intensity: 0.8,
+        }],
+        ugvs: vec![
+            UgvBelief {
+                ugv: 0,
+                detected: false,
+                pos: Some([100.0, 50.0]),
+                vel: Some([-3.0, 8.0]),
+                age: Some(6.5),
+                uncertainty: Some(59.8),
+            },
+            UgvBelief {
+                ugv: 1,
+                detected: false,
+                pos: None,
+                vel: None,
+                age: None,
+                uncertainty: None,
+            },
+        ],
+        uavs: (0..6)
+            .map(|i| UavPose {
+                uav: i,
+                pos: [10.0 * i as f64, 20.0],
+                heading: 0.5,
+                locking: (i == 2).then_some(0),
+            })
+            .collect(),
+        lock_events: 1,
+    }
+}
+
+fn intention() -> Intention {
+    Intention {
+        schema_version: SCHEMA_VERSION,
+        actor_id: 1,
+        env: 2,
+        episode: 1_000_000_007,
+        request: 3,
+        issued: 44.5,
+        valid_until: 64.5,
+        source: Source::Oracle,
+        supplements: vec![Supplement {
+            ugv: 0,
+            pos: Some([120.0, 40.0]),
+            pos_sigma: 5.0,
+            vel: None,
+            vel_sigma: 0.0,
+            observed: 42.5,
+        }],
+        priority: Some(0),
+        orders: vec![
+            UavOrder {
+                uav: 0,
+                order: Order::Track { ugv: 0 },
+            },
+            UavOrder {
+                uav: 1,
+                order: Order::Search {
+                    rect: [0.0, 0.0, 150.0, 150.0],
+                },
+            },
+        ],
+    }
+}
+
+#[test]
+fn commander_messages_round_trip_as_readable_json() {
+    let r = report();
+    let bytes = encode_json(&r);
+    let text = String::from_utf8(bytes.clone()).unwrap();
+    assert!(text.contains("\"requesters\"") && text.contains("\"uncertainty\":null"));
+    assert_eq!(decode_json::<SituationReport>(&bytes).unwrap(), r);
+    let i = intention();
+    let text = String::from_utf8(encode_json(&i)).unwrap();
+    assert!(
+        text.contains("\"source\":\"oracle\"") && text.contains("{\"track\":{\"ugv\":0}}"),
+        "{text}"
+    );
+    assert_eq!(decode_json::<Intention>(text.as_bytes()).unwrap(), i);
+    let g = GroundTruth {
+        schema_version: SCHEMA_VERSION,
+        actor_id: 1,
+        env: 2,
+        episode: 9,
+        request: 3,
+        t: 42.5,
+        arena: [300.0, 300.0],
+        ugv_max_speed: 9.2,
+        ugvs: vec![TrueUgv {
+            pos: [1.0, 2.0],
+            vel: [0.0, 9.2],
+        }],
+    };
+    assert_eq!(decode_json::<GroundTruth>(&encode_json(&g)).unwrap(), g);
+}
+
+/// Every way a peer's report or answer can be wrong is an `Invalid` error naming the field.
+#[test]
+fn bad_commander_messages_are_refused_with_the_field_named() {
+    let refused =
+        |r: SituationReport, field: &str| match decode_json::<SituationReport>(&encode_json(&r)) {
+            Err(DecodeError::Invalid(m)) => assert!(m.contains(field), "{m} does not name {field}"),
+            other => panic!("{field}: {other:?}"),
+        };
+    let mut r = report();
+    r.t = -1.0;
+    refused(r, "`t`");
+    let mut r = report();
+    r.requesters[0].uav = 6;
+    refused(r, "requesters[].uav");
+    let mut r = report();
+    r.requesters[0].intensity = -0.1;
+    refused(r, "intensity");
+    let mut r = report();
+    r.uavs[3].uav = 2;
+    refused(r, "twice");
+    let mut r = report();
+    r.uavs[0].locking = Some(2);
+    refused(r, "locking");
+    let mut r = report();
+    r.ugvs[0].age = Some(-3.0);
+    refused(r, "ugvs[].age");
+
+    let refused = |i: Intention, field: &str| match decode_json::<Intention>(&encode_json(&i)) {
+        Err(DecodeError::Invalid(m)) => assert!(m.contains(field), "{m} does not name {field}"),
+        other => panic!("{field}: {other:?}"),
+    };
+    let mut i = intention();
+    i.valid_until = 10.0;
+    refused(i, "valid_until");
+    let mut i = intention();
+    i.supplements[0].observed = 50.0;
+    refused(i, "observed");
+    let mut i = intention();
+    i.supplements[0].pos_sigma = -1.0;
+    refused(i, "pos_sigma");
+    let mut i = intention();
+    i.orders[1].order = Order::Search {
+        rect: [10.0, 0.0, 5.0, 10.0],
+    };
+    refused(i, "rect");
+    let mut i = intention();
+    i.orders[1].uav = 0;
+    refused(i, "twice");
+
+    // What JSON cannot carry (a NaN is written as null) and foreign shapes are malformed.
+    let mut i = intention();
+    i.issued = f64::NAN;
+    assert!(matches!(
+        decode_json::<Intention>(&encode_json(&i)),
+        Err(DecodeError::Malformed(_))
+    ));
+    for bad in [
+        &br#"{"schema_version": 3, "actor_id": 1}"#[..],
+        br#"{"schema_version": 3, "orders": [{"uav": 0, "order": {"fly": {}}}]}"#,
+        b"\xff\xfe",
+    ] {
+        assert!(decode_json::<Intention>(bad).is_err());
     }
 }

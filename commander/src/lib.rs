@@ -1,5 +1,15 @@
-//! Commander: reads situation reports and publishes intention corrections.
+//! The commander in the loop (paper section 3.2): it reads the UAV group's situation
+//! reports and answers each with a proofreading supplement and a combat intention.
 //!
-//! Status: not built yet (a later issue). The scripted commander will read the ground
-//! truth of the simulator ([`usg_sim::World`]) through a noisy, delayed intel feed.
-pub use usg_sim::World;
+//! * [`situation`] — the simulator side of the protocol: a world written as a report or as
+//!   ground truth, and an answer applied back to it (used by the actors);
+//! * [`oracle`] — the scripted commander, answering from a noisy, delayed, sometimes blind
+//!   view of the ground truth; deterministic for its seed.
+//!
+//! The messages themselves are defined in `usg_bus_schema::command`.
+
+pub mod oracle;
+pub mod situation;
+
+pub use oracle::{NoAnswer, Oracle, OracleConfig};
+pub use situation::{Applied, CopyId, NotApplied, apply, report, truth};

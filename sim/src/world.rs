@@ -873,6 +873,37 @@ impl World {
         &self.uav_sep_violation
     }
 
+    /// Tells the UAV group where UGV `j` was at step `observed` (a commander's proofreading
+    /// supplement). The group's intel takes it where it is newer than the group's own last
+    /// detection (a UGV in a footprint now is never overwritten), and the observations are
+    /// rewritten so the next action sees it; their layout does not change. An unknown
+    /// velocity (`None`) is held as zero, as for a UGV never seen. The approach shaping
+    /// measures from the new position from the next step on, so the correction itself pays
+    /// nothing. Returns whether the intel changed; an index out of range, a step in the
+    /// future or a non-finite value changes nothing.
+    pub fn tell(&mut self, j: usize, pos: V2, vel: Option<V2>, observed: u32) -> bool {
+        let finite = |v: &V2| v.x.is_finite() && v.y.is_finite();
+        if j >= self.intel.len()
+            || observed > self.step
+            || !finite(&pos)
+            || vel.as_ref().is_some_and(|v| !finite(v))
+        {
+            return false;
+        }
+        let it = &mut self.intel[j];
+        if it.detected || it.last_seen_step.is_some_and(|s| s >= observed) {
+            return false;
+        }
+        it.last_seen_step = Some(observed);
+        it.last_pos = pos;
+        it.last_vel = vel.unwrap_or_else(V2::zeros);
+        for i in 0..self.uavs.len() {
+            self.member_track[i] = self.nearest_known_ugv(i);
+        }
+        self.observe();
+        true
+    }
+
     /// Test hook: moves the vehicles by hand and recomputes sensing and observations. The
     /// episode's history (step count, lock events, the previous step's lock state) stays,
     /// so the next [`World::step`] judges lock onsets against the state before the move.
