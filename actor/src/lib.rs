@@ -22,12 +22,14 @@
 //!   learner's status says `stopped`.
 
 pub mod adder;
+pub mod interaction;
 pub mod opponents;
 pub mod rollout;
 pub mod weights;
 
 use adder::Adder;
 use anyhow::Context;
+use interaction::{InteractionCounts, InteractionOptions, Outgoing};
 use opponents::{Draw, OpponentMix, SnapshotCache};
 use rollout::Rollout;
 use serde::{Deserialize, Serialize};
@@ -95,6 +97,9 @@ pub struct ActorOptions {
     pub max_episodes: Option<u64>,
     /// How long to wait for the first weights before giving up.
     pub join_timeout: Duration,
+    /// When the copies ask a commander, and whether they send it ground truth. Default:
+    /// never (no commander).
+    pub interaction: InteractionOptions,
 }
 
 impl ActorOptions {
@@ -111,6 +116,7 @@ impl ActorOptions {
             snapshot_cache: 8,
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
+            interaction: InteractionOptions::default(),
         }
     }
 }
@@ -144,6 +150,10 @@ pub struct ActorSummary {
     /// Pool snapshots fetched from the learner, and fetches that failed.
     pub snapshots_fetched: u64,
     pub snapshot_failures: u64,
+    /// The exchanges with the commander.
+    pub interaction: InteractionCounts,
+    /// Answers off the bus that failed to decode.
+    pub rejected_intentions: u64,
 }
 
 /// An actor pauses when it has not heard the learner's metrics for this long: a learner
@@ -240,6 +250,7 @@ pub fn run(
     let sc = opts.scenario.clone();
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     opts.opponents.validate().map_err(anyhow::Error::msg)?;
+    opts.interaction.validate().map_err(anyhow::Error::msg)?;
     let uav_shape = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
@@ -272,7 +283,14 @@ pub fn run(
         t0.elapsed().as_secs_f64()
     );
 
-    let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id));
+    let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
+        .with_interaction(opts.interaction, opts.id);
+    let inbox = Arc::new(Inbox::default());
+    let _answers = if rollout.interaction.active() {
+        Some(subscribe_answers(session, &keys, opts.id, &inbox)?)
+    } else {
+        None
+    };
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
     let mut adder = Adder::new(
         opts.id,
@@ -307,7 +325,11 @@ pub fn run(
             }
             summary.paused_s += pause.elapsed().as_secs_f64();
             follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
-            rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
+            for i in inbox.take() {
+                rollout.deliver(i);
+            }
+            let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
+            ask(session, &keys, opts.id, asks);
             summary.env_steps += rollout.copies() as u64;
             if adder.due() {
                 publish(
@@ -346,12 +368,73 @@ pub fn run(
     summary.rejected_weights = client.rejected();
     summary.snapshots_fetched = caches.iter().map(|c| c.fetched).sum();
     summary.snapshot_failures = caches.iter().map(|c| c.failed).sum();
+    summary.interaction = rollout.interaction.total;
+    summary.rejected_intentions = inbox.rejected.load(Ordering::Relaxed);
     status(
         "stopped",
         serde_json::to_string(&summary).unwrap_or_default(),
     );
     drop(subs);
     Ok(summary)
+}
+
+/// The commander's answers to this actor, as they arrive.
+#[derive(Default)]
+struct Inbox {
+    answers: Mutex<Vec<bus::Intention>>,
+    rejected: AtomicU64,
+}
+
+impl Inbox {
+    fn take(&self) -> Vec<bus::Intention> {
+        std::mem::take(&mut *self.answers.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+}
+
+/// Subscribes to the commander's answers to actor `id`; one that does not decode is
+/// counted and dropped.
+fn subscribe_answers(
+    session: &zenoh::Session,
+    keys: &Keys,
+    id: u32,
+    inbox: &Arc<Inbox>,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let inbox = inbox.clone();
+    session
+        .declare_subscriber(keys.intention(id))
+        .callback(
+            move |s| match bus::decode_json::<bus::Intention>(&s.payload().to_bytes()) {
+                Ok(i) => inbox
+                    .answers
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(i),
+                Err(e) => {
+                    inbox.rejected.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("dropped an answer from the commander: {e}");
+                }
+            },
+        )
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to the commander's answers: {e}"))
+}
+
+/// Publishes the copies' requests: each report, and before it its ground truth when an
+/// oracle commander is to answer. A failure is logged; the request then goes unanswered.
+fn ask(session: &zenoh::Session, keys: &Keys, id: u32, asks: Vec<Outgoing>) {
+    for a in asks {
+        if let Some(t) = &a.truth
+            && let Err(e) = session.put(keys.truth(id), bus::encode_json(t)).wait()
+        {
+            tracing::warn!("publishing ground truth: {e}");
+        }
+        if let Err(e) = session
+            .put(keys.report(id), bus::encode_json(&a.report))
+            .wait()
+        {
+            tracing::warn!("publishing a situation report: {e}");
+        }
+    }
 }
 
 /// Publishes the actor's status (`joining`, `running`, `stopped`); a failure is logged.

@@ -5,8 +5,10 @@
 
 use crate::adder::Adder;
 use crate::episode_metrics;
+use crate::interaction::{Interaction, InteractionOptions, Outgoing};
 use crate::opponents::{self, Draw, OpponentMix};
 use std::sync::Arc;
+use usg_bus_schema::Intention;
 use usg_bus_schema::{Metrics, Team};
 use usg_policy::TeamPolicy;
 use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
@@ -66,6 +68,8 @@ pub struct Rollout {
     uav_act: Vec<f32>,
     ugv_act: Vec<f32>,
     stats: Vec<EpStats>,
+    /// The copies' exchanges with the commander (inactive unless asked for).
+    pub interaction: Interaction,
 }
 
 impl Rollout {
@@ -85,7 +89,19 @@ impl Rollout {
             uav_act: vec![0.0; n_env * nu * UAV_ACT_DIM],
             ugv_act: vec![0.0; n_env * ng * UGV_ACT_DIM],
             stats: vec![EpStats::default(); n_env],
+            interaction: Interaction::new(InteractionOptions::default(), 0, n_env),
         }
+    }
+
+    /// The copies talk to a commander as `opts` say, as actor `actor_id`.
+    pub fn with_interaction(mut self, opts: InteractionOptions, actor_id: u32) -> Rollout {
+        self.interaction = Interaction::new(opts, actor_id, self.copies());
+        self
+    }
+
+    /// A commander's answer off the bus; it applies at the next step where it is due.
+    pub fn deliver(&mut self, i: Intention) {
+        self.interaction.deliver(i);
     }
 
     pub fn copies(&self) -> usize {
@@ -124,10 +140,21 @@ impl Rollout {
         self.opponents.iter().map(Opponent::draw).collect()
     }
 
-    /// One step of every copy: the current policies (or each copy's opponent) act on the
-    /// observations, the teams that play live add Gaussian noise of `sigma` (clamped to
-    /// [−1, 1]), the copies step, and the live teams' transitions go to `adder`.
-    pub fn step(&mut self, uav: &TeamPolicy, ugv: &TeamPolicy, sigma: f32, adder: &mut Adder) {
+    /// One step of every copy: the commander's answers now due are folded in, the current
+    /// policies (or each copy's opponent) act on the observations, the teams that play live
+    /// add Gaussian noise of `sigma` (clamped to [−1, 1]), the copies step, and the live
+    /// teams' transitions go to `adder`. Returns the requests the copies make to their
+    /// commander (none unless the interaction is on).
+    pub fn step(
+        &mut self,
+        uav: &TeamPolicy,
+        ugv: &TeamPolicy,
+        sigma: f32,
+        adder: &mut Adder,
+    ) -> Vec<Outgoing> {
+        if self.interaction.active() {
+            self.interaction.before_step(self.env.worlds_mut());
+        }
         let (nu, ou, ng, og) = self.dims;
         let ua_n = nu * UAV_ACT_DIM;
         let ga_n = ng * UGV_ACT_DIM;
@@ -191,6 +218,11 @@ impl Rollout {
             e.member += member.iter().map(|&x| x as f64).sum::<f64>() / nu.max(1) as f64;
             e.ugv += ugv_mean as f64;
         }
+        if self.interaction.active() {
+            self.interaction.after_step(self.env.worlds())
+        } else {
+            Vec::new()
+        }
     }
 
     /// Whether an episode has ended (every copy's episode has one length, so all end
@@ -208,7 +240,7 @@ impl Rollout {
                 continue;
             }
             let e = std::mem::take(&mut self.stats[k]);
-            out.push(episode_metrics(
+            let mut m = episode_metrics(
                 actor,
                 step,
                 w,
@@ -216,7 +248,12 @@ impl Rollout {
                 sigma,
                 self.opponents[k].draw(),
                 uav_version,
-            ));
+            );
+            if self.interaction.active() {
+                m.values
+                    .extend(self.interaction.finish_episode(k).metrics());
+            }
+            out.push(m);
         }
         self.env.reset_done();
         out

@@ -44,6 +44,10 @@ impl BatchEnv {
     pub fn worlds(&self) -> &[World] {
         &self.envs
     }
+    /// The worlds, to fold a commander's answer into one ([`World::tell`]).
+    pub fn worlds_mut(&mut self) -> &mut [World] {
+        &mut self.envs
+    }
 
     /// Steps every world with its slice of the action buffers; the result of each is in
     /// [`BatchEnv::infos`].

@@ -952,9 +952,13 @@ fn time_train(
         scripted_ugvs: 0.0,
         past_ugvs: 0.0,
         past_uavs: 0.0,
+        ask_every: None,
+        oracle_truth: false,
+        answer_timeout: 10.0,
     };
     eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
-    let h = std::thread::spawn(move || crate::roles::run_local(opts, k, &a, sd, Some(progress)));
+    let h =
+        std::thread::spawn(move || crate::roles::run_local(opts, k, &a, None, sd, Some(progress)));
     // Measure from the first steps in to `seconds` later.
     let t0 = Instant::now();
     loop {

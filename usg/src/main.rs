@@ -40,6 +40,13 @@ enum Cmd {
         /// Run name (key namespace).
         #[arg(long, default_value = "train")]
         run: String,
+        /// A commander in this process: `oracle` (answers from the copies' ground truth,
+        /// with the `usg commander` flags below; its log goes to OUT/interactions.jsonl
+        /// unless --log says otherwise). Default: none.
+        #[arg(long)]
+        commander: Option<roles::CommanderMode>,
+        #[command(flatten)]
+        c: roles::CommanderArgs,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -68,6 +75,14 @@ enum Cmd {
         episodes: Option<u64>,
         #[command(flatten)]
         a: roles::ActorArgs,
+        #[command(flatten)]
+        bus: roles::BusArgs,
+    },
+    /// The commander as its own process: answers the actors' situation reports from their
+    /// ground truth (oracle mode) and logs every exchange.
+    Commander {
+        #[command(flatten)]
+        c: roles::CommanderArgs,
         #[command(flatten)]
         bus: roles::BusArgs,
     },
@@ -227,7 +242,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,usg=info,usg_learner=info,usg_actor=info".into()),
+                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,usg=info,usg_learner=info,usg_actor=info,usg_commander=info".into()),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -239,7 +254,9 @@ fn main() -> Result<()> {
             actors,
             a,
             run,
-        } => roles::train(t, episodes, actors, a, run)?,
+            commander,
+            c,
+        } => roles::train(t, episodes, actors, a, run, commander.map(|m| (m, c)))?,
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
         Cmd::Actor {
             id,
@@ -249,6 +266,7 @@ fn main() -> Result<()> {
             a,
             bus,
         } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
+        Cmd::Commander { c, bus } => roles::commander(c, bus)?,
         Cmd::Eval {
             m,
             episodes,

@@ -4,8 +4,10 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use usg_actor::interaction::{AskRule, InteractionOptions};
 use usg_actor::{ActorOptions, ActorSummary};
 use usg_bus_schema::session::{BusOptions, Shutdown};
+use usg_commander::{CommanderOptions, OracleConfig};
 use usg_learner::checkpoint::CheckpointPolicy;
 use usg_learner::service::{LearnerOptions, LearnerSummary};
 use usg_learner::{LearnerConfig, UavAlgo};
@@ -211,6 +213,18 @@ pub struct ActorArgs {
     /// UGVs' transitions of such an episode are trained on.
     #[arg(long, default_value_t = 0.0)]
     pub past_uavs: f64,
+    /// Commander in the loop: each simulator copy sends a situation report every this many
+    /// simulated seconds (after its last request closed) and folds the answers in. Default:
+    /// never.
+    #[arg(long)]
+    pub ask_every: Option<f64>,
+    /// Send each report's ground truth too, for an oracle commander (`usg commander`, or
+    /// `usg train --commander oracle`, which sets it).
+    #[arg(long)]
+    pub oracle_truth: bool,
+    /// Simulated seconds after which an unanswered request is given up (counted).
+    #[arg(long, default_value_t = 10.0)]
+    pub answer_timeout: f64,
 }
 
 impl ActorArgs {
@@ -223,11 +237,27 @@ impl ActorArgs {
         }
     }
 
-    /// Refuses an opponent mix that is not a distribution, naming the flag.
+    /// The commander link the flags give.
+    fn interaction(&self) -> InteractionOptions {
+        InteractionOptions {
+            ask: match self.ask_every {
+                Some(seconds) => AskRule::Every { seconds },
+                None => AskRule::Never,
+            },
+            oracle_truth: self.oracle_truth,
+            answer_timeout_s: self.answer_timeout,
+        }
+    }
+
+    /// Refuses an opponent mix that is not a distribution or a bad commander link, naming
+    /// the flag.
     fn check(&self) -> Result<()> {
         self.mix()
             .validate()
-            .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs / --past-uavs: {e}"))
+            .map_err(|e| anyhow::anyhow!("--scripted-ugvs / --past-ugvs / --past-uavs: {e}"))?;
+        self.interaction()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--ask-every / --answer-timeout: {e}"))
     }
 
     /// The options of actor `id` of `run`, with these settings.
@@ -237,6 +267,7 @@ impl ActorArgs {
         o.noise.std = self.noise;
         o.noise.decay = self.noise_decay;
         o.opponents = self.mix();
+        o.interaction = self.interaction();
         o
     }
 }
@@ -263,11 +294,108 @@ pub fn actor(
     Ok(())
 }
 
-/// `usg train`: the learner and K actors in this process, Zenoh peers on loopback.
-pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String) -> Result<()> {
+/// Options of `usg commander` (and of the one `usg train --commander oracle` runs).
+#[derive(clap::Args, Clone, Debug)]
+pub struct CommanderArgs {
+    /// Probability that the oracle answers a request at all.
+    #[arg(long, default_value_t = 1.0)]
+    pub availability: f64,
+    /// Simulated seconds from a report to its answer applying.
+    #[arg(long, default_value_t = 2.0)]
+    pub delay: f64,
+    /// Standard deviation of the oracle's position error per axis, metres.
+    #[arg(long, default_value_t = 5.0)]
+    pub pos_noise: f64,
+    /// Standard deviation of its velocity error per axis, m/s.
+    #[arg(long, default_value_t = 1.0)]
+    pub vel_noise: f64,
+    /// Probability, per UGV and answer, that the oracle has nothing on it.
+    #[arg(long, default_value_t = 0.1)]
+    pub miss: f64,
+    /// How long a combat intention holds, simulated seconds.
+    #[arg(long, default_value_t = 20.0)]
+    pub hold: f64,
+    /// Seed of the oracle's draws.
+    #[arg(long, default_value_t = 0)]
+    pub oracle_seed: u64,
+    /// Append every exchange to this JSON-lines file (the interaction history D_CI).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+}
+
+impl CommanderArgs {
+    fn options(&self, run: &str) -> Result<CommanderOptions> {
+        let oracle = OracleConfig {
+            availability: self.availability,
+            delay_s: self.delay,
+            pos_noise: self.pos_noise,
+            vel_noise: self.vel_noise,
+            miss: self.miss,
+            hold_s: self.hold,
+            seed: self.oracle_seed,
+        };
+        oracle.validate().map_err(anyhow::Error::msg)?;
+        Ok(CommanderOptions {
+            run: run.into(),
+            oracle,
+            log: self.log.clone(),
+        })
+    }
+}
+
+/// `usg commander`.
+pub fn commander(c: CommanderArgs, bus: BusArgs) -> Result<()> {
+    let opts = c.options(&bus.run)?;
+    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    eprintln!(
+        "commander: oracle on run `{}`{}",
+        opts.run,
+        opts.log
+            .as_ref()
+            .map(|p| format!(", log {}", p.display()))
+            .unwrap_or_default()
+    );
+    let s = usg_commander::service::run(&session, opts, shutdown)?;
+    println!("{}", serde_json::to_string(&s)?);
+    session.close().wait_or_warn();
+    Ok(())
+}
+
+/// Which commander `usg train` runs in its process.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CommanderMode {
+    /// The scripted commander, from the copies' noisy, delayed ground truth.
+    Oracle,
+}
+
+/// `usg train`: the learner and K actors in this process, Zenoh peers on loopback, and a
+/// commander where one is asked for.
+pub fn train(
+    t: TrainArgs,
+    episodes: u64,
+    actors: u32,
+    mut a: ActorArgs,
+    run: String,
+    commander: Option<(CommanderMode, CommanderArgs)>,
+) -> Result<()> {
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
     }
+    let commander = match commander {
+        Some((CommanderMode::Oracle, c)) => {
+            a.oracle_truth = true;
+            let mut o = c.options(&run)?;
+            if o.log.is_none() {
+                std::fs::create_dir_all(&t.out)
+                    .with_context(|| format!("creating {}", t.out.display()))?;
+                o.log = Some(t.out.join("interactions.jsonl"));
+            }
+            Some(o)
+        }
+        None => None,
+    };
     a.check()?;
     let opts = t.learner_options(&run, Some(episodes))?;
     let shutdown = Shutdown::new();
@@ -280,7 +408,7 @@ pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String
             bar.set_message(format!("v{} {} updates", c.version, c.uav_updates));
         })
     };
-    let s = run_local(opts, actors, &a, shutdown, Some(progress));
+    let s = run_local(opts, actors, &a, commander, shutdown, Some(progress));
     bar.finish_and_clear();
     let s = s?;
     print_learner_summary(&s)?;
@@ -291,13 +419,14 @@ pub fn train(t: TrainArgs, episodes: u64, actors: u32, a: ActorArgs, run: String
     Ok(())
 }
 
-/// The learner and `actors` actors as threads of this process, each with its own Zenoh
-/// session (peers on a free loopback port, no router). Returns when the learner stops:
-/// at its episode budget or when `shutdown` is set.
+/// The learner, `actors` actors and the commander (if any) as threads of this process, each
+/// with its own Zenoh session (peers on a free loopback port, no router). Returns when the
+/// learner stops: at its episode budget or when `shutdown` is set.
 pub fn run_local(
     opts: LearnerOptions,
     actors: u32,
     a: &ActorArgs,
+    commander: Option<CommanderOptions>,
     shutdown: Shutdown,
     progress: Option<usg_learner::service::Progress>,
 ) -> Result<LearnerSummary> {
@@ -316,6 +445,26 @@ pub fn run_local(
         session.close().wait_or_warn();
         s
     });
+    let peer = || BusOptions {
+        mode: Some("peer".into()),
+        connect: vec![ep.clone()],
+        ..Default::default()
+    };
+    let commander = match commander {
+        Some(c) => {
+            let bus = peer();
+            let sd = shutdown.clone();
+            Some(std::thread::spawn(move || -> Result<()> {
+                let session = bus.open().map_err(anyhow::Error::msg)?;
+                let s = usg_commander::service::run(&session, c, sd);
+                session.close().wait_or_warn();
+                let s = s?;
+                tracing::info!("commander: {}", serde_json::to_string(&s)?);
+                Ok(())
+            }))
+        }
+        None => None,
+    };
     let mut handles = Vec::new();
     for id in 0..actors {
         let bus = BusOptions {
@@ -339,9 +488,23 @@ pub fn run_local(
     shutdown.trigger();
     for h in handles {
         match h.join() {
+            Ok(Ok(s)) if s.interaction.requests > 0 => {
+                tracing::info!(
+                    "actor {}: commander exchanges {}",
+                    s.id,
+                    serde_json::to_string(&s.interaction).unwrap_or_default()
+                )
+            }
             Ok(Ok(_)) => {}
             Ok(Err(e)) => tracing::warn!("actor: {e:#}"),
             Err(_) => tracing::warn!("an actor thread panicked"),
+        }
+    }
+    if let Some(h) = commander {
+        match h.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!("commander: {e:#}"),
+            Err(_) => tracing::warn!("the commander thread panicked"),
         }
     }
     summary

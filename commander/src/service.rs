@@ -1,0 +1,236 @@
+//! `usg commander` on the bus: it reads every actor's situation reports (and, as an oracle,
+//! their ground truth), answers each on the asking actor's intention key, and appends every
+//! exchange to a JSON-lines log, the paper's interaction history D_CI.
+//!
+//! It holds no state the actors depend on: a commander started late, restarted or killed
+//! only leaves requests unanswered, which the actors count and give up on.
+
+use crate::oracle::{NoAnswer, Oracle, OracleConfig};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use usg_bus_schema::session::Shutdown;
+use usg_bus_schema::{
+    self as bus, GroundTruth, Intention, Keys, Role, SCHEMA_VERSION, SituationReport, Status,
+};
+use zenoh::Wait;
+
+/// A report whose ground truth has not come within this long is given up (counted).
+pub const MATCH_WINDOW: Duration = Duration::from_secs(10);
+/// At most this many reports wait for their truth at once; the oldest go first.
+pub const MAX_WAITING: usize = 10_000;
+
+/// How the commander runs.
+#[derive(Debug, Clone)]
+pub struct CommanderOptions {
+    pub run: String,
+    /// The oracle's intel feed.
+    pub oracle: OracleConfig,
+    /// The interaction log (JSON lines), appended to; none: no log.
+    pub log: Option<PathBuf>,
+}
+
+/// What the commander did, printed as JSON when it exits.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct CommanderSummary {
+    pub reports: u64,
+    pub truths: u64,
+    /// Answers published.
+    pub answered: u64,
+    /// Requests the feed left unanswered (`availability`).
+    pub unavailable: u64,
+    /// Reports given up because their truth never came, or truth without its report.
+    pub unmatched: u64,
+    /// Messages that failed to decode or validate.
+    pub rejected: u64,
+}
+
+/// One line of the interaction log.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LogLine {
+    /// Wall-clock time of the answer, seconds since the Unix epoch.
+    pub wall: f64,
+    pub report: SituationReport,
+    /// The answer, or null where none was given.
+    pub answer: Option<Intention>,
+    /// `answered` or `unavailable`.
+    pub outcome: String,
+    /// Wall-clock milliseconds from the report's arrival to the answer's publication.
+    pub latency_ms: f64,
+}
+
+enum Incoming {
+    Report(SituationReport),
+    Truth(GroundTruth),
+    Rejected,
+}
+
+type Key = (u32, u32, u64, u64);
+
+#[derive(Default)]
+struct Waiting {
+    report: Option<(SituationReport, Instant)>,
+    truth: Option<GroundTruth>,
+    since: Option<Instant>,
+}
+
+/// Runs the commander on `session` until `shutdown` is set.
+pub fn run(
+    session: &zenoh::Session,
+    opts: CommanderOptions,
+    shutdown: Shutdown,
+) -> anyhow::Result<CommanderSummary> {
+    let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
+    let oracle = Oracle::new(opts.oracle.clone()).map_err(anyhow::Error::msg)?;
+    let mut log = match &opts.log {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .map_err(|e| anyhow::anyhow!("opening the interaction log {}: {e}", p.display()))?,
+        )),
+        None => None,
+    };
+    let (tx, rx) = mpsc::channel::<Incoming>();
+    let sub = |key: String, truth: bool| {
+        let tx = tx.clone();
+        session
+            .declare_subscriber(key)
+            .callback(move |s| {
+                let b = s.payload().to_bytes();
+                let m = if truth {
+                    bus::decode_json::<GroundTruth>(&b).map(Incoming::Truth)
+                } else {
+                    bus::decode_json::<SituationReport>(&b).map(Incoming::Report)
+                };
+                let _ = tx.send(m.unwrap_or_else(|e| {
+                    tracing::warn!("commander: dropped a message: {e}");
+                    Incoming::Rejected
+                }));
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing: {e}"))
+    };
+    let _subs = [
+        sub(keys.all_reports(), false)?,
+        sub(keys.all_truth(), true)?,
+    ];
+    let status = |state: &str, s: &CommanderSummary| {
+        let st = Status {
+            schema_version: SCHEMA_VERSION,
+            role: Role::Commander,
+            id: 0,
+            state: state.into(),
+            detail: serde_json::to_string(s).unwrap_or_default(),
+        };
+        if let Err(e) = session
+            .put(keys.status(Role::Commander, 0), bus::encode_json(&st))
+            .wait()
+        {
+            tracing::warn!("publishing the commander's status: {e}");
+        }
+    };
+    let mut s = CommanderSummary::default();
+    let mut waiting: HashMap<Key, Waiting> = HashMap::new();
+    let mut last_status = Instant::now() - Duration::from_secs(1);
+    status("running", &s);
+    while !shutdown.is_set() {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(Incoming::Rejected) => s.rejected += 1,
+            Ok(Incoming::Report(r)) => {
+                s.reports += 1;
+                let key = (r.actor_id, r.env, r.episode, r.request);
+                let w = waiting.entry(key).or_default();
+                w.since.get_or_insert_with(Instant::now);
+                w.report = Some((r, Instant::now()));
+            }
+            Ok(Incoming::Truth(t)) => {
+                s.truths += 1;
+                let key = (t.actor_id, t.env, t.episode, t.request);
+                let w = waiting.entry(key).or_default();
+                w.since.get_or_insert_with(Instant::now);
+                w.truth = Some(t);
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        // Answer every report whose truth is in.
+        let ready: Vec<Key> = waiting
+            .iter()
+            .filter(|(_, w)| w.report.is_some() && w.truth.is_some())
+            .map(|(k, _)| *k)
+            .collect();
+        for key in ready {
+            let Some(w) = waiting.remove(&key) else {
+                continue;
+            };
+            let (Some((r, arrived)), Some(t)) = (w.report, w.truth) else {
+                continue;
+            };
+            let (answer, outcome) = match oracle.answer(&r, &t) {
+                Ok(i) => {
+                    if let Err(e) = session
+                        .put(keys.intention(r.actor_id), bus::encode_json(&i))
+                        .wait()
+                    {
+                        tracing::warn!("publishing an answer: {e}");
+                    }
+                    s.answered += 1;
+                    (Some(i), "answered")
+                }
+                Err(NoAnswer::Unavailable) => {
+                    s.unavailable += 1;
+                    (None, "unavailable")
+                }
+                Err(e) => {
+                    tracing::warn!("commander: no answer to a report: {e}");
+                    s.rejected += 1;
+                    continue;
+                }
+            };
+            if let Some(f) = &mut log {
+                let line = LogLine {
+                    wall: std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map_or(0.0, |d| d.as_secs_f64()),
+                    report: r,
+                    answer,
+                    outcome: outcome.into(),
+                    latency_ms: arrived.elapsed().as_secs_f64() * 1e3,
+                };
+                serde_json::to_writer(&mut *f, &line)?;
+                f.write_all(b"\n")?;
+            }
+        }
+        // Give up what waited too long, and the oldest beyond the bound.
+        let before = waiting.len();
+        waiting.retain(|_, w| w.since.is_none_or(|t| t.elapsed() < MATCH_WINDOW));
+        if waiting.len() > MAX_WAITING {
+            let mut by_age: Vec<(Key, Instant)> = waiting
+                .iter()
+                .map(|(k, w)| (*k, w.since.unwrap_or_else(Instant::now)))
+                .collect();
+            by_age.sort_by_key(|(_, t)| *t);
+            for (k, _) in by_age.iter().take(waiting.len() - MAX_WAITING) {
+                waiting.remove(k);
+            }
+        }
+        s.unmatched += (before - waiting.len()) as u64;
+        if last_status.elapsed() >= Duration::from_secs(1) {
+            last_status = Instant::now();
+            status("running", &s);
+            if let Some(f) = &mut log {
+                f.flush()?;
+            }
+        }
+    }
+    if let Some(f) = &mut log {
+        f.flush()?;
+    }
+    status("stopped", &s);
+    Ok(s)
+}
