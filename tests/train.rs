@@ -521,3 +521,152 @@ fn actors_draw_past_snapshots_from_the_learners_pool() {
     assert_eq!(seen.to_vec(), draws, "the log holds the actor's draws");
     w.close().wait().ok();
 }
+
+/// `usg commander` as its own process: reports reach it and answers come back over Zenoh,
+/// a stock subscriber reads both as JSON, the actors' beliefs take the answers in, a killed
+/// commander stalls nothing, and a restarted one picks up.
+#[test]
+fn a_commander_process_answers_and_its_absence_stalls_nothing() {
+    let d = dir("commander");
+    let run = "t-commander";
+    let (port, l, w, sub, keys) = learner_watched(&d, run);
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let log = d.join("interactions.jsonl");
+    let commander = || {
+        spawn(
+            &[
+                "commander",
+                "--run",
+                run,
+                "--connect",
+                &ep,
+                "--log",
+                log.to_str().unwrap(),
+            ]
+            .map(String::from),
+        )
+    };
+    let status = w
+        .declare_subscriber(keys.status(Role::Commander, 0))
+        .wait()
+        .unwrap();
+    let wait_running = |what: &str| {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(30) {
+            if let Ok(Some(s)) = status.recv_timeout(Duration::from_millis(200))
+                && let Ok(st) = bus::decode_json::<bus::Status>(&s.payload().to_bytes())
+                && st.state == "running"
+            {
+                return;
+            }
+        }
+        panic!("{what} never said it was running");
+    };
+    let reports = w.declare_subscriber(keys.all_reports()).wait().unwrap();
+    let answers = w.declare_subscriber(keys.all_intentions()).wait().unwrap();
+    let ask = ["--ask-every", "2", "--oracle-truth"];
+
+    let c = commander();
+    wait_running("the commander");
+    let s = finish(
+        actor_with(&d, run, port, 0, 6, &ask),
+        Duration::from_secs(120),
+        "actor 0",
+    );
+    let n = &s["interaction"];
+    let count = |k: &str| n[k].as_u64().unwrap();
+    // Six 15 s episodes (per copy), a request every 2 s after the last closed, each
+    // answer applying 2 s after its report: at least three a copy-episode.
+    assert!(count("requests") >= 6 * 3, "{s}");
+    assert!(count("applied") > 0 && count("told") > 0, "{s}");
+    assert_eq!(s["rejected_intentions"], 0, "{s}");
+    // The answers' positions (5 m noise, 2 s old) are closer to the truth than what the
+    // group held before them.
+    let before = n["error_before"].as_f64().unwrap() / count("told_known").max(1) as f64;
+    let after = n["error_after"].as_f64().unwrap() / count("told") as f64;
+    assert!(after < 25.0, "{s}");
+    if count("told_known") > 0 {
+        assert!(after < before, "{s}");
+    }
+    // A stock subscriber reads both directions as JSON.
+    let r: bus::SituationReport = bus::decode_json(
+        &reports
+            .recv_timeout(Duration::from_secs(5))
+            .unwrap()
+            .expect("a report")
+            .payload()
+            .to_bytes(),
+    )
+    .unwrap();
+    assert_eq!(r.uavs.len(), 6);
+    let i: bus::Intention = bus::decode_json(
+        &answers
+            .recv_timeout(Duration::from_secs(5))
+            .unwrap()
+            .expect("an answer")
+            .payload()
+            .to_bytes(),
+    )
+    .unwrap();
+    assert_eq!(i.source, bus::Source::Oracle);
+
+    // Killed: the next actor plays its episodes all the same, every request unanswered.
+    let mut c = c;
+    c.kill().unwrap();
+    c.wait().unwrap();
+    let t0 = Instant::now();
+    let s = finish(
+        actor_with(&d, run, port, 1, 4, &ask),
+        Duration::from_secs(120),
+        "actor 1 without a commander",
+    );
+    let n = &s["interaction"];
+    assert!(n["requests"].as_u64().unwrap() > 0, "{s}");
+    assert_eq!(n["answers"], 0, "{s}");
+    assert_eq!(n["unanswered"], n["requests"], "{s}");
+    eprintln!("4 episodes without a commander in {:?}", t0.elapsed());
+
+    // Restarted: it picks up with the next requests.
+    let c = commander();
+    wait_running("the restarted commander");
+    let s = finish(
+        actor_with(&d, run, port, 2, 4, &ask),
+        Duration::from_secs(120),
+        "actor 2",
+    );
+    assert!(s["interaction"]["applied"].as_u64().unwrap() > 0, "{s}");
+    sigterm(&c);
+    let cs = finish(c, Duration::from_secs(30), "commander");
+    assert!(cs["answered"].as_u64().unwrap() > 0, "{cs}");
+    assert_eq!(cs["rejected"], 0, "{cs}");
+    // Every exchange is a line of the log, the report and the answer with it.
+    let lines: Vec<Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(
+        lines.len() as u64 >= cs["answered"].as_u64().unwrap(),
+        "{}",
+        lines.len()
+    );
+    assert!(lines.iter().all(|l| l["report"]["requesters"].is_array()));
+    assert!(lines.iter().any(|l| l["answer"]["orders"].is_array()));
+
+    wait_metrics(&sub, Duration::from_secs(30), "14 episodes", |m| {
+        v(m, "episodes") >= 14.0
+    });
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
+    // The episode log carries the exchanges.
+    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
+    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "ci_requests").unwrap();
+    let asked: f64 = eps
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+        .sum();
+    assert!(asked > 0.0);
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -357,4 +357,49 @@ mod tests {
         assert!(m.iter().all(|m| m.id == 3 && m.values["opponent"] == 2.0));
         assert!(!r.done(), "finished copies start again");
     }
+
+    /// Asking, and sending the oracle its ground truth, change nothing a policy sees: with
+    /// no answer coming back, the recorded observations are those of a copy that never
+    /// asked. The truth goes only into the messages for the commander.
+    #[test]
+    fn ground_truth_reaches_no_policy() {
+        use crate::interaction::{AskRule, InteractionOptions};
+        let mut sc = Scenario::default();
+        sc.episode.steps = 60;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let asking = InteractionOptions {
+            ask: AskRule::Every { seconds: 1.0 },
+            oracle_truth: true,
+            answer_timeout_s: 2.0,
+        };
+        let mut plain = Rollout::new(&sc, 2, 11);
+        let mut asks = Rollout::new(&sc, 2, 11).with_interaction(asking, 0);
+        let (mut a1, mut a2) = (
+            Adder::new(0, us, gs, 1 << 20),
+            Adder::new(0, us, gs, 1 << 20),
+        );
+        let mut sent = 0;
+        while !plain.done() {
+            assert!(plain.step(&uav, &ugv, 0.2, &mut a1).is_empty());
+            for o in asks.step(&uav, &ugv, 0.2, &mut a2) {
+                let t = o.truth.expect("oracle truth with each report");
+                assert_eq!(t.request, o.report.request);
+                sent += 1;
+            }
+        }
+        assert!(sent >= 2 * 2, "{sent} requests");
+        let (b1, b2) = (a1.take((1, 1)), a2.take((1, 1)));
+        assert_eq!(b1, b2, "asking changed what the teams observed or did");
+        let m = asks.finish(0, 0, 0.2, 1);
+        assert!(
+            m.iter()
+                .all(|m| m.values["ci_requests"] >= 2.0 && m.values["ci_answers"] == 0.0)
+        );
+        assert!(
+            m.iter()
+                .all(|m| m.values["ci_unanswered"] == m.values["ci_requests"])
+        );
+    }
 }

@@ -77,6 +77,33 @@ struct Waiting {
     since: Option<Instant>,
 }
 
+/// Opens the interaction log for appending. A last line left without its end (a writer
+/// killed mid-line by an older build, a full disk) is closed first, so that the lines
+/// appended now stay whole.
+pub fn open_log(p: &std::path::Path) -> anyhow::Result<std::fs::File> {
+    use std::io::{Read, Seek, SeekFrom};
+    let what = || format!("opening the interaction log {}", p.display());
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .read(true)
+        .append(true)
+        .open(p)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", what()))?;
+    let len = f
+        .metadata()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", what()))?
+        .len();
+    if len > 0 {
+        let mut last = [0u8; 1];
+        f.seek(SeekFrom::Start(len - 1))?;
+        f.read_exact(&mut last)?;
+        if last[0] != b'\n' {
+            f.write_all(b"\n")?;
+        }
+    }
+    Ok(f)
+}
+
 /// Runs the commander on `session` until `shutdown` is set.
 pub fn run(
     session: &zenoh::Session,
@@ -86,13 +113,7 @@ pub fn run(
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
     let oracle = Oracle::new(opts.oracle.clone()).map_err(anyhow::Error::msg)?;
     let mut log = match &opts.log {
-        Some(p) => Some(std::io::BufWriter::new(
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(p)
-                .map_err(|e| anyhow::anyhow!("opening the interaction log {}: {e}", p.display()))?,
-        )),
+        Some(p) => Some(open_log(p)?),
         None => None,
     };
     let (tx, rx) = mpsc::channel::<Incoming>();
@@ -202,8 +223,10 @@ pub fn run(
                     outcome: outcome.into(),
                     latency_ms: arrived.elapsed().as_secs_f64() * 1e3,
                 };
-                serde_json::to_writer(&mut *f, &line)?;
-                f.write_all(b"\n")?;
+                // One whole line per write: a commander killed mid-run leaves no torn line.
+                let mut bytes = serde_json::to_vec(&line)?;
+                bytes.push(b'\n');
+                f.write_all(&bytes)?;
             }
         }
         // Give up what waited too long, and the oldest beyond the bound.
@@ -223,13 +246,7 @@ pub fn run(
         if last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
             status("running", &s);
-            if let Some(f) = &mut log {
-                f.flush()?;
-            }
         }
-    }
-    if let Some(f) = &mut log {
-        f.flush()?;
     }
     status("stopped", &s);
     Ok(s)

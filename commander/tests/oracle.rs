@@ -285,3 +285,25 @@ fn truth_of_another_report_is_not_answered_from() {
     let g = truth(&w, ID, 2);
     assert!(matches!(oracle.answer(&r, &g), Err(NoAnswer::Mismatch(..))));
 }
+
+#[test]
+fn the_interaction_log_closes_a_torn_last_line_before_appending() {
+    use std::io::Write;
+    let p = std::env::temp_dir().join(format!("usg-log-test-{}.jsonl", std::process::id()));
+    std::fs::write(&p, "{\"a\":1}\n{\"torn").unwrap();
+    let mut f = usg_commander::service::open_log(&p).unwrap();
+    f.write_all(b"{\"b\":2}\n").unwrap();
+    drop(f);
+    let text = std::fs::read_to_string(&p).unwrap();
+    assert_eq!(text, "{\"a\":1}\n{\"torn\n{\"b\":2}\n");
+    // A whole file is appended to as it is.
+    let mut f = usg_commander::service::open_log(&p).unwrap();
+    f.write_all(b"{\"c\":3}\n").unwrap();
+    drop(f);
+    assert!(
+        std::fs::read_to_string(&p)
+            .unwrap()
+            .ends_with("{\"b\":2}\n{\"c\":3}\n")
+    );
+    let _ = std::fs::remove_file(&p);
+}
