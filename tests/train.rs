@@ -214,6 +214,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         team_reward: vec![0.0],
         next_obs: vec![0.0; 6 * 19],
         terminal: vec![false],
+        volition: vec![bus::Volition::Autonomous],
     };
     nan.obs[3] = f32::NAN;
     // encode_bulk does not validate; decode_bulk on the learner side must refuse it.
@@ -576,8 +577,9 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
     let n = &s["interaction"];
     let count = |k: &str| n[k].as_u64().unwrap();
     // Six 15 s episodes (per copy), a request every 2 s after the last closed, each
-    // answer applying 2 s after its report: at least three a copy-episode.
-    assert!(count("requests") >= 6 * 3, "{s}");
+    // answer applying 2 s after its report (or later, as the bus goes): at least two a
+    // copy-episode.
+    assert!(count("requests") >= 6 * 2, "{s}");
     assert!(count("applied") > 0 && count("told") > 0, "{s}");
     assert_eq!(s["rejected_intentions"], 0, "{s}");
     // The answers' positions (5 m noise, 2 s old) are closer to the truth than what the

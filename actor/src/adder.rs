@@ -3,7 +3,7 @@
 //! to send (every copy playing a scripted or frozen opponent) leaves no gap that the
 //! learner would count as lost.
 
-use usg_bus_schema::{Team, TransitionBatch};
+use usg_bus_schema::{Team, TransitionBatch, Volition};
 
 /// Transitions of one team waiting to be published.
 pub struct Buffer {
@@ -30,14 +30,24 @@ impl Buffer {
                 team_reward: Vec::new(),
                 next_obs: Vec::new(),
                 terminal: Vec::new(),
+                volition: Vec::new(),
             },
             steps: 0,
         }
     }
 
     /// One step of every agent of the team: `obs`, `next_obs` are `n × obs_dim`, `act` is
-    /// `n × act_dim`, `reward` one per agent, `team` the team's reward.
-    pub fn push(&mut self, obs: &[f32], act: &[f32], reward: &[f32], team: f32, next_obs: &[f32]) {
+    /// `n × act_dim`, `reward` one per agent, `team` the team's reward, `volition` whether
+    /// it acted under a commander's intention.
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        act: &[f32],
+        reward: &[f32],
+        team: f32,
+        next_obs: &[f32],
+        volition: Volition,
+    ) {
         let b = &mut self.batch;
         b.obs.extend_from_slice(obs);
         b.act.extend_from_slice(act);
@@ -46,6 +56,7 @@ impl Buffer {
         b.next_obs.extend_from_slice(next_obs);
         // Episodes end only at the time limit: never terminal.
         b.terminal.push(false);
+        b.volition.push(volition);
         self.steps += 1;
     }
 
@@ -127,10 +138,23 @@ mod tests {
         let mut a = Adder::new(3, (2, 2, 1), (1, 3, 2), 4);
         for t in 0..6 {
             let x = t as f32;
-            a.uav
-                .push(&[x; 4], &[0.5; 2], &[1.0, 2.0], 3.0, &[x + 1.0; 4]);
+            a.uav.push(
+                &[x; 4],
+                &[0.5; 2],
+                &[1.0, 2.0],
+                3.0,
+                &[x + 1.0; 4],
+                Volition::Autonomous,
+            );
             if t % 2 == 0 {
-                a.ugv.push(&[x; 3], &[0.1; 2], &[-1.0], -1.0, &[x; 3]);
+                a.ugv.push(
+                    &[x; 3],
+                    &[0.1; 2],
+                    &[-1.0],
+                    -1.0,
+                    &[x; 3],
+                    Volition::Autonomous,
+                );
             }
             if a.due() {
                 let b = a.take((7, 8));
@@ -159,14 +183,33 @@ mod tests {
         assert!(a.is_empty());
         // A flush with no UGV steps (their copies played a scripted or frozen opponent)
         // sends no UGV batch and leaves the UGVs' numbering without a gap.
-        a.uav
-            .push(&[0.0; 4], &[0.5; 2], &[1.0, 2.0], 3.0, &[0.0; 4]);
+        a.uav.push(
+            &[0.0; 4],
+            &[0.5; 2],
+            &[1.0, 2.0],
+            3.0,
+            &[0.0; 4],
+            Volition::Autonomous,
+        );
         let b = a.take((10, 10));
         assert_eq!(b.len(), 1);
         assert_eq!((b[0].team, b[0].seq), (Team::Uav, 2));
-        a.uav
-            .push(&[0.0; 4], &[0.5; 2], &[1.0, 2.0], 3.0, &[0.0; 4]);
-        a.ugv.push(&[0.0; 3], &[0.1; 2], &[-1.0], -1.0, &[0.0; 3]);
+        a.uav.push(
+            &[0.0; 4],
+            &[0.5; 2],
+            &[1.0, 2.0],
+            3.0,
+            &[0.0; 4],
+            Volition::Autonomous,
+        );
+        a.ugv.push(
+            &[0.0; 3],
+            &[0.1; 2],
+            &[-1.0],
+            -1.0,
+            &[0.0; 3],
+            Volition::Autonomous,
+        );
         let b = a.take((11, 11));
         assert_eq!((b[0].seq, b[1].team, b[1].seq), (3, Team::Ugv, 2));
     }

@@ -257,8 +257,12 @@ impl Interaction {
                 c.episode.unanswered += 1;
                 self.total.unanswered += 1;
             }
-            if c.intention.as_ref().is_some_and(|i| now > i.valid_until) {
+            if c.intention
+                .as_ref()
+                .is_some_and(|i| now > i.valid_until + 1e-9)
+            {
                 c.intention = None;
+                w.set_orders(&[]);
             }
         }
     }

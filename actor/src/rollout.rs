@@ -8,7 +8,7 @@ use crate::episode_metrics;
 use crate::interaction::{Interaction, InteractionOptions, Outgoing};
 use crate::opponents::{self, Draw, OpponentMix};
 use std::sync::Arc;
-use usg_bus_schema::Intention;
+use usg_bus_schema::{Intention, Volition};
 use usg_bus_schema::{Metrics, Team};
 use usg_policy::TeamPolicy;
 use usg_sim::policy::{EvaderParams, ScriptedEvader, UgvPolicy};
@@ -195,12 +195,21 @@ impl Rollout {
             let member = w.member_reward();
             let ugv_r = w.ugv_reward();
             if self.opponents[k].live(Team::Uav) {
+                // The intention in force when the step was taken (the one applied before it).
+                let volition = self
+                    .interaction
+                    .intention(k)
+                    .map_or(Volition::Autonomous, |i| Volition::Commanded {
+                        source: i.source,
+                        request: i.request,
+                    });
                 adder.uav.push(
                     &self.uav_obs[k * nu * ou..(k + 1) * nu * ou],
                     &self.uav_act[k * ua_n..(k + 1) * ua_n],
                     member,
                     info.team_reward,
                     w.uav_obs(),
+                    volition,
                 );
             }
             let ugv_mean = ugv_r.iter().sum::<f32>() / ng.max(1) as f32;
@@ -211,6 +220,7 @@ impl Rollout {
                     ugv_r,
                     ugv_mean,
                     w.ugv_obs(),
+                    Volition::Autonomous,
                 );
             }
             let e = &mut self.stats[k];
@@ -400,6 +410,67 @@ mod tests {
         assert!(
             m.iter()
                 .all(|m| m.values["ci_unanswered"] == m.values["ci_requests"])
+        );
+    }
+
+    /// Answers from an oracle fold into the copies and tag the steps taken under them.
+    #[test]
+    fn steps_under_an_intention_carry_its_tag() {
+        use crate::interaction::{AskRule, InteractionOptions};
+        use usg_commander::{Oracle, OracleConfig};
+        let mut sc = Scenario::default();
+        sc.episode.steps = 300;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let opts = InteractionOptions {
+            ask: AskRule::Every { seconds: 3.0 },
+            oracle_truth: true,
+            answer_timeout_s: 5.0,
+        };
+        let oracle = Oracle::new(OracleConfig {
+            hold_s: 5.0,
+            ..OracleConfig::default()
+        })
+        .unwrap();
+        let mut r = Rollout::new(&sc, 2, 5).with_interaction(opts, 4);
+        let mut adder = Adder::new(4, us, gs, 1 << 20);
+        let mut ordered_steps = 0;
+        while !r.done() {
+            for o in r.step(&uav, &ugv, 0.1, &mut adder) {
+                r.deliver(oracle.answer(&o.report, &o.truth.unwrap()).unwrap());
+            }
+            ordered_steps += r
+                .env
+                .worlds()
+                .iter()
+                .filter(|w| w.orders()[0].is_some())
+                .count();
+        }
+        let b = adder.take((1, 1)).remove(0);
+        assert_eq!(b.team, Team::Uav);
+        // Nothing is under an intention before the first answer applies (2 s in).
+        assert!(
+            b.volition[..2 * 20]
+                .iter()
+                .all(|v| *v == Volition::Autonomous)
+        );
+        let commanded = b.commanded_steps();
+        assert!(
+            commanded > 0 && commanded < b.steps as usize,
+            "{commanded} of {}",
+            b.steps
+        );
+        assert!(b.volition.iter().all(|v| match v {
+            Volition::Autonomous => true,
+            Volition::Commanded { source, .. } => *source == usg_bus_schema::Source::Oracle,
+        }));
+        // The orders are in force exactly while the steps are tagged.
+        assert_eq!(ordered_steps, commanded);
+        let m = r.finish(4, 0, 0.1, 1);
+        assert!(
+            m.iter()
+                .all(|m| m.values["ci_applied"] >= 1.0 && m.values["ci_told"] >= 1.0)
         );
     }
 }

@@ -210,6 +210,8 @@ impl Keys {
 /// * `team_reward`: `[steps]` (UAVs: the whole reward; UGVs: their mean)
 /// * `terminal`: `[steps]` (true only where an episode ended by something other than the
 ///   time limit, so the critic does not bootstrap past it)
+/// * `volition`: `[steps]` (whether the team acted on its own or under a commander's
+///   intention: the tag the volition share buffer pool sorts by)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransitionBatch {
     pub team: Team,
@@ -233,9 +235,28 @@ pub struct TransitionBatch {
     #[serde(with = "f32_le")]
     pub next_obs: Vec<f32>,
     pub terminal: Vec<bool>,
+    pub volition: Vec<Volition>,
+}
+
+/// Where one step's actions came from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Volition {
+    /// The team acted on its own.
+    #[default]
+    Autonomous,
+    /// Under the combat intention that answered `request` of the batch's actor.
+    Commanded { source: Source, request: u64 },
 }
 
 impl TransitionBatch {
+    /// Steps taken under a commander's intention.
+    pub fn commanded_steps(&self) -> usize {
+        self.volition
+            .iter()
+            .filter(|v| **v != Volition::Autonomous)
+            .count()
+    }
+
     /// Checks that every array has the length its shape says and holds only finite values.
     pub fn validate(&self) -> Result<(), DecodeError> {
         let (s, n) = (self.steps as usize, self.n_agents as usize);
@@ -247,6 +268,7 @@ impl TransitionBatch {
             ("reward", self.reward.len(), s * n),
             ("team_reward", self.team_reward.len(), s),
             ("terminal", self.terminal.len(), s),
+            ("volition", self.volition.len(), s),
         ];
         for (name, got, expect) in want {
             if got != expect {

@@ -25,6 +25,7 @@ fn batch(steps: u32) -> TransitionBatch {
         team_reward: len(s),
         next_obs: len(s * 6 * 15),
         terminal: vec![false; s],
+        volition: vec![Volition::Autonomous; s],
     }
 }
 

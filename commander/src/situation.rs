@@ -7,7 +7,7 @@ use usg_bus_schema::{
     TrueUgv, UavPose, UgvBelief,
 };
 use usg_sim::World;
-use usg_sim::world::V2;
+use usg_sim::world::{Order as SimOrder, V2};
 
 /// Which simulator copy a message belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -121,9 +121,11 @@ pub struct Applied {
     pub error: Vec<(u16, Option<f64>, f64)>,
 }
 
-/// Checks an answer against the copy (its episode, its time window, its indices) and folds
-/// its supplements into the group's intel ([`World::tell`]). The orders are the caller's to
-/// keep while the intention holds. Nothing is changed when it is refused.
+/// Checks an answer against the copy (its episode, its time window, its indices), folds its
+/// supplements into the group's intel ([`World::tell`]) and sets its orders
+/// ([`World::set_orders`]; a UAV it gives no order is autonomous). The caller lifts the
+/// orders when the intention's time is up (`world.set_orders(&[])`). Nothing is changed
+/// when it is refused.
 pub fn apply(world: &mut World, i: &Intention) -> Result<Applied, NotApplied> {
     if i.episode != world.seed() {
         return Err(NotApplied::OtherEpisode {
@@ -160,6 +162,14 @@ pub fn apply(world: &mut World, i: &Intention) -> Result<Applied, NotApplied> {
             out.error.push((s.ugv, before, (pos - truth).norm()));
         }
     }
+    let mut orders = vec![None; world.uavs().len()];
+    for o in &i.orders {
+        orders[o.uav as usize] = Some(match o.order {
+            Order::Track { ugv } => SimOrder::Track(ugv as usize),
+            Order::Search { rect } => SimOrder::Search(rect),
+        });
+    }
+    world.set_orders(&orders);
     Ok(out)
 }
 

@@ -307,3 +307,44 @@ fn the_interaction_log_closes_a_torn_last_line_before_appending() {
     );
     let _ = std::fs::remove_file(&p);
 }
+
+/// Under a search order a UAV's approach reward follows its distance to the area: flying
+/// straight at it pays what flying straight away from it costs.
+#[test]
+fn a_search_order_pays_for_closing_on_its_area() {
+    use usg_sim::world::Order;
+    let w = undetected_world();
+    let (aw, ah) = (w.scenario().arena.width, w.scenario().arena.height);
+    let i = (0..6)
+        .find(|&i| {
+            let p = w.uavs()[i].pos;
+            p.x > 20.0 && p.y > 20.0 && p.x < aw - 20.0 && p.y < ah - 20.0
+        })
+        .expect("a UAV away from the walls");
+    let u = w.uavs()[i];
+    let dir = V2::new(u.heading.cos(), u.heading.sin());
+    let square = |c: V2| Order::Search([c.x - 0.5, c.y - 0.5, c.x + 0.5, c.y + 0.5]);
+    let member = |o: Order| {
+        let mut w = w.clone();
+        let mut orders = vec![None; 6];
+        orders[i] = Some(o);
+        w.set_orders(&orders);
+        assert_eq!(w.orders()[i], Some(o));
+        w.step(&[0.0; 6], &[0.0; 4]);
+        w.member_reward()[i] as f64
+    };
+    let ahead = member(square(u.pos + dir * 40.0));
+    let behind = member(square(u.pos - dir * 40.0));
+    let coef = w.scenario().reward.member_approach;
+    assert!(
+        ((ahead - behind) - 2.0 * coef).abs() < 0.05 * coef,
+        "ahead {ahead}, behind {behind}, coefficient {coef}"
+    );
+    // A malformed order counts as none.
+    let mut w2 = w.clone();
+    w2.set_orders(&[
+        Some(Order::Track(5)),
+        Some(Order::Search([1.0, 0.0, 0.0, 1.0])),
+    ]);
+    assert_eq!(&w2.orders()[..2], &[None, None]);
+}

@@ -24,6 +24,10 @@ pub struct Inlet {
     rejected: AtomicU64,
     rejected_metrics: AtomicU64,
     lost_batches: AtomicU64,
+    /// UAV steps queued since the last [`take_volition`](Inlet::take_volition): all, and
+    /// those taken under a commander's intention.
+    uav_steps: AtomicU64,
+    commanded_steps: AtomicU64,
     /// The last sequence number seen from each actor and team.
     last_seq: Mutex<HashMap<(u32, Team), u64>>,
     episodes: Mutex<Vec<Metrics>>,
@@ -42,6 +46,8 @@ impl Inlet {
             rejected: AtomicU64::new(0),
             rejected_metrics: AtomicU64::new(0),
             lost_batches: AtomicU64::new(0),
+            uav_steps: AtomicU64::new(0),
+            commanded_steps: AtomicU64::new(0),
             last_seq: Mutex::new(HashMap::new()),
             episodes: Mutex::new(Vec::new()),
         };
@@ -66,7 +72,12 @@ impl Inlet {
                     *last = (*last).max(b.seq);
                 }
                 self.queued.fetch_add(1, Ordering::Relaxed);
+                let commanded = b.commanded_steps() as u64;
                 match self.tx.try_send(b) {
+                    Ok(()) if team == Team::Uav => {
+                        self.uav_steps.fetch_add(steps, Ordering::Relaxed);
+                        self.commanded_steps.fetch_add(commanded, Ordering::Relaxed);
+                    }
                     Ok(()) => {}
                     Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                         self.queued.fetch_sub(1, Ordering::Relaxed);
@@ -127,6 +138,15 @@ impl Inlet {
         std::mem::take(&mut *self.episodes.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
+    /// UAV steps queued since the last call, and how many of them were taken under a
+    /// commander's intention (the provenance TensorBoard shows as `volition/*`).
+    pub fn take_volition(&self) -> (u64, u64) {
+        (
+            self.uav_steps.swap(0, Ordering::Relaxed),
+            self.commanded_steps.swap(0, Ordering::Relaxed),
+        )
+    }
+
     /// Adds what the counters gained since the last call to `c`.
     pub fn sync(&self, c: &mut Counters) {
         let take = |a: &AtomicU64| a.swap(0, Ordering::Relaxed);
@@ -160,6 +180,7 @@ mod tests {
             team_reward: vec![2.0; s],
             next_obs: vec![0.5; s * n * o],
             terminal: vec![false; s],
+            volition: vec![bus::Volition::Autonomous; s],
         }
     }
 
@@ -196,6 +217,29 @@ mod tests {
         // Synced counters start again from zero.
         inlet.sync(&mut c);
         assert_eq!(c.rejected, 3);
+    }
+
+    #[test]
+    fn counts_the_uav_steps_taken_under_an_intention() {
+        let (inlet, _rx) = Inlet::new(8);
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        let mut b = batch(Team::Uav, 0, 4);
+        b.volition[1] = bus::Volition::Commanded {
+            source: bus::Source::Oracle,
+            request: 3,
+        };
+        b.volition[2] = b.volition[1];
+        inlet.on_transitions(Team::Uav, &enc(b));
+        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 4)));
+        assert_eq!(inlet.take_volition(), (4, 2));
+        assert_eq!(inlet.take_volition(), (0, 0));
+        // A tag per step, or the batch is refused.
+        let mut bad = batch(Team::Uav, 1, 4);
+        bad.volition.pop();
+        inlet.on_transitions(Team::Uav, &enc(bad));
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!(c.rejected, 1);
     }
 
     #[test]

@@ -526,6 +526,8 @@ struct Service<'a> {
     last_bus_metrics: Instant,
     last_tb_bus: Instant,
     published_fill: f64,
+    /// UAV steps taken under a commander's intention, since this process started.
+    commanded_steps: u64,
 }
 
 impl<'a> Service<'a> {
@@ -568,6 +570,7 @@ impl<'a> Service<'a> {
             last_bus_metrics: long_ago,
             last_tb_bus: long_ago,
             published_fill: 0.0,
+            commanded_steps: 0,
         })
     }
 
@@ -719,6 +722,14 @@ impl<'a> Service<'a> {
                 .zip(self.log.draws)
             {
                 self.tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
+            }
+            let (steps, commanded) = self.inlet.take_volition();
+            self.commanded_steps += commanded;
+            self.tb
+                .scalar("volition/commanded_steps", u, self.commanded_steps as f32)?;
+            if steps > 0 {
+                let f = commanded as f32 / steps as f32;
+                self.tb.scalar("volition/commanded_fraction", u, f)?;
             }
             self.out.pools(&self.l);
         }

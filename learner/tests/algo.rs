@@ -1,5 +1,5 @@
 use burn::tensor::Device;
-use usg_bus_schema::{Team, TransitionBatch};
+use usg_bus_schema::{Team, TransitionBatch, Volition};
 use usg_learner::maddpg::{CriticInput, CriticReward, Hyper, Minibatch, TeamLearner, TeamSpec};
 use usg_learner::replay::Replay;
 use usg_policy::TeamPolicy;
@@ -25,6 +25,7 @@ fn one_step_batch(n: usize, targets: &[f32], rng: &mut Rng, steps: usize) -> Tra
         team_reward: vec![],
         next_obs: vec![],
         terminal: vec![],
+        volition: vec![],
     };
     for _ in 0..steps {
         let mut team = 0.0;
@@ -41,6 +42,7 @@ fn one_step_batch(n: usize, targets: &[f32], rng: &mut Rng, steps: usize) -> Tra
         }
         b.team_reward.push(team);
         b.terminal.push(false);
+        b.volition.push(Volition::Autonomous);
     }
     b
 }
@@ -202,6 +204,7 @@ fn insertion_across_the_ring_end_keeps_every_step() {
             team_reward: v.clone(),
             next_obs: v.clone(),
             terminal: vec![false; steps],
+            volition: vec![Volition::Autonomous; steps],
         };
         pool.insert(&b).unwrap();
         t += steps;
@@ -301,6 +304,7 @@ fn chain_batch(rng: &mut Rng, steps: usize, ends: bool) -> TransitionBatch {
         team_reward: vec![],
         next_obs: vec![],
         terminal: vec![],
+        volition: vec![],
     };
     for t in 0..steps {
         let k = t % 4;
@@ -310,6 +314,7 @@ fn chain_batch(rng: &mut Rng, steps: usize, ends: bool) -> TransitionBatch {
         b.reward.push((k + 1) as f32);
         b.team_reward.push(0.0);
         b.terminal.push(ends && k == 3);
+        b.volition.push(Volition::Autonomous);
     }
     b
 }

@@ -63,6 +63,25 @@ pub struct Intel {
     pub last_vel: V2,
 }
 
+/// A commander's order to one UAV, while its intention holds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Order {
+    /// Close on UGV j: the member's approach reward measures the distance to the group's
+    /// belief of j instead of to the nearest known UGV.
+    Track(usize),
+    /// Search `[x_min, y_min, x_max, y_max]`, metres: the approach reward measures the
+    /// distance to that rectangle (0 inside it), so getting there pays and, once inside,
+    /// the detection and lock terms do the rest.
+    Search([f64; 4]),
+}
+
+/// What a member's approach reward measures its distance to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Target {
+    Ugv(usize),
+    Rect([f64; 4]),
+}
+
 /// The result of one [`World::step`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepInfo {
@@ -152,8 +171,11 @@ pub struct World {
     uav_nearest: Vec<Option<(usize, f64)>>,
     /// UAV pairs closer than the separation at this step.
     uav_pairs_now: u64,
-    /// Shaping memory: per UAV, (UGV index, distance to its last-known position).
-    member_track: Vec<Option<(usize, f64)>>,
+    /// Shaping memory: per UAV, what its approach reward measures from and the distance
+    /// to it (the last-known position of the nearest known UGV, or its order's target).
+    member_track: Vec<Option<(Target, f64)>>,
+    /// Per UAV, the commander's order in force, if any.
+    orders: Vec<Option<Order>>,
     /// Shaping memory: per UGV, (UAV index, distance).
     ugv_track: Vec<Option<(usize, f64)>>,
     all_locked_prev: bool,
@@ -313,6 +335,7 @@ impl World {
             uav_nearest: vec![None; nu],
             uav_pairs_now: 0,
             member_track: vec![None; nu],
+            orders: vec![None; nu],
             ugv_track: vec![None; ng],
             all_locked_prev: false,
             locked_fraction_prev: 0.0,
@@ -373,6 +396,7 @@ impl World {
         self.uav_wall.fill(false);
         self.ugv_wall.fill(false);
         self.member_track.fill(None);
+        self.orders.fill(None);
         self.ugv_track.fill(None);
         self.all_locked_prev = false;
         self.last_event_step = None;
@@ -559,9 +583,36 @@ impl World {
             .min_by(|a, b| a.1.total_cmp(&b.1))
     }
 
+    /// What UAV i's approach reward measures to, with the distance: its order's target
+    /// where it has one (a Track order of a UGV never seen falls back), else the nearest
+    /// known UGV.
+    fn member_target(&self, i: usize) -> Option<(Target, f64)> {
+        match self.orders[i] {
+            Some(Order::Track(j)) if self.intel[j].last_seen_step.is_some() => {
+                Some((Target::Ugv(j), self.target_distance(i, Target::Ugv(j))))
+            }
+            Some(Order::Search(r)) => {
+                Some((Target::Rect(r), self.target_distance(i, Target::Rect(r))))
+            }
+            _ => self.nearest_known_ugv(i).map(|(j, d)| (Target::Ugv(j), d)),
+        }
+    }
+
+    fn target_distance(&self, i: usize, t: Target) -> f64 {
+        let p = self.uavs[i].pos;
+        match t {
+            Target::Ugv(j) => (self.intel[j].last_pos - p).norm(),
+            Target::Rect([x0, y0, x1, y1]) => {
+                let dx = (x0 - p.x).max(0.0).max(p.x - x1);
+                let dy = (y0 - p.y).max(0.0).max(p.y - y1);
+                (dx * dx + dy * dy).sqrt()
+            }
+        }
+    }
+
     fn init_tracks(&mut self) {
         for i in 0..self.uavs.len() {
-            self.member_track[i] = self.nearest_known_ugv(i);
+            self.member_track[i] = self.member_target(i);
         }
         for j in 0..self.ugvs.len() {
             self.ugv_track[j] = self.nearest_sensed_uav(j);
@@ -608,9 +659,10 @@ impl World {
         for i in 0..nu {
             let mut m = 0.0;
             let locking = self.member_locking(i);
+            let track =
+                self.member_track[i].map(|(t, d_prev)| (d_prev, self.target_distance(i, t)));
             let terms = &mut self.counters.terms;
-            if let Some((j, d_prev)) = self.member_track[i] {
-                let d_now = (self.intel[j].last_pos - self.uavs[i].pos).norm();
+            if let Some((d_prev, d_now)) = track {
                 let x = r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0);
                 m += x;
                 terms.member_approach += x * per_uav;
@@ -898,10 +950,33 @@ impl World {
         it.last_pos = pos;
         it.last_vel = vel.unwrap_or_else(V2::zeros);
         for i in 0..self.uavs.len() {
-            self.member_track[i] = self.nearest_known_ugv(i);
+            self.member_track[i] = self.member_target(i);
         }
         self.observe();
         true
+    }
+
+    /// Sets the commander's orders, one per UAV (`None`: autonomous), until the next call
+    /// or the episode's end. An order naming a UGV the world lacks, or a rectangle that is
+    /// not finite and ordered, counts as none. Only the member approach reward changes:
+    /// it measures from the order's target from the next step on (the change itself pays
+    /// nothing). The observations do not show the orders.
+    pub fn set_orders(&mut self, orders: &[Option<Order>]) {
+        let ng = self.ugvs.len();
+        for i in 0..self.uavs.len() {
+            self.orders[i] = orders.get(i).copied().flatten().filter(|o| match *o {
+                Order::Track(j) => j < ng,
+                Order::Search([x0, y0, x1, y1]) => {
+                    [x0, y0, x1, y1].iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1
+                }
+            });
+            self.member_track[i] = self.member_target(i);
+        }
+    }
+
+    /// The commander's orders in force, per UAV.
+    pub fn orders(&self) -> &[Option<Order>] {
+        &self.orders
     }
 
     /// Test hook: moves the vehicles by hand and recomputes sensing and observations. The

@@ -582,6 +582,7 @@ fn sample_batch(steps: u32, seq: u64) -> usg_bus_schema::TransitionBatch {
         team_reward: v(s),
         next_obs: v(s * 90),
         terminal: vec![false; s],
+        volition: vec![usg_bus_schema::Volition::Autonomous; s],
     }
 }
 
