@@ -9,9 +9,12 @@
 
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use usg_bus_schema::{GroundTruth, Intention, Requester, SituationReport};
+use usg_bus_schema::{CI_FEATURES, CiRecord, GroundTruth, Intention, Requester, SituationReport};
 use usg_commander::{CopyId, NotApplied, apply, report, truth};
+use usg_policy::CiPolicy;
 use usg_sim::World;
+use usg_sim::rng::Rng;
+use usg_sim::world::{OBS_DISTANCE_SCALE, OBS_MEMORY_S};
 
 /// When a copy's group asks its commander.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -22,6 +25,12 @@ pub enum AskRule {
     /// On a fixed schedule: every this many simulated seconds, once the last request is
     /// closed, with every UAV as a requester of intensity 1.
     Every { seconds: f64 },
+    /// As the interaction strategy μ_CI says (the learner's, over the bus): every this many
+    /// simulated seconds, while no request is open and no intention holds, each UAV whose
+    /// value of asking exceeds the request cost asks; where none does, all ask with the
+    /// rule's exploration probability. Until μ_CI's first weights arrive
+    /// ([`Interaction::set_policy`]) every decision asks, with every UAV.
+    Learned { every_s: f64 },
 }
 
 /// How an actor talks to its commander.
@@ -49,7 +58,7 @@ impl Default for InteractionOptions {
 
 impl InteractionOptions {
     pub fn validate(&self) -> Result<(), String> {
-        if let AskRule::Every { seconds } = self.ask
+        if let AskRule::Every { seconds } | AskRule::Learned { every_s: seconds } = self.ask
             && !(seconds.is_finite() && seconds > 0.0)
         {
             return Err(format!(
@@ -146,6 +155,12 @@ struct CopyState {
     closed_at: Option<f64>,
     /// The combat intention in force, until its `valid_until`.
     intention: Option<Intention>,
+    /// When the last answer applied, simulated seconds.
+    answered_at: Option<f64>,
+    /// The record for D_CI of the open request (or of its answer waiting to apply).
+    asking: Option<CiRecord>,
+    /// The record of the intention in force, whose window it sums.
+    record: Option<CiRecord>,
     episode: InteractionCounts,
 }
 
@@ -159,6 +174,11 @@ pub struct Interaction {
     inbox: VecDeque<Intention>,
     /// Over the actor's life.
     pub total: InteractionCounts,
+    /// μ_CI, for [`AskRule::Learned`].
+    policy: Option<CiPolicy>,
+    rng: Rng,
+    /// Finished records, for the learner's D_CI.
+    finished: Vec<CiRecord>,
 }
 
 /// What to publish for one request.
@@ -176,7 +196,25 @@ impl Interaction {
             copies: (0..copies).map(|_| CopyState::default()).collect(),
             inbox: VecDeque::new(),
             total: InteractionCounts::default(),
+            policy: None,
+            rng: Rng::new(actor_id as u64, 0xa5c),
+            finished: Vec::new(),
         }
+    }
+
+    /// The newest μ_CI from the learner, for [`AskRule::Learned`].
+    pub fn set_policy(&mut self, p: CiPolicy) {
+        self.policy = Some(p);
+    }
+
+    /// The version of μ_CI in use, if any.
+    pub fn policy_version(&self) -> Option<u64> {
+        self.policy.as_ref().map(|p| p.version)
+    }
+
+    /// The records finished since the last call, for the learner.
+    pub fn take_records(&mut self) -> Vec<CiRecord> {
+        std::mem::take(&mut self.finished)
     }
 
     /// Whether the copies ever ask.
@@ -228,16 +266,31 @@ impl Interaction {
                             latency_s: now - asked,
                             ..Default::default()
                         };
+                        let sc = w.scenario();
+                        let half_diagonal =
+                            0.5 * (sc.arena.width.powi(2) + sc.arena.height.powi(2)).sqrt();
+                        let mut gain = 0.0;
                         for (_, before, after) in &a.error {
                             if let Some(b) = before {
                                 n.error_before += b;
                                 n.told_known += 1;
                             }
                             n.error_after += after;
+                            gain += before.unwrap_or(half_diagonal) - after;
                         }
                         c.episode.add(&n);
                         self.total.add(&n);
                         c.closed_at = Some(now);
+                        c.answered_at = Some(now);
+                        // A new intention ends the window of the one it replaces.
+                        if let Some(r) = c.record.take() {
+                            self.finished.push(r);
+                        }
+                        c.record = c.asking.take().map(|mut r| {
+                            r.answered = true;
+                            r.info_gain_m = gain;
+                            r
+                        });
                         c.intention = Some(i);
                     }
                     Err(NotApplied::NotYet { .. }) => c.held = Some((i, asked)),
@@ -246,6 +299,9 @@ impl Interaction {
                         c.episode.dropped += 1;
                         self.total.dropped += 1;
                         c.closed_at = Some(now);
+                        if let Some(r) = c.asking.take() {
+                            self.finished.push(r);
+                        }
                     }
                 }
             }
@@ -256,6 +312,9 @@ impl Interaction {
                 c.closed_at = Some(now);
                 c.episode.unanswered += 1;
                 self.total.unanswered += 1;
+                if let Some(r) = c.asking.take() {
+                    self.finished.push(r);
+                }
             }
             if c.intention
                 .as_ref()
@@ -263,6 +322,9 @@ impl Interaction {
             {
                 c.intention = None;
                 w.set_orders(&[]);
+                if let Some(r) = c.record.take() {
+                    self.finished.push(r);
+                }
             }
         }
     }
@@ -274,37 +336,93 @@ impl Interaction {
         }
     }
 
-    /// After a step: the requests the copies make now, with what to publish.
-    pub fn after_step(&mut self, worlds: &[World]) -> Vec<Outgoing> {
-        let AskRule::Every { seconds } = self.opts.ask else {
-            return Vec::new();
+    /// After a step (`team_reward`: each copy's team reward of it): the window rewards of
+    /// the intentions in force, and the requests the copies make now, with what to publish.
+    pub fn after_step(&mut self, worlds: &[World], team_reward: &[f32]) -> Vec<Outgoing> {
+        for (k, c) in self.copies.iter_mut().enumerate() {
+            if c.intention.is_some()
+                && let Some(r) = &mut c.record
+            {
+                r.window_reward += team_reward.get(k).copied().unwrap_or(0.0) as f64;
+                r.window_steps += 1;
+            }
+        }
+        let (every, learned) = match self.opts.ask {
+            AskRule::Never => return Vec::new(),
+            AskRule::Every { seconds } => (seconds, false),
+            AskRule::Learned { every_s } => (every_s, true),
         };
         let mut out = Vec::new();
         for (k, w) in worlds.iter().enumerate() {
-            let c = &mut self.copies[k];
+            let c = &self.copies[k];
             let now = w.time();
             let due = c.open.is_none()
                 && c.held.is_none()
-                && c.closed_at.is_none_or(|t| now - t >= seconds - 1e-9)
+                && !(learned && c.intention.is_some())
+                && c.closed_at.is_none_or(|t| now - t >= every - 1e-9)
                 && !w.done();
             if !due {
                 continue;
             }
+            let features: Vec<[f32; CI_FEATURES]> = (0..w.uavs().len())
+                .map(|i| ci_features(w, i, c.intention.is_some(), c.answered_at))
+                .collect();
+            let (asking, explored) = if learned {
+                let chosen: Vec<usize> = match &self.policy {
+                    Some(p) => (0..features.len())
+                        .filter(|&i| p.value(i, &features[i]) > p.request_cost)
+                        .collect(),
+                    None => Vec::new(),
+                };
+                let explore = self.policy.as_ref().map_or(1.0, |p| p.explore);
+                if !chosen.is_empty() {
+                    (chosen, false)
+                } else if self.rng.uniform() < explore {
+                    ((0..features.len()).collect(), true)
+                } else {
+                    // Decided not to ask: the next decision comes `every` later.
+                    self.copies[k].closed_at = Some(now);
+                    continue;
+                }
+            } else {
+                ((0..features.len()).collect(), false)
+            };
             let id = CopyId {
                 actor_id: self.actor_id,
                 env: k as u32,
             };
             let request = self.next_request;
             self.next_request += 1;
-            let requesters = (0..w.uavs().len())
-                .map(|i| Requester {
+            let requesters = asking
+                .iter()
+                .map(|&i| Requester {
                     uav: i as u16,
-                    intensity: 1.0,
+                    intensity: self
+                        .policy
+                        .as_ref()
+                        .filter(|_| learned)
+                        .map_or(1.0, |p| p.value(i, &features[i]).max(0.0)),
                 })
                 .collect();
+            let c = &mut self.copies[k];
             c.open = Some((request, w.seed(), now));
             c.episode.requests += 1;
             self.total.requests += 1;
+            let record = CiRecord {
+                env: k as u32,
+                episode: w.seed(),
+                request,
+                uavs: asking.iter().map(|&i| i as u16).collect(),
+                features: asking.iter().map(|&i| features[i].to_vec()).collect(),
+                explored,
+                answered: false,
+                info_gain_m: 0.0,
+                window_reward: 0.0,
+                window_steps: 0,
+            };
+            // (A request made while an intention holds, on the fixed schedule, leaves the
+            // intention's record summing its window until its answer replaces it.)
+            c.asking = Some(record);
             out.push(Outgoing {
                 report: report(w, id, request, requesters),
                 truth: self.opts.oracle_truth.then(|| truth(w, id, request)),
@@ -332,8 +450,82 @@ impl Interaction {
             c.episode.dropped += 1;
             self.total.dropped += 1;
         }
+        for r in [c.asking.take(), c.record.take()].into_iter().flatten() {
+            self.finished.push(r);
+        }
         c.intention = None;
         c.closed_at = None;
+        c.answered_at = None;
         std::mem::take(&mut c.episode)
     }
+}
+
+/// μ_CI's input for UAV `i` of `w` (`CI_FEATURES` values, each in [0, 1]):
+///
+/// | # | input |
+/// |---|---|
+/// | 0 | age of the freshest belief of a UGV, ÷ 30 s, capped (1: none) |
+/// | 1 | age of the stalest belief, ÷ 30 s, capped (1: a UGV never seen) |
+/// | 2 | fraction of the UGVs never seen |
+/// | 3 | fraction of the UGVs some footprint covers now |
+/// | 4 | this UAV holds a UGV within the lock radius |
+/// | 5 | its distance to the nearest believed UGV, `d / (d + 20 m)` (1: none) |
+/// | 6 | a combat intention holds |
+/// | 7 | time since the last answer applied, ÷ 30 s, capped (1: none this episode) |
+/// | 8 | the episode's progress, t / T |
+pub fn ci_features(
+    w: &World,
+    i: usize,
+    intention: bool,
+    answered_at: Option<f64>,
+) -> [f32; CI_FEATURES] {
+    let sc = w.scenario();
+    let now = w.step_index();
+    let dt = sc.episode.dt;
+    let ng = w.ugvs().len().max(1) as f64;
+    let ages: Vec<f64> = w
+        .intel()
+        .iter()
+        .map(|it| {
+            it.last_seen_step
+                .map_or(1.0, |s| ((now - s) as f64 * dt / OBS_MEMORY_S).min(1.0))
+        })
+        .collect();
+    let fresh = ages.iter().copied().fold(1.0, f64::min);
+    let stale = ages.iter().copied().fold(0.0, f64::max);
+    let never = w
+        .intel()
+        .iter()
+        .filter(|it| it.last_seen_step.is_none())
+        .count() as f64
+        / ng;
+    let detected = w.intel().iter().filter(|it| it.detected).count() as f64 / ng;
+    let locking = (0..w.ugvs().len()).any(|j| w.distance(i, j) <= sc.lock.radius);
+    let p = w.uavs()[i].pos;
+    let nearest = w
+        .intel()
+        .iter()
+        .filter(|it| it.last_seen_step.is_some())
+        .map(|it| (it.last_pos - p).norm())
+        .fold(f64::INFINITY, f64::min);
+    let near = if nearest.is_finite() {
+        nearest / (nearest + OBS_DISTANCE_SCALE)
+    } else {
+        1.0
+    };
+    let since = answered_at.map_or(1.0, |t| ((w.time() - t) / OBS_MEMORY_S).clamp(0.0, 1.0));
+    let progress = now as f64 / sc.episode.steps.max(1) as f64;
+    let b = |x: bool| if x { 1.0 } else { 0.0 };
+    [
+        fresh,
+        stale,
+        never,
+        detected,
+        b(locking),
+        near,
+        b(intention),
+        since,
+        progress,
+    ]
+    .map(|x| x as f32)
 }

@@ -291,6 +291,13 @@ pub fn run(
     } else {
         None
     };
+    let learned = matches!(opts.interaction.ask, interaction::AskRule::Learned { .. });
+    let mu_ci = Arc::new(MuCi::default());
+    let _mu_ci = if learned {
+        Some(subscribe_mu_ci(session, &keys, sc.uav.count, &mu_ci)?)
+    } else {
+        None
+    };
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
     let mut adder = Adder::new(
         opts.id,
@@ -328,6 +335,9 @@ pub fn run(
             for i in inbox.take() {
                 rollout.deliver(i);
             }
+            if let Some(p) = mu_ci.newer_than(rollout.interaction.policy_version()) {
+                rollout.interaction.set_policy(p);
+            }
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
             ask(session, &keys, opts.id, asks);
             summary.env_steps += rollout.copies() as u64;
@@ -349,6 +359,7 @@ pub fn run(
                 .map_err(|e| anyhow::anyhow!("publishing episode metrics: {e}"))?;
             summary.episodes += 1;
         }
+        send_records(session, &keys, opts.id, rollout.interaction.take_records());
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }
@@ -417,6 +428,97 @@ fn subscribe_answers(
         )
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to the commander's answers: {e}"))
+}
+
+/// The newest μ_CI off the bus.
+#[derive(Default)]
+struct MuCi {
+    latest: Mutex<Option<usg_policy::CiPolicy>>,
+    rejected: AtomicU64,
+}
+
+impl MuCi {
+    /// The held μ_CI if it is newer than `version`.
+    fn newer_than(&self, version: Option<u64>) -> Option<usg_policy::CiPolicy> {
+        let held = self.latest.lock().unwrap_or_else(|p| p.into_inner());
+        held.as_ref()
+            .filter(|p| version.is_none_or(|v| p.version > v))
+            .cloned()
+    }
+}
+
+/// Follows μ_CI's weights from the learner (and asks for the current ones once), for the
+/// learned interaction strategy; a message that does not decode or fit is counted.
+fn subscribe_mu_ci(
+    session: &zenoh::Session,
+    keys: &Keys,
+    n_uav: usize,
+    mu: &Arc<MuCi>,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let accept = {
+        let mu = mu.clone();
+        move |bytes: &[u8]| {
+            let p = bus::decode_weights(bytes)
+                .map_err(|e| e.to_string())
+                .and_then(|w| {
+                    usg_policy::CiPolicy::from_weights(&w, n_uav).map_err(|e| e.to_string())
+                });
+            match p {
+                Ok(p) => {
+                    let mut held = mu.latest.lock().unwrap_or_else(|p| p.into_inner());
+                    if held.as_ref().is_none_or(|h| p.version > h.version) {
+                        *held = Some(p);
+                    }
+                }
+                Err(e) => {
+                    mu.rejected.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("dropped a μ_CI weights message: {e}");
+                }
+            }
+        }
+    };
+    let on_sample = accept.clone();
+    let sub = session
+        .declare_subscriber(keys.ci_weights())
+        .callback(move |s| on_sample(&s.payload().to_bytes()))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to μ_CI weights: {e}"))?;
+    match session
+        .get(keys.ci_weights())
+        .timeout(Duration::from_secs(2))
+        .wait()
+    {
+        Ok(replies) => {
+            while let Ok(r) = replies.recv_timeout(Duration::from_secs(2)) {
+                let Some(r) = r else { break };
+                if let Ok(s) = r.result() {
+                    accept(&s.payload().to_bytes());
+                }
+            }
+        }
+        Err(e) => tracing::warn!("asking for μ_CI's weights: {e}"),
+    }
+    Ok(sub)
+}
+
+/// Sends the interaction records finished this episode to the learner's D_CI; a failure is
+/// logged, and those records are lost to μ_CI's training only.
+fn send_records(session: &zenoh::Session, keys: &Keys, id: u32, records: Vec<bus::CiRecord>) {
+    if records.is_empty() {
+        return;
+    }
+    let m = bus::CiRecords {
+        schema_version: SCHEMA_VERSION,
+        actor_id: id,
+        records,
+    };
+    if let Err(e) = session
+        .put(keys.ci_records(id), bus::encode_json(&m))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+    {
+        tracing::warn!("publishing CI records: {e}");
+    }
 }
 
 /// Publishes the copies' requests: each report, and before it its ground truth when an

@@ -229,7 +229,8 @@ impl Rollout {
             e.ugv += ugv_mean as f64;
         }
         if self.interaction.active() {
-            self.interaction.after_step(self.env.worlds())
+            let team: Vec<f32> = self.env.infos().iter().map(|i| i.team_reward).collect();
+            self.interaction.after_step(self.env.worlds(), &team)
         } else {
             Vec::new()
         }
@@ -435,9 +436,10 @@ mod tests {
         .unwrap();
         let mut r = Rollout::new(&sc, 2, 5).with_interaction(opts, 4);
         let mut adder = Adder::new(4, us, gs, 1 << 20);
-        let mut ordered_steps = 0;
+        let (mut ordered_steps, mut asked) = (0, 0);
         while !r.done() {
             for o in r.step(&uav, &ugv, 0.1, &mut adder) {
+                asked += 1;
                 r.deliver(oracle.answer(&o.report, &o.truth.unwrap()).unwrap());
             }
             ordered_steps += r
@@ -472,5 +474,81 @@ mod tests {
             m.iter()
                 .all(|m| m.values["ci_applied"] >= 1.0 && m.values["ci_told"] >= 1.0)
         );
+        // On the fixed schedule too, one record per request.
+        let records = r.interaction.take_records();
+        assert_eq!(records.len(), asked);
+        let applied: f64 = m.iter().map(|m| m.values["ci_applied"]).sum();
+        assert_eq!(
+            records.iter().filter(|r| r.answered).count() as f64,
+            applied
+        );
+    }
+
+    /// With the learned rule and no μ_CI yet every decision asks; each request becomes one
+    /// record for D_CI, answered ones with the information the answer brought and the
+    /// reward of the window the intention held.
+    #[test]
+    fn learned_asking_leaves_one_record_per_request() {
+        use crate::interaction::{AskRule, InteractionOptions};
+        use usg_commander::{Oracle, OracleConfig};
+        let mut sc = Scenario::default();
+        sc.episode.steps = 400;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let opts = InteractionOptions {
+            ask: AskRule::Learned { every_s: 1.0 },
+            oracle_truth: true,
+            answer_timeout_s: 5.0,
+        };
+        let oracle = Oracle::new(OracleConfig {
+            hold_s: 4.0,
+            availability: 0.7,
+            ..OracleConfig::default()
+        })
+        .unwrap();
+        let mut r = Rollout::new(&sc, 2, 9).with_interaction(opts, 1);
+        let mut adder = Adder::new(1, us, gs, 1 << 20);
+        let mut asked = 0;
+        while !r.done() {
+            for o in r.step(&uav, &ugv, 0.1, &mut adder) {
+                asked += 1;
+                if let Ok(i) = oracle.answer(&o.report, &o.truth.unwrap()) {
+                    r.deliver(i);
+                }
+            }
+        }
+        let m = r.finish(1, 0, 0.1, 1);
+        let records = r.interaction.take_records();
+        assert_eq!(records.len(), asked, "one record per request");
+        let answered: Vec<_> = records.iter().filter(|r| r.answered).collect();
+        let applied: f64 = m.iter().map(|m| m.values["ci_applied"]).sum();
+        assert_eq!(answered.len() as f64, applied);
+        assert!(
+            answered.len() > 3 && answered.len() < records.len(),
+            "{} of {}",
+            answered.len(),
+            records.len()
+        );
+        for rec in &records {
+            assert_eq!(rec.uavs.len(), 6);
+            assert!(
+                rec.features
+                    .iter()
+                    .all(|f| f.len() == usg_bus_schema::CI_FEATURES
+                        && f.iter().all(|x| (0.0..=1.0).contains(x)))
+            );
+            assert!(
+                rec.explored,
+                "no μ_CI yet: every request is an exploration draw"
+            );
+            if rec.answered {
+                // The window lasts while the intention holds: 4 s, or to the episode's end.
+                assert!(rec.window_steps > 0 && rec.window_steps <= 41, "{rec:?}");
+            } else {
+                assert_eq!((rec.window_steps, rec.info_gain_m), (0, 0.0));
+            }
+        }
+        assert!(answered.iter().any(|r| r.info_gain_m > 0.0));
     }
 }

@@ -173,6 +173,73 @@ pub struct GroundTruth {
     pub ugvs: Vec<TrueUgv>,
 }
 
+/// The inputs of the interaction strategy μ_CI per UAV (docs/acs-acl.md lists them).
+pub const CI_FEATURES: usize = 9;
+
+/// One request as the interaction strategy learns from it: what each requesting UAV saw
+/// when it asked, and what came of it. The learner turns it into R_CI (eqs. 16–18).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CiRecord {
+    pub env: u32,
+    pub episode: u64,
+    pub request: u64,
+    /// The requesting UAVs, and each one's μ_CI input at the request (`CI_FEATURES` values).
+    pub uavs: Vec<u16>,
+    pub features: Vec<Vec<f32>>,
+    /// Asked by the exploration draw rather than because μ_CI said so.
+    pub explored: bool,
+    /// An answer applied.
+    pub answered: bool,
+    /// E_v's measure: metres of UGV position error the answer removed, summed over the
+    /// UGVs it corrected (a UGV the group had never seen counts from half the arena's
+    /// diagonal). 0 when unanswered.
+    pub info_gain_m: f64,
+    /// E_e's measure: the team reward summed over the steps the intention held, and those
+    /// steps (0 when unanswered).
+    pub window_reward: f64,
+    pub window_steps: u32,
+}
+
+/// A batch of one actor's finished requests (JSON, on `Keys::ci_records(actor)`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CiRecords {
+    pub schema_version: u16,
+    pub actor_id: u32,
+    pub records: Vec<CiRecord>,
+}
+
+impl CiRecords {
+    pub fn validate(&self) -> Result<(), DecodeError> {
+        for r in &self.records {
+            if r.uavs.len() != r.features.len() {
+                return Err(DecodeError::Invalid(format!(
+                    "`records[].features` has {} rows for {} UAVs",
+                    r.features.len(),
+                    r.uavs.len()
+                )));
+            }
+            indices("records[].uavs", r.uavs.iter().copied(), None)?;
+            for f in &r.features {
+                if f.len() != CI_FEATURES {
+                    return Err(DecodeError::Invalid(format!(
+                        "`records[].features[]` has {} values, not {CI_FEATURES}",
+                        f.len()
+                    )));
+                }
+                if let Some(v) = f.iter().find(|v| !v.is_finite()) {
+                    return Err(DecodeError::Invalid(format!(
+                        "`records[].features[]` holds {v}, not a finite number"
+                    )));
+                }
+            }
+            // Negative where an answer was worse than what the group held.
+            finite("records[].info_gain_m", r.info_gain_m)?;
+            finite("records[].window_reward", r.window_reward)?;
+        }
+        Ok(())
+    }
+}
+
 fn finite(name: &str, v: f64) -> Result<(), DecodeError> {
     if v.is_finite() {
         Ok(())

@@ -19,8 +19,8 @@ pub mod command;
 pub mod session;
 
 pub use command::{
-    GroundTruth, Intention, Order, Requester, SituationReport, Source, Supplement, TrueUgv,
-    UavOrder, UavPose, UgvBelief,
+    CI_FEATURES, CiRecord, CiRecords, GroundTruth, Intention, Order, Requester, SituationReport,
+    Source, Supplement, TrueUgv, UavOrder, UavPose, UgvBelief,
 };
 
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
@@ -184,6 +184,19 @@ impl Keys {
     /// Every actor's ground truth, for the oracle commander.
     pub fn all_truth(&self) -> String {
         format!("{}/truth/*", self.root)
+    }
+    /// One actor's finished requests, for the learner's interaction history D_CI (JSON,
+    /// [`CiRecords`]).
+    pub fn ci_records(&self, actor: u32) -> String {
+        format!("{}/ci/records/{actor}", self.root)
+    }
+    pub fn all_ci_records(&self) -> String {
+        format!("{}/ci/records/*", self.root)
+    }
+    /// The interaction strategy μ_CI's weights, from the learner (binary [`Weights`] of the
+    /// UAV team, algorithm `mu-ci`); outside `weights/*`, so the policy clients never see it.
+    pub fn ci_weights(&self) -> String {
+        format!("{}/ci/weights", self.root)
     }
     /// The opponent pool of one team: which frozen snapshots it holds (JSON, [`Pool`]).
     pub fn pool(&self, team: Team) -> String {
@@ -515,6 +528,11 @@ impl JsonMessage for SituationReport {
 impl JsonMessage for Intention {
     fn validate(&self) -> Result<(), DecodeError> {
         Intention::validate(self)
+    }
+}
+impl JsonMessage for CiRecords {
+    fn validate(&self) -> Result<(), DecodeError> {
+        CiRecords::validate(self)
     }
 }
 impl JsonMessage for GroundTruth {

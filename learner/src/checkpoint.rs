@@ -15,7 +15,9 @@ const MAGIC: [u8; 4] = *b"USGc";
 /// 2: tensors hold their floats as little-endian byte strings (schema version 2).
 /// 3: the UGVs' opponent pool.
 /// 4: the UAVs' opponent pool (for the UGVs). Version 3 files still load, with an empty one.
-pub const CHECKPOINT_VERSION: u16 = 4;
+/// 5: the interaction strategy μ_CI and its counters (`pdrm-maddpg-ci`). Version 4 files
+/// still load, with none.
+pub const CHECKPOINT_VERSION: u16 = 5;
 /// The checkpoint's file name inside a run folder.
 pub const FILE_NAME: &str = "checkpoint.usgc";
 
@@ -92,6 +94,21 @@ pub struct Checkpoint {
     pub ugv_pool: crate::pool::OpponentPool,
     /// The frozen UAV snapshots the UGVs may meet (`uav_pool_every`).
     pub uav_pool: crate::pool::OpponentPool,
+    /// μ_CI, its optimiser and counters (see `CiLearner::state`), for `pdrm-maddpg-ci`.
+    pub ci: Option<(Vec<bus::Tensor>, Vec<u64>)>,
+}
+
+/// Version 4's layout: no CI state.
+#[derive(Deserialize)]
+struct CheckpointV4 {
+    algo: String,
+    scenario: String,
+    seed: u64,
+    counters: Counters,
+    uav: TeamState,
+    ugv: TeamState,
+    ugv_pool: crate::pool::OpponentPool,
+    uav_pool: crate::pool::OpponentPool,
 }
 
 /// Version 3's layout: no UAV pool.
@@ -163,6 +180,22 @@ impl Checkpoint {
                 ugv: c.ugv,
                 ugv_pool: c.ugv_pool,
                 uav_pool: crate::pool::OpponentPool::new(bus::Team::Uav, 0, 1),
+                ci: None,
+            });
+        }
+        if v == 4 {
+            let (c, _): (CheckpointV4, usize) =
+                bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
+            return Ok(Checkpoint {
+                algo: c.algo,
+                scenario: c.scenario,
+                seed: c.seed,
+                counters: c.counters,
+                uav: c.uav,
+                ugv: c.ugv,
+                ugv_pool: c.ugv_pool,
+                uav_pool: c.uav_pool,
+                ci: None,
             });
         }
         if v != CHECKPOINT_VERSION {
@@ -297,13 +330,21 @@ mod tests {
             ugv: team(crate::ugv_spec(&sc)),
             ugv_pool,
             uav_pool,
+            ci: Some((
+                vec![bus::Tensor {
+                    name: "mu_ci.0.w".into(),
+                    shape: vec![1],
+                    data: vec![0.25],
+                }],
+                vec![1, 2, 3],
+            )),
         }
     }
 
-    /// A checkpoint round-trips, and one written before the UAV pool existed (version 3:
-    /// the same fields without it) still loads, with an empty UAV pool.
+    /// A checkpoint round-trips, and ones written before the CI state (version 4) and the
+    /// UAV pool (version 3) existed still load, without them.
     #[test]
-    fn round_trips_and_reads_version_3() {
+    fn round_trips_and_reads_versions_3_and_4() {
         let dir = std::env::temp_dir().join(format!("usg-ckpt-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let c = sample();
@@ -313,10 +354,22 @@ mod tests {
 
         let cfg = bincode::config::standard();
         let all = bincode::serde::encode_to_vec(&c, cfg).unwrap();
-        let tail = bincode::serde::encode_to_vec(&c.uav_pool, cfg).unwrap();
+        let ci_tail = bincode::serde::encode_to_vec(&c.ci, cfg).unwrap().len();
+        let pool_tail = bincode::serde::encode_to_vec(&c.uav_pool, cfg)
+            .unwrap()
+            .len();
+        let mut v4 = MAGIC.to_vec();
+        v4.extend_from_slice(&4u16.to_le_bytes());
+        v4.extend_from_slice(&all[..all.len() - ci_tail]);
+        let old4 = dir.join("v4.usgc");
+        std::fs::write(&old4, &v4).unwrap();
+        let got = Checkpoint::load(&old4).unwrap();
+        assert_eq!(got.ci, None);
+        assert_eq!(got.uav_pool, c.uav_pool);
+        assert_eq!(got.uav, c.uav);
         let mut v3 = MAGIC.to_vec();
         v3.extend_from_slice(&3u16.to_le_bytes());
-        v3.extend_from_slice(&all[..all.len() - tail.len()]);
+        v3.extend_from_slice(&all[..all.len() - ci_tail - pool_tail]);
         let old = dir.join("v3.usgc");
         std::fs::write(&old, &v3).unwrap();
         let got = Checkpoint::load(&old).unwrap();

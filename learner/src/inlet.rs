@@ -31,6 +31,8 @@ pub struct Inlet {
     /// The last sequence number seen from each actor and team.
     last_seq: Mutex<HashMap<(u32, Team), u64>>,
     episodes: Mutex<Vec<Metrics>>,
+    /// The actors' finished requests, for D_CI.
+    ci_records: Mutex<Vec<bus::CiRecord>>,
 }
 
 impl Inlet {
@@ -50,6 +52,7 @@ impl Inlet {
             commanded_steps: AtomicU64::new(0),
             last_seq: Mutex::new(HashMap::new()),
             episodes: Mutex::new(Vec::new()),
+            ci_records: Mutex::new(Vec::new()),
         };
         (Arc::new(inlet), rx)
     }
@@ -121,6 +124,33 @@ impl Inlet {
                 tracing::warn!("dropped an actor metrics message: {e}");
             }
         }
+    }
+
+    /// A message on an actor's CI records key: the records are kept for the loop (at most
+    /// [`MAX_PENDING_EPISODES`]; beyond, and a message that fails to decode, counted as
+    /// rejected metrics).
+    pub fn on_ci_records(&self, bytes: &[u8]) {
+        match bus::decode_json::<bus::CiRecords>(bytes) {
+            Ok(m) => {
+                let mut q = self.ci_records.lock().unwrap_or_else(|p| p.into_inner());
+                for r in m.records {
+                    if q.len() < MAX_PENDING_EPISODES {
+                        q.push(r);
+                    } else {
+                        self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            }
+            Err(e) => {
+                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!("dropped a CI records message: {e}");
+            }
+        }
+    }
+
+    /// The CI records that arrived since the last call.
+    pub fn take_ci_records(&self) -> Vec<bus::CiRecord> {
+        std::mem::take(&mut *self.ci_records.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
     /// The loop took a batch from the queue.

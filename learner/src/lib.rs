@@ -16,6 +16,7 @@
 //! The volition share buffer pool (VSBP) of ACS-ACL arrives with that method.
 
 pub mod checkpoint;
+pub mod ci;
 pub mod episode_log;
 pub mod inlet;
 pub mod maddpg;
@@ -39,6 +40,9 @@ pub enum UavAlgo {
     /// PDRM-MADDPG: a PB-Critic per UAV on the team reward and a PD-Critic per UAV on its
     /// member reward; actor gradient α1·∇PB + α2·∇PD.
     PdrmMaddpg,
+    /// PDRM-MADDPG with the Continuous Interaction mechanism ([`ci`]): the actors ask a
+    /// commander as the interaction strategy μ_CI says, and the learner fits μ_CI to R_CI.
+    PdrmMaddpgCi,
 }
 
 impl UavAlgo {
@@ -46,7 +50,13 @@ impl UavAlgo {
         match self {
             UavAlgo::Maddpg => "maddpg",
             UavAlgo::PdrmMaddpg => "pdrm-maddpg",
+            UavAlgo::PdrmMaddpgCi => "pdrm-maddpg-ci",
         }
+    }
+
+    /// Whether the algorithm runs the Continuous Interaction mechanism (a commander, μ_CI).
+    pub fn ci(self) -> bool {
+        self == UavAlgo::PdrmMaddpgCi
     }
 }
 
@@ -56,9 +66,13 @@ impl std::str::FromStr for UavAlgo {
         match s {
             "maddpg" => Ok(UavAlgo::Maddpg),
             "pdrm-maddpg" => Ok(UavAlgo::PdrmMaddpg),
-            "acs-acl" => Err("`acs-acl` is not built yet; use `maddpg` or `pdrm-maddpg`".into()),
+            "pdrm-maddpg-ci" => Ok(UavAlgo::PdrmMaddpgCi),
+            "acs-acl" => Err(
+                "`acs-acl` is not built yet; use `maddpg`, `pdrm-maddpg` or `pdrm-maddpg-ci`"
+                    .into(),
+            ),
             other => Err(format!(
-                "unknown algorithm `{other}`: expected `maddpg` or `pdrm-maddpg`"
+                "unknown algorithm `{other}`: expected `maddpg`, `pdrm-maddpg` or `pdrm-maddpg-ci`"
             )),
         }
     }
@@ -80,9 +94,9 @@ pub fn uav_spec(algo: UavAlgo, sc: &Scenario) -> TeamSpec {
         critic_input: CriticInput::Joint,
         critic_reward: match algo {
             UavAlgo::Maddpg => CriticReward::TeamPlusOwn,
-            UavAlgo::PdrmMaddpg => CriticReward::Team,
+            UavAlgo::PdrmMaddpg | UavAlgo::PdrmMaddpgCi => CriticReward::Team,
         },
-        pd_critic: algo == UavAlgo::PdrmMaddpg,
+        pd_critic: algo != UavAlgo::Maddpg,
     }
 }
 
@@ -185,6 +199,9 @@ pub struct LearnerConfig {
     pub uav: Hyper,
     /// Hyper-parameters of the UGV learner.
     pub ugv: Hyper,
+    /// The Continuous Interaction mechanism (`pdrm-maddpg-ci` only): R_CI's coefficients
+    /// (Table 1) and μ_CI's training.
+    pub ci: ci::CiConfig,
 }
 
 impl Default for LearnerConfig {
@@ -210,6 +227,7 @@ impl Default for LearnerConfig {
             uav_pool_every: 0,
             uav: Hyper::default(),
             ugv: Hyper::default(),
+            ci: ci::CiConfig::default(),
         }
     }
 }
@@ -315,6 +333,7 @@ impl LearnerConfig {
         range("pool_size", self.pool_size as f64, 1.0, 10_000.0)?;
         range("uav_pool_every", self.uav_pool_every as f64, 0.0, 1e12)?;
         Self::preset(&self.preset)?;
+        self.ci.validate()?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;
             range(&format!("{team}.tau"), h.tau as f64, 0.0, 1.0)?;

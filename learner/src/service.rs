@@ -19,6 +19,7 @@
 //! private `Service` holds the run between turns, one method per chore.
 
 use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
+use crate::ci::CiLearner;
 use crate::episode_log::EpisodeLog;
 use crate::inlet::Inlet;
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
@@ -53,6 +54,10 @@ pub struct LearnerOptions {
     /// Stop after this many episodes reported by the actors (None: until shut down).
     pub episodes: Option<u64>,
     pub config: LearnerConfig,
+    /// A fresh run starts from this run's trained networks (a folder or checkpoint file):
+    /// both teams' networks and optimiser moments and the opponent pools, not the counters
+    /// or the replay. Ignored when `out` holds a checkpoint to resume.
+    pub init_from: Option<PathBuf>,
 }
 
 /// What a finished run comes to.
@@ -83,6 +88,8 @@ pub struct Learners {
     /// Frozen UAVs, for the UGVs to meet (empty unless `uav_pool_every` is set).
     pub uav_pool: OpponentPool,
     pub counters: Counters,
+    /// The interaction strategy μ_CI and D_CI (`pdrm-maddpg-ci` only).
+    pub ci: Option<CiLearner>,
     mb_uav: Minibatch,
     mb_ugv: Minibatch,
 }
@@ -109,6 +116,10 @@ impl Learners {
         let mut uav_pool = OpponentPool::new(Team::Uav, cfg.uav_pool_every, cfg.pool_size);
         let ckpt_path = opts.out.join(FILE_NAME);
         let mut counters = Counters::default();
+        let mut ci = opts
+            .algo
+            .ci()
+            .then(|| CiLearner::new(cfg.ci, sc.uav.count, opts.seed, &device));
         let resumed = ckpt_path.exists();
         if resumed {
             let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
@@ -126,6 +137,10 @@ impl Learners {
                 .context("restoring the UAV learner")?;
             ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
                 .context("restoring the UGV learner")?;
+            if let (Some(l), Some((t, k))) = (&mut ci, &c.ci) {
+                l.load_state(t, k)
+                    .context("restoring the interaction strategy μ_CI")?;
+            }
             counters = c.counters;
             uav.updates = counters.uav_updates;
             ugv.updates = counters.ugv_updates;
@@ -147,6 +162,47 @@ impl Learners {
             );
         } else {
             counters.version = 1;
+            if let Some(from) = &opts.init_from {
+                let c = Checkpoint::load(from).map_err(anyhow::Error::msg)?;
+                // The same networks, whatever the algorithm's name (pdrm-maddpg → -ci).
+                let same = |a: &crate::maddpg::TeamSpec, b: &crate::maddpg::TeamSpec| {
+                    crate::maddpg::TeamSpec {
+                        algo: String::new(),
+                        ..a.clone()
+                    } == crate::maddpg::TeamSpec {
+                        algo: String::new(),
+                        ..b.clone()
+                    }
+                };
+                if !same(&c.uav.spec, &uav_spec) || !same(&c.ugv.spec, &ugv_spec) {
+                    bail!(
+                        "--init-from {}: its networks (`{}` on `{}`) do not fit a `{}` learner on `{}`",
+                        from.display(),
+                        c.algo,
+                        c.scenario,
+                        opts.algo,
+                        sc.name
+                    );
+                }
+                uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
+                    .context("--init-from: the UAV networks")?;
+                ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+                    .context("--init-from: the UGV networks")?;
+                pool.members = c.ugv_pool.members;
+                uav_pool.members = c.uav_pool.members;
+                for p in [&mut pool, &mut uav_pool] {
+                    while p.members.len() > p.capacity {
+                        p.members.pop_front();
+                    }
+                }
+                tracing::info!(
+                    "initialised from {} (`{}`, {} UAV updates, {} episodes)",
+                    from.display(),
+                    c.algo,
+                    c.counters.uav_updates,
+                    c.counters.episodes
+                );
+            }
         }
         let replay = |spec: &crate::maddpg::TeamSpec, seed: u64| {
             Replay::new(
@@ -167,6 +223,7 @@ impl Learners {
             pool,
             uav_pool,
             counters,
+            ci,
             mb_uav: Minibatch::default(),
             mb_ugv: Minibatch::default(),
         };
@@ -305,6 +362,7 @@ impl Learners {
             ugv: team(&self.ugv),
             ugv_pool: self.pool.clone(),
             uav_pool: self.uav_pool.clone(),
+            ci: self.ci.as_ref().map(|c| c.state()),
         }
     }
 }
@@ -330,6 +388,7 @@ impl<'a> Outlet<'a> {
         let mut q = Vec::new();
         for (key, served, what) in [
             (keys.all_weights(), &weights, "weights"),
+            (keys.ci_weights(), &weights, "μ_CI weights"),
             (
                 keys.all_pool_weights(Team::Uav),
                 &snapshots[0],
@@ -382,11 +441,24 @@ impl<'a> Outlet<'a> {
         }
     }
 
-    /// Publishes both teams' actors as weights `version`, and serves them to joiners.
+    /// Publishes both teams' actors as weights `version` (and μ_CI, where the algorithm
+    /// has it), and serves them to joiners.
     pub fn weights(&self, l: &Learners, version: u64) {
-        for (team, tl) in [(Team::Uav, &l.uav), (Team::Ugv, &l.ugv)] {
-            let bytes = bus::encode_bulk(&bus::Bulk::Weights(tl.weights(team, version)));
-            let key = self.keys.weights(team);
+        let mut all = vec![
+            (
+                self.keys.weights(Team::Uav),
+                l.uav.weights(Team::Uav, version),
+            ),
+            (
+                self.keys.weights(Team::Ugv),
+                l.ugv.weights(Team::Ugv, version),
+            ),
+        ];
+        if let Some(ci) = &l.ci {
+            all.push((self.keys.ci_weights(), ci.weights(version)));
+        }
+        for (key, w) in all {
+            let bytes = bus::encode_bulk(&bus::Bulk::Weights(w));
             self.weights
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
@@ -454,13 +526,21 @@ fn subscribe(
                 .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?,
         );
     }
-    let inlet = inlet.clone();
+    let i = inlet.clone();
     subs.push(
         session
             .declare_subscriber(keys.role_metrics(Role::Actor))
-            .callback(move |s| inlet.on_actor_metrics(&s.payload().to_bytes()))
+            .callback(move |s| i.on_actor_metrics(&s.payload().to_bytes()))
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to actor metrics: {e}"))?,
+    );
+    let i = inlet.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.all_ci_records())
+            .callback(move |s| i.on_ci_records(&s.payload().to_bytes()))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to CI records: {e}"))?,
     );
     Ok(subs)
 }
@@ -499,6 +579,7 @@ pub fn run(
             }
         }
         svc.log_episodes()?;
+        svc.ci_tick()?;
         svc.bus_tick(progress.as_ref())?;
     }
     let summary = svc.finish(resumed, progress.as_ref())?;
@@ -682,11 +763,62 @@ impl<'a> Service<'a> {
 
     /// Counts and logs the episodes the actors reported since the last call.
     fn log_episodes(&mut self) -> anyhow::Result<()> {
+        let steps = self.opts.scenario.episode.steps.max(1) as f64;
         for m in self.inlet.take_episodes() {
             self.l.counters.episodes += 1;
             self.log
                 .record(&mut self.tb, self.l.counters.episodes, &m)?;
+            if let (Some(ci), Some(r)) = (&mut self.l.ci, m.values.get("episode_reward")) {
+                ci.observe_episode(r / steps);
+            }
         }
+        Ok(())
+    }
+
+    /// The CI records that arrived join D_CI, with their R_CI to TensorBoard (`ci/*`), and
+    /// μ_CI takes the updates they made due.
+    fn ci_tick(&mut self) -> anyhow::Result<()> {
+        let Some(ci) = &mut self.l.ci else {
+            return Ok(());
+        };
+        let records = self.inlet.take_ci_records();
+        if records.is_empty() {
+            return Ok(());
+        }
+        let u = self.l.counters.uav_updates;
+        let n = records.len() as f64;
+        let (mut sums, mut answered, mut explored) = ([0.0f64; 6], 0.0, 0.0);
+        for r in &records {
+            let w = ci.add(r);
+            for (s, v) in sums
+                .iter_mut()
+                .zip([w.r_ci, w.r_in, w.r_st, w.b_k, w.e_v, w.e_e])
+            {
+                *s += v;
+            }
+            answered += r.answered as u8 as f64;
+            explored += r.explored as u8 as f64;
+        }
+        for (name, s) in ["r_ci", "r_in", "r_st", "b_k", "e_v_m", "e_e"]
+            .iter()
+            .zip(sums)
+        {
+            self.tb.scalar(&format!("ci/{name}"), u, (s / n) as f32)?;
+        }
+        self.tb
+            .scalar("ci/answered_fraction", u, (answered / n) as f32)?;
+        self.tb
+            .scalar("ci/explored_fraction", u, (explored / n) as f32)?;
+        self.tb
+            .scalar("ci/interactions", u, ci.interactions as f32)?;
+        self.tb.scalar("ci/records", u, ci.records as f32)?;
+        if let Some(s) = ci.update() {
+            self.tb.scalar("ci/mu_loss", u, s.loss)?;
+            self.tb.scalar("ci/mu_value", u, s.value_mean)?;
+            self.diagnostics.insert("ci/mu_loss".into(), s.loss as f64);
+        }
+        self.diagnostics
+            .insert("ci/interactions".into(), ci.interactions as f64);
         Ok(())
     }
 

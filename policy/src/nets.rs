@@ -45,6 +45,65 @@ pub fn pd_critic_config(n: usize, input: usize) -> MlpConfig {
     }
 }
 
+/// The name of μ_CI's tensors in weights messages and checkpoints.
+pub const MU_CI: &str = "mu_ci";
+/// The name of the interaction decision rule's tensor in μ_CI's weights message:
+/// `[request_cost, explore, value_scale]`.
+pub const MU_CI_RULE: &str = "mu_ci_rule";
+
+/// The interaction strategy μ_CI (section 4.1): `9 → 64 → 32 → 1`, LeakyReLU (slope
+/// 0.01), Softplus output (a value ≥ 0).
+pub fn mu_ci_config(n: usize) -> MlpConfig {
+    MlpConfig {
+        n,
+        sizes: vec![bus::CI_FEATURES, 64, 32, 1],
+        hidden: Act::LeakyRelu(0.01),
+        output: Act::Softplus,
+    }
+}
+
+/// μ_CI as an actor runs it: per UAV the value of asking, and the rule that turns it into
+/// a request.
+#[derive(Debug, Clone)]
+pub struct CiPolicy {
+    pub version: u64,
+    pub n: usize,
+    net: InferenceMlp,
+    /// Ask where the value exceeds this (R_CI units).
+    pub request_cost: f64,
+    /// Probability of asking anyway at a decision where no UAV's value does.
+    pub explore: f64,
+    /// R_CI units per unit of the net's output.
+    pub value_scale: f64,
+}
+
+impl CiPolicy {
+    /// μ_CI from a `mu-ci` weights message, for `n` UAVs.
+    pub fn from_weights(w: &bus::Weights, n: usize) -> Result<CiPolicy, WeightsError> {
+        let net = InferenceMlp::from_bus(&mu_ci_config(n), &w.tensors, MU_CI)?;
+        let rule = w
+            .tensors
+            .iter()
+            .find(|t| t.name == MU_CI_RULE && t.data.len() == 3)
+            .ok_or_else(|| WeightsError::Missing(MU_CI_RULE.into()))?;
+        Ok(CiPolicy {
+            version: w.version,
+            n,
+            net,
+            request_cost: rule.data[0] as f64,
+            explore: rule.data[1] as f64,
+            value_scale: rule.data[2] as f64,
+        })
+    }
+
+    /// UAV `i`'s value of asking, in R_CI units, for its input `x`.
+    pub fn value(&self, i: usize, x: &[f32]) -> f64 {
+        let mut out = [0f32; 1];
+        self.net.forward(i, x, &mut out);
+        out[0] as f64 * self.value_scale
+    }
+}
+
 /// A team's deterministic policy as an actor process runs it: the actor stack of a
 /// weights message, in plain Rust.
 #[derive(Debug, Clone)]

@@ -696,6 +696,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
         out: out.clone(),
         episodes: None,
         config,
+        init_from: None,
     };
     let shutdown = Shutdown::new();
     let counters: Arc<Mutex<(u64, u64)>> = Arc::default();
@@ -930,6 +931,7 @@ fn time_train(
         seed: 0,
         out: out.clone(),
         config: config.clone(),
+        init_from: None,
     };
     let opts = t.learner_options("bench-train", None)?;
     let shutdown = Shutdown::new();
@@ -954,6 +956,7 @@ fn time_train(
         past_ugvs: 0.0,
         past_uavs: 0.0,
         ask_every: None,
+        ask_learned: false,
         oracle_truth: false,
         answer_timeout: 10.0,
     };

@@ -42,7 +42,8 @@ enum Cmd {
         run: String,
         /// A commander in this process: `oracle` (answers from the copies' ground truth,
         /// with the `usg commander` flags below; its log goes to OUT/interactions.jsonl
-        /// unless --log says otherwise). Default: none.
+        /// unless --log says otherwise). Default: none, or `oracle` for `pdrm-maddpg-ci`
+        /// (whose actors then ask as μ_CI says).
         #[arg(long)]
         commander: Option<roles::CommanderMode>,
         #[command(flatten)]
@@ -256,7 +257,7 @@ fn main() -> Result<()> {
             run,
             commander,
             c,
-        } => roles::train(t, episodes, actors, a, run, commander.map(|m| (m, c)))?,
+        } => roles::train(t, episodes, actors, a, run, commander, c)?,
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
         Cmd::Actor {
             id,

@@ -110,6 +110,12 @@ pub struct TrainArgs {
     /// Learner settings (TOML; every field optional, see docs/training.md).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Start a fresh run from another run's trained networks (its folder or checkpoint):
+    /// both teams' actors, critics and optimiser moments, and its opponent pools; not its
+    /// counters or replay. How `pdrm-maddpg-ci` starts from a trained `pdrm-maddpg`, as the
+    /// paper's Algorithm 1 does. Ignored when OUT already holds a checkpoint (that resumes).
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
 }
 
 impl TrainArgs {
@@ -127,6 +133,7 @@ impl TrainArgs {
             out: self.out.clone(),
             episodes,
             config,
+            init_from: self.init_from.clone(),
         })
     }
 }
@@ -218,6 +225,10 @@ pub struct ActorArgs {
     /// never.
     #[arg(long)]
     pub ask_every: Option<f64>,
+    /// Ask as the learner's interaction strategy μ_CI says (decisions every --ask-every
+    /// seconds, default 1), rather than on a fixed schedule: the `pdrm-maddpg-ci` actors.
+    #[arg(long)]
+    pub ask_learned: bool,
     /// Send each report's ground truth too, for an oracle commander (`usg commander`, or
     /// `usg train --commander oracle`, which sets it).
     #[arg(long)]
@@ -240,9 +251,12 @@ impl ActorArgs {
     /// The commander link the flags give.
     fn interaction(&self) -> InteractionOptions {
         InteractionOptions {
-            ask: match self.ask_every {
-                Some(seconds) => AskRule::Every { seconds },
-                None => AskRule::Never,
+            ask: match (self.ask_learned, self.ask_every) {
+                (true, every) => AskRule::Learned {
+                    every_s: every.unwrap_or(1.0),
+                },
+                (false, Some(seconds)) => AskRule::Every { seconds },
+                (false, None) => AskRule::Never,
             },
             oracle_truth: self.oracle_truth,
             answer_timeout_s: self.answer_timeout,
@@ -378,13 +392,22 @@ pub fn train(
     actors: u32,
     mut a: ActorArgs,
     run: String,
-    commander: Option<(CommanderMode, CommanderArgs)>,
+    commander: Option<CommanderMode>,
+    c: CommanderArgs,
 ) -> Result<()> {
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
     }
+    // CI runs ask as μ_CI says, and answer with the oracle unless told otherwise.
     let commander = match commander {
-        Some((CommanderMode::Oracle, c)) => {
+        None if t.algo.ci() => Some(CommanderMode::Oracle),
+        m => m,
+    };
+    if t.algo.ci() {
+        a.ask_learned = true;
+    }
+    let commander = match commander {
+        Some(CommanderMode::Oracle) => {
             a.oracle_truth = true;
             let mut o = c.options(&run)?;
             if o.log.is_none() {
