@@ -183,3 +183,54 @@ fn scenario_prints_a_file_that_reads_back_the_same() {
     let back = usg_sim::Scenario::resolve(file.to_str().unwrap()).unwrap();
     assert_eq!(back, usg_sim::Scenario::resolve("2").unwrap());
 }
+
+/// `usg eval --commander oracle`: the commander in the loop, deterministic for its seeds;
+/// the answers bring the group's beliefs closer to the truth; bad oracle settings and a
+/// policy without μ_CI are refused with the reason.
+#[test]
+fn eval_with_an_oracle_commander_reports_its_exchanges() {
+    let args = [
+        "eval",
+        "--uav",
+        "scripted",
+        "--ugv",
+        "scripted",
+        "--episodes",
+        "12",
+        "--commander",
+        "oracle",
+        "--ask-every",
+        "5",
+        "--json",
+    ];
+    let a = ok(&args);
+    assert_eq!(a, ok(&args), "not reproducible");
+    let v: Value = serde_json::from_str(&a).unwrap();
+    let n = &v["interaction"]["counts"];
+    let requests = n["requests"].as_u64().unwrap();
+    // 180 s episodes, one request every 5 s after the last closed (2 s to an answer).
+    assert!(requests >= 12 * 20, "{v}");
+    assert_eq!(n["applied"], n["requests"], "{v}");
+    let before = n["error_before"].as_f64().unwrap() / n["told_known"].as_f64().unwrap();
+    let after = n["error_after"].as_f64().unwrap() / n["told"].as_f64().unwrap();
+    assert!(
+        after < before && after < 15.0,
+        "{before} m → {after} m: {v}"
+    );
+    assert_eq!(v["interaction"]["rule"], "schedule");
+
+    let e = fails(&[
+        "eval",
+        "--episodes",
+        "2",
+        "--commander",
+        "oracle",
+        "--ask-every",
+        "5",
+        "--miss",
+        "2",
+    ]);
+    assert!(e.contains("oracle.miss"), "{e}");
+    let e = fails(&["eval", "--episodes", "2", "--commander", "oracle"]);
+    assert!(e.contains("μ_CI") && e.contains("--ask-every"), "{e}");
+}

@@ -103,7 +103,7 @@ pub struct InteractionCounts {
 }
 
 impl InteractionCounts {
-    fn add(&mut self, o: &InteractionCounts) {
+    pub fn add(&mut self, o: &InteractionCounts) {
         self.requests += o.requests;
         self.answers += o.answers;
         self.applied += o.applied;

@@ -320,10 +320,12 @@ impl CiLearner {
         }
     }
 
-    /// What a checkpoint holds: μ_CI, its optimiser's moments, and the counters
+    /// What a checkpoint holds: μ_CI and its decision rule, its optimiser's moments, and
+    /// the counters
     /// (`[interactions, records, updates, opt steps]`, the baseline as f64 bits).
     pub fn state(&self) -> (Vec<bus::Tensor>, Vec<u64>) {
-        let mut t = self.net.to_bus(MU_CI);
+        // The weights with their rule (what `usg eval` asks with), then the moments.
+        let mut t = self.weights(0).tensors;
         t.extend(self.opt.to_bus("mu_ci_opt"));
         let counters = vec![
             self.interactions,

@@ -1,6 +1,7 @@
 //! `usg`: the one executable of the system. Thin: parse, dispatch, report errors.
 
 mod bench;
+mod ci_eval;
 mod curves;
 mod plot;
 mod roles;
@@ -99,6 +100,16 @@ enum Cmd {
         /// Print the summary as one JSON object.
         #[arg(long)]
         json: bool,
+        /// Play with a commander in the loop: `oracle` (answers from the ground truth with
+        /// the flags below, in-process and deterministic). A `pdrm-maddpg-ci` UAV policy
+        /// asks as its μ_CI says (no exploration); --ask-every asks on a schedule instead.
+        #[arg(long)]
+        commander: Option<roles::CommanderMode>,
+        /// With --commander: ask every this many simulated seconds, on a fixed schedule.
+        #[arg(long)]
+        ask_every: Option<f64>,
+        #[command(flatten)]
+        c: roles::CommanderArgs,
     },
     /// Play one episode and write every step to a JSON file (`usg plot` draws it).
     Record {
@@ -273,19 +284,62 @@ fn main() -> Result<()> {
             episodes,
             seed,
             json,
+            commander,
+            ask_every,
+            c,
         } => {
             let (sc, uav, ugv) = m.resolve()?;
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
             let bar = roles::episode_bar(episodes, format!("{} {uav} vs {ugv}", sc.name));
-            let outcomes = evaluate(&sc, &uav, &ugv, episodes, seed, &|n| bar.set_position(n));
+            let tick = |n| bar.set_position(n);
+            let (outcomes, link) = match commander {
+                None => (evaluate(&sc, &uav, &ugv, episodes, seed, &tick), None),
+                Some(roles::CommanderMode::Oracle) => {
+                    let mu = ci_eval::mu_ci_of(std::path::Path::new(&m.uav), sc.uav.count)?;
+                    let ask = match ask_every {
+                        Some(seconds) => usg_actor::interaction::AskRule::Every { seconds },
+                        None => usg_actor::interaction::AskRule::Learned { every_s: 1.0 },
+                    };
+                    let oracle = c.oracle()?;
+                    let (o, l) = ci_eval::evaluate(
+                        &sc,
+                        &uav,
+                        &ugv,
+                        episodes,
+                        seed,
+                        &oracle,
+                        ask,
+                        mu.as_ref(),
+                        &tick,
+                    )?;
+                    (o, Some(l))
+                }
+            };
             bar.finish_and_clear();
             let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
             if json {
-                println!("{}", serde_json::to_string(&s)?);
+                let mut v = serde_json::to_value(&s)?;
+                if let (Some(l), Some(obj)) = (&link, v.as_object_mut()) {
+                    obj.insert("interaction".into(), serde_json::to_value(l)?);
+                }
+                println!("{v}");
             } else {
                 print_summary(&s, &sc);
+                if let Some(l) = &link {
+                    let n = &l.counts;
+                    println!(
+                        "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; position error of the corrected beliefs {:.1} m before, {:.1} m after",
+                        n.requests,
+                        l.requests_per_episode,
+                        l.rule,
+                        n.applied,
+                        n.unanswered,
+                        n.error_before / n.told_known.max(1) as f64,
+                        n.error_after / n.told.max(1) as f64
+                    );
+                }
             }
         }
         Cmd::Record { m, seed, out } => {

@@ -338,7 +338,8 @@ pub struct CommanderArgs {
 }
 
 impl CommanderArgs {
-    fn options(&self, run: &str) -> Result<CommanderOptions> {
+    /// The oracle these flags describe, checked.
+    pub fn oracle(&self) -> Result<OracleConfig> {
         let oracle = OracleConfig {
             availability: self.availability,
             delay_s: self.delay,
@@ -349,9 +350,13 @@ impl CommanderArgs {
             seed: self.oracle_seed,
         };
         oracle.validate().map_err(anyhow::Error::msg)?;
+        Ok(oracle)
+    }
+
+    fn options(&self, run: &str) -> Result<CommanderOptions> {
         Ok(CommanderOptions {
             run: run.into(),
-            oracle,
+            oracle: self.oracle()?,
             log: self.log.clone(),
         })
     }
