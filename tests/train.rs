@@ -672,3 +672,123 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
     assert!(asked > 0.0);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `usg train --algo pdrm-maddpg-ci --init-from DIR`, as a user starts CI from a trained
+/// PDRM-MADDPG run: the in-process oracle answers, the records reach the learner, the run
+/// folder holds the interaction log and a checkpoint with μ_CI, and `usg eval --commander
+/// oracle` asks with that μ_CI.
+#[test]
+fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
+    let d = dir("ci");
+    let run = |args: &[&str]| -> String {
+        let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "usg {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let sc = d.join("short.toml");
+    let cfg = d.join("learner.toml");
+    let (base, ci) = (d.join("base"), d.join("ci"));
+    let common = |out: &Path| -> Vec<String> {
+        [
+            "train",
+            "--scenario",
+            sc.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--actors",
+            "1",
+            "--envs",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let mut a = common(&base);
+    a.extend(["--algo", "pdrm-maddpg", "--episodes", "4"].map(String::from));
+    run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut a = common(&ci);
+    a.extend(
+        [
+            "--algo",
+            "pdrm-maddpg-ci",
+            "--episodes",
+            "6",
+            "--init-from",
+            base.to_str().unwrap(),
+        ]
+        .map(String::from),
+    );
+    let c: Value =
+        serde_json::from_str(run(&a.iter().map(String::as_str).collect::<Vec<_>>()).trim())
+            .unwrap();
+    assert!(c["episodes"].as_u64().unwrap() >= 6, "{c}");
+    // The oracle answered, every exchange logged.
+    let log = std::fs::read_to_string(ci.join("interactions.jsonl")).unwrap();
+    let answered = log
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|l| l["outcome"] == "answered")
+        .count();
+    assert!(answered > 0, "{log}");
+    // The episode log counts the exchanges; the checkpoint holds μ_CI.
+    let eps = std::fs::read_to_string(ci.join("episodes.csv")).unwrap();
+    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "ci_applied").unwrap();
+    let applied: f64 = eps
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+        .sum();
+    assert!(applied > 0.0, "{eps}");
+    let e: Value = serde_json::from_str(
+        run(&[
+            "eval",
+            "--uav",
+            ci.to_str().unwrap(),
+            "--ugv",
+            "scripted",
+            "--scenario",
+            sc.to_str().unwrap(),
+            "--episodes",
+            "4",
+            "--commander",
+            "oracle",
+            "--json",
+        ])
+        .trim(),
+    )
+    .unwrap();
+    assert_eq!(e["interaction"]["rule"], "mu_ci", "{e}");
+    // Asked by μ_CI, without exploration (its value clears the cost while B is unspent;
+    // that μ_CI fits R_CI is learner/tests/ci.rs).
+    assert!(
+        e["interaction"]["counts"]["requests"].as_u64().unwrap() > 0,
+        "{e}"
+    );
+    // A PDRM-MADDPG folder has no μ_CI to ask with.
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args([
+            "eval",
+            "--uav",
+            base.to_str().unwrap(),
+            "--scenario",
+            sc.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--commander",
+            "oracle",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let _ = std::fs::remove_dir_all(&d);
+}
