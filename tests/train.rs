@@ -680,16 +680,14 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
 #[test]
 fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
     let d = dir("ci");
+    let stderr = std::cell::RefCell::new(String::new());
     let run = |args: &[&str]| -> String {
         let out = Command::new(env!("CARGO_BIN_EXE_usg"))
             .args(args)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "usg {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        *stderr.borrow_mut() = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "usg {args:?}: {}", stderr.borrow());
         String::from_utf8(out.stdout).unwrap()
     };
     let sc = d.join("short.toml");
@@ -731,6 +729,15 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
         serde_json::from_str(run(&a.iter().map(String::as_str).collect::<Vec<_>>()).trim())
             .unwrap();
     assert!(c["episodes"].as_u64().unwrap() >= 6, "{c}");
+    // The learner took the records into D_CI (its summary's last `ci/interactions`).
+    let err = stderr.borrow().clone();
+    let n: f64 = err
+        .split("ci/interactions ")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no ci/interactions in {err}"));
+    assert!(n > 0.0, "{err}");
     // The oracle answered, every exchange logged.
     let log = std::fs::read_to_string(ci.join("interactions.jsonl")).unwrap();
     let answered = log
