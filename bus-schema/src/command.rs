@@ -72,6 +72,8 @@ pub struct SituationReport {
     pub uavs: Vec<UavPose>,
     /// Simultaneous locks of every UGV so far this episode.
     pub lock_events: u32,
+    /// The arena's size, metres: `[width, height]` (for a console to draw it).
+    pub arena: [f64; 2],
 }
 
 /// Where an answer came from.

@@ -229,6 +229,7 @@ fn report() -> SituationReport {
             })
             .collect(),
         lock_events: 1,
+        arena: [150.0, 150.0],
     }
 }
 

@@ -5,12 +5,13 @@
 //! It holds no state the actors depend on: a commander started late, restarted or killed
 //! only leaves requests unanswered, which the actors count and give up on.
 
+use crate::console::{self, ConsoleState};
 use crate::oracle::{NoAnswer, Oracle, OracleConfig};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::mpsc;
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
 use usg_bus_schema::{
@@ -31,6 +32,21 @@ pub struct CommanderOptions {
     pub oracle: OracleConfig,
     /// The interaction log (JSON lines), appended to; none: no log.
     pub log: Option<PathBuf>,
+    /// A person at the console answers the followed copy's requests; none: the oracle
+    /// answers everything.
+    pub console: Option<ConsoleOptions>,
+}
+
+/// The console mode's settings.
+#[derive(Debug, Clone)]
+pub struct ConsoleOptions {
+    /// Where the page is served, e.g. `127.0.0.1:8090`.
+    pub addr: String,
+    /// How long a request waits for a person (wall-clock time).
+    pub timeout: Duration,
+    /// An overdue request (and every other copy's) goes to the oracle where it has the
+    /// ground truth; otherwise it expires.
+    pub fallback: bool,
 }
 
 /// What the commander did, printed as JSON when it exits.
@@ -46,6 +62,11 @@ pub struct CommanderSummary {
     pub unmatched: u64,
     /// Messages that failed to decode or validate.
     pub rejected: u64,
+    /// Console mode: answers a person gave, requests that fell back to the oracle, and
+    /// requests that expired unanswered.
+    pub human: u64,
+    pub fell_back: u64,
+    pub expired: u64,
 }
 
 /// One line of the interaction log.
@@ -56,7 +77,7 @@ pub struct LogLine {
     pub report: SituationReport,
     /// The answer, or null where none was given.
     pub answer: Option<Intention>,
-    /// `answered` or `unavailable`.
+    /// `answered` (the oracle), `human`, `unavailable` or `expired`.
     pub outcome: String,
     /// Wall-clock milliseconds from the report's arrival to the answer's publication.
     pub latency_ms: f64,
@@ -75,6 +96,30 @@ struct Waiting {
     report: Option<(SituationReport, Instant)>,
     truth: Option<GroundTruth>,
     since: Option<Instant>,
+}
+
+/// Appends one exchange to the log, as one whole line per write: a commander killed
+/// mid-run leaves no torn line.
+fn write_line(
+    f: &mut std::fs::File,
+    report: SituationReport,
+    answer: Option<Intention>,
+    outcome: &str,
+    latency_ms: f64,
+) -> anyhow::Result<()> {
+    let line = LogLine {
+        wall: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64()),
+        report,
+        answer,
+        outcome: outcome.into(),
+        latency_ms,
+    };
+    let mut bytes = serde_json::to_vec(&line)?;
+    bytes.push(b'\n');
+    f.write_all(&bytes)?;
+    Ok(())
 }
 
 /// Opens the interaction log for appending. A last line left without its end (a writer
@@ -140,6 +185,27 @@ pub fn run(
         sub(keys.all_reports(), false)?,
         sub(keys.all_truth(), true)?,
     ];
+    // The console: its page on its own thread, what it shows here.
+    let view = Arc::new(Mutex::new(ConsoleState::default()));
+    let (human_tx, human_rx) = mpsc::channel::<console::Answered>();
+    let _page = match &opts.console {
+        Some(c) => {
+            let l = std::net::TcpListener::bind(&c.addr)
+                .map_err(|e| anyhow::anyhow!("serving the console on {}: {e}", c.addr))?;
+            tracing::info!("commander console on http://{}/", l.local_addr()?);
+            let (v, sd) = (view.clone(), shutdown.clone());
+            Some(std::thread::spawn(move || {
+                console::serve(l, v, human_tx, sd)
+            }))
+        }
+        None => None,
+    };
+    // Requests held for the person, by key.
+    let mut held: std::collections::HashSet<Key> = Default::default();
+    let window = match &opts.console {
+        Some(c) => MATCH_WINDOW.max(c.timeout + Duration::from_secs(5)),
+        None => MATCH_WINDOW,
+    };
     let status = |state: &str, s: &CommanderSummary| {
         let st = Status {
             schema_version: SCHEMA_VERSION,
@@ -165,6 +231,17 @@ pub fn run(
             Ok(Incoming::Report(r)) => {
                 s.reports += 1;
                 let key = (r.actor_id, r.env, r.episode, r.request);
+                if opts.console.is_some() {
+                    let mut v = view.lock().unwrap_or_else(|p| p.into_inner());
+                    if v.offer(&r) {
+                        held.insert(key);
+                    } else if !opts.console.as_ref().is_some_and(|c| c.fallback) {
+                        // Another copy's request, and no oracle to fall back to.
+                        s.expired += 1;
+                        v.expired += 1;
+                        continue;
+                    }
+                }
                 let w = waiting.entry(key).or_default();
                 w.since.get_or_insert_with(Instant::now);
                 w.report = Some((r, Instant::now()));
@@ -179,10 +256,53 @@ pub fn run(
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
-        // Answer every report whose truth is in.
+        // The person's answers.
+        while let Ok((r, a)) = human_rx.try_recv() {
+            let key = (r.actor_id, r.env, r.episode, r.request);
+            held.remove(&key);
+            waiting.remove(&key);
+            let Ok(i) = a.intention(&r, 5.0) else {
+                continue;
+            };
+            if let Err(e) = session
+                .put(keys.intention(r.actor_id), bus::encode_json(&i))
+                .wait()
+            {
+                tracing::warn!("publishing an answer: {e}");
+            }
+            s.human += 1;
+            if let Some(f) = &mut log {
+                write_line(f, r, Some(i), "human", 0.0)?;
+            }
+        }
+        // Requests that waited too long for the person: to the oracle, or expired.
+        if let Some(c) = &opts.console {
+            let overdue = view
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .overdue(c.timeout);
+            for r in overdue {
+                let key = (r.actor_id, r.env, r.episode, r.request);
+                held.remove(&key);
+                let truth = waiting.get(&key).is_some_and(|w| w.truth.is_some());
+                let mut v = view.lock().unwrap_or_else(|p| p.into_inner());
+                if c.fallback && truth {
+                    s.fell_back += 1;
+                    v.fell_back += 1;
+                } else {
+                    waiting.remove(&key);
+                    s.expired += 1;
+                    v.expired += 1;
+                    if let Some(f) = &mut log {
+                        write_line(f, r, None, "expired", c.timeout.as_secs_f64() * 1e3)?;
+                    }
+                }
+            }
+        }
+        // Answer every report whose truth is in (and that no person is looking at).
         let ready: Vec<Key> = waiting
             .iter()
-            .filter(|(_, w)| w.report.is_some() && w.truth.is_some())
+            .filter(|(k, w)| w.report.is_some() && w.truth.is_some() && !held.contains(k))
             .map(|(k, _)| *k)
             .collect();
         for key in ready {
@@ -214,24 +334,12 @@ pub fn run(
                 }
             };
             if let Some(f) = &mut log {
-                let line = LogLine {
-                    wall: std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map_or(0.0, |d| d.as_secs_f64()),
-                    report: r,
-                    answer,
-                    outcome: outcome.into(),
-                    latency_ms: arrived.elapsed().as_secs_f64() * 1e3,
-                };
-                // One whole line per write: a commander killed mid-run leaves no torn line.
-                let mut bytes = serde_json::to_vec(&line)?;
-                bytes.push(b'\n');
-                f.write_all(&bytes)?;
+                write_line(f, r, answer, outcome, arrived.elapsed().as_secs_f64() * 1e3)?;
             }
         }
         // Give up what waited too long, and the oldest beyond the bound.
         let before = waiting.len();
-        waiting.retain(|_, w| w.since.is_none_or(|t| t.elapsed() < MATCH_WINDOW));
+        waiting.retain(|_, w| w.since.is_none_or(|t| t.elapsed() < window));
         if waiting.len() > MAX_WAITING {
             let mut by_age: Vec<(Key, Instant)> = waiting
                 .iter()

@@ -69,6 +69,7 @@ pub fn report(
         ugvs,
         uavs,
         lock_events: world.lock_events().len() as u32,
+        arena: [sc.arena.width, sc.arena.height],
     }
 }
 

@@ -335,6 +335,18 @@ pub struct CommanderArgs {
     /// Append every exchange to this JSON-lines file (the interaction history D_CI).
     #[arg(long)]
     pub log: Option<PathBuf>,
+    /// Console mode: serve the commander's web page on this address (e.g.
+    /// `127.0.0.1:8090`), where a person follows one simulator copy and answers its
+    /// requests.
+    #[arg(long)]
+    pub console: Option<String>,
+    /// Console mode: seconds (wall clock) a request waits for the person.
+    #[arg(long, default_value_t = 30.0)]
+    pub console_timeout: f64,
+    /// Console mode: let overdue requests, and other copies', expire rather than go to
+    /// the oracle.
+    #[arg(long)]
+    pub no_fallback: bool,
 }
 
 impl CommanderArgs {
@@ -354,10 +366,25 @@ impl CommanderArgs {
     }
 
     fn options(&self, run: &str) -> Result<CommanderOptions> {
+        let console = match &self.console {
+            Some(addr) => {
+                let t = self.console_timeout;
+                if !(t.is_finite() && t > 0.0 && t <= 86_400.0) {
+                    bail!("--console-timeout is {t}: it must be in (0, 86400] s");
+                }
+                Some(usg_commander::ConsoleOptions {
+                    addr: addr.clone(),
+                    timeout: std::time::Duration::from_secs_f64(t),
+                    fallback: !self.no_fallback,
+                })
+            }
+            None => None,
+        };
         Ok(CommanderOptions {
             run: run.into(),
             oracle: self.oracle()?,
             log: self.log.clone(),
+            console,
         })
     }
 }
