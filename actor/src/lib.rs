@@ -100,6 +100,9 @@ pub struct ActorOptions {
     /// When the copies ask a commander, and whether they send it ground truth. Default:
     /// never (no commander).
     pub interaction: InteractionOptions,
+    /// Simulated seconds per wall-clock second, for a person at the console to keep up
+    /// (None: as fast as the machine and the learner allow).
+    pub pace: Option<f64>,
 }
 
 impl ActorOptions {
@@ -117,6 +120,7 @@ impl ActorOptions {
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
             interaction: InteractionOptions::default(),
+            pace: None,
         }
     }
 }
@@ -251,6 +255,13 @@ pub fn run(
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     opts.opponents.validate().map_err(anyhow::Error::msg)?;
     opts.interaction.validate().map_err(anyhow::Error::msg)?;
+    if let Some(p) = opts.pace
+        && !(p.is_finite() && p > 0.0)
+    {
+        anyhow::bail!("the pace is {p}: it must be a finite number > 0 (simulated s per s)");
+    }
+    let paced = Instant::now();
+    let mut sim_steps = 0u64;
     let uav_shape = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
@@ -340,6 +351,14 @@ pub fn run(
             }
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
             ask(session, &keys, opts.id, asks);
+            sim_steps += 1;
+            if let Some(pace) = opts.pace {
+                // Keep simulated time at `pace` × wall time (every copy steps together).
+                let due = Duration::from_secs_f64(sim_steps as f64 * sc.episode.dt / pace);
+                if let Some(wait) = due.checked_sub(paced.elapsed()) {
+                    std::thread::sleep(wait);
+                }
+            }
             summary.env_steps += rollout.copies() as u64;
             if adder.due() {
                 publish(

@@ -959,6 +959,7 @@ fn time_train(
         ask_learned: false,
         oracle_truth: false,
         answer_timeout: 10.0,
+        pace: None,
     };
     eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
     let h =

@@ -236,6 +236,10 @@ pub struct ActorArgs {
     /// Simulated seconds after which an unanswered request is given up (counted).
     #[arg(long, default_value_t = 10.0)]
     pub answer_timeout: f64,
+    /// Run at this many simulated seconds per wall-clock second (1: real time), so that a
+    /// person at the console can answer; default: as fast as possible.
+    #[arg(long)]
+    pub pace: Option<f64>,
 }
 
 impl ActorArgs {
@@ -282,6 +286,7 @@ impl ActorArgs {
         o.noise.decay = self.noise_decay;
         o.opponents = self.mix();
         o.interaction = self.interaction();
+        o.pace = self.pace;
         o
     }
 }
