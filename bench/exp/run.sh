@@ -7,6 +7,9 @@
 # Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG]
 # (the opponent mix: probabilities of the scripted evader, of a past UGV snapshot and of a
 # past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
+# INIT_FROM=DIR starts a fresh trial from another run's networks (`usg train --init-from`).
+# A `pdrm-maddpg-ci` trial is also tested with the oracle commander in the loop
+# (test-final-scripted-ci.json).
 set -euo pipefail
 NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
 IFS=: read -r SCRIPTED PAST PAST_UAVS <<< "$MIX"
@@ -15,6 +18,7 @@ CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}
 D=runs/exp/$NAME
 mkdir -p "$D"
 cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
+init=(); [ -n "${INIT_FROM:-}" ] && [ ! -f "$D/checkpoint.usgc" ] && init=(--init-from "$INIT_FROM")
 # Trained already to EPISODES or more: only the tests run again. A larger EPISODES than the
 # last training reached extends the trial from its checkpoint.
 done_eps=0
@@ -24,13 +28,16 @@ fi
 if [ "$done_eps" -lt "$EPISODES" ]; then
   start=$(date +%s)
   "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
-    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" > "$D/train.json" 2>> "$D/train.log"
+    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" "${init[@]}" > "$D/train.json" 2>> "$D/train.log"
   echo $(( $(date +%s) - start )) >> "$D/train_seconds"
   touch "$D/trained"
 fi
 "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
+if [ "$ALGO" = pdrm-maddpg-ci ]; then
+  "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
+fi
 python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" <<'PY' >> runs/exp/trials.jsonl
 import json, sys
 d, name, algo, sc, seed, eps, scripted, config, past, past_uavs = sys.argv[1:]
