@@ -28,6 +28,15 @@ pub struct OpponentPool {
 }
 
 impl OpponentPool {
+    /// Takes the members of a pool read from a checkpoint, keeping the newest this pool has
+    /// room for (its settings stay this run's).
+    pub fn adopt(&mut self, from: OpponentPool) {
+        self.members = from.members;
+        while self.members.len() > self.capacity {
+            self.members.pop_front();
+        }
+    }
+
     pub fn new(team: Team, every: u64, capacity: usize) -> OpponentPool {
         OpponentPool {
             team,

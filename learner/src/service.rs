@@ -144,13 +144,8 @@ impl Learners {
             counters = c.counters;
             uav.updates = counters.uav_updates;
             ugv.updates = counters.ugv_updates;
-            pool.members = c.ugv_pool.members;
-            uav_pool.members = c.uav_pool.members;
-            for p in [&mut pool, &mut uav_pool] {
-                while p.members.len() > p.capacity {
-                    p.members.pop_front();
-                }
-            }
+            pool.adopt(c.ugv_pool);
+            uav_pool.adopt(c.uav_pool);
             tracing::info!(
                 "resumed from {} at {} updates, weights version {}, {} episodes, {} UGV and {} UAV pool snapshots",
                 ckpt_path.display(),
@@ -188,19 +183,16 @@ impl Learners {
                     .context("--init-from: the UAV networks")?;
                 ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
                     .context("--init-from: the UGV networks")?;
-                pool.members = c.ugv_pool.members;
-                uav_pool.members = c.uav_pool.members;
-                for p in [&mut pool, &mut uav_pool] {
-                    while p.members.len() > p.capacity {
-                        p.members.pop_front();
-                    }
-                }
+                let (algo, updates, episodes) =
+                    (c.algo.clone(), c.counters.uav_updates, c.counters.episodes);
+                pool.adopt(c.ugv_pool);
+                uav_pool.adopt(c.uav_pool);
                 tracing::info!(
                     "initialised from {} (`{}`, {} UAV updates, {} episodes)",
                     from.display(),
-                    c.algo,
-                    c.counters.uav_updates,
-                    c.counters.episodes
+                    algo,
+                    updates,
+                    episodes
                 );
             }
         }

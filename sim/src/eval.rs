@@ -125,15 +125,22 @@ pub fn run_episode_with(
         world.step(&ua, &ga);
     }
     observe(&world, None);
-    let c = world.counters();
-    EpisodeOutcome {
-        seed,
-        win: world.uav_win(),
-        lock_times: world.lock_events().to_vec(),
-        team_reward: c.team_reward,
-        terms: c.terms,
-        uav_separation_pair_steps: c.uav_separation_pair_steps,
-        ugv_separation_pair_steps: c.ugv_separation_pair_steps,
+    EpisodeOutcome::of(&world)
+}
+
+impl EpisodeOutcome {
+    /// What a finished episode of `world` came to.
+    pub fn of(world: &World) -> EpisodeOutcome {
+        let c = world.counters();
+        EpisodeOutcome {
+            seed: world.seed(),
+            win: world.uav_win(),
+            lock_times: world.lock_events().to_vec(),
+            team_reward: c.team_reward,
+            terms: c.terms,
+            uav_separation_pair_steps: c.uav_separation_pair_steps,
+            ugv_separation_pair_steps: c.ugv_separation_pair_steps,
+        }
     }
 }
 

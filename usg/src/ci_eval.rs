@@ -133,17 +133,5 @@ fn episode(
         }
     }
     let counts = link.finish_episode(0);
-    let c = world.counters();
-    (
-        EpisodeOutcome {
-            seed,
-            win: world.uav_win(),
-            lock_times: world.lock_events().to_vec(),
-            team_reward: c.team_reward,
-            terms: c.terms,
-            uav_separation_pair_steps: c.uav_separation_pair_steps,
-            ugv_separation_pair_steps: c.ugv_separation_pair_steps,
-        },
-        counts,
-    )
+    (EpisodeOutcome::of(&world), counts)
 }
