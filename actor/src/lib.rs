@@ -378,7 +378,11 @@ pub fn run(
                 .map_err(|e| anyhow::anyhow!("publishing episode metrics: {e}"))?;
             summary.episodes += 1;
         }
-        send_records(session, &keys, opts.id, rollout.interaction.take_records());
+        // D_CI is for a learner that fits μ_CI: only learned asking sends it.
+        let records = rollout.interaction.take_records();
+        if learned {
+            send_records(session, &keys, opts.id, records);
+        }
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }

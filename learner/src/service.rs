@@ -770,10 +770,11 @@ impl<'a> Service<'a> {
     /// The CI records that arrived join D_CI, with their R_CI to TensorBoard (`ci/*`), and
     /// μ_CI takes the updates they made due.
     fn ci_tick(&mut self) -> anyhow::Result<()> {
+        // Taken either way: a learner without CI drops what fixed-schedule actors send.
+        let records = self.inlet.take_ci_records();
         let Some(ci) = &mut self.l.ci else {
             return Ok(());
         };
-        let records = self.inlet.take_ci_records();
         if records.is_empty() {
             return Ok(());
         }
