@@ -4,21 +4,22 @@
 # the final checkpoint and best.usgc on the held-out TEST seeds 0…999 against the scripted
 # evader, and the final one against its own final UGVs. Appends one JSON line to
 # runs/exp/trials.jsonl.
-# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG]
+# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG] [INIT_FROM]
 # (the opponent mix: probabilities of the scripted evader, of a past UGV snapshot and of a
 # past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
-# INIT_FROM=DIR starts a fresh trial from another run's networks (`usg train --init-from`).
+# INIT_FROM (the 9th argument, or the environment) starts a fresh trial from another run's
+# networks (`usg train --init-from`).
 # A `pdrm-maddpg-ci` trial is also tested with the oracle commander in the loop
 # (test-final-scripted-ci.json).
 set -euo pipefail
 NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
 IFS=: read -r SCRIPTED PAST PAST_UAVS <<< "$MIX"
 PAST=${PAST:-0}; PAST_UAVS=${PAST_UAVS:-0}
-CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}
+CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}; INIT_FROM=${9:-${INIT_FROM:-}}
 D=runs/exp/$NAME
 mkdir -p "$D"
 cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
-init=(); [ -n "${INIT_FROM:-}" ] && [ ! -f "$D/checkpoint.usgc" ] && init=(--init-from "$INIT_FROM")
+init=(); [ -n "$INIT_FROM" ] && [ ! -f "$D/checkpoint.usgc" ] && init=(--init-from "$INIT_FROM")
 # Trained already to EPISODES or more: only the tests run again. A larger EPISODES than the
 # last training reached extends the trial from its checkpoint.
 done_eps=0
