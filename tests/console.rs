@@ -249,6 +249,17 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
         .as_str()
         .unwrap()
         .to_string();
+    // Closed however the test ends, so a failing run leaves no browser behind (killing
+    // chromedriver alone orphans it).
+    struct Session(u16, String);
+    impl Drop for Session {
+        fn drop(&mut self) {
+            if TcpStream::connect(("127.0.0.1", self.0)).is_ok() {
+                let _ = http(self.0, "DELETE", &format!("/session/{}", self.1), None);
+            }
+        }
+    }
+    let _browser = Session(wd_port, sid.clone());
     let s = |p: &str| format!("/session/{sid}{p}");
     wd(
         wd_port,
@@ -365,7 +376,6 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
     assert_eq!(st, 409, "{body}");
     let (st, body) = http(page_port, "POST", "/answer", Some(&json!({"nonsense": 1})));
     assert_eq!(st, 400, "{body}");
-    wd(wd_port, "DELETE", &s(""), None);
     let _ = Command::new("kill")
         .args(["-TERM", &commander.0.id().to_string()])
         .status();
