@@ -243,8 +243,9 @@ impl ConsoleState {
     }
 }
 
-/// An answer from the page, with the report it answers (taken out of the queue).
-pub type Answered = (SituationReport, HumanAnswer);
+/// An answer from the page: the report it answers (taken out of the queue) and the
+/// intention made of it, checked.
+pub type Answered = (SituationReport, Intention);
 
 /// Serves the console on `listener` until `stop` is set. Answers go to `tx`.
 pub fn serve(
@@ -363,15 +364,18 @@ fn handle(
                 );
             };
             let report = st.queue[k].report.clone();
-            if let Err(e) = a.intention(&report, 5.0) {
-                st.refused += 1;
-                drop(st);
-                return respond(&mut s, "400 Bad Request", "text/plain", &e);
-            }
+            let i = match a.intention(&report, 5.0) {
+                Ok(i) => i,
+                Err(e) => {
+                    st.refused += 1;
+                    drop(st);
+                    return respond(&mut s, "400 Bad Request", "text/plain", &e);
+                }
+            };
             st.queue.remove(k);
             st.answered += 1;
             drop(st);
-            let _ = tx.send((report, a));
+            let _ = tx.send((report, i));
             respond(&mut s, "200 OK", "application/json", "{\"ok\":true}")
         }
         _ => respond(&mut s, "404 Not Found", "text/plain", "not found"),

@@ -257,13 +257,10 @@ pub fn run(
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
         // The person's answers.
-        while let Ok((r, a)) = human_rx.try_recv() {
+        while let Ok((r, i)) = human_rx.try_recv() {
             let key = (r.actor_id, r.env, r.episode, r.request);
             held.remove(&key);
             waiting.remove(&key);
-            let Ok(i) = a.intention(&r, 5.0) else {
-                continue;
-            };
             if let Err(e) = session
                 .put(keys.intention(r.actor_id), bus::encode_json(&i))
                 .wait()

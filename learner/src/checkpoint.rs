@@ -111,6 +111,37 @@ struct CheckpointV4 {
     uav_pool: crate::pool::OpponentPool,
 }
 
+impl From<CheckpointV4> for Checkpoint {
+    fn from(c: CheckpointV4) -> Checkpoint {
+        Checkpoint {
+            algo: c.algo,
+            scenario: c.scenario,
+            seed: c.seed,
+            counters: c.counters,
+            uav: c.uav,
+            ugv: c.ugv,
+            ugv_pool: c.ugv_pool,
+            uav_pool: c.uav_pool,
+            ci: None,
+        }
+    }
+}
+
+impl From<CheckpointV3> for CheckpointV4 {
+    fn from(c: CheckpointV3) -> CheckpointV4 {
+        CheckpointV4 {
+            algo: c.algo,
+            scenario: c.scenario,
+            seed: c.seed,
+            counters: c.counters,
+            uav: c.uav,
+            ugv: c.ugv,
+            ugv_pool: c.ugv_pool,
+            uav_pool: crate::pool::OpponentPool::new(bus::Team::Uav, 0, 1),
+        }
+    }
+}
+
 /// Version 3's layout: no UAV pool.
 #[derive(Deserialize)]
 struct CheckpointV3 {
@@ -168,35 +199,24 @@ impl Checkpoint {
         let config = bincode::config::standard().with_limit::<{ 1 << 30 }>();
         let corrupt =
             |e: bincode::error::DecodeError| format!("{} is corrupt: {e}", file.display());
-        if v == 3 {
-            let (c, _): (CheckpointV3, usize) =
-                bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
-            return Ok(Checkpoint {
-                algo: c.algo,
-                scenario: c.scenario,
-                seed: c.seed,
-                counters: c.counters,
-                uav: c.uav,
-                ugv: c.ugv,
-                ugv_pool: c.ugv_pool,
-                uav_pool: crate::pool::OpponentPool::new(bus::Team::Uav, 0, 1),
-                ci: None,
-            });
-        }
-        if v == 4 {
-            let (c, _): (CheckpointV4, usize) =
-                bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
-            return Ok(Checkpoint {
-                algo: c.algo,
-                scenario: c.scenario,
-                seed: c.seed,
-                counters: c.counters,
-                uav: c.uav,
-                ugv: c.ugv,
-                ugv_pool: c.ugv_pool,
-                uav_pool: c.uav_pool,
-                ci: None,
-            });
+        // Older layouts load through the next one: version 3 gains an empty UAV pool,
+        // version 4 no CI state.
+        let old = match v {
+            3 => Some(
+                bincode::serde::decode_from_slice::<CheckpointV3, _>(&bytes[6..], config)
+                    .map_err(corrupt)?
+                    .0
+                    .into(),
+            ),
+            4 => Some(
+                bincode::serde::decode_from_slice::<CheckpointV4, _>(&bytes[6..], config)
+                    .map_err(corrupt)?
+                    .0,
+            ),
+            _ => None,
+        };
+        if let Some(c) = old {
+            return Ok(c.into());
         }
         if v != CHECKPOINT_VERSION {
             return Err(format!(
