@@ -738,6 +738,14 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
         .and_then(|t| t.trim().parse().ok())
         .unwrap_or_else(|| panic!("no ci/interactions in {err}"));
     assert!(n > 0.0, "{err}");
+    // It started from the trained run's replay pool as well as its networks.
+    let from = base.join("replay-uav.bin").display().to_string();
+    let restored: u64 = err
+        .lines()
+        .find(|l| l.contains("replay: restored") && l.contains(&from))
+        .and_then(|l| l.split("restored ").nth(1)?.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no UAV replay restored from {from}: {err}"));
+    assert!(restored > 0, "{err}");
     // The oracle answered, every exchange logged.
     let log = std::fs::read_to_string(ci.join("interactions.jsonl")).unwrap();
     let answered = log

@@ -141,6 +141,12 @@ pub struct LearnerConfig {
     /// A process killed without its final checkpoint resumes from the file of its last
     /// clean exit, if any.
     pub save_replay: bool,
+    /// With `--init-from DIR`, start from the replay pools DIR's run left on its last clean
+    /// exit (`DIR/replay-*.bin`, where there are any) as well as its networks. Default true:
+    /// trained networks meeting an empty pool fit their critics to a few thousand fresh steps
+    /// of one policy, and two 200-episode continuations of a 56.5% run fell to 10.1% and
+    /// 28.7% that way (docs/results.md). False starts the pools empty.
+    pub init_replay: bool,
     /// Steps in a team's pool before its first update. Default 2,048. Lower starts sooner
     /// on fewer, more correlated samples.
     pub warmup_steps: usize,
@@ -211,6 +217,7 @@ impl Default for LearnerConfig {
             batch: 128,
             replay_capacity: 1_000_000,
             save_replay: true,
+            init_replay: true,
             warmup_steps: 2_048,
             updates_per_step: 1.0 / 8.0,
             ugv_updates_per_step: None,

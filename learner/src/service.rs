@@ -121,6 +121,8 @@ impl Learners {
             .ci()
             .then(|| CiLearner::new(cfg.ci, sc.uav.count, opts.seed, &device));
         let resumed = ckpt_path.exists();
+        // The run folder `--init-from` names (its replay pools lie beside its checkpoint).
+        let mut init_dir = None;
         if resumed {
             let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
             if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
@@ -187,6 +189,7 @@ impl Learners {
                     (c.algo.clone(), c.counters.uav_updates, c.counters.episodes);
                 pool.adopt(c.ugv_pool);
                 uav_pool.adopt(c.uav_pool);
+                init_dir = crate::checkpoint::resolve(from).parent().map(|d| d.to_path_buf());
                 tracing::info!(
                     "initialised from {} (`{}`, {} UAV updates, {} episodes)",
                     from.display(),
@@ -221,6 +224,8 @@ impl Learners {
         };
         if resumed && cfg.save_replay {
             l.restore_replays(&opts.out);
+        } else if let (Some(dir), true) = (&init_dir, cfg.init_replay) {
+            l.restore_replays(dir);
         }
         Ok((l, resumed))
     }
