@@ -213,9 +213,11 @@ fn eval_with_an_oracle_commander_reports_its_exchanges() {
     assert_eq!(n["applied"], n["requests"], "{v}");
     let before = n["error_before"].as_f64().unwrap() / n["told_known"].as_f64().unwrap();
     let after = n["error_after"].as_f64().unwrap() / n["told"].as_f64().unwrap();
+    // Over the same beliefs: what the group held against what it was told.
+    let known = n["error_after_known"].as_f64().unwrap() / n["told_known"].as_f64().unwrap();
     assert!(
-        after < before && after < 15.0,
-        "{before} m → {after} m: {v}"
+        known < before && after < 15.0,
+        "{before} m → {known} m ({after} m over all): {v}"
     );
     assert_eq!(v["interaction"]["rule"], "schedule");
 

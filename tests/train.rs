@@ -588,7 +588,8 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
     let after = n["error_after"].as_f64().unwrap() / count("told") as f64;
     assert!(after < 25.0, "{s}");
     if count("told_known") > 0 {
-        assert!(after < before, "{s}");
+        let known = n["error_after_known"].as_f64().unwrap() / count("told_known") as f64;
+        assert!(known < before, "{s}");
     }
     // A stock subscriber reads both directions as JSON.
     let r: bus::SituationReport = bus::decode_json(

@@ -94,9 +94,11 @@ pub struct InteractionCounts {
     pub told: u64,
     /// Sums over the replaced beliefs of the distance to the UGV's true position before
     /// and after, metres (before: only where the group had a belief; `told_known` counts
-    /// those).
+    /// those, and `error_after_known` is the after sum over the same beliefs, so that
+    /// before and after compare like with like).
     pub error_before: f64,
     pub error_after: f64,
+    pub error_after_known: f64,
     pub told_known: u64,
     /// Sum of simulated seconds from report to the answer applying.
     pub latency_s: f64,
@@ -112,6 +114,7 @@ impl InteractionCounts {
         self.told += o.told;
         self.error_before += o.error_before;
         self.error_after += o.error_after;
+        self.error_after_known += o.error_after_known;
         self.told_known += o.told_known;
         self.latency_s += o.latency_s;
     }
@@ -129,6 +132,7 @@ impl InteractionCounts {
         if self.told_known > 0 {
             let n = self.told_known as f64;
             v.push(("ci_error_before_m".into(), self.error_before / n));
+            v.push(("ci_error_after_known_m".into(), self.error_after_known / n));
         }
         if self.told > 0 {
             v.push((
@@ -273,6 +277,7 @@ impl Interaction {
                         for (_, before, after) in &a.error {
                             if let Some(b) = before {
                                 n.error_before += b;
+                                n.error_after_known += after;
                                 n.told_known += 1;
                             }
                             n.error_after += after;

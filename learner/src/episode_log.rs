@@ -35,6 +35,7 @@ pub const EPISODE_COLUMNS: &[&str] = &[
     "ci_told",
     "ci_error_before_m",
     "ci_error_after_m",
+    "ci_error_after_known_m",
     "ci_latency_s",
 ];
 

@@ -189,7 +189,9 @@ impl Learners {
                     (c.algo.clone(), c.counters.uav_updates, c.counters.episodes);
                 pool.adopt(c.ugv_pool);
                 uav_pool.adopt(c.uav_pool);
-                init_dir = crate::checkpoint::resolve(from).parent().map(|d| d.to_path_buf());
+                init_dir = crate::checkpoint::resolve(from)
+                    .parent()
+                    .map(|d| d.to_path_buf());
                 tracing::info!(
                     "initialised from {} (`{}`, {} UAV updates, {} episodes)",
                     from.display(),

@@ -330,13 +330,16 @@ fn main() -> Result<()> {
                 if let Some(l) = &link {
                     let n = &l.counts;
                     println!(
-                        "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; position error of the corrected beliefs {:.1} m before, {:.1} m after",
+                        "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; {} beliefs corrected, their position error {:.1} m before and {:.1} m after where the group had one ({}), {:.1} m after over all",
                         n.requests,
                         l.requests_per_episode,
                         l.rule,
                         n.applied,
                         n.unanswered,
+                        n.told,
                         n.error_before / n.told_known.max(1) as f64,
+                        n.error_after_known / n.told_known.max(1) as f64,
+                        n.told_known,
                         n.error_after / n.told.max(1) as f64
                     );
                 }
