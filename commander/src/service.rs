@@ -149,7 +149,8 @@ pub fn open_log(p: &std::path::Path) -> anyhow::Result<std::fs::File> {
     Ok(f)
 }
 
-/// Runs the commander on `session` until `shutdown` is set.
+/// Runs the commander on `session` until `shutdown` is set: subscribe, serve the console
+/// where there is one, then one [`Commander::turn`] after another.
 pub fn run(
     session: &zenoh::Session,
     opts: CommanderOptions,
@@ -157,7 +158,7 @@ pub fn run(
 ) -> anyhow::Result<CommanderSummary> {
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
     let oracle = Oracle::new(opts.oracle.clone()).map_err(anyhow::Error::msg)?;
-    let mut log = match &opts.log {
+    let log = match &opts.log {
         Some(p) => Some(open_log(p)?),
         None => None,
     };
@@ -200,159 +201,240 @@ pub fn run(
         }
         None => None,
     };
-    // Requests held for the person, by key.
-    let mut held: std::collections::HashSet<Key> = Default::default();
     let window = match &opts.console {
         Some(c) => MATCH_WINDOW.max(c.timeout + Duration::from_secs(5)),
         None => MATCH_WINDOW,
     };
-    let status = |state: &str, s: &CommanderSummary| {
+    let mut c = Commander {
+        session,
+        keys,
+        oracle,
+        log,
+        console: opts.console,
+        view,
+        held: Default::default(),
+        waiting: HashMap::new(),
+        window,
+        s: CommanderSummary::default(),
+    };
+    let mut last_status = Instant::now() - Duration::from_secs(1);
+    c.status("running");
+    while !shutdown.is_set() {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(m) => c.take(m),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        c.turn(&human_rx)?;
+        if last_status.elapsed() >= Duration::from_secs(1) {
+            last_status = Instant::now();
+            c.status("running");
+        }
+    }
+    c.status("stopped");
+    Ok(c.s)
+}
+
+/// The commander's state between messages: what waits for its truth or for a person.
+struct Commander<'a> {
+    session: &'a zenoh::Session,
+    keys: Keys,
+    oracle: Oracle,
+    log: Option<std::fs::File>,
+    console: Option<ConsoleOptions>,
+    /// What the console page shows (shared with its thread).
+    view: Arc<Mutex<ConsoleState>>,
+    /// Requests held for the person, by key.
+    held: std::collections::HashSet<Key>,
+    /// Reports and truths by request, until both are in.
+    waiting: HashMap<Key, Waiting>,
+    /// How long a report waits for its truth (longer with a person to wait for).
+    window: Duration,
+    s: CommanderSummary,
+}
+
+impl Commander<'_> {
+    /// Files one incoming message.
+    fn take(&mut self, m: Incoming) {
+        match m {
+            Incoming::Rejected => self.s.rejected += 1,
+            Incoming::Report(r) => {
+                self.s.reports += 1;
+                let key = (r.actor_id, r.env, r.episode, r.request);
+                if let Some(c) = &self.console {
+                    let mut v = self.view.lock().unwrap_or_else(|p| p.into_inner());
+                    if v.offer(&r) {
+                        self.held.insert(key);
+                    } else if !c.fallback {
+                        // Another copy's request, and no oracle to fall back to.
+                        self.s.expired += 1;
+                        v.expired += 1;
+                        return;
+                    }
+                }
+                let w = self.waiting.entry(key).or_default();
+                w.since.get_or_insert_with(Instant::now);
+                w.report = Some((r, Instant::now()));
+            }
+            Incoming::Truth(t) => {
+                self.s.truths += 1;
+                let key = (t.actor_id, t.env, t.episode, t.request);
+                let w = self.waiting.entry(key).or_default();
+                w.since.get_or_insert_with(Instant::now);
+                w.truth = Some(t);
+            }
+        }
+    }
+
+    /// The chores after each message (or quiet spell): the person's answers, the requests
+    /// overdue at the console, the oracle's answers, and giving up on what waited too long.
+    fn turn(&mut self, human: &mpsc::Receiver<console::Answered>) -> anyhow::Result<()> {
+        while let Ok((r, i)) = human.try_recv() {
+            self.human_answer(r, i)?;
+        }
+        self.overdue()?;
+        self.answer_ready()?;
+        self.give_up_stale();
+        Ok(())
+    }
+
+    /// Sends an answer to the actor that asked.
+    fn publish(&self, actor: u32, i: &Intention) {
+        if let Err(e) = self
+            .session
+            .put(self.keys.intention(actor), bus::encode_json(i))
+            .wait()
+        {
+            tracing::warn!("publishing an answer: {e}");
+        }
+    }
+
+    fn log(
+        &mut self,
+        r: SituationReport,
+        i: Option<Intention>,
+        outcome: &str,
+        ms: f64,
+    ) -> anyhow::Result<()> {
+        match &mut self.log {
+            Some(f) => write_line(f, r, i, outcome, ms),
+            None => Ok(()),
+        }
+    }
+
+    /// An answer a person gave at the console.
+    fn human_answer(&mut self, r: SituationReport, i: Intention) -> anyhow::Result<()> {
+        let key = (r.actor_id, r.env, r.episode, r.request);
+        self.held.remove(&key);
+        self.waiting.remove(&key);
+        self.publish(r.actor_id, &i);
+        self.s.human += 1;
+        self.log(r, Some(i), "human", 0.0)
+    }
+
+    /// Requests that waited too long for the person: to the oracle, or expired.
+    fn overdue(&mut self) -> anyhow::Result<()> {
+        let Some(c) = self.console.clone() else {
+            return Ok(());
+        };
+        let overdue = self
+            .view
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .overdue(c.timeout);
+        for r in overdue {
+            let key = (r.actor_id, r.env, r.episode, r.request);
+            self.held.remove(&key);
+            let truth = self.waiting.get(&key).is_some_and(|w| w.truth.is_some());
+            if c.fallback && truth {
+                self.s.fell_back += 1;
+                self.view
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .fell_back += 1;
+            } else {
+                self.waiting.remove(&key);
+                self.s.expired += 1;
+                self.view.lock().unwrap_or_else(|p| p.into_inner()).expired += 1;
+                self.log(r, None, "expired", c.timeout.as_secs_f64() * 1e3)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The oracle answers every report whose truth is in (and that no person is looking at).
+    fn answer_ready(&mut self) -> anyhow::Result<()> {
+        let ready: Vec<Key> = self
+            .waiting
+            .iter()
+            .filter(|(k, w)| w.report.is_some() && w.truth.is_some() && !self.held.contains(k))
+            .map(|(k, _)| *k)
+            .collect();
+        for key in ready {
+            let Some(Waiting {
+                report: Some((r, arrived)),
+                truth: Some(t),
+                ..
+            }) = self.waiting.remove(&key)
+            else {
+                continue;
+            };
+            let (answer, outcome) = match self.oracle.answer(&r, &t) {
+                Ok(i) => {
+                    self.publish(r.actor_id, &i);
+                    self.s.answered += 1;
+                    (Some(i), "answered")
+                }
+                Err(NoAnswer::Unavailable) => {
+                    self.s.unavailable += 1;
+                    (None, "unavailable")
+                }
+                Err(e) => {
+                    tracing::warn!("commander: no answer to a report: {e}");
+                    self.s.rejected += 1;
+                    continue;
+                }
+            };
+            self.log(r, answer, outcome, arrived.elapsed().as_secs_f64() * 1e3)?;
+        }
+        Ok(())
+    }
+
+    /// Gives up what waited too long for its other half, and the oldest beyond the bound.
+    fn give_up_stale(&mut self) {
+        let before = self.waiting.len();
+        let window = self.window;
+        self.waiting
+            .retain(|_, w| w.since.is_none_or(|t| t.elapsed() < window));
+        if self.waiting.len() > MAX_WAITING {
+            let mut by_age: Vec<(Key, Instant)> = self
+                .waiting
+                .iter()
+                .map(|(k, w)| (*k, w.since.unwrap_or_else(Instant::now)))
+                .collect();
+            by_age.sort_by_key(|(_, t)| *t);
+            for (k, _) in by_age.iter().take(self.waiting.len() - MAX_WAITING) {
+                self.waiting.remove(k);
+            }
+        }
+        self.s.unmatched += (before - self.waiting.len()) as u64;
+    }
+
+    /// The commander's status, with its counts, on `status/commander/0`.
+    fn status(&self, state: &str) {
         let st = Status {
             schema_version: SCHEMA_VERSION,
             role: Role::Commander,
             id: 0,
             state: state.into(),
-            detail: serde_json::to_string(s).unwrap_or_default(),
+            detail: serde_json::to_string(&self.s).unwrap_or_default(),
         };
-        if let Err(e) = session
-            .put(keys.status(Role::Commander, 0), bus::encode_json(&st))
+        if let Err(e) = self
+            .session
+            .put(self.keys.status(Role::Commander, 0), bus::encode_json(&st))
             .wait()
         {
             tracing::warn!("publishing the commander's status: {e}");
         }
-    };
-    let mut s = CommanderSummary::default();
-    let mut waiting: HashMap<Key, Waiting> = HashMap::new();
-    let mut last_status = Instant::now() - Duration::from_secs(1);
-    status("running", &s);
-    while !shutdown.is_set() {
-        match rx.recv_timeout(Duration::from_millis(50)) {
-            Ok(Incoming::Rejected) => s.rejected += 1,
-            Ok(Incoming::Report(r)) => {
-                s.reports += 1;
-                let key = (r.actor_id, r.env, r.episode, r.request);
-                if opts.console.is_some() {
-                    let mut v = view.lock().unwrap_or_else(|p| p.into_inner());
-                    if v.offer(&r) {
-                        held.insert(key);
-                    } else if !opts.console.as_ref().is_some_and(|c| c.fallback) {
-                        // Another copy's request, and no oracle to fall back to.
-                        s.expired += 1;
-                        v.expired += 1;
-                        continue;
-                    }
-                }
-                let w = waiting.entry(key).or_default();
-                w.since.get_or_insert_with(Instant::now);
-                w.report = Some((r, Instant::now()));
-            }
-            Ok(Incoming::Truth(t)) => {
-                s.truths += 1;
-                let key = (t.actor_id, t.env, t.episode, t.request);
-                let w = waiting.entry(key).or_default();
-                w.since.get_or_insert_with(Instant::now);
-                w.truth = Some(t);
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        }
-        // The person's answers.
-        while let Ok((r, i)) = human_rx.try_recv() {
-            let key = (r.actor_id, r.env, r.episode, r.request);
-            held.remove(&key);
-            waiting.remove(&key);
-            if let Err(e) = session
-                .put(keys.intention(r.actor_id), bus::encode_json(&i))
-                .wait()
-            {
-                tracing::warn!("publishing an answer: {e}");
-            }
-            s.human += 1;
-            if let Some(f) = &mut log {
-                write_line(f, r, Some(i), "human", 0.0)?;
-            }
-        }
-        // Requests that waited too long for the person: to the oracle, or expired.
-        if let Some(c) = &opts.console {
-            let overdue = view
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .overdue(c.timeout);
-            for r in overdue {
-                let key = (r.actor_id, r.env, r.episode, r.request);
-                held.remove(&key);
-                let truth = waiting.get(&key).is_some_and(|w| w.truth.is_some());
-                let mut v = view.lock().unwrap_or_else(|p| p.into_inner());
-                if c.fallback && truth {
-                    s.fell_back += 1;
-                    v.fell_back += 1;
-                } else {
-                    waiting.remove(&key);
-                    s.expired += 1;
-                    v.expired += 1;
-                    if let Some(f) = &mut log {
-                        write_line(f, r, None, "expired", c.timeout.as_secs_f64() * 1e3)?;
-                    }
-                }
-            }
-        }
-        // Answer every report whose truth is in (and that no person is looking at).
-        let ready: Vec<Key> = waiting
-            .iter()
-            .filter(|(k, w)| w.report.is_some() && w.truth.is_some() && !held.contains(k))
-            .map(|(k, _)| *k)
-            .collect();
-        for key in ready {
-            let Some(w) = waiting.remove(&key) else {
-                continue;
-            };
-            let (Some((r, arrived)), Some(t)) = (w.report, w.truth) else {
-                continue;
-            };
-            let (answer, outcome) = match oracle.answer(&r, &t) {
-                Ok(i) => {
-                    if let Err(e) = session
-                        .put(keys.intention(r.actor_id), bus::encode_json(&i))
-                        .wait()
-                    {
-                        tracing::warn!("publishing an answer: {e}");
-                    }
-                    s.answered += 1;
-                    (Some(i), "answered")
-                }
-                Err(NoAnswer::Unavailable) => {
-                    s.unavailable += 1;
-                    (None, "unavailable")
-                }
-                Err(e) => {
-                    tracing::warn!("commander: no answer to a report: {e}");
-                    s.rejected += 1;
-                    continue;
-                }
-            };
-            if let Some(f) = &mut log {
-                write_line(f, r, answer, outcome, arrived.elapsed().as_secs_f64() * 1e3)?;
-            }
-        }
-        // Give up what waited too long, and the oldest beyond the bound.
-        let before = waiting.len();
-        waiting.retain(|_, w| w.since.is_none_or(|t| t.elapsed() < window));
-        if waiting.len() > MAX_WAITING {
-            let mut by_age: Vec<(Key, Instant)> = waiting
-                .iter()
-                .map(|(k, w)| (*k, w.since.unwrap_or_else(Instant::now)))
-                .collect();
-            by_age.sort_by_key(|(_, t)| *t);
-            for (k, _) in by_age.iter().take(waiting.len() - MAX_WAITING) {
-                waiting.remove(k);
-            }
-        }
-        s.unmatched += (before - waiting.len()) as u64;
-        if last_status.elapsed() >= Duration::from_secs(1) {
-            last_status = Instant::now();
-            status("running", &s);
-        }
     }
-    status("stopped", &s);
-    Ok(s)
 }
