@@ -16,6 +16,7 @@ use burn::tensor::{Device, Tensor, TensorData, activation};
 use serde::{Deserialize, Serialize};
 use usg_bus_schema as bus;
 
+pub mod ale;
 pub mod nets;
 pub use nets::*;
 
@@ -27,6 +28,8 @@ pub enum Act {
     LeakyRelu(f32),
     Tanh,
     Softplus,
+    /// The logistic function, into (0, 1): ALE's gates.
+    Sigmoid,
     /// No activation (the critics' output layer).
     Linear,
 }
@@ -38,6 +41,7 @@ impl Act {
             Act::LeakyRelu(s) => activation::leaky_relu(x, s as f64),
             Act::Tanh => activation::tanh(x),
             Act::Softplus => activation::softplus(x, 1.0),
+            Act::Sigmoid => activation::sigmoid(x),
             Act::Linear => x,
         }
     }
@@ -60,6 +64,7 @@ impl Act {
                     x.exp().ln_1p()
                 }
             }
+            Act::Sigmoid => 1.0 / (1.0 + (-x).exp()),
             Act::Linear => x,
         }
     }
@@ -135,6 +140,24 @@ impl StackedMlp {
             if k != last {
                 h = self.cfg.hidden.apply(h);
             }
+        }
+        h
+    }
+
+    /// Network `agent` of the stack alone, on its own input.
+    ///
+    /// # Shapes
+    /// * `x`: `[1, batch, in]` → `[1, batch, out]`
+    pub fn forward_agent(&self, agent: usize, x: Tensor<3>) -> Tensor<3> {
+        let last = self.layers.len() - 1;
+        let mut h = x;
+        for (k, (w, b)) in self.layers.iter().enumerate() {
+            h = h.matmul(w.clone().narrow(0, agent, 1)) + b.clone().narrow(0, agent, 1);
+            h = if k != last {
+                self.cfg.hidden.apply(h)
+            } else {
+                self.cfg.output.apply(h)
+            };
         }
         h
     }
@@ -394,6 +417,13 @@ impl Adam {
 
     /// One update of `net` with `grads` (plain tensors, `params` order).
     pub fn step(&mut self, net: &mut StackedMlp, grads: Vec<Tensor<3>>) {
+        let p = self.step_params(net.params(), grads);
+        net.set_params(p);
+    }
+
+    /// One update of `params` (the list [`Adam::new`] was made for) with `grads`; returns
+    /// the new parameters.
+    pub fn step_params(&mut self, params: Vec<Tensor<3>>, grads: Vec<Tensor<3>>) -> Vec<Tensor<3>> {
         self.t += 1;
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
         let t = self.t.min(i32::MAX as u64) as i32;
@@ -401,8 +431,9 @@ impl Adam {
         let c2 = 1.0 - b2.powi(t);
         let step = self.lr / c1;
         let inv_c2 = 1.0 / c2;
-        let device = net.layers[0].0.device();
-        let params = net.params();
+        let Some(device) = params.first().map(|p| p.device()) else {
+            return params;
+        };
         let mut out = Vec::with_capacity(params.len());
         for (k, (p, g)) in params.into_iter().zip(grads).enumerate() {
             let mut p = tensor_vec(&p);
@@ -420,7 +451,7 @@ impl Adam {
             }
             out.push(Tensor::from_data(TensorData::new(p, self.dims[k]), &device));
         }
-        net.set_params(out);
+        out
     }
 
     /// The moments as bus tensors `{prefix}.m.{k}` / `{prefix}.v.{k}`, for a checkpoint.

@@ -105,27 +105,59 @@ impl CiPolicy {
 }
 
 /// A team's deterministic policy as an actor process runs it: the actor stack of a
-/// weights message, in plain Rust.
+/// weights message, in plain Rust. Three kinds, told apart by the tensors:
+/// * a plain actor on the observation (MADDPG, PDRM-MADDPG, the UGVs);
+/// * a plain actor on the observation and a channel it only reads (`fre-ale`: the
+///   commander's intention seeds the channel, nothing writes it);
+/// * the ALE policy ([`crate::ale`]), which reads and writes the channel in turn.
 #[derive(Debug, Clone)]
 pub struct TeamPolicy {
     pub version: u64,
     pub algo: String,
     pub n: usize,
+    /// One agent's observation width, without the channel.
     pub obs_dim: usize,
     pub act_dim: usize,
-    net: InferenceMlp,
+    net: PolicyNet,
+}
+
+#[derive(Debug, Clone)]
+enum PolicyNet {
+    /// The actor stack; `channel` > 0 where its input ends with the channel.
+    Mlp {
+        net: InferenceMlp,
+        channel: usize,
+    },
+    Ale(crate::ale::AleInference),
 }
 
 impl TeamPolicy {
     /// Reads the actor stack from a weights message; its shape (agents, observation and
-    /// action widths) must be `want` = `(n, obs_dim, act_dim)`.
+    /// action widths) must be `want` = `(n, obs_dim, act_dim)`, the channel (if any) read
+    /// from the tensors.
     pub fn from_weights(
         w: &bus::Weights,
         want: (usize, usize, usize),
     ) -> Result<TeamPolicy, WeightsError> {
         let (n, obs_dim, act_dim) = want;
-        let cfg = actor_config(n, obs_dim, act_dim);
-        let net = InferenceMlp::from_bus(&cfg, &w.tensors, ACTOR)?;
+        let net = if crate::ale::is_ale(&w.tensors, ACTOR) {
+            PolicyNet::Ale(crate::ale::AleInference::from_bus(&w.tensors, ACTOR, want)?)
+        } else {
+            // A first layer wider than the observation reads a channel after it.
+            let first = format!("{ACTOR}.0.w");
+            let input = w
+                .tensors
+                .iter()
+                .find(|t| t.name == first)
+                .and_then(|t| t.shape.get(1).map(|&d| d as usize))
+                .filter(|&d| d > obs_dim)
+                .unwrap_or(obs_dim);
+            let cfg = actor_config(n, input, act_dim);
+            PolicyNet::Mlp {
+                net: InferenceMlp::from_bus(&cfg, &w.tensors, ACTOR)?,
+                channel: input - obs_dim,
+            }
+        };
         Ok(TeamPolicy {
             version: w.version,
             algo: w.algo.clone(),
@@ -136,14 +168,44 @@ impl TeamPolicy {
         })
     }
 
+    /// The width of the channel the policy reads (0: none).
+    pub fn channel(&self) -> usize {
+        match &self.net {
+            PolicyNet::Mlp { channel, .. } => *channel,
+            PolicyNet::Ale(a) => a.shape.channel,
+        }
+    }
+
     /// Actions of every agent for one world: `obs` is `n × obs_dim`, `out` is `n × act_dim`.
+    /// A policy with a channel acts on an empty one (see [`act_channel`](Self::act_channel)).
     pub fn act(&self, obs: &[f32], out: &mut [f32]) {
-        for a in 0..self.n {
-            self.net.forward(
-                a,
-                &obs[a * self.obs_dim..(a + 1) * self.obs_dim],
-                &mut out[a * self.act_dim..(a + 1) * self.act_dim],
-            );
+        let mut g = vec![0f32; self.channel()];
+        self.act_channel(obs, &mut g, out);
+    }
+
+    /// Actions of every agent for one world with the channel `g` as it stands (`channel()`
+    /// values); the ALE policy leaves in `g` what its last agent wrote.
+    pub fn act_channel(&self, obs: &[f32], g: &mut [f32], out: &mut [f32]) {
+        match &self.net {
+            PolicyNet::Mlp { net, channel: 0 } => {
+                for a in 0..self.n {
+                    net.forward(
+                        a,
+                        &obs[a * self.obs_dim..(a + 1) * self.obs_dim],
+                        &mut out[a * self.act_dim..(a + 1) * self.act_dim],
+                    );
+                }
+            }
+            PolicyNet::Mlp { net, .. } => {
+                let mut x = Vec::with_capacity(self.obs_dim + g.len());
+                for a in 0..self.n {
+                    x.clear();
+                    x.extend_from_slice(&obs[a * self.obs_dim..(a + 1) * self.obs_dim]);
+                    x.extend_from_slice(g);
+                    net.forward(a, &x, &mut out[a * self.act_dim..(a + 1) * self.act_dim]);
+                }
+            }
+            PolicyNet::Ale(p) => p.act(obs, g, out),
         }
     }
 }
