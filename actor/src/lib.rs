@@ -310,9 +310,11 @@ pub fn run(
         None
     };
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
+    // The UAVs' steps carry the channel their policy reads (ALE and its ablations).
+    let (n, o, a) = uav_shape;
     let mut adder = Adder::new(
         opts.id,
-        uav_shape,
+        (n, o + uav_pol.channel(), a),
         ugv_shape,
         opts.flush_steps.max(1) * rollout.copies(),
     );

@@ -70,6 +70,13 @@ pub struct Rollout {
     stats: Vec<EpStats>,
     /// The copies' exchanges with the commander (inactive unless asked for).
     pub interaction: Interaction,
+    /// Per copy: the UAVs' channel as the last decision left it (empty where their policy
+    /// reads none), and the world's order count when it was last seeded.
+    channel: Vec<Vec<f32>>,
+    seeded: Vec<u64>,
+    /// Scratch: the channel each copy's UAVs read this step, and observations with it.
+    g_in: Vec<f32>,
+    with_g: (Vec<f32>, Vec<f32>),
 }
 
 impl Rollout {
@@ -90,7 +97,16 @@ impl Rollout {
             ugv_act: vec![0.0; n_env * ng * UGV_ACT_DIM],
             stats: vec![EpStats::default(); n_env],
             interaction: Interaction::new(InteractionOptions::default(), 0, n_env),
+            channel: vec![Vec::new(); n_env],
+            seeded: vec![0; n_env],
+            g_in: Vec::new(),
+            with_g: (Vec::new(), Vec::new()),
         }
+    }
+
+    /// Copy `k`'s UAV channel as it stands (empty without one).
+    pub fn channel(&self, k: usize) -> &[f32] {
+        self.channel.get(k).map_or(&[], |c| &c[..])
     }
 
     /// The copies talk to a commander as `opts` say, as actor `actor_id`.
@@ -160,12 +176,30 @@ impl Rollout {
         let ga_n = ng * UGV_ACT_DIM;
         self.env.gather_uav_obs(&mut self.uav_obs);
         self.env.gather_ugv_obs(&mut self.ugv_obs);
+        // The channel: sized for the policy, seeded by an intention that has just arrived
+        // (ALE: "the commander's intention seeds the channel"), kept as it was read.
+        let gw = uav.channel();
+        for (k, w) in self.env.worlds().iter().enumerate() {
+            if self.channel[k].len() != gw {
+                self.channel[k] = vec![0.0; gw];
+            }
+            if gw > 0 && self.seeded[k] != w.orders_given() {
+                usg_policy::ale::seed_channel(&mut self.channel[k], &w.order_codes());
+            }
+            self.seeded[k] = w.orders_given();
+        }
+        self.g_in.clear();
+        for c in &self.channel {
+            self.g_in.extend_from_slice(c);
+        }
         for (k, opp) in self.opponents.iter_mut().enumerate() {
             let ua = &mut self.uav_act[k * ua_n..(k + 1) * ua_n];
             let uo = &self.uav_obs[k * nu * ou..(k + 1) * nu * ou];
+            let g = &mut self.channel[k];
             match opp {
+                Opponent::PastUavs(p, _) if p.channel() == g.len() => p.act_channel(uo, g, ua),
                 Opponent::PastUavs(p, _) => p.act(uo, ua),
-                _ => uav.act(uo, ua),
+                _ => uav.act_channel(uo, g, ua),
             }
             let ga = &mut self.ugv_act[k * ga_n..(k + 1) * ga_n];
             let go = &self.ugv_obs[k * ng * og..(k + 1) * ng * og];
@@ -203,12 +237,23 @@ impl Rollout {
                         source: i.source,
                         request: i.request,
                     });
+                let uo = &self.uav_obs[k * nu * ou..(k + 1) * nu * ou];
+                // With a channel, each UAV's observation carries the channel it read, and
+                // the next one the channel the team left.
+                let (obs, next_obs) = if gw > 0 {
+                    let (a, b) = &mut self.with_g;
+                    usg_policy::ale::with_channel(uo, nu, &self.g_in[k * gw..(k + 1) * gw], a);
+                    usg_policy::ale::with_channel(w.uav_obs(), nu, &self.channel[k], b);
+                    (&a[..], &b[..])
+                } else {
+                    (uo, w.uav_obs())
+                };
                 adder.uav.push(
-                    &self.uav_obs[k * nu * ou..(k + 1) * nu * ou],
+                    obs,
                     &self.uav_act[k * ua_n..(k + 1) * ua_n],
                     member,
                     info.team_reward,
-                    w.uav_obs(),
+                    next_obs,
                     volition,
                 );
             }
@@ -265,6 +310,8 @@ impl Rollout {
                     .extend(self.interaction.finish_episode(k).metrics());
             }
             out.push(m);
+            // A new episode starts with an empty channel.
+            self.channel[k].fill(0.0);
         }
         self.env.reset_done();
         out

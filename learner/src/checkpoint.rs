@@ -245,7 +245,7 @@ impl CheckpointPolicy {
         let team = |s: &TeamState, team: bus::Team| {
             usg_policy::TeamPolicy::from_weights(
                 &s.weights(team, c.counters.version),
-                (s.spec.n, s.spec.obs_dim, s.spec.act_dim),
+                (s.spec.n, crate::policy_obs_dim(&s.spec), s.spec.act_dim),
             )
             .map(std::sync::Arc::new)
             .map_err(|e| format!("{}: {e}", path.display()))
@@ -266,10 +266,29 @@ impl CheckpointPolicy {
 
 struct Trained(std::sync::Arc<usg_policy::TeamPolicy>);
 
-impl usg_sim::policy::UavPolicy for Trained {
-    fn reset(&mut self, _world: &usg_sim::World) {}
-    fn act(&mut self, _world: &usg_sim::World, obs: &[f32], actions: &mut [f32]) {
-        self.0.act(obs, actions);
+/// A trained UAV team with its channel (ALE and its ablations): empty at the start of an
+/// episode, seeded when a commander's orders are given, carried from step to step, as the
+/// actors carry it.
+struct TrainedUavs {
+    p: std::sync::Arc<usg_policy::TeamPolicy>,
+    g: Vec<f32>,
+    seeded: u64,
+}
+
+impl usg_sim::policy::UavPolicy for TrainedUavs {
+    fn reset(&mut self, world: &usg_sim::World) {
+        self.g = vec![0.0; self.p.channel()];
+        self.seeded = world.orders_given();
+    }
+    fn act(&mut self, world: &usg_sim::World, obs: &[f32], actions: &mut [f32]) {
+        if self.g.len() != self.p.channel() {
+            self.g = vec![0.0; self.p.channel()];
+        }
+        if !self.g.is_empty() && self.seeded != world.orders_given() {
+            usg_policy::ale::seed_channel(&mut self.g, &world.order_codes());
+        }
+        self.seeded = world.orders_given();
+        self.p.act_channel(obs, &mut self.g, actions);
     }
 }
 
@@ -285,7 +304,11 @@ impl usg_sim::eval::PolicyFactory for CheckpointPolicy {
         self.label.clone()
     }
     fn uav(&self) -> Option<Box<dyn usg_sim::policy::UavPolicy>> {
-        Some(Box::new(Trained(self.uav.clone())))
+        Some(Box::new(TrainedUavs {
+            p: self.uav.clone(),
+            g: Vec::new(),
+            seeded: 0,
+        }))
     }
     fn ugv(&self) -> Option<Box<dyn usg_sim::policy::UgvPolicy>> {
         Some(Box::new(Trained(self.ugv.clone())))

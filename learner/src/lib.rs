@@ -43,38 +43,108 @@ pub enum UavAlgo {
     /// PDRM-MADDPG with the Continuous Interaction mechanism ([`ci`]): the actors ask a
     /// commander as the interaction strategy μ_CI says, and the learner fits μ_CI to R_CI.
     PdrmMaddpgCi,
+    /// ACS-ACL: PDRM-MADDPG with CI and the ALE policy, whose agents take turns on a
+    /// channel the commander's intentions seed ([`usg_policy::ale`]), and the volition
+    /// share buffer pool.
+    AcsAcl,
+    /// ACS-ACL with CI frozen (the paper's FRE-CI): no commander, the ALE policy on a
+    /// channel nothing seeds, the volition pool refilled from the replay pool.
+    FreCi,
+    /// ACS-ACL with ALE frozen (the paper's FRE-ALE): CI and the volition pool, the
+    /// paper's actor reading the channel the intentions seed (nothing writes it).
+    FreAle,
 }
 
+/// The width G of the ALE channel, values in [−1, 1]: one slot per UAV for the order a
+/// commander's intention seeds (six in both scenarios), and two more the UAVs have to
+/// themselves. See docs/acs-acl.md ("ALE").
+pub const ALE_CHANNEL: usize = 8;
+/// The width E of the ALE expectation state s^e.
+pub const ALE_EXPECT: usize = 32;
+
 impl UavAlgo {
+    pub const ALL: [UavAlgo; 6] = [
+        UavAlgo::Maddpg,
+        UavAlgo::PdrmMaddpg,
+        UavAlgo::PdrmMaddpgCi,
+        UavAlgo::AcsAcl,
+        UavAlgo::FreCi,
+        UavAlgo::FreAle,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             UavAlgo::Maddpg => "maddpg",
             UavAlgo::PdrmMaddpg => "pdrm-maddpg",
             UavAlgo::PdrmMaddpgCi => "pdrm-maddpg-ci",
+            UavAlgo::AcsAcl => "acs-acl",
+            UavAlgo::FreCi => "fre-ci",
+            UavAlgo::FreAle => "fre-ale",
         }
     }
 
     /// Whether the algorithm runs the Continuous Interaction mechanism (a commander, μ_CI).
     pub fn ci(self) -> bool {
-        self == UavAlgo::PdrmMaddpgCi
+        matches!(
+            self,
+            UavAlgo::PdrmMaddpgCi | UavAlgo::AcsAcl | UavAlgo::FreAle
+        )
     }
+
+    /// Whether the UAVs act with the ALE policy.
+    pub fn ale(self) -> bool {
+        matches!(self, UavAlgo::AcsAcl | UavAlgo::FreCi)
+    }
+
+    /// The width of the channel the UAVs' policy reads (0: none).
+    pub fn channel(self) -> usize {
+        match self {
+            UavAlgo::AcsAcl | UavAlgo::FreCi | UavAlgo::FreAle => ALE_CHANNEL,
+            _ => 0,
+        }
+    }
+
+    /// Whether the learner keeps a volition share buffer pool.
+    pub fn vsbp(self) -> bool {
+        self.channel() > 0
+    }
+}
+
+/// The UAVs' ALE policy for `algo` on `sc`, if it has one. M_env reads the UAV itself (its
+/// position, heading, lock flag) and its nearest neighbour; M_pol what the group holds of
+/// each UGV (bearing, distance, age, velocity).
+pub fn uav_ale_shape(algo: UavAlgo, sc: &Scenario) -> Option<usg_policy::ale::AleShape> {
+    if !algo.ale() {
+        return None;
+    }
+    let ng = sc.ugv.count;
+    let obs = sc.uav_obs_dim();
+    let ugv_end = 5 + 4 * ng;
+    let env_cols: Vec<usize> = (0..5).chain(ugv_end..ugv_end + 2).collect();
+    let pol_cols: Vec<usize> = (5..ugv_end).chain(ugv_end + 2..obs).collect();
+    Some(usg_policy::ale::AleShape {
+        n: sc.uav.count,
+        obs,
+        act: UAV_ACT_DIM,
+        channel: algo.channel(),
+        expect: ALE_EXPECT,
+        env_cols,
+        pol_cols,
+    })
 }
 
 impl std::str::FromStr for UavAlgo {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "maddpg" => Ok(UavAlgo::Maddpg),
-            "pdrm-maddpg" => Ok(UavAlgo::PdrmMaddpg),
-            "pdrm-maddpg-ci" => Ok(UavAlgo::PdrmMaddpgCi),
-            "acs-acl" => Err(
-                "`acs-acl` is not built yet; use `maddpg`, `pdrm-maddpg` or `pdrm-maddpg-ci`"
-                    .into(),
-            ),
-            other => Err(format!(
-                "unknown algorithm `{other}`: expected `maddpg`, `pdrm-maddpg` or `pdrm-maddpg-ci`"
-            )),
-        }
+        UavAlgo::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                format!(
+                    "unknown algorithm `{s}`: expected one of {}",
+                    UavAlgo::ALL.map(|a| format!("`{}`", a.name())).join(", ")
+                )
+            })
     }
 }
 
@@ -89,15 +159,23 @@ pub fn uav_spec(algo: UavAlgo, sc: &Scenario) -> TeamSpec {
     TeamSpec {
         algo: algo.name().into(),
         n: sc.uav.count,
-        obs_dim: sc.uav_obs_dim(),
+        // A channel travels with the observation it was read with.
+        obs_dim: sc.uav_obs_dim() + algo.channel(),
         act_dim: UAV_ACT_DIM,
         critic_input: CriticInput::Joint,
         critic_reward: match algo {
             UavAlgo::Maddpg => CriticReward::TeamPlusOwn,
-            UavAlgo::PdrmMaddpg | UavAlgo::PdrmMaddpgCi => CriticReward::Team,
+            _ => CriticReward::Team,
         },
         pd_critic: algo != UavAlgo::Maddpg,
     }
+}
+
+/// One agent's observation width in the team's policy, without the channel that the
+/// replay stores after it (ALE and its ablations).
+pub fn policy_obs_dim(spec: &TeamSpec) -> usize {
+    let channel = spec.algo.parse::<UavAlgo>().map_or(0, |a| a.channel());
+    spec.obs_dim.saturating_sub(channel)
 }
 
 /// The UGV team's learner spec: IL-DDPG or MADDPG as the scenario's `ugv.learner` says.

@@ -39,6 +39,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use usg_bus_schema as bus;
+use usg_policy::ale::{AleNet, AleShape};
 use usg_policy::{
     ACTOR, Adam, MlpConfig, StackedMlp, WeightsError, actor_config, pb_critic_config,
     pd_critic_config, tensor_vec,
@@ -262,17 +263,106 @@ impl Critic {
     }
 }
 
+/// A team's actors: the paper's actor stack, or the ALE policy (`acs-acl`, `fre-ci`),
+/// behind the handful of operations an update needs.
+#[derive(Debug, Clone)]
+pub enum ActorNet {
+    Mlp(StackedMlp),
+    Ale(AleNet),
+}
+
+impl ActorNet {
+    /// # Shapes
+    /// * `x`: `[n, B, obs_dim]` (the ALE policy's ends with the channel) → `[n, B, act]`
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.activate_output(self.forward_pre(x))
+    }
+
+    /// The actions before the output tanh.
+    pub fn forward_pre(&self, x: Tensor<3>) -> Tensor<3> {
+        match self {
+            ActorNet::Mlp(m) => m.forward_pre(x),
+            ActorNet::Ale(a) => a.forward_pre(x).0,
+        }
+    }
+
+    pub fn activate_output(&self, pre: Tensor<3>) -> Tensor<3> {
+        match self {
+            ActorNet::Mlp(m) => m.activate_output(pre),
+            ActorNet::Ale(a) => a.activate_output(pre),
+        }
+    }
+
+    pub fn tracked(&self) -> ActorNet {
+        match self {
+            ActorNet::Mlp(m) => ActorNet::Mlp(m.tracked()),
+            ActorNet::Ale(a) => ActorNet::Ale(a.tracked()),
+        }
+    }
+
+    pub fn params(&self) -> Vec<Tensor<3>> {
+        match self {
+            ActorNet::Mlp(m) => m.params(),
+            ActorNet::Ale(a) => a.params(),
+        }
+    }
+
+    pub fn grads(&self, grads: &burn::tensor::Gradients) -> Vec<Tensor<3>> {
+        match self {
+            ActorNet::Mlp(m) => m.grads(grads),
+            ActorNet::Ale(a) => a.grads(grads),
+        }
+    }
+
+    /// One Adam step of these parameters.
+    fn step(&mut self, opt: &mut Adam, grads: Vec<Tensor<3>>) {
+        let p = opt.step_params(self.params(), grads);
+        match self {
+            ActorNet::Mlp(m) => m.set_params(p),
+            ActorNet::Ale(a) => a.set_params(p),
+        }
+    }
+
+    pub fn soft_update(&mut self, online: &ActorNet, tau: f32) {
+        match (self, online) {
+            (ActorNet::Mlp(t), ActorNet::Mlp(o)) => t.soft_update(o, tau),
+            (ActorNet::Ale(t), ActorNet::Ale(o)) => t.soft_update(o, tau),
+            _ => unreachable!("a target follows an actor of its own kind"),
+        }
+    }
+
+    pub fn to_bus(&self, prefix: &str) -> Vec<bus::Tensor> {
+        match self {
+            ActorNet::Mlp(m) => m.to_bus(prefix),
+            ActorNet::Ale(a) => a.to_bus(prefix),
+        }
+    }
+
+    /// The same kind and shape of actors, from `tensors` named `prefix`.
+    fn reload(
+        &self,
+        t: &[bus::Tensor],
+        prefix: &str,
+        dev: &Device,
+    ) -> Result<ActorNet, WeightsError> {
+        Ok(match self {
+            ActorNet::Mlp(m) => ActorNet::Mlp(StackedMlp::from_bus(&m.cfg, t, prefix, dev)?),
+            ActorNet::Ale(a) => ActorNet::Ale(AleNet::from_bus(&a.shape, t, prefix, dev)?),
+        })
+    }
+}
+
 /// One team's actors, critics, targets and optimisers.
 #[derive(Debug, Clone)]
 pub struct TeamLearner {
     pub spec: TeamSpec,
     pub hyper: Hyper,
     device: Device,
-    actor: StackedMlp,
-    actor_target: StackedMlp,
+    actor: ActorNet,
+    actor_target: ActorNet,
     actor_opt: Adam,
     /// The Polyak-averaged actors (`actor_average` > 0): the deployed policy.
-    actor_avg: Option<StackedMlp>,
+    actor_avg: Option<ActorNet>,
     pb: Critic,
     pd: Option<Critic>,
     /// `[n, 1, n·act_dim]`: 1 where column j belongs to agent i (joint critics only).
@@ -286,8 +376,30 @@ pub struct TeamLearner {
 
 impl TeamLearner {
     pub fn new(spec: TeamSpec, hyper: Hyper, seed: u64, device: &Device) -> TeamLearner {
+        Self::with_actors(spec, None, hyper, seed, device)
+    }
+
+    /// A learner whose actors are the ALE policy of `ale` where given (its observation
+    /// plus channel must be `spec.obs_dim` wide), else the paper's actor stack.
+    pub fn with_actors(
+        spec: TeamSpec,
+        ale: Option<&AleShape>,
+        hyper: Hyper,
+        seed: u64,
+        device: &Device,
+    ) -> TeamLearner {
         let (n, o, a) = (spec.n, spec.obs_dim, spec.act_dim);
-        let actor = actor_config(n, o, a).init(seed, device);
+        let actor = match ale {
+            Some(sh) => {
+                assert_eq!(
+                    sh.obs + sh.channel,
+                    o,
+                    "the ALE policy's input is the spec's"
+                );
+                ActorNet::Ale(AleNet::init(sh, seed, device))
+            }
+            None => ActorNet::Mlp(actor_config(n, o, a).init(seed, device)),
+        };
         let pb_in = match spec.critic_input {
             CriticInput::Joint => n * (o + a),
             CriticInput::Local => o + a,
@@ -459,7 +571,7 @@ impl TeamLearner {
         }
         let grads = loss.mul_scalar(n as f32).backward();
         let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
-        self.actor_opt.step(&mut self.actor, g);
+        self.actor.step(&mut self.actor_opt, g);
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
@@ -536,13 +648,13 @@ impl TeamLearner {
             *net = StackedMlp::from_bus(&net.cfg.clone(), t, prefix, &dev)?;
             Ok(())
         };
-        load(&mut self.actor, ACTOR)?;
-        load(&mut self.actor_target, "actor_target")?;
+        self.actor = self.actor.reload(t, ACTOR, &dev)?;
+        self.actor_target = self.actor_target.reload(t, "actor_target", &dev)?;
         self.actor_opt.load_bus(t, "actor_opt")?;
         if let Some(avg) = &mut self.actor_avg {
             // A checkpoint written without averaging starts the average at its actors.
             *avg = if policy_prefix(t) == ACTOR_AVG {
-                StackedMlp::from_bus(&avg.cfg.clone(), t, ACTOR_AVG, &dev)?
+                avg.reload(t, ACTOR_AVG, &dev)?
             } else {
                 self.actor.clone()
             };

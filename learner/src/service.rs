@@ -110,7 +110,13 @@ impl Learners {
         let sc = &opts.scenario;
         let uav_spec = uav_spec(opts.algo, sc);
         let ugv_spec = ugv_spec(sc);
-        let mut uav = TeamLearner::new(uav_spec.clone(), cfg.uav, opts.seed, &device);
+        let mut uav = TeamLearner::with_actors(
+            uav_spec.clone(),
+            crate::uav_ale_shape(opts.algo, sc).as_ref(),
+            cfg.uav,
+            opts.seed,
+            &device,
+        );
         let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
         let mut pool = OpponentPool::new(Team::Ugv, cfg.pool_every, cfg.pool_size);
         let mut uav_pool = OpponentPool::new(Team::Uav, cfg.uav_pool_every, cfg.pool_size);

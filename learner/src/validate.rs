@@ -126,15 +126,21 @@ fn play(sc: &Scenario, c: &Candidate, seed: u64, scripted: bool) -> Episode {
     let mut input = Vec::new();
     let mut q = [0.0f32];
     let mut team_reward = 0.0;
+    // The UAVs' channel (ALE and its ablations; empty otherwise), and the observation as
+    // the critics were trained on it: each UAV's followed by the channel it acted with.
+    let mut g = vec![0f32; c.uav.channel()];
+    let mut with_g = Vec::new();
     while !world.done() {
         let t = world.step_index() as usize;
-        c.uav.act(world.uav_obs(), &mut ua);
+        usg_policy::ale::with_channel(world.uav_obs(), nu, &g, &mut with_g);
+        c.uav.act_channel(world.uav_obs(), &mut g, &mut ua);
         match &mut evader {
             Some(e) => e.act(&world, world.ugv_obs(), &mut ga),
             None => c.ugv.act(world.ugv_obs(), &mut ga),
         }
         if t % 10 == 0 && t < last_sampled && nu > 0 {
-            let obs = world.uav_obs();
+            let obs = &with_g[..];
+            let o = o + g.len();
             let mut qs = Vec::with_capacity(nu);
             for i in 0..nu {
                 input.clear();
@@ -232,7 +238,7 @@ impl EvalJob {
             let s = &l.spec;
             usg_policy::TeamPolicy::from_weights(
                 &l.weights(team, counters.version),
-                (s.n, s.obs_dim, s.act_dim),
+                (s.n, crate::policy_obs_dim(s), s.act_dim),
             )
             .map(Arc::new)
             .map_err(|e| anyhow::anyhow!("building the {} policy to validate: {e}", team.as_str()))

@@ -176,6 +176,8 @@ pub struct World {
     member_track: Vec<Option<(Target, f64)>>,
     /// Per UAV, the commander's order in force, if any.
     orders: Vec<Option<Order>>,
+    /// How many times orders were given (a [`World::set_orders`] with at least one).
+    orders_given: u64,
     /// Shaping memory: per UGV, (UAV index, distance).
     ugv_track: Vec<Option<(usize, f64)>>,
     all_locked_prev: bool,
@@ -336,6 +338,7 @@ impl World {
             uav_pairs_now: 0,
             member_track: vec![None; nu],
             orders: vec![None; nu],
+            orders_given: 0,
             ugv_track: vec![None; ng],
             all_locked_prev: false,
             locked_fraction_prev: 0.0,
@@ -972,11 +975,35 @@ impl World {
             });
             self.member_track[i] = self.member_target(i);
         }
+        if self.orders.iter().any(Option::is_some) {
+            self.orders_given += 1;
+        }
+    }
+
+    /// How many times orders have been given in this world (never reset): a policy that
+    /// folds orders into its state sees a new intention's orders by this count changing.
+    pub fn orders_given(&self) -> u64 {
+        self.orders_given
     }
 
     /// The commander's orders in force, per UAV.
     pub fn orders(&self) -> &[Option<Order>] {
         &self.orders
+    }
+
+    /// The orders as one value per UAV, what a commander's intention writes into the ALE
+    /// channel: tracking UGV j is (j + 1) / UGVs (0.5 and 1 with two), searching an area
+    /// −1, no order 0.
+    pub fn order_codes(&self) -> Vec<f32> {
+        let ng = self.ugvs.len().max(1) as f32;
+        self.orders
+            .iter()
+            .map(|o| match o {
+                Some(Order::Track(j)) => (*j as f32 + 1.0) / ng,
+                Some(Order::Search(_)) => -1.0,
+                None => 0.0,
+            })
+            .collect()
     }
 
     /// Test hook: moves the vehicles by hand and recomputes sensing and observations. The
