@@ -286,6 +286,42 @@ pub struct LearnerConfig {
     /// The Continuous Interaction mechanism (`pdrm-maddpg-ci` only): R_CI's coefficients
     /// (Table 1) and μ_CI's training.
     pub ci: ci::CiConfig,
+    /// The volition share buffer pool (`acs-acl`, `fre-ci`, `fre-ale`).
+    pub vsbp: VsbpConfig,
+}
+
+/// The volition share buffer pool (VSBP, `[vsbp]` in a learner config): the UAV steps
+/// taken under a commander's intention, kept beside the replay pool, from which a share of
+/// every UAV minibatch is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VsbpConfig {
+    /// Capacity, steps. Default 60,000 (the paper, section 4.4); each step is also in the
+    /// replay pool.
+    pub capacity: usize,
+    /// The share of each UAV minibatch drawn from the VSBP once it holds a minibatch's
+    /// worth, in [0, 1]; the rest comes from the replay pool. Default 0.25: the commanded
+    /// steps are a few percent of a run's, and drawn at their share of the replay pool
+    /// they would barely count; drawn at a half, a quarter of the data (the newest) would
+    /// set half the gradient. 0 keeps the pool but learns as PDRM-MADDPG does.
+    pub share: f64,
+    /// FRE-CI (no commander): every this many UAV updates, `refill` uniform draws of the
+    /// replay pool are copied into the VSBP, the paper's "periodic sampling". Default 500.
+    pub refill_every: u64,
+    /// Steps copied per refill. Default 500 (at 1/8 updates per step, a 1:8 subsample of
+    /// what came in meanwhile).
+    pub refill: usize,
+}
+
+impl Default for VsbpConfig {
+    fn default() -> Self {
+        VsbpConfig {
+            capacity: 60_000,
+            share: 0.25,
+            refill_every: 500,
+            refill: 500,
+        }
+    }
 }
 
 impl Default for LearnerConfig {
@@ -313,6 +349,7 @@ impl Default for LearnerConfig {
             uav: Hyper::default(),
             ugv: Hyper::default(),
             ci: ci::CiConfig::default(),
+            vsbp: VsbpConfig::default(),
         }
     }
 }
@@ -419,6 +456,10 @@ impl LearnerConfig {
         range("uav_pool_every", self.uav_pool_every as f64, 0.0, 1e12)?;
         Self::preset(&self.preset)?;
         self.ci.validate()?;
+        range("vsbp.capacity", self.vsbp.capacity as f64, 1.0, 1e8)?;
+        range("vsbp.share", self.vsbp.share, 0.0, 1.0)?;
+        range("vsbp.refill_every", self.vsbp.refill_every as f64, 1.0, 1e12)?;
+        range("vsbp.refill", self.vsbp.refill as f64, 0.0, self.vsbp.capacity as f64)?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;
             range(&format!("{team}.tau"), h.tau as f64, 0.0, 1.0)?;

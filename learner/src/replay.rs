@@ -268,10 +268,17 @@ impl Replay {
 
     /// Draws `batch` steps uniformly (with replacement) into `mb`, agent-major.
     pub fn sample(&mut self, batch: usize, mb: &mut Minibatch) {
+        self.sample_part(batch, 0..batch, mb);
+    }
+
+    /// Fills columns `cols` of a minibatch of `batch` (sized here) with uniform draws from
+    /// this pool, leaving the other columns as they are: how a batch is drawn partly from
+    /// the replay pool and partly from the volition share buffer pool.
+    pub fn sample_part(&mut self, batch: usize, cols: std::ops::Range<usize>, mb: &mut Minibatch) {
         assert!(self.len > 0, "sampling an empty pool");
         let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
-        let idx: Vec<usize> = (0..batch)
-            .map(|_| (self.rng.next_u64() % self.len as u64) as usize)
+        let idx: Vec<(usize, usize)> = cols
+            .map(|j| (j, (self.rng.next_u64() % self.len as u64) as usize))
             .collect();
         mb.batch = batch;
         for v in [&mut mb.obs, &mut mb.next_obs] {
@@ -282,7 +289,8 @@ impl Replay {
         mb.team_reward.resize(batch, 0.0);
         mb.not_done.resize(batch, 0.0);
         let mut age = 0u64;
-        for (j, &k) in idx.iter().enumerate() {
+        let drawn = idx.len();
+        for &(j, k) in &idx {
             age += self.inserted - 1 - self.stamp[k];
             for i in 0..n {
                 let src = (k * n + i) * o;
@@ -296,6 +304,70 @@ impl Replay {
             mb.team_reward[j] = self.team_reward[k];
             mb.not_done[j] = self.not_done[k];
         }
-        self.last_age = age as f64 / batch.max(1) as f64;
+        self.last_age = age as f64 / drawn.max(1) as f64;
+    }
+
+    /// Appends the steps of `b` for which `keep` holds (the batch is one this pool's
+    /// shape takes, already validated); returns how many.
+    pub fn insert_where(
+        &mut self,
+        b: &TransitionBatch,
+        keep: impl Fn(usize) -> bool,
+    ) -> Result<usize, String> {
+        let steps: Vec<usize> = (0..b.steps as usize).filter(|&s| keep(s)).collect();
+        if steps.is_empty() {
+            return Ok(0);
+        }
+        if steps.len() == b.steps as usize {
+            return self.insert_decoded(b);
+        }
+        let (n, o, a) = (b.n_agents as usize, b.obs_dim as usize, b.act_dim as usize);
+        let pick = |v: &[f32], w: usize| -> Vec<f32> {
+            steps
+                .iter()
+                .flat_map(|&s| v.get(s * w..(s + 1) * w).unwrap_or(&[]).iter().copied())
+                .collect()
+        };
+        let part = TransitionBatch {
+            steps: steps.len() as u32,
+            obs: pick(&b.obs, n * o),
+            act: pick(&b.act, n * a),
+            reward: pick(&b.reward, n),
+            team_reward: pick(&b.team_reward, 1),
+            next_obs: pick(&b.next_obs, n * o),
+            terminal: steps.iter().map(|&s| b.terminal.get(s) == Some(&true)).collect(),
+            volition: steps.iter().filter_map(|&s| b.volition.get(s).copied()).collect(),
+            ..b.clone()
+        };
+        self.insert_decoded(&part)
+    }
+
+    /// Copies `count` uniform draws of `from` into this pool (FRE-CI's refill of the
+    /// volition pool from the replay pool).
+    pub fn refill_from(&mut self, from: &mut Replay, count: usize) {
+        if from.is_empty() || count == 0 {
+            return;
+        }
+        let mut mb = Minibatch::default();
+        from.sample(count, &mut mb);
+        let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
+        // The minibatch is agent-major; the pool holds step-major records.
+        for j in 0..count {
+            let k = self.next;
+            for i in 0..n {
+                let (src, dst) = ((i * count + j) * o, (k * n + i) * o);
+                self.obs[dst..dst + o].copy_from_slice(&mb.obs[src..src + o]);
+                self.next_obs[dst..dst + o].copy_from_slice(&mb.next_obs[src..src + o]);
+                let (sa, da) = ((i * count + j) * a, (k * n + i) * a);
+                self.act[da..da + a].copy_from_slice(&mb.act[sa..sa + a]);
+                self.reward[k * n + i] = mb.reward[i * count + j];
+            }
+            self.team_reward[k] = mb.team_reward[j];
+            self.not_done[k] = mb.not_done[j];
+            self.stamp[k] = self.inserted;
+            self.inserted += 1;
+            self.next = (k + 1) % self.capacity;
+            self.len = (self.len + 1).min(self.capacity);
+        }
     }
 }

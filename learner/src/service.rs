@@ -90,6 +90,10 @@ pub struct Learners {
     pub counters: Counters,
     /// The interaction strategy μ_CI and D_CI (`pdrm-maddpg-ci` only).
     pub ci: Option<CiLearner>,
+    /// The volition share buffer pool (`acs-acl`, `fre-ci`, `fre-ale`), and whether it is
+    /// refilled from the replay pool (`fre-ci`) rather than by the commanded steps.
+    pub vsbp: Option<Replay>,
+    vsbp_refilled: bool,
     mb_uav: Minibatch,
     mb_ugv: Minibatch,
 }
@@ -217,6 +221,15 @@ impl Learners {
             )
         };
         let uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
+        let vsbp = opts.algo.vsbp().then(|| {
+            Replay::new(
+                cfg.vsbp.capacity,
+                uav_spec.n,
+                uav_spec.obs_dim,
+                uav_spec.act_dim,
+                opts.seed ^ 0x5b5b ^ counters.uav_updates,
+            )
+        });
         let ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
         let mut l = Learners {
             uav,
@@ -227,6 +240,8 @@ impl Learners {
             uav_pool,
             counters,
             ci,
+            vsbp,
+            vsbp_refilled: opts.algo == crate::UavAlgo::FreCi,
             mb_uav: Minibatch::default(),
             mb_ugv: Minibatch::default(),
         };
@@ -241,32 +256,39 @@ impl Learners {
     /// Reads the replay pools a clean exit left in `out`, where there are some. The
     /// networks are restored either way; a bad file only costs data, and says why.
     fn restore_replays(&mut self, out: &std::path::Path) {
-        for (team, pool) in [
-            (Team::Uav, &mut self.uav_replay),
-            (Team::Ugv, &mut self.ugv_replay),
-        ] {
-            let path = replay_path(out, team);
+        let pools = [
+            ("UAV", replay_path(out, Team::Uav), Some(&mut self.uav_replay)),
+            ("UGV", replay_path(out, Team::Ugv), Some(&mut self.ugv_replay)),
+            ("volition-pool", vsbp_path(out), self.vsbp.as_mut()),
+        ];
+        for (team, path, pool) in pools {
+            let Some(pool) = pool else { continue };
             if !path.exists() {
                 continue;
             }
             match pool.restore(&path) {
                 Ok(n) => tracing::info!(
-                    "replay: restored {n} {team:?} steps from {}",
+                    "replay: restored {n} {team} steps from {}",
                     path.display()
                 ),
-                Err(e) => tracing::warn!("replay: starting empty for the {team:?}s: {e}"),
+                Err(e) => tracing::warn!("replay: the {team} pool starts empty: {e}"),
             }
         }
     }
 
     /// Writes both replay pools to `out` for the next resume; a failure is logged, not fatal.
     fn save_replays(&self, out: &std::path::Path) {
-        for (team, pool) in [(Team::Uav, &self.uav_replay), (Team::Ugv, &self.ugv_replay)] {
-            let path = replay_path(out, team);
+        let pools = [
+            ("UAV", replay_path(out, Team::Uav), Some(&self.uav_replay)),
+            ("UGV", replay_path(out, Team::Ugv), Some(&self.ugv_replay)),
+            ("volition-pool", vsbp_path(out), self.vsbp.as_ref()),
+        ];
+        for (team, path, pool) in pools {
+            let Some(pool) = pool else { continue };
             let t0 = Instant::now();
             match pool.save(&path) {
                 Ok(n) => tracing::info!(
-                    "replay: wrote {n} {team:?} steps to {} in {:.1} s",
+                    "replay: wrote {n} {team} steps to {} in {:.1} s",
                     path.display(),
                     t0.elapsed().as_secs_f64()
                 ),
@@ -292,7 +314,20 @@ impl Learners {
     pub fn step(&mut self, cfg: &LearnerConfig) -> Stepped {
         let (u, g) = (self.owed(cfg, Team::Uav), self.owed(cfg, Team::Ugv));
         if u {
-            self.uav_replay.sample(cfg.batch, &mut self.mb_uav);
+            // A share from the volition pool once it holds a minibatch.
+            let b = cfg.batch;
+            let from_vsbp = match &self.vsbp {
+                Some(v) if v.len() >= b => ((b as f64 * cfg.vsbp.share).round() as usize).min(b),
+                _ => 0,
+            };
+            if from_vsbp < b {
+                self.uav_replay.sample_part(b, 0..b - from_vsbp, &mut self.mb_uav);
+            }
+            if let Some(v) = &mut self.vsbp
+                && from_vsbp > 0
+            {
+                v.sample_part(b, b - from_vsbp..b, &mut self.mb_uav);
+            }
         }
         if g {
             self.ugv_replay.sample(cfg.batch, &mut self.mb_ugv);
@@ -319,6 +354,13 @@ impl Learners {
         };
         if s.uav.is_some() {
             self.counters.uav_updates += 1;
+            // FRE-CI: the volition pool refilled by periodic sampling of the replay pool.
+            if let Some(v) = &mut self.vsbp
+                && self.vsbp_refilled
+                && self.counters.uav_updates % cfg.vsbp.refill_every == 0
+            {
+                v.refill_from(&mut self.uav_replay, cfg.vsbp.refill);
+            }
         }
         if s.ugv.is_some() {
             self.counters.ugv_updates += 1;
@@ -335,6 +377,14 @@ impl Learners {
         let c = &mut self.counters;
         match pool.insert_decoded(b) {
             Ok(n) => {
+                // The steps taken under a commander's intention also go to the volition pool.
+                if let (Team::Uav, Some(v), false) = (b.team, &mut self.vsbp, self.vsbp_refilled)
+                    && let Err(e) = v.insert_where(b, |s| {
+                        matches!(b.volition.get(s), Some(usg_bus_schema::Volition::Commanded { .. }))
+                    })
+                {
+                    tracing::warn!("volition pool: {e}");
+                }
                 c.batches += 1;
                 match b.team {
                     Team::Uav => c.uav_steps += n as u64,
@@ -869,6 +919,9 @@ impl<'a> Service<'a> {
                 let f = commanded as f32 / steps as f32;
                 self.tb.scalar("volition/commanded_fraction", u, f)?;
             }
+            if let Some(v) = &self.l.vsbp {
+                self.tb.scalar("volition/vsbp_steps", u, v.len() as f32)?;
+            }
             self.out.pools(&self.l);
         }
         if let Some(p) = progress {
@@ -927,6 +980,11 @@ impl<'a> Service<'a> {
             best: self.evals.best,
         })
     }
+}
+
+/// Where the volition share buffer pool is kept between runs: `OUT/replay-vsbp.bin`.
+pub fn vsbp_path(out: &std::path::Path) -> PathBuf {
+    out.join("replay-vsbp.bin")
 }
 
 /// Where a team's replay pool is kept between runs: `OUT/replay-uav.bin`, `replay-ugv.bin`.
