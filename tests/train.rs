@@ -808,3 +808,100 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
     assert!(!out.status.success());
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// The ACS-ACL family over the bus, as separate processes: a `fre-ci` learner's actor never
+/// publishes a report even when told to ask (CI is frozen), and its UAV steps carry the
+/// channel (the learner takes them: none rejected); the volition pool is refilled from the
+/// replay pool and saved with it.
+#[test]
+fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
+    let d = dir("fre-ci");
+    let run = "t-fre-ci";
+    let port = free_port();
+    std::fs::write(
+        d.join("learner.toml"),
+        format!("{CONFIG}[vsbp]\nrefill_every = 20\nrefill = 50\n"),
+    )
+    .unwrap();
+    let l = spawn(
+        &[
+            "learner",
+            "--algo",
+            "fre-ci",
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--config",
+            d.join("learner.toml").to_str().unwrap(),
+            "--out",
+            d.join("out").to_str().unwrap(),
+            "--run",
+            run,
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+        ]
+        .map(String::from),
+    );
+    let w = watcher(port);
+    let keys = Keys::new(run).unwrap();
+    let sub = w
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    let reports = w.declare_subscriber(keys.all_reports()).wait().unwrap();
+    let a = finish(
+        actor_with(&d, run, port, 0, 8, &["--ask-every", "1", "--oracle-truth"]),
+        Duration::from_secs(120),
+        "actor 0",
+    );
+    assert_eq!(a["interaction"]["requests"], 0, "{a}");
+    let m = wait_metrics(&sub, Duration::from_secs(30), "the actor's steps", |m| {
+        v(m, "uav_steps") >= 8.0 * 150.0
+    });
+    assert_eq!(v(&m, "bus_rejected"), 0.0, "{m:?}");
+    assert!(v(&m, "uav_updates") >= 40.0, "{m:?}");
+    sigterm(&l);
+    let c = finish(l, Duration::from_secs(60), "learner");
+    assert_eq!(c["rejected"], 0, "{c}");
+    assert!(
+        reports.try_recv().unwrap().is_none(),
+        "a fre-ci actor published a situation report"
+    );
+    // The volition pool came from the replay pool, 50 steps per 20 updates.
+    let vsbp = d.join("out").join("replay-vsbp.bin");
+    let updates = c["uav_updates"].as_u64().unwrap();
+    let size = std::fs::metadata(&vsbp).unwrap().len();
+    let uav = std::fs::metadata(d.join("out").join("replay-uav.bin"))
+        .unwrap()
+        .len();
+    let steps = c["uav_steps"].as_u64().unwrap();
+    let per_step = uav as f64 / steps as f64;
+    let held = (size as f64 / per_step).round() as u64;
+    assert_eq!(
+        held,
+        updates / 20 * 50,
+        "{size} bytes for {updates} updates"
+    );
+    // `usg eval` plays the trained ALE policy.
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args([
+            "eval",
+            "--uav",
+            d.join("out").to_str().unwrap(),
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let e: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(e["uav_policy"].as_str().unwrap().contains("fre-ci"), "{e}");
+    w.close().wait().ok();
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -244,6 +244,9 @@ pub fn episode_metrics(
     }
 }
 
+/// The algorithm name of ACS-ACL with CI frozen, as weights messages carry it.
+pub const FRE_CI: &str = "fre-ci";
+
 /// Runs one actor on `session` until it is told to stop.
 pub fn run(
     session: &zenoh::Session,
@@ -294,15 +297,24 @@ pub fn run(
         t0.elapsed().as_secs_f64()
     );
 
+    // FRE-CI is ACS-ACL with CI frozen: its UAVs never ask, whatever the flags say.
+    let mut interaction = opts.interaction;
+    if uav_pol.algo == FRE_CI && interaction.ask != interaction::AskRule::Never {
+        tracing::warn!(
+            "actor {}: the learner trains `{FRE_CI}` (CI frozen): this actor will not ask a commander",
+            opts.id
+        );
+        interaction.ask = interaction::AskRule::Never;
+    }
     let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
-        .with_interaction(opts.interaction, opts.id);
+        .with_interaction(interaction, opts.id);
     let inbox = Arc::new(Inbox::default());
     let _answers = if rollout.interaction.active() {
         Some(subscribe_answers(session, &keys, opts.id, &inbox)?)
     } else {
         None
     };
-    let learned = matches!(opts.interaction.ask, interaction::AskRule::Learned { .. });
+    let learned = matches!(interaction.ask, interaction::AskRule::Learned { .. });
     let mu_ci = Arc::new(MuCi::default());
     let _mu_ci = if learned {
         Some(subscribe_mu_ci(session, &keys, sc.uav.count, &mu_ci)?)

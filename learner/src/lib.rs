@@ -458,8 +458,18 @@ impl LearnerConfig {
         self.ci.validate()?;
         range("vsbp.capacity", self.vsbp.capacity as f64, 1.0, 1e8)?;
         range("vsbp.share", self.vsbp.share, 0.0, 1.0)?;
-        range("vsbp.refill_every", self.vsbp.refill_every as f64, 1.0, 1e12)?;
-        range("vsbp.refill", self.vsbp.refill as f64, 0.0, self.vsbp.capacity as f64)?;
+        range(
+            "vsbp.refill_every",
+            self.vsbp.refill_every as f64,
+            1.0,
+            1e12,
+        )?;
+        range(
+            "vsbp.refill",
+            self.vsbp.refill as f64,
+            0.0,
+            self.vsbp.capacity as f64,
+        )?;
         for (team, h) in [("uav", &self.uav), ("ugv", &self.ugv)] {
             range(&format!("{team}.gamma"), h.gamma as f64, 0.0, 1.0)?;
             range(&format!("{team}.tau"), h.tau as f64, 0.0, 1.0)?;

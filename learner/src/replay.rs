@@ -335,8 +335,14 @@ impl Replay {
             reward: pick(&b.reward, n),
             team_reward: pick(&b.team_reward, 1),
             next_obs: pick(&b.next_obs, n * o),
-            terminal: steps.iter().map(|&s| b.terminal.get(s) == Some(&true)).collect(),
-            volition: steps.iter().filter_map(|&s| b.volition.get(s).copied()).collect(),
+            terminal: steps
+                .iter()
+                .map(|&s| b.terminal.get(s) == Some(&true))
+                .collect(),
+            volition: steps
+                .iter()
+                .filter_map(|&s| b.volition.get(s).copied())
+                .collect(),
             ..b.clone()
         };
         self.insert_decoded(&part)

@@ -257,8 +257,16 @@ impl Learners {
     /// networks are restored either way; a bad file only costs data, and says why.
     fn restore_replays(&mut self, out: &std::path::Path) {
         let pools = [
-            ("UAV", replay_path(out, Team::Uav), Some(&mut self.uav_replay)),
-            ("UGV", replay_path(out, Team::Ugv), Some(&mut self.ugv_replay)),
+            (
+                "UAV",
+                replay_path(out, Team::Uav),
+                Some(&mut self.uav_replay),
+            ),
+            (
+                "UGV",
+                replay_path(out, Team::Ugv),
+                Some(&mut self.ugv_replay),
+            ),
             ("volition-pool", vsbp_path(out), self.vsbp.as_mut()),
         ];
         for (team, path, pool) in pools {
@@ -267,10 +275,9 @@ impl Learners {
                 continue;
             }
             match pool.restore(&path) {
-                Ok(n) => tracing::info!(
-                    "replay: restored {n} {team} steps from {}",
-                    path.display()
-                ),
+                Ok(n) => {
+                    tracing::info!("replay: restored {n} {team} steps from {}", path.display())
+                }
                 Err(e) => tracing::warn!("replay: the {team} pool starts empty: {e}"),
             }
         }
@@ -321,7 +328,8 @@ impl Learners {
                 _ => 0,
             };
             if from_vsbp < b {
-                self.uav_replay.sample_part(b, 0..b - from_vsbp, &mut self.mb_uav);
+                self.uav_replay
+                    .sample_part(b, 0..b - from_vsbp, &mut self.mb_uav);
             }
             if let Some(v) = &mut self.vsbp
                 && from_vsbp > 0
@@ -380,7 +388,10 @@ impl Learners {
                 // The steps taken under a commander's intention also go to the volition pool.
                 if let (Team::Uav, Some(v), false) = (b.team, &mut self.vsbp, self.vsbp_refilled)
                     && let Err(e) = v.insert_where(b, |s| {
-                        matches!(b.volition.get(s), Some(usg_bus_schema::Volition::Commanded { .. }))
+                        matches!(
+                            b.volition.get(s),
+                            Some(usg_bus_schema::Volition::Commanded { .. })
+                        )
                     })
                 {
                     tracing::warn!("volition pool: {e}");

@@ -680,3 +680,96 @@ fn validation_plays_the_current_ugvs_only_once_they_have_learned() {
         (both.win_scripted, both.q_pred)
     );
 }
+
+/// A one-step game only a channel solves: agent 0 sees a sign b ∈ {−1, 1}, agent 1 sees
+/// nothing of it, and both are paid −(a_i − 0.6·b)². Agent 1's best plain action is 0;
+/// with the ALE channel, agent 0 writes b on its turn and agent 1 reads it on the next.
+fn channel_game(ale: bool) -> (f32, f32) {
+    use usg_policy::ale::AleShape;
+    let (n, o, g) = (2usize, 2usize, 4usize);
+    let shape = AleShape {
+        n,
+        obs: o,
+        act: 1,
+        channel: g,
+        expect: 8,
+        env_cols: vec![0],
+        pol_cols: vec![1],
+    };
+    let spec = TeamSpec {
+        algo: if ale { "fre-ci" } else { "maddpg" }.into(),
+        n,
+        obs_dim: o + g,
+        act_dim: 1,
+        critic_input: CriticInput::Joint,
+        critic_reward: CriticReward::Own,
+        pd_critic: false,
+    };
+    let hyper = Hyper {
+        gamma: 0.0,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        ..Hyper::default()
+    };
+    let dev = Device::flex();
+    let mut l = TeamLearner::with_actors(spec, ale.then_some(&shape), hyper, 4, &dev);
+    let mut rng = Rng::new(5, 6);
+    let steps = 4096;
+    let mut b = one_step_batch(n, &[0.0, 0.0], &mut rng, steps);
+    b.obs_dim = (o + g) as u16;
+    b.obs.clear();
+    b.next_obs.clear();
+    b.reward.clear();
+    b.team_reward.clear();
+    for s in 0..steps {
+        let sign = if rng.symmetric_f32() > 0.0 { 1.0 } else { -1.0 };
+        let mut team = 0.0;
+        for i in 0..n {
+            // Agent 0: [b, noise]; agent 1: [0, noise]; then the channel the step began with.
+            let seen = if i == 0 { sign } else { 0.0 };
+            b.obs.extend([seen, rng.symmetric_f32()]);
+            b.obs.extend(std::iter::repeat_n(0.0, g));
+            b.next_obs.extend(std::iter::repeat_n(0.0, o + g));
+            let r = -(b.act[s * n + i] - 0.6 * sign).powi(2);
+            b.reward.push(r);
+            team += r;
+        }
+        b.team_reward.push(team);
+    }
+    let mut pool = Replay::new(steps, n, o + g, 1, 9);
+    pool.insert(&b).unwrap();
+    let mut mb = Minibatch::default();
+    for _ in 0..1500 {
+        pool.sample(64, &mut mb);
+        let s = l.update(&mb);
+        assert!(s.critic_loss.is_finite() && s.actor_q.is_finite());
+    }
+    let p = TeamPolicy::from_weights(&l.weights(Team::Uav, 1), (n, o, 1)).unwrap();
+    assert_eq!(p.channel(), g);
+    // Agent 1's mean action when b = +1 and when b = −1.
+    let mut mean = [0.0f32; 2];
+    for (k, sign) in [1.0f32, -1.0].into_iter().enumerate() {
+        for _ in 0..100 {
+            let obs = [sign, rng.symmetric_f32(), 0.0, rng.symmetric_f32()];
+            let mut ch = vec![0.0; g];
+            let mut out = [0.0f32; 2];
+            p.act_channel(&obs, &mut ch, &mut out);
+            mean[k] += out[1] / 100.0;
+        }
+    }
+    (mean[0], mean[1])
+}
+
+#[test]
+fn only_the_ale_channel_solves_a_game_that_needs_one() {
+    let (up, down) = channel_game(true);
+    assert!(
+        up - down > 0.6,
+        "ALE: agent 1 acts {up:.3} when b = 1 and {down:.3} when b = −1 (optimum ±0.6)"
+    );
+    let (up, down) = channel_game(false);
+    assert!(
+        (up - down).abs() < 0.1,
+        "the plain actor cannot see b, yet acts {up:.3} / {down:.3}"
+    );
+}
