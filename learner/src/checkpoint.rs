@@ -65,17 +65,19 @@ impl TeamState {
             team,
             version,
             algo: self.spec.algo.clone(),
-            tensors: self
-                .tensors
-                .iter()
-                .filter_map(|t| {
-                    let rest = t.name.strip_prefix(&from)?;
-                    Some(bus::Tensor {
-                        name: format!("{to}{rest}"),
-                        ..t.clone()
+            tensors: crate::maddpg::with_channel_marker(
+                &self.spec,
+                self.tensors
+                    .iter()
+                    .filter_map(|t| {
+                        let rest = t.name.strip_prefix(&from)?;
+                        Some(bus::Tensor {
+                            name: format!("{to}{rest}"),
+                            ..t.clone()
+                        })
                     })
-                })
-                .collect(),
+                    .collect(),
+            ),
         }
     }
 }

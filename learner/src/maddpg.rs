@@ -616,7 +616,10 @@ impl TeamLearner {
             team,
             version,
             algo: self.spec.algo.clone(),
-            tensors: self.actor_avg.as_ref().unwrap_or(&self.actor).to_bus(ACTOR),
+            tensors: with_channel_marker(
+                &self.spec,
+                self.actor_avg.as_ref().unwrap_or(&self.actor).to_bus(ACTOR),
+            ),
         }
     }
 
@@ -677,6 +680,16 @@ impl TeamLearner {
         }
         Ok(())
     }
+}
+
+/// A plain actor stack that reads a channel after the observation (`fre-ale`) says so
+/// in its weights ([`usg_policy::CHANNEL_MARKER`]); an ALE policy says it by its split.
+pub fn with_channel_marker(spec: &TeamSpec, mut t: Vec<bus::Tensor>) -> Vec<bus::Tensor> {
+    let channel = spec.obs_dim - crate::policy_obs_dim(spec);
+    if channel > 0 && !usg_policy::ale::is_ale(&t, ACTOR) {
+        t.push(usg_policy::channel_marker(channel));
+    }
+    t
 }
 
 /// What one critic regression step reports.

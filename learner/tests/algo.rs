@@ -686,7 +686,8 @@ fn validation_plays_the_current_ugvs_only_once_they_have_learned() {
 /// with the ALE channel, agent 0 writes b on its turn and agent 1 reads it on the next.
 fn channel_game(ale: bool) -> (f32, f32) {
     use usg_policy::ale::AleShape;
-    let (n, o, g) = (2usize, 2usize, 4usize);
+    // The channel of the algorithms that have one (the width their weights carry).
+    let (n, o, g) = (2usize, 2usize, usg_learner::ALE_CHANNEL);
     let shape = AleShape {
         n,
         obs: o,
@@ -697,7 +698,7 @@ fn channel_game(ale: bool) -> (f32, f32) {
         pol_cols: vec![1],
     };
     let spec = TeamSpec {
-        algo: if ale { "fre-ci" } else { "maddpg" }.into(),
+        algo: if ale { "fre-ci" } else { "fre-ale" }.into(),
         n,
         obs_dim: o + g,
         act_dim: 1,

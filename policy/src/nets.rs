@@ -104,6 +104,36 @@ impl CiPolicy {
     }
 }
 
+/// The name of the tensor by which a plain actor stack says it reads a channel of that
+/// many values after the observation (`fre-ale`): one value, the width.
+pub const CHANNEL_MARKER: &str = "actor.channel";
+
+/// The marker tensor of a plain actor stack reading a `width`-wide channel.
+pub fn channel_marker(width: usize) -> bus::Tensor {
+    bus::Tensor {
+        name: CHANNEL_MARKER.into(),
+        shape: vec![1],
+        data: vec![width as f32],
+    }
+}
+
+/// The channel width a plain actor stack's marker gives (0 without one).
+fn channel_marker_of(tensors: &[bus::Tensor]) -> Result<usize, WeightsError> {
+    let Some(t) = tensors.iter().find(|t| t.name == CHANNEL_MARKER) else {
+        return Ok(0);
+    };
+    match t.data[..] {
+        [w] if t.shape == [1] && w.is_finite() && w >= 1.0 && w.fract() == 0.0 && w < 1e6 => {
+            Ok(w as usize)
+        }
+        _ => Err(WeightsError::Shape {
+            name: CHANNEL_MARKER.into(),
+            got: t.shape.clone(),
+            want: vec![1],
+        }),
+    }
+}
+
 /// A team's deterministic policy as an actor process runs it: the actor stack of a
 /// weights message, in plain Rust. Three kinds, told apart by the tensors:
 /// * a plain actor on the observation (MADDPG, PDRM-MADDPG, the UGVs);
@@ -143,19 +173,12 @@ impl TeamPolicy {
         let net = if crate::ale::is_ale(&w.tensors, ACTOR) {
             PolicyNet::Ale(crate::ale::AleInference::from_bus(&w.tensors, ACTOR, want)?)
         } else {
-            // A first layer wider than the observation reads a channel after it.
-            let first = format!("{ACTOR}.0.w");
-            let input = w
-                .tensors
-                .iter()
-                .find(|t| t.name == first)
-                .and_then(|t| t.shape.get(1).map(|&d| d as usize))
-                .filter(|&d| d > obs_dim)
-                .unwrap_or(obs_dim);
-            let cfg = actor_config(n, input, act_dim);
+            // A stack that reads a channel after the observation says how wide it is.
+            let channel = channel_marker_of(&w.tensors)?;
+            let cfg = actor_config(n, obs_dim + channel, act_dim);
             PolicyNet::Mlp {
                 net: InferenceMlp::from_bus(&cfg, &w.tensors, ACTOR)?,
-                channel: input - obs_dim,
+                channel,
             }
         };
         Ok(TeamPolicy {
