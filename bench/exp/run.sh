@@ -9,7 +9,7 @@
 # past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
 # INIT_FROM (the 9th argument, or the environment) starts a fresh trial from another run's
 # networks (`usg train --init-from`).
-# A `pdrm-maddpg-ci` trial is also tested with the oracle commander in the loop
+# A trial of an algorithm with CI (`pdrm-maddpg-ci`, `acs-acl`, `fre-ale`) is also tested with the oracle commander in the loop
 # (test-final-scripted-ci.json).
 set -euo pipefail
 NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
@@ -36,7 +36,7 @@ fi
 "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
-if [ "$ALGO" = pdrm-maddpg-ci ]; then
+if [ "$ALGO" = pdrm-maddpg-ci ] || [ "$ALGO" = acs-acl ] || [ "$ALGO" = fre-ale ]; then
   "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
 fi
 python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" <<'PY' >> runs/exp/trials.jsonl
