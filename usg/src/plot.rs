@@ -98,6 +98,29 @@ fn draw_track<'a>(
     Ok(())
 }
 
+/// Splits `text` at spaces into lines no wider than `max` as `measure` gives widths (a
+/// word wider than `max` gets a line of its own).
+pub fn wrap_to_width(text: &str, max: f64, measure: impl Fn(&str) -> f64) -> Vec<String> {
+    let mut lines: Vec<String> = Vec::new();
+    let mut line = String::new();
+    for word in text.split(' ').filter(|w| !w.is_empty()) {
+        let candidate = if line.is_empty() {
+            word.to_string()
+        } else {
+            format!("{line} {word}")
+        };
+        if line.is_empty() || measure(&candidate) <= max {
+            line = candidate;
+        } else {
+            lines.push(std::mem::replace(&mut line, word.to_string()));
+        }
+    }
+    if !line.is_empty() {
+        lines.push(line);
+    }
+    lines
+}
+
 /// Draws every track in its own colour (UAVs thin, cool colours; UGVs thick, warm), start
 /// points (UAV circle, UGV triangle), every UGV lock onset (small black ring) and every
 /// simultaneous lock event (black cross at each UGV), with a legend and axes in metres.
@@ -108,10 +131,7 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
     let (w, h) = (rec.arena.width, rec.arena.height);
     let side = 1000u32;
-    let px_h = ((side as f64) * (h / w)).clamp(400.0, 2000.0) as u32 + 90;
-    let root = BitMapBackend::new(out, (side + 70, px_h)).into_drawing_area();
-    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
-    root.fill(&WHITE).map_err(e)?;
+    let width = side + 70;
     let n_events = rec.lock_events.len();
     let title = format!(
         "{}, seed {}: UAV {} vs UGV {} — {} ({} simultaneous lock{})",
@@ -123,8 +143,27 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         n_events,
         if n_events == 1 { "" } else { "s" }
     );
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 20))
+    // The title on as many lines as it needs to fit the image (policy labels name files).
+    let font = ("sans-serif", 20).into_font();
+    let lines = wrap_to_width(&title, (width - 40) as f64, |t| {
+        font.box_size(t)
+            .map_or(t.len() as f64 * 12.0, |(w, _)| w as f64)
+    });
+    let title_h = 16 + 26 * lines.len() as u32;
+    let px_h = ((side as f64) * (h / w)).clamp(400.0, 2000.0) as u32 + 60 + title_h;
+    let root = BitMapBackend::new(out, (width, px_h)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
+    root.fill(&WHITE).map_err(e)?;
+    let (top, body) = root.split_vertically(title_h);
+    let style = TextStyle::from(font.clone()).pos(plotters::style::text_anchor::Pos::new(
+        plotters::style::text_anchor::HPos::Center,
+        plotters::style::text_anchor::VPos::Top,
+    ));
+    for (k, l) in lines.iter().enumerate() {
+        top.draw_text(l, &style, (width as i32 / 2, 10 + 26 * k as i32))
+            .map_err(e)?;
+    }
+    let mut chart = ChartBuilder::on(&body)
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(55)
@@ -222,4 +261,22 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         .map_err(e)?;
     root.present().map_err(e)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wrap_to_width;
+
+    #[test]
+    fn a_long_title_wraps_within_the_width_and_keeps_every_word() {
+        let title = "scenario-1, seed 7: UAV pdrm-maddpg@runs/exp/AA-s1-pdrm-0/checkpoint.usgc v65351 (1307002 updates) vs UGV il-ddpg@runs/exp/AA-s1-pdrm-0/checkpoint.usgc v65351 (166470 updates) — UAVs win (3 simultaneous locks)";
+        let measure = |t: &str| t.chars().count() as f64 * 10.0;
+        let lines = wrap_to_width(title, 600.0, measure);
+        assert!(lines.len() >= 3, "{lines:?}");
+        for l in &lines {
+            assert!(measure(l) <= 600.0 || !l.contains(' '), "too wide: {l}");
+        }
+        assert_eq!(lines.join(" "), title);
+        assert_eq!(wrap_to_width("short", 600.0, measure), vec!["short"]);
+    }
 }
