@@ -902,6 +902,53 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
     );
     let e: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(e["uav_policy"].as_str().unwrap().contains("fre-ci"), "{e}");
+    // `usg compare` tabulates and draws it, and keeps the evaluation in the run folder.
+    let run_dir = d.join("out");
+    let compare = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+            .args([
+                "compare",
+                "--group",
+                &format!("FRE-CI={}", run_dir.display()),
+                "--scenario",
+                d.join("short.toml").to_str().unwrap(),
+                "--episodes",
+                "3",
+                "--out",
+                d.join("fig").to_str().unwrap(),
+                "--json",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+    };
+    let r = compare();
+    assert_eq!(r[0]["label"], "FRE-CI", "{r}");
+    assert_eq!(r[0]["episodes"], 3, "{r}");
+    for f in ["fig-wins.png", "fig-rewards.png"] {
+        assert!(std::fs::metadata(d.join(f)).unwrap().len() > 5_000, "{f}");
+    }
+    let cached = std::fs::read_dir(&run_dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .find(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("compare-scripted-")
+        })
+        .expect("the evaluation cached in the run folder")
+        .path();
+    let before = std::fs::metadata(&cached).unwrap().modified().unwrap();
+    assert_eq!(compare(), r, "the cached evaluation gives the same figures");
+    assert_eq!(
+        std::fs::metadata(&cached).unwrap().modified().unwrap(),
+        before
+    );
     w.close().wait().ok();
     let _ = std::fs::remove_dir_all(&d);
 }

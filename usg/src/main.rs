@@ -2,6 +2,7 @@
 
 mod bench;
 mod ci_eval;
+mod compare;
 mod curves;
 mod plot;
 mod roles;
@@ -126,6 +127,34 @@ enum Cmd {
         input: PathBuf,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// The comparison of section 4 from run folders: per group of runs, the held-out win
+    /// rate of each final checkpoint (bars, Fig. 16), the team reward per episode (box
+    /// plots, Figs. 14 and 15) and a markdown table with the pooled win rate, its 95%
+    /// interval and the 1st / 2nd / 3rd simultaneous-lock times. Evaluations are cached in
+    /// the run folders.
+    Compare {
+        /// `LABEL=DIR[,DIR…]`: one group (an algorithm), its runs (training seeds).
+        #[arg(long = "group", required = true)]
+        groups: Vec<curves::Group>,
+        /// Built-in scenario `1` or `2`, or a TOML file.
+        #[arg(long, default_value = "1")]
+        scenario: String,
+        /// Whom the UAVs play: the scripted evader or each run's own final UGVs.
+        #[arg(long, value_enum, default_value = "scripted")]
+        vs: compare::Opponent,
+        /// Held-out episodes per run.
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// First held-out seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Figures go to OUT-wins.png and OUT-rewards.png.
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the groups' figures as JSON instead of the table.
+        #[arg(long)]
+        json: bool,
     },
     /// Draw training curves (Figs. 10 and 13): per group, the mean over its runs of a
     /// smoothed column of episodes.csv, with the min–max band.
@@ -371,6 +400,27 @@ fn main() -> Result<()> {
             let rec = plot::load_recording(&input)?;
             plot::draw(&rec, &out)?;
             println!("wrote {}", out.display());
+        }
+        Cmd::Compare {
+            groups,
+            scenario,
+            vs,
+            episodes,
+            seed,
+            out,
+            json,
+        } => {
+            let r = compare::compare(&groups, &scenario, vs, episodes, seed, &out)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print!("{}", compare::table(&r));
+                println!(
+                    "wrote {} and {}",
+                    compare::suffixed(&out, "wins").display(),
+                    compare::suffixed(&out, "rewards").display()
+                );
+            }
         }
         Cmd::Curves {
             groups,
