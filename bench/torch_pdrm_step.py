@@ -150,10 +150,102 @@ class StackedAll:
         soft(self.pd_t, self.pd)
 
 
-def rate(learner, seconds):
+class Net(nn.Module):
+    """A stack of N networks, any activations; `agent(i, x)` runs network i alone."""
+
+    def __init__(self, sizes, hidden, out):
+        super().__init__()
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for i in range(len(sizes) - 1):
+            bound = sizes[i] ** -0.5
+            self.w.append(nn.Parameter(torch.empty(N, sizes[i], sizes[i + 1]).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(N, 1, sizes[i + 1]).uniform_(-bound, bound)))
+        self.hidden, self.out = hidden, out
+
+    def run(self, x, ws, bs):
+        last = len(ws) - 1
+        for k, (w, b) in enumerate(zip(ws, bs)):
+            x = torch.baddbmm(b, x, w)
+            x = self.out(x) if k == last else self.hidden(x)
+        return x
+
+    def forward(self, x):
+        return self.run(x, self.w, self.b)
+
+    def agent(self, i, x):
+        return self.run(x, [w[i:i + 1] for w in self.w], [b[i:i + 1] for b in self.b])
+
+
+G, E = 8, 32
+leaky = lambda x: torch.nn.functional.leaky_relu(x, 0.01)
+ident = lambda x: x
+
+
+class Ale(nn.Module):
+    """usg's ALE policy (policy/src/ale.rs): Z, W_ML, the read gate, the write and its two
+    gates over a channel the agents take in turn, M_env, M_pol, P_bal. Input [N, B, OBS + G]."""
+
+    def __init__(self):
+        super().__init__()
+        ng = 2
+        ugv_end = 5 + 4 * ng
+        self.obs = OBS
+        self.env_cols = list(range(5)) + [ugv_end, ugv_end + 1]
+        self.pol_cols = list(range(5, ugv_end)) + list(range(ugv_end + 2, OBS))
+        self.z = Net([OBS, 64, E], leaky, torch.tanh)
+        self.ml = Net([E, E], ident, ident)
+        self.re = Net([2 * E + G, G], ident, torch.sigmoid)
+        self.wr = Net([E + G, G], ident, torch.tanh)
+        self.ko = Net([E + G, G], ident, torch.sigmoid)
+        self.kp = Net([E + G, G], ident, torch.sigmoid)
+        self.env = Net([len(self.env_cols) + 2 * G, 64, 32, ACT], leaky, torch.tanh)
+        self.pol = Net([len(self.pol_cols) + 2 * G, 64, 32, ACT], leaky, torch.tanh)
+        self.bal = Net([2 * ACT + 2 * G, 32, ACT], leaky, torch.tanh)
+
+    def forward(self, x):
+        o, g = x[:, :, :self.obs], x[0:1, :, self.obs:]
+        s = self.z(o)
+        v = self.ml(s)
+        read, write = [], []
+        for i in range(N):
+            si, vi = s[i:i + 1], v[i:i + 1]
+            read.append(self.re.agent(i, torch.cat([si, vi, g], 2)) * g)
+            sg = torch.cat([si, g], 2)
+            g = (self.ko.agent(i, sg) * self.wr.agent(i, sg) + self.kp.agent(i, sg) * g).clamp(-1, 1)
+            write.append(g)
+        re, wr = torch.cat(read, 0), torch.cat(write, 0)
+        a_env = self.env(torch.cat([o[:, :, self.env_cols], re, wr], 2))
+        a_pol = self.pol(torch.cat([o[:, :, self.pol_cols], re, wr], 2))
+        return self.bal(torch.cat([a_env, a_pol, re, wr], 2))
+
+
+class AcsAcl(StackedAll):
+    """The PDRM-MADDPG step with the ALE policy as the actors; observations carry the
+    channel (OBS + G per agent), as usg's replay stores them."""
+
+    def __init__(self):
+        global OBS
+        OBS += G
+        super().__init__()
+        OBS -= G
+        self.actor = Ale()
+        self.actor_t = mlp_copy(self.actor)
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=1e-3)
+
+    def update(self, obs, act, r, team, next_obs):
+        global OBS
+        OBS += G
+        try:
+            super().update(obs, act, r, team, next_obs)
+        finally:
+            OBS -= G
+
+
+def rate(learner, seconds, extra=0):
     g = torch.Generator().manual_seed(0)
-    obs = torch.rand(N, B, OBS, generator=g) * 2 - 1
-    next_obs = torch.rand(N, B, OBS, generator=g) * 2 - 1
+    obs = torch.rand(N, B, OBS + extra, generator=g) * 2 - 1
+    next_obs = torch.rand(N, B, OBS + extra, generator=g) * 2 - 1
     act = torch.rand(N, B, ACT, generator=g) * 2 - 1
     r = torch.rand(N, B, 1, generator=g)
     team = torch.rand(B, 1, generator=g)
@@ -171,6 +263,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--obs", type=int, default=15)
+    ap.add_argument("--ale", action="store_true", help="also time the ACS-ACL step (ALE actors)")
     a = ap.parse_args()
     global OBS
     OBS = a.obs
@@ -183,6 +276,8 @@ def main():
         "per_agent_updates_per_s": rate(PerAgent(), a.seconds),
         "stacked_updates_per_s": rate(StackedAll(), a.seconds),
     }
+    if a.ale:
+        out["acs_acl_updates_per_s"] = rate(AcsAcl(), a.seconds, extra=G)
     print(json.dumps(out))
 
 

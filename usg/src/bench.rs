@@ -261,6 +261,7 @@ struct TorchOut {
     torch: String,
     per_agent_updates_per_s: f64,
     stacked_updates_per_s: f64,
+    acs_acl_updates_per_s: f64,
 }
 
 #[derive(Serialize)]
@@ -275,6 +276,11 @@ struct LearnerBench {
     reference_updates_per_s: f64,
     reference_per_agent_updates_per_s: f64,
     flex_updates_per_s: f64,
+    /// The ACS-ACL step (PDRM-MADDPG with the ALE policy as the actors, observations with
+    /// the channel), ours and PyTorch's stacked, and ours ÷ PyTorch's.
+    acs_acl_updates_per_s: f64,
+    reference_acs_acl_updates_per_s: f64,
+    ratio_acs_acl: f64,
     /// Multiply-adds of one update, counted from the network shapes, ×2, per second.
     flex_gflops: f64,
     /// One core's nominal single-precision peak, from /proc/cpuinfo (clock × FMA width ×
@@ -394,11 +400,27 @@ fn learner_rate(
     seconds: f64,
     from: Option<&usg_learner::checkpoint::TeamState>,
 ) -> Result<f64> {
-    use usg_learner::{UavAlgo, maddpg::TeamLearner, uav_spec};
+    learner_rate_of(usg_learner::UavAlgo::PdrmMaddpg, device, seconds, from)
+}
+
+/// Updates per second of the six UAVs' learner of `algo` (PDRM-MADDPG or ACS-ACL).
+fn learner_rate_of(
+    algo: usg_learner::UavAlgo,
+    device: &burn::tensor::Device,
+    seconds: f64,
+    from: Option<&usg_learner::checkpoint::TeamState>,
+) -> Result<f64> {
+    use usg_learner::{maddpg::TeamLearner, uav_ale_shape, uav_spec};
     let sc = Scenario::resolve("1").expect("built-in scenario");
-    let spec = uav_spec(UavAlgo::PdrmMaddpg, &sc);
+    let spec = uav_spec(algo, &sc);
     let mb = random_minibatch(&spec, 128);
-    let mut l = TeamLearner::new(spec.clone(), bench_hyper(), 0, device);
+    let mut l = TeamLearner::with_actors(
+        spec.clone(),
+        uav_ale_shape(algo, &sc).as_ref(),
+        bench_hyper(),
+        0,
+        device,
+    );
     if let Some(state) = from {
         if state.spec != spec {
             bail!(
@@ -449,6 +471,7 @@ pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) ->
             threads.to_string(),
             "--obs".into(),
             obs.to_string(),
+            "--ale".into(),
         ],
         &[("OMP_NUM_THREADS", threads.to_string())],
     )?;
@@ -458,6 +481,15 @@ pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) ->
         .context("building the thread pool")?;
     eprintln!("timing burn-flex ({threads} thread(s), {seconds} s) …");
     let flex = pool.install(|| learner_rate(&burn::tensor::Device::flex(), seconds, None))?;
+    eprintln!("timing burn-flex's ACS-ACL step ({threads} thread(s), {seconds} s) …");
+    let acs = pool.install(|| {
+        learner_rate_of(
+            usg_learner::UavAlgo::AcsAcl,
+            &burn::tensor::Device::flex(),
+            seconds,
+            None,
+        )
+    })?;
     let restored_rate = match &restored {
         Some((path, updates, state)) => {
             eprintln!("timing burn-flex restored from {path} ({updates} updates, {seconds} s) …");
@@ -487,6 +519,9 @@ pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) ->
         reference_updates_per_s: r.stacked_updates_per_s,
         reference_per_agent_updates_per_s: r.per_agent_updates_per_s,
         flex_updates_per_s: flex,
+        acs_acl_updates_per_s: acs,
+        reference_acs_acl_updates_per_s: r.acs_acl_updates_per_s,
+        ratio_acs_acl: acs / r.acs_acl_updates_per_s,
         flex_gflops: flex * 2.0 * pdrm_update_macs() / 1e9,
         core_peak_gflops: core_peak_gflops(),
         both_teams_sequential_per_s: seq,
@@ -521,6 +556,19 @@ pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) ->
             b.core_peak_gflops
                 .map(|p| format!(" of a {p:.0} GFLOP/s core peak"))
                 .unwrap_or_default()
+        );
+        println!(
+            "ACS-ACL update (the same with the ALE policy as the actors, observations with the channel)"
+        );
+        println!(
+            "  PyTorch stacked     {:>8.1}  (the reference)",
+            b.reference_acs_acl_updates_per_s
+        );
+        println!(
+            "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch; {:.2}× our PDRM-MADDPG step's rate",
+            b.acs_acl_updates_per_s,
+            b.ratio_acs_acl,
+            b.acs_acl_updates_per_s / b.flex_updates_per_s
         );
         println!(
             "  both teams' step    {:>8.1} sequential, {:.1} on two threads ({:.2}×)",
