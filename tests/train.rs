@@ -40,10 +40,14 @@ fn spawn(args: &[String]) -> Child {
 }
 
 fn learner(d: &Path, run: &str, port: u16, extra: &[&str]) -> Child {
+    learner_algo(d, run, port, "pdrm-maddpg", extra)
+}
+
+fn learner_algo(d: &Path, run: &str, port: u16, algo: &str, extra: &[&str]) -> Child {
     let mut a: Vec<String> = [
         "learner",
         "--algo",
-        "pdrm-maddpg",
+        algo,
         "--scenario",
         d.join("short.toml").to_str().unwrap(),
         "--config",
@@ -823,24 +827,7 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
         format!("{CONFIG}[vsbp]\nrefill_every = 20\nrefill = 50\n"),
     )
     .unwrap();
-    let l = spawn(
-        &[
-            "learner",
-            "--algo",
-            "fre-ci",
-            "--scenario",
-            d.join("short.toml").to_str().unwrap(),
-            "--config",
-            d.join("learner.toml").to_str().unwrap(),
-            "--out",
-            d.join("out").to_str().unwrap(),
-            "--run",
-            run,
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-        ]
-        .map(String::from),
-    );
+    let l = learner_algo(&d, run, port, "fre-ci", &[]);
     let w = watcher(port);
     let keys = Keys::new(run).unwrap();
     let sub = w

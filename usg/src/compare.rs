@@ -275,6 +275,49 @@ fn titled<DB: DrawingBackend>(
     Ok(body)
 }
 
+type Chart<'a, DB> = ChartContext<
+    'a,
+    DB,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// A chart with one column per group (x = 0, 1, … labelled with the groups) over `y`.
+fn group_axes<'a, DB: DrawingBackend>(
+    body: &'a DrawingArea<DB, plotters::coord::Shift>,
+    labels: &[String],
+    y: std::ops::Range<f64>,
+    y_desc: &str,
+) -> Result<Chart<'a, DB>> {
+    let e = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("drawing the axes: {e}");
+    let k = labels.len() as f64;
+    let mut chart = ChartBuilder::on(body)
+        .margin(20)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(-0.5..k - 0.5, y)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(labels.len().max(1))
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                labels.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(y_desc)
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(e)?;
+    Ok(chart)
+}
+
 fn colour(k: usize) -> RGBColor {
     const C: [RGBColor; 6] = [
         RGBColor(31, 119, 180),
@@ -295,29 +338,7 @@ fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
     root.fill(&WHITE).map_err(e)?;
     let body = titled(&root, title, width)?;
     let labels: Vec<String> = results.iter().map(|g| g.label.clone()).collect();
-    let k = results.len() as f64;
-    let mut chart = ChartBuilder::on(&body)
-        .margin(20)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5..k - 0.5, 0.0..100.0)
-        .map_err(e)?;
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(results.len().max(1))
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 {
-                labels.get(i as usize).cloned().unwrap_or_default()
-            } else {
-                String::new()
-            }
-        })
-        .y_desc("win rate (%)")
-        .label_style(("sans-serif", 16))
-        .draw()
-        .map_err(e)?;
+    let mut chart = group_axes(&body, &labels, 0.0..100.0, "win rate (%)")?;
     for (i, g) in results.iter().enumerate() {
         let x = i as f64;
         let c = colour(i);
@@ -387,29 +408,12 @@ fn draw_rewards(results: &[GroupResult], title: &str, out: &Path) -> Result<()> 
     } else {
         (-1.0, 1.0)
     };
-    let k = results.len() as f64;
-    let mut chart = ChartBuilder::on(&body)
-        .margin(20)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(-0.5..k - 0.5, lo..hi)
-        .map_err(e)?;
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(results.len().max(1))
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 {
-                labels.get(i as usize).cloned().unwrap_or_default()
-            } else {
-                String::new()
-            }
-        })
-        .y_desc("team reward per episode (box: quartiles, whiskers: 5th–95th percentile)")
-        .label_style(("sans-serif", 15))
-        .draw()
-        .map_err(e)?;
+    let mut chart = group_axes(
+        &body,
+        &labels,
+        lo..hi,
+        "team reward per episode (box: quartiles, whiskers: 5th–95th percentile)",
+    )?;
     for (i, g) in results.iter().enumerate() {
         let x = i as f64;
         let c = colour(i);
