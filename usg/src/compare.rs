@@ -251,30 +251,6 @@ fn register_font() {
         plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
 }
 
-/// The title of a figure, wrapped to its width, in the top band of `root`; returns the
-/// rest of the area.
-fn titled<DB: DrawingBackend>(
-    root: &DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    width: u32,
-) -> Result<DrawingArea<DB, plotters::coord::Shift>> {
-    let font = ("sans-serif", 20).into_font();
-    let lines = crate::plot::wrap_to_width(title, (width - 40) as f64, |t| {
-        font.box_size(t)
-            .map_or(t.len() as f64 * 12.0, |(w, _)| w as f64)
-    });
-    let (top, body) = root.split_vertically(16 + 26 * lines.len() as u32);
-    let style = TextStyle::from(font.clone()).pos(plotters::style::text_anchor::Pos::new(
-        plotters::style::text_anchor::HPos::Center,
-        plotters::style::text_anchor::VPos::Top,
-    ));
-    for (k, l) in lines.iter().enumerate() {
-        top.draw_text(l, &style, (width as i32 / 2, 10 + 26 * k as i32))
-            .map_err(|e| anyhow::anyhow!("drawing the title: {e}"))?;
-    }
-    Ok(body)
-}
-
 type Chart<'a, DB> = ChartContext<
     'a,
     DB,
@@ -336,7 +312,7 @@ fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
     let root = BitMapBackend::new(out, (width, 640)).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(e)?;
-    let body = titled(&root, title, width)?;
+    let body = crate::plot::titled(&root, title, width)?;
     let labels: Vec<String> = results.iter().map(|g| g.label.clone()).collect();
     let mut chart = group_axes(&body, &labels, 0.0..100.0, "win rate (%)")?;
     for (i, g) in results.iter().enumerate() {
@@ -389,7 +365,7 @@ fn draw_rewards(results: &[GroupResult], title: &str, out: &Path) -> Result<()> 
     let root = BitMapBackend::new(out, (width, 640)).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(e)?;
-    let body = titled(&root, title, width)?;
+    let body = crate::plot::titled(&root, title, width)?;
     let labels: Vec<String> = results.iter().map(|g| g.label.clone()).collect();
     let finite = |v: &f64| v.is_finite();
     let lo = results

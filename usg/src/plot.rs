@@ -98,6 +98,40 @@ fn draw_track<'a>(
     Ok(())
 }
 
+fn title_lines(title: &str, width: u32) -> Vec<String> {
+    let font = ("sans-serif", 20).into_font();
+    wrap_to_width(title, (width - 40) as f64, |t| {
+        font.box_size(t)
+            .map_or(t.len() as f64 * 12.0, |(w, _)| w as f64)
+    })
+}
+
+/// The height of the band [`titled`] draws `title` in, on an image `width` wide.
+pub fn title_height(title: &str, width: u32) -> u32 {
+    16 + 26 * title_lines(title, width).len() as u32
+}
+
+/// Draws `title`, wrapped to the image's `width`, in a band at the top of `root`; returns
+/// the area below it.
+pub fn titled<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    width: u32,
+) -> Result<DrawingArea<DB, plotters::coord::Shift>> {
+    let (top, body) = root.split_vertically(title_height(title, width));
+    let style = TextStyle::from(("sans-serif", 20).into_font()).pos(
+        plotters::style::text_anchor::Pos::new(
+            plotters::style::text_anchor::HPos::Center,
+            plotters::style::text_anchor::VPos::Top,
+        ),
+    );
+    for (k, l) in title_lines(title, width).iter().enumerate() {
+        top.draw_text(l, &style, (width as i32 / 2, 10 + 26 * k as i32))
+            .map_err(|e| anyhow!("drawing the title: {e}"))?;
+    }
+    Ok(body)
+}
+
 /// Splits `text` at spaces into lines no wider than `max` as `measure` gives widths (a
 /// word wider than `max` gets a line of its own).
 pub fn wrap_to_width(text: &str, max: f64, measure: impl Fn(&str) -> f64) -> Vec<String> {
@@ -144,25 +178,12 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         if n_events == 1 { "" } else { "s" }
     );
     // The title on as many lines as it needs to fit the image (policy labels name files).
-    let font = ("sans-serif", 20).into_font();
-    let lines = wrap_to_width(&title, (width - 40) as f64, |t| {
-        font.box_size(t)
-            .map_or(t.len() as f64 * 12.0, |(w, _)| w as f64)
-    });
-    let title_h = 16 + 26 * lines.len() as u32;
+    let title_h = title_height(&title, width);
     let px_h = ((side as f64) * (h / w)).clamp(400.0, 2000.0) as u32 + 60 + title_h;
     let root = BitMapBackend::new(out, (width, px_h)).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(e)?;
-    let (top, body) = root.split_vertically(title_h);
-    let style = TextStyle::from(font.clone()).pos(plotters::style::text_anchor::Pos::new(
-        plotters::style::text_anchor::HPos::Center,
-        plotters::style::text_anchor::VPos::Top,
-    ));
-    for (k, l) in lines.iter().enumerate() {
-        top.draw_text(l, &style, (width as i32 / 2, 10 + 26 * k as i32))
-            .map_err(e)?;
-    }
+    let body = titled(&root, &title, width)?;
     let mut chart = ChartBuilder::on(&body)
         .margin(15)
         .x_label_area_size(45)
