@@ -4,7 +4,9 @@
 # the final checkpoint and best.usgc on the held-out TEST seeds 0…999 against the scripted
 # evader, and the final one against its own final UGVs. Appends one JSON line to
 # runs/exp/trials.jsonl.
-# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG] [INIT_FROM]
+# Usage: bench/exp/run.sh NAME ALGO SCENARIO SEED EPISODES SCRIPTED_UGVS[:PAST_UGVS[:PAST_UAVS]] [CONFIG] [USG] [INIT_FROM] [EXTRA]
+# EXTRA (the 10th argument): more `usg train` flags, comma-separated (`--commander,oracle,--ask-every,5`);
+# `-` for none, and for INIT_FROM too when only EXTRA is given.
 # (the opponent mix: probabilities of the scripted evader, of a past UGV snapshot and of a
 # past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
 # INIT_FROM (the 9th argument, or the environment) starts a fresh trial from another run's
@@ -16,6 +18,9 @@ NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
 IFS=: read -r SCRIPTED PAST PAST_UAVS <<< "$MIX"
 PAST=${PAST:-0}; PAST_UAVS=${PAST_UAVS:-0}
 CONFIG=${7:-}; USG=${8:-${USG:-target/release/usg}}; INIT_FROM=${9:-${INIT_FROM:-}}
+[ "$INIT_FROM" = - ] && INIT_FROM=
+EXTRA=${10:-}; [ "$EXTRA" = - ] && EXTRA=
+extra=(); [ -n "$EXTRA" ] && IFS=, read -r -a extra <<< "$EXTRA"
 D=runs/exp/$NAME
 mkdir -p "$D"
 cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
@@ -29,7 +34,7 @@ fi
 if [ "$done_eps" -lt "$EPISODES" ]; then
   start=$(date +%s)
   "$USG" train --algo "$ALGO" --scenario "$SC" --episodes "$EPISODES" --actors 2 --seed "$SEED" \
-    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" "${init[@]}" > "$D/train.json" 2>> "$D/train.log"
+    --scripted-ugvs "$SCRIPTED" --past-ugvs "$PAST" --past-uavs "$PAST_UAVS" --out "$D" "${cfg[@]}" "${init[@]}" "${extra[@]}" > "$D/train.json" 2>> "$D/train.log"
   echo $(( $(date +%s) - start )) >> "$D/train_seconds"
   touch "$D/trained"
 fi
