@@ -416,6 +416,95 @@ mod tests {
         assert!(!r.done(), "finished copies start again");
     }
 
+    /// An ALE team carries its channel per copy from decision to decision, every UAV step
+    /// stores the channel it read (and the next one the channel the team left), and a
+    /// commander's orders seed the channel of their copy only.
+    #[test]
+    fn an_ale_team_carries_its_channel_and_stores_it_with_each_step() {
+        use usg_policy::ale::{AleNet, AleShape};
+        let mut sc = Scenario::default();
+        sc.episode.steps = 20;
+        let (n, o, g) = (sc.uav.count, sc.uav_obs_dim(), 8);
+        let ng = sc.ugv.count;
+        let shape = AleShape {
+            n,
+            obs: o,
+            act: UAV_ACT_DIM,
+            channel: g,
+            expect: 16,
+            env_cols: (0..5).chain(5 + 4 * ng..7 + 4 * ng).collect(),
+            pol_cols: (5..5 + 4 * ng).chain(7 + 4 * ng..o).collect(),
+        };
+        let w = bus::Weights {
+            team: Team::Uav,
+            version: 1,
+            algo: "acs-acl".into(),
+            tensors: AleNet::init(&shape, 4, &burn::tensor::Device::flex()).to_bus("actor"),
+        };
+        let uav = TeamPolicy::from_weights(&w, (n, o, UAV_ACT_DIM)).unwrap();
+        let gs = (ng, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let ugv = policy(Team::Ugv, gs, 2);
+        let mut r = Rollout::new(&sc, 2, 7);
+        let scripted = OpponentMix {
+            scripted: 1.0,
+            ..Default::default()
+        };
+        r.draw(&scripted, [&[], &[]], |_, _| None);
+        let mut adder = Adder::new(0, (n, o + g, UAV_ACT_DIM), gs, 1 << 20);
+        let tail = |v: &[f32], step: usize, agent: usize| -> Vec<f32> {
+            let at = (step * n + agent) * (o + g) + o;
+            v[at..at + g].to_vec()
+        };
+        // Two decisions: the first reads an empty channel, the second what the first left.
+        r.step(&uav, &ugv, 0.0, &mut adder);
+        let after_first: Vec<Vec<f32>> = (0..2).map(|k| r.channel(k).to_vec()).collect();
+        r.step(&uav, &ugv, 0.0, &mut adder);
+        let b = adder.take((1, 1)).remove(0);
+        assert_eq!(b.obs_dim as usize, o + g);
+        // Steps are copy-major within a decision: step 2·t + k is copy k's.
+        for k in 0..2 {
+            for i in 0..n {
+                assert_eq!(tail(&b.obs, k, i), vec![0.0; g]);
+                assert_eq!(tail(&b.next_obs, k, i), after_first[k]);
+                assert_eq!(tail(&b.obs, 2 + k, i), after_first[k]);
+                assert_eq!(tail(&b.next_obs, 2 + k, i), r.channel(k));
+            }
+        }
+        assert!(after_first[0].iter().any(|&x| x != 0.0), "the UAVs wrote");
+        // Orders in copy 0: its next decision reads them (UGV 0 → 0.5, UGV 1 → 1, search −1).
+        let orders: Vec<Option<usg_sim::world::Order>> = (0..n)
+            .map(|i| match i % 3 {
+                0 => Some(usg_sim::world::Order::Track(0)),
+                1 => Some(usg_sim::world::Order::Track(1)),
+                _ => Some(usg_sim::world::Order::Search([0.0, 0.0, 50.0, 50.0])),
+            })
+            .collect();
+        r.env.worlds_mut()[0].set_orders(&orders);
+        let before: Vec<Vec<f32>> = (0..2).map(|k| r.channel(k).to_vec()).collect();
+        r.step(&uav, &ugv, 0.0, &mut adder);
+        let b = adder.take((1, 1)).remove(0);
+        assert_eq!(
+            tail(&b.obs, 0, 0),
+            vec![0.5, 1.0, -1.0, 0.5, 1.0, -1.0, 0.0, 0.0]
+        );
+        assert_eq!(
+            tail(&b.obs, 1, 0),
+            before[1],
+            "the other copy is not seeded"
+        );
+        // Seeded once: the next decision reads what the team wrote, not the orders again.
+        let left = r.channel(0).to_vec();
+        r.step(&uav, &ugv, 0.0, &mut adder);
+        let b = adder.take((1, 1)).remove(0);
+        assert_eq!(tail(&b.obs, 0, 0), left);
+        // A new episode starts with an empty channel.
+        while !r.done() {
+            r.step(&uav, &ugv, 0.0, &mut adder);
+        }
+        r.finish(0, 0, 0.0, 1);
+        assert_eq!(r.channel(0), vec![0.0; g]);
+    }
+
     /// Asking, and sending the oracle its ground truth, change nothing a policy sees: with
     /// no answer coming back, the recorded observations are those of a copy that never
     /// asked. The truth goes only into the messages for the commander.
