@@ -12,6 +12,10 @@ use std::path::Path;
 /// The built-in scenario files, embedded in the binary.
 pub const BUILTIN_SCENARIO_1: &str = include_str!("../scenarios/1.toml");
 pub const BUILTIN_SCENARIO_2: &str = include_str!("../scenarios/2.toml");
+/// The presets of the paper's time scale: scenarios 1 and 2 in a 90 m arena
+/// (`1-paper-time`, `2-paper-time`; docs/scenario.md).
+pub const BUILTIN_SCENARIO_1_PAPER_TIME: &str = include_str!("../scenarios/1-paper-time.toml");
+pub const BUILTIN_SCENARIO_2_PAPER_TIME: &str = include_str!("../scenarios/2-paper-time.toml");
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -355,6 +359,14 @@ impl Scenario {
         match arg {
             "1" => Self::from_toml_str(BUILTIN_SCENARIO_1, "built-in scenario 1"),
             "2" => Self::from_toml_str(BUILTIN_SCENARIO_2, "built-in scenario 2"),
+            "1-paper-time" => Self::from_toml_str(
+                BUILTIN_SCENARIO_1_PAPER_TIME,
+                "built-in preset 1-paper-time",
+            ),
+            "2-paper-time" => Self::from_toml_str(
+                BUILTIN_SCENARIO_2_PAPER_TIME,
+                "built-in preset 2-paper-time",
+            ),
             path => Self::from_file(Path::new(path)),
         }
     }

@@ -54,6 +54,19 @@ fn scenario_2_differs_in_the_ugv_side_only() {
 }
 
 #[test]
+fn the_paper_time_presets_differ_from_their_scenario_in_the_arena_only() {
+    for k in ["1", "2"] {
+        let base = Scenario::resolve(k).unwrap();
+        let mut p = Scenario::resolve(&format!("{k}-paper-time")).unwrap();
+        assert_eq!((p.arena.width, p.arena.height), (90.0, 90.0));
+        assert!(p.validate().is_ok());
+        p.name = base.name.clone();
+        p.arena = base.arena.clone();
+        assert_eq!(p, base, "{k}-paper-time");
+    }
+}
+
+#[test]
 fn a_partial_file_takes_the_rest_from_scenario_1() {
     let sc = Scenario::from_toml_str(
         "[arena]\nwidth = 300.0\nuav_spawn = [0.0, 0.0, 300.0, 30.0]\n",

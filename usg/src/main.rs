@@ -67,7 +67,7 @@ enum Cmd {
         /// This actor's id (distinct per actor of a run).
         #[arg(long)]
         id: u32,
-        /// Built-in scenario `1` or `2`, or a TOML file (the learner's).
+        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file (the learner's).
         #[arg(long, default_value = "1")]
         scenario: String,
         /// Seed of this actor's episodes (with --id).
@@ -137,7 +137,7 @@ enum Cmd {
         /// `LABEL=DIR[,DIR…]`: one group (an algorithm), its runs (training seeds).
         #[arg(long = "group", required = true)]
         groups: Vec<curves::Group>,
-        /// Built-in scenario `1` or `2`, or a TOML file.
+        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
         #[arg(long, default_value = "1")]
         scenario: String,
         /// Whom the UAVs play: the scripted evader or each run's own final UGVs.
@@ -206,7 +206,7 @@ struct Matchup {
     /// UGV policy: `random`, `scripted`, a checkpoint file or a `usg train` output folder.
     #[arg(long, default_value = "scripted")]
     ugv: String,
-    /// Built-in scenario `1` or `2`, or a TOML file.
+    /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
     #[arg(long, default_value = "1")]
     scenario: String,
 }
@@ -270,7 +270,7 @@ enum BenchCmd {
         /// Learner settings to time (TOML, as `usg train --config`); default: the defaults.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Built-in scenario `1` or `2`, or a TOML file.
+        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
         #[arg(long, default_value = "1")]
         scenario: String,
         #[arg(long)]

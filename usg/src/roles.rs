@@ -97,7 +97,7 @@ pub struct TrainArgs {
     /// UAV algorithm: `maddpg` or `pdrm-maddpg`.
     #[arg(long, default_value = "pdrm-maddpg")]
     pub algo: UavAlgo,
-    /// Built-in scenario `1` or `2`, or a TOML file.
+    /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
     #[arg(long, default_value = "1")]
     pub scenario: String,
     /// Training seed (network initialisation, replay sampling, actors' episodes).
