@@ -1,0 +1,83 @@
+#!/usr/bin/env python3
+"""The CI comparison of docs/results.md from runs/exp: per source run (PDRM-MADDPG), the
+200-episode continuations with CI and without, their held-out figures (test seeds 0-999,
+from runs/exp/trials.jsonl) and their validation courses (validation.csv).
+
+Usage: bench/exp/ci_pairs.py SCENARIO SEED... [--prefix S9 --ci CIr --pd PDr]
+"""
+import argparse
+import csv
+import json
+
+
+def trials():
+    out = {}
+    for line in open("runs/exp/trials.jsonl"):
+        t = json.loads(line)
+        out[t["name"]] = t  # the last line of a name wins (a rerun of its tests)
+    return out
+
+
+def win(t, key):
+    if t is None or key not in t:
+        return "–"
+    e = t[key]
+    return f"{100 * e['win']:.1f}% [{100 * e['ci'][0]:.1f}–{100 * e['ci'][1]:.1f}]"
+
+
+def locks(t):
+    if t is None:
+        return "–"
+    lt = t["final-scripted"]["lock_times"]
+    return " / ".join("–" if x is None else f"{x:.1f}" for x in lt)
+
+
+def course(name):
+    try:
+        rows = list(csv.DictReader(open(f"runs/exp/{name}/validation.csv")))
+    except FileNotFoundError:
+        return "–"
+    return ", ".join(f"{100 * float(r['win_scripted']):.0f}" for r in rows)
+
+
+def ci_test(name):
+    try:
+        j = json.load(open(f"runs/exp/{name}/test-final-scripted-ci.json"))
+    except FileNotFoundError:
+        return "–"
+    lo, hi = j["win_ci"]
+    return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}] ({j['interaction']['requests_per_episode']:.1f} requests an episode)"
+
+
+def dropped(name):
+    try:
+        j = json.load(open(f"runs/exp/{name}/train.json"))
+    except FileNotFoundError:
+        return "–"
+    total = j["uav_steps"] + j["dropped_steps"]
+    return f"{100 * j['dropped_steps'] / max(total, 1):.1f}%"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenario")
+    ap.add_argument("seeds", nargs="+")
+    ap.add_argument("--prefix", default="S9")
+    ap.add_argument("--ci", default="CIr")
+    ap.add_argument("--pd", default="PDr")
+    a = ap.parse_args()
+    t = trials()
+    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for s in a.seeds:
+        for p in (a.prefix, a.pd, a.ci):
+            name = f"{p}-s{a.scenario}-pdrm-{s}"
+            r = t.get(name)
+            algo = r["algo"] if r else "–"
+            upd = f"{r['uav_updates']:,}" if r else "–"
+            secs = str(r["train_s"]) if r else "–"
+            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if p == a.ci else '–'} | {locks(r)} | {course(name)} |")
+
+
+if __name__ == "__main__":
+    main()
