@@ -205,6 +205,30 @@ pub fn compare(
     Ok(results)
 }
 
+/// `usg compare`: the figures, then the table (or the groups as JSON).
+pub fn command(
+    groups: &[Group],
+    scenario: &str,
+    vs: Opponent,
+    episodes: u64,
+    seed: u64,
+    out: &Path,
+    json: bool,
+) -> Result<()> {
+    let r = compare(groups, scenario, vs, episodes, seed, out)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        print!("{}", table(&r));
+        println!(
+            "wrote {} and {}",
+            suffixed(out, "wins").display(),
+            suffixed(out, "rewards").display()
+        );
+    }
+    Ok(())
+}
+
 /// `runs/fig` → `runs/fig-wins.png`.
 pub fn suffixed(out: &Path, what: &str) -> PathBuf {
     let stem = out.file_name().map_or("compare".into(), |s| {

@@ -35,6 +35,20 @@ impl std::str::FromStr for Group {
     }
 }
 
+/// `--where COLUMN=VALUE` as (column, value); none without one.
+pub fn parse_where(w: Option<&str>) -> Result<Option<(&str, f64)>> {
+    let Some(w) = w else {
+        return Ok(None);
+    };
+    let (c, v) = w
+        .split_once('=')
+        .with_context(|| format!("--where `{w}`: expected COLUMN=VALUE"))?;
+    let v: f64 = v
+        .parse()
+        .with_context(|| format!("--where `{w}`: `{v}` is not a number"))?;
+    Ok(Some((c, v)))
+}
+
 /// The `column` of a run's episodes.csv, in episode order; empty cells are skipped, and
 /// with `only = Some((col, value))` so are the rows whose `col` is not `value`.
 pub fn read_column(

@@ -316,64 +316,7 @@ fn main() -> Result<()> {
             commander,
             ask_every,
             c,
-        } => {
-            let (sc, uav, ugv) = m.resolve()?;
-            if episodes == 0 {
-                bail!("--episodes must be at least 1");
-            }
-            let bar = roles::episode_bar(episodes, format!("{} {uav} vs {ugv}", sc.name));
-            let tick = |n| bar.set_position(n);
-            let (outcomes, link) = match commander {
-                None => (evaluate(&sc, &uav, &ugv, episodes, seed, &tick), None),
-                Some(roles::CommanderMode::Oracle) => {
-                    let mu = ci_eval::mu_ci_of(std::path::Path::new(&m.uav), sc.uav.count)?;
-                    let ask = match ask_every {
-                        Some(seconds) => usg_actor::interaction::AskRule::Every { seconds },
-                        None => usg_actor::interaction::AskRule::Learned { every_s: 1.0 },
-                    };
-                    let oracle = c.oracle()?;
-                    let (o, l) = ci_eval::evaluate(
-                        &sc,
-                        &uav,
-                        &ugv,
-                        episodes,
-                        seed,
-                        &oracle,
-                        ask,
-                        mu.as_ref(),
-                        &tick,
-                    )?;
-                    (o, Some(l))
-                }
-            };
-            bar.finish_and_clear();
-            let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
-            if json {
-                let mut v = serde_json::to_value(&s)?;
-                if let (Some(l), Some(obj)) = (&link, v.as_object_mut()) {
-                    obj.insert("interaction".into(), serde_json::to_value(l)?);
-                }
-                println!("{v}");
-            } else {
-                print_summary(&s, &sc);
-                if let Some(l) = &link {
-                    let n = &l.counts;
-                    println!(
-                        "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; {} beliefs corrected, their position error {:.1} m before and {:.1} m after where the group had one ({}), {:.1} m after over all",
-                        n.requests,
-                        l.requests_per_episode,
-                        l.rule,
-                        n.applied,
-                        n.unanswered,
-                        n.told,
-                        n.error_before / n.told_known.max(1) as f64,
-                        n.error_after_known / n.told_known.max(1) as f64,
-                        n.told_known,
-                        n.error_after / n.told.max(1) as f64
-                    );
-                }
-            }
-        }
+        } => run_eval(&m, episodes, seed, json, commander, ask_every, &c)?,
         Cmd::Record { m, seed, out } => {
             let (sc, uav, ugv) = m.resolve()?;
             let mut u = uav.uav_policy(seed);
@@ -409,19 +352,7 @@ fn main() -> Result<()> {
             seed,
             out,
             json,
-        } => {
-            let r = compare::compare(&groups, &scenario, vs, episodes, seed, &out)?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                print!("{}", compare::table(&r));
-                println!(
-                    "wrote {} and {}",
-                    compare::suffixed(&out, "wins").display(),
-                    compare::suffixed(&out, "rewards").display()
-                );
-            }
-        }
+        } => compare::command(&groups, &scenario, vs, episodes, seed, &out, json)?,
         Cmd::Curves {
             groups,
             column,
@@ -433,22 +364,10 @@ fn main() -> Result<()> {
             title,
             out,
         } => {
-            let only = match &only {
-                Some(w) => {
-                    let (c, v) = w
-                        .split_once('=')
-                        .with_context(|| format!("--where `{w}`: expected COLUMN=VALUE"))?;
-                    let v: f64 = v
-                        .parse()
-                        .with_context(|| format!("--where `{w}`: `{v}` is not a number"))?;
-                    Some((c, v))
-                }
-                None => None,
-            };
             let src = curves::Source {
                 file: &file,
                 column: &column,
-                only,
+                only: curves::parse_where(only.as_deref())?,
                 x_step,
                 x_label: &x_label,
             };
@@ -484,6 +403,75 @@ fn main() -> Result<()> {
                 json,
             } => bench::train(seconds, &actors, config, &scenario, json)?,
         },
+    }
+    Ok(())
+}
+
+/// `usg eval`: the held-out evaluation, with the commander in the loop where asked for.
+fn run_eval(
+    m: &Matchup,
+    episodes: u64,
+    seed: u64,
+    json: bool,
+    commander: Option<roles::CommanderMode>,
+    ask_every: Option<f64>,
+    c: &roles::CommanderArgs,
+) -> Result<()> {
+    let (sc, uav, ugv) = m.resolve()?;
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let bar = roles::episode_bar(episodes, format!("{} {uav} vs {ugv}", sc.name));
+    let tick = |n| bar.set_position(n);
+    let (outcomes, link) = match commander {
+        None => (evaluate(&sc, &uav, &ugv, episodes, seed, &tick), None),
+        Some(roles::CommanderMode::Oracle) => {
+            let mu = ci_eval::mu_ci_of(std::path::Path::new(&m.uav), sc.uav.count)?;
+            let ask = match ask_every {
+                Some(seconds) => usg_actor::interaction::AskRule::Every { seconds },
+                None => usg_actor::interaction::AskRule::Learned { every_s: 1.0 },
+            };
+            let oracle = c.oracle()?;
+            let (o, l) = ci_eval::evaluate(
+                &sc,
+                &uav,
+                &ugv,
+                episodes,
+                seed,
+                &oracle,
+                ask,
+                mu.as_ref(),
+                &tick,
+            )?;
+            (o, Some(l))
+        }
+    };
+    bar.finish_and_clear();
+    let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
+    if json {
+        let mut v = serde_json::to_value(&s)?;
+        if let (Some(l), Some(obj)) = (&link, v.as_object_mut()) {
+            obj.insert("interaction".into(), serde_json::to_value(l)?);
+        }
+        println!("{v}");
+    } else {
+        print_summary(&s, &sc);
+        if let Some(l) = &link {
+            let n = &l.counts;
+            println!(
+                "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; {} beliefs corrected, their position error {:.1} m before and {:.1} m after where the group had one ({}), {:.1} m after over all",
+                n.requests,
+                l.requests_per_episode,
+                l.rule,
+                n.applied,
+                n.unanswered,
+                n.told,
+                n.error_before / n.told_known.max(1) as f64,
+                n.error_after_known / n.told_known.max(1) as f64,
+                n.told_known,
+                n.error_after / n.told.max(1) as f64
+            );
+        }
     }
     Ok(())
 }
