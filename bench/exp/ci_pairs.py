@@ -35,7 +35,7 @@ def locks(t):
 def course(name):
     try:
         rows = list(csv.DictReader(open(f"runs/exp/{name}/validation.csv")))
-    except FileNotFoundError:
+    except (FileNotFoundError, ValueError):
         return "–"
     return ", ".join(f"{100 * float(r['win_scripted']):.0f}" for r in rows)
 
@@ -43,7 +43,7 @@ def course(name):
 def ci_test(name):
     try:
         j = json.load(open(f"runs/exp/{name}/test-final-scripted-ci.json"))
-    except FileNotFoundError:
+    except (FileNotFoundError, ValueError):
         return "–"
     lo, hi = j["win_ci"]
     return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}] ({j['interaction']['requests_per_episode']:.1f} requests an episode)"
@@ -52,7 +52,7 @@ def ci_test(name):
 def dropped(name):
     try:
         j = json.load(open(f"runs/exp/{name}/train.json"))
-    except FileNotFoundError:
+    except (FileNotFoundError, ValueError):
         return "–"
     total = j["uav_steps"] + j["dropped_steps"]
     return f"{100 * j['dropped_steps'] / max(total, 1):.1f}%"
