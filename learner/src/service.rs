@@ -628,11 +628,15 @@ pub fn run(
         if shutdown.is_set() || opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
             break;
         }
+        let turn = Instant::now();
         let s = svc.l.step(&opts.config);
         svc.after_step(&s)?;
+        svc.turns.note(Chore::Update, turn);
+        let t = Instant::now();
         if let Some(v) = svc.evals.poll() {
             svc.record_eval(v)?;
         }
+        svc.turns.note(Chore::Eval, t);
         if s.uav.is_none() && s.ugv.is_none() {
             // Nothing owed: take the next batch (waiting a little if there is none).
             match rx.recv_timeout(Duration::from_millis(20)) {
@@ -644,9 +648,14 @@ pub fn run(
                 Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
             }
         }
+        let t = Instant::now();
         svc.log_episodes()?;
+        svc.turns.note(Chore::Episodes, t);
+        let t = Instant::now();
         svc.ci_tick()?;
+        svc.turns.note(Chore::Ci, t);
         svc.bus_tick(progress.as_ref())?;
+        svc.turns.note(Chore::Turn, turn);
     }
     let summary = svc.finish(resumed, progress.as_ref())?;
     drop(subs);
@@ -675,6 +684,40 @@ struct Service<'a> {
     published_fill: f64,
     /// UAV steps taken under a commander's intention, since this process started.
     commanded_steps: u64,
+    /// The longest turn of the loop, and of each of its chores, since the last second's
+    /// TensorBoard write (`learner/longest_*_ms`): a loop that stalls leaves the actors'
+    /// flow control blind, and the queue overflows.
+    turns: Turns,
+}
+
+/// The loop's chores, timed for [`Turns`].
+#[derive(Clone, Copy)]
+enum Chore {
+    Turn,
+    Update,
+    Eval,
+    Episodes,
+    Ci,
+}
+
+#[derive(Default)]
+struct Turns {
+    longest_ms: [f64; 5],
+}
+
+impl Turns {
+    const NAMES: [&'static str; 5] = ["turn", "update", "eval", "episodes", "ci"];
+
+    fn note(&mut self, c: Chore, since: Instant) {
+        let ms = since.elapsed().as_secs_f64() * 1e3;
+        let slot = &mut self.longest_ms[c as usize];
+        *slot = slot.max(ms);
+    }
+
+    /// The longest of each since the last call, and a fresh start.
+    fn take(&mut self) -> [f64; 5] {
+        std::mem::take(&mut self.longest_ms)
+    }
 }
 
 impl<'a> Service<'a> {
@@ -718,6 +761,7 @@ impl<'a> Service<'a> {
             last_tb_bus: long_ago,
             published_fill: 0.0,
             commanded_steps: 0,
+            turns: Turns::default(),
         })
     }
 
@@ -932,6 +976,10 @@ impl<'a> Service<'a> {
             }
             if let Some(v) = &self.l.vsbp {
                 self.tb.scalar("volition/vsbp_steps", u, v.len() as f32)?;
+            }
+            for (name, ms) in Turns::NAMES.iter().zip(self.turns.take()) {
+                self.tb
+                    .scalar(&format!("learner/longest_{name}_ms"), u, ms as f32)?;
             }
             self.out.pools(&self.l);
         }
