@@ -248,9 +248,17 @@ impl CiLearner {
     /// The μ_CI updates owed, each one regression step of every UAV's net on a batch of
     /// its rows (a UAV with none yet sits out). Returns the last one's stats.
     pub fn update(&mut self) -> Option<CiStats> {
+        self.update_at_most(usize::MAX)
+    }
+
+    /// [`update`](Self::update), taking at most `max` of the owed steps now; the rest stay
+    /// owed.
+    pub fn update_at_most(&mut self, max: usize) -> Option<CiStats> {
         let mut last = None;
-        while self.owed >= 1.0 {
+        let mut taken = 0;
+        while self.owed >= 1.0 && taken < max {
             self.owed -= 1.0;
+            taken += 1;
             last = self.step().or(last);
         }
         last

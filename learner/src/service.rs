@@ -886,17 +886,25 @@ impl<'a> Service<'a> {
     }
 
     /// The CI records that arrived join D_CI, with their R_CI to TensorBoard (`ci/*`), and
-    /// μ_CI takes the updates they made due.
+    /// μ_CI takes one of the updates they made due. One a turn: the records of a whole
+    /// episode arrive at once, and taking all their updates in one turn stalled the loop
+    /// for 110–120 ms at a time, long enough for the actors, blind to the queue meanwhile,
+    /// to overflow it (10–23% of a CI run's steps were dropped).
     fn ci_tick(&mut self) -> anyhow::Result<()> {
         // Taken either way: a learner without CI drops what fixed-schedule actors send.
         let records = self.inlet.take_ci_records();
         let Some(ci) = &mut self.l.ci else {
             return Ok(());
         };
+        let u = self.l.counters.uav_updates;
+        if let Some(s) = ci.update_at_most(1) {
+            self.tb.scalar("ci/mu_loss", u, s.loss)?;
+            self.tb.scalar("ci/mu_value", u, s.value_mean)?;
+            self.diagnostics.insert("ci/mu_loss".into(), s.loss as f64);
+        }
         if records.is_empty() {
             return Ok(());
         }
-        let u = self.l.counters.uav_updates;
         let n = records.len() as f64;
         let (mut sums, mut answered, mut explored) = ([0.0f64; 6], 0.0, 0.0);
         for r in &records {
@@ -923,11 +931,6 @@ impl<'a> Service<'a> {
         self.tb
             .scalar("ci/interactions", u, ci.interactions as f32)?;
         self.tb.scalar("ci/records", u, ci.records as f32)?;
-        if let Some(s) = ci.update() {
-            self.tb.scalar("ci/mu_loss", u, s.loss)?;
-            self.tb.scalar("ci/mu_value", u, s.value_mean)?;
-            self.diagnostics.insert("ci/mu_loss".into(), s.loss as f64);
-        }
         self.diagnostics
             .insert("ci/interactions".into(), ci.interactions as f64);
         Ok(())
