@@ -120,6 +120,20 @@ fn finish(mut c: Child, limit: Duration, what: &str) -> Value {
     }
 }
 
+/// Runs `usg ARGS` to its end; it must succeed; its stdout as JSON.
+fn usg_json(args: &[&str]) -> Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "usg {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 fn sigterm(c: &Child) {
     let ok = Command::new("kill")
         .args(["-TERM", &c.id().to_string()])
@@ -402,27 +416,18 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     let since = c2["uav_steps"].as_u64().unwrap() - c1.uav_steps;
     assert_eq!(count, since.min(20_000), "{c2}");
     // The checkpoint on disk is the final one and evaluates as a policy.
-    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
-        .args([
-            "eval",
-            "--uav",
-            d.join("out").to_str().unwrap(),
-            "--ugv",
-            "scripted",
-            "--scenario",
-            d.join("short.toml").to_str().unwrap(),
-            "--episodes",
-            "4",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let e: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let e = usg_json(&[
+        "eval",
+        "--uav",
+        d.join("out").to_str().unwrap(),
+        "--ugv",
+        "scripted",
+        "--scenario",
+        d.join("short.toml").to_str().unwrap(),
+        "--episodes",
+        "4",
+        "--json",
+    ]);
     assert!(
         e["uav_policy"]
             .as_str()
@@ -869,50 +874,33 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
         "{size} bytes for {updates} updates"
     );
     // `usg eval` plays the trained ALE policy.
-    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
-        .args([
-            "eval",
-            "--uav",
-            d.join("out").to_str().unwrap(),
-            "--scenario",
-            d.join("short.toml").to_str().unwrap(),
-            "--episodes",
-            "2",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let e: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let e = usg_json(&[
+        "eval",
+        "--uav",
+        d.join("out").to_str().unwrap(),
+        "--scenario",
+        d.join("short.toml").to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--json",
+    ]);
     assert!(e["uav_policy"].as_str().unwrap().contains("fre-ci"), "{e}");
     // `usg compare` tabulates and draws it, and keeps the evaluation in the run folder.
     let run_dir = d.join("out");
+    let group = format!("FRE-CI={}", run_dir.display());
     let compare = || {
-        let out = Command::new(env!("CARGO_BIN_EXE_usg"))
-            .args([
-                "compare",
-                "--group",
-                &format!("FRE-CI={}", run_dir.display()),
-                "--scenario",
-                d.join("short.toml").to_str().unwrap(),
-                "--episodes",
-                "3",
-                "--out",
-                d.join("fig").to_str().unwrap(),
-                "--json",
-            ])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+        usg_json(&[
+            "compare",
+            "--group",
+            &group,
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--episodes",
+            "3",
+            "--out",
+            d.join("fig").to_str().unwrap(),
+            "--json",
+        ])
     };
     let r = compare();
     assert_eq!(r[0]["label"], "FRE-CI", "{r}");

@@ -247,6 +247,22 @@ pub fn episode_metrics(
 /// The algorithm name of ACS-ACL with CI frozen, as weights messages carry it.
 pub const FRE_CI: &str = "fre-ci";
 
+/// The interaction the flags ask for, for a learner training `algo`: FRE-CI is ACS-ACL
+/// with CI frozen, and its UAVs never ask, whatever the flags say.
+fn interaction_for(
+    mut asked: interaction::InteractionOptions,
+    algo: &str,
+    id: u32,
+) -> interaction::InteractionOptions {
+    if algo == FRE_CI && asked.ask != interaction::AskRule::Never {
+        tracing::warn!(
+            "actor {id}: the learner trains `{FRE_CI}` (CI frozen): this actor will not ask a commander"
+        );
+        asked.ask = interaction::AskRule::Never;
+    }
+    asked
+}
+
 /// Runs one actor on `session` until it is told to stop.
 pub fn run(
     session: &zenoh::Session,
@@ -297,15 +313,7 @@ pub fn run(
         t0.elapsed().as_secs_f64()
     );
 
-    // FRE-CI is ACS-ACL with CI frozen: its UAVs never ask, whatever the flags say.
-    let mut interaction = opts.interaction;
-    if uav_pol.algo == FRE_CI && interaction.ask != interaction::AskRule::Never {
-        tracing::warn!(
-            "actor {}: the learner trains `{FRE_CI}` (CI frozen): this actor will not ask a commander",
-            opts.id
-        );
-        interaction.ask = interaction::AskRule::Never;
-    }
+    let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
     let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
         .with_interaction(interaction, opts.id);
     let inbox = Arc::new(Inbox::default());

@@ -32,8 +32,8 @@
 //! | `env`, `pol` (M_env, M_pol) | cols + 2G → 64 → 32 → act | LeakyReLU, tanh (section 4.1) |
 //! | `bal` (P_bal) | 2·act + 2G → 32 → act | LeakyReLU, tanh |
 
-use crate::{Act, InferenceMlp, MlpConfig, StackedMlp, WeightsError, tensor_vec};
-use burn::tensor::{Device, Tensor, TensorData};
+use crate::{Act, InferenceMlp, MlpConfig, StackedMlp, WeightsError};
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use usg_bus_schema as bus;
 
@@ -549,14 +549,4 @@ pub fn with_channel(obs: &[f32], n: usize, g: &[f32], out: &mut Vec<f32>) {
         out.extend_from_slice(&obs[i * o..(i + 1) * o]);
         out.extend_from_slice(g);
     }
-}
-
-/// The values of a `[1, B, G]` channel tensor (a test helper and a diagnostic).
-pub fn channel_values(g: &Tensor<3>) -> Vec<f32> {
-    tensor_vec(g)
-}
-
-/// Builds a tensor `[n, B, w]` from agent-major values (a test helper).
-pub fn tensor3(v: Vec<f32>, dims: [usize; 3], device: &Device) -> Tensor<3> {
-    Tensor::from_data(TensorData::new(v, dims), device)
 }

@@ -3,8 +3,9 @@
 //! matters.
 
 use burn::tensor::Device;
+use burn::tensor::{Tensor, TensorData};
 use usg_bus_schema as bus;
-use usg_policy::ale::{AleInference, AleNet, AleShape, channel_values, tensor3, write_channel};
+use usg_policy::ale::{AleInference, AleNet, AleShape, write_channel};
 use usg_policy::{TeamPolicy, tensor_vec};
 
 fn shape() -> AleShape {
@@ -70,7 +71,7 @@ fn the_inference_copy_acts_as_the_training_copy() {
     let x = tensor3(batch(&sh, &obs, &g), [sh.n, b, sh.obs + sh.channel], &dev);
     let (pre, g_out) = net.forward_pre(x);
     let act = tensor_vec(&net.activate_output(pre));
-    let g_out = channel_values(&g_out);
+    let g_out = tensor_vec(&g_out);
     for r in 0..b {
         let mut gi = g[r].clone();
         let mut out = vec![0f32; sh.n * sh.act];
@@ -186,7 +187,7 @@ fn an_open_gate_of_zero_and_a_prohibit_gate_of_one_leave_the_channel_unchanged()
         &dev,
     );
     let (_, g_out) = shut.forward_pre(x);
-    assert_eq!(channel_values(&g_out), g0);
+    assert_eq!(tensor_vec(&g_out), g0);
 }
 
 #[test]
@@ -246,4 +247,8 @@ fn weights_that_do_not_fit_are_refused_with_the_tensor_named() {
     // Another observation width.
     let e = TeamPolicy::from_weights(&weights(&net), (sh.n, sh.obs + 1, sh.act)).unwrap_err();
     assert!(e.to_string().contains("actor.z.0.w"), "{e}");
+}
+
+fn tensor3(v: Vec<f32>, dims: [usize; 3], device: &Device) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(v, dims), device)
 }

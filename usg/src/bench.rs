@@ -536,57 +536,62 @@ pub fn learner(seconds: f64, threads: usize, from: Option<&Path>, json: bool) ->
     if json {
         println!("{}", serde_json::to_string(&b)?);
     } else {
-        println!(
-            "PDRM-MADDPG update (6 UAVs, batch 128, paper networks), updates per second, {threads} thread(s)"
-        );
-        println!(
-            "  PyTorch stacked     {:>8.1}  {} (the reference)",
-            b.reference_updates_per_s, b.reference
-        );
-        println!(
-            "  PyTorch per-agent   {:>8.1}",
-            b.reference_per_agent_updates_per_s
-        );
-        println!(
-            "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch, {:.2}× per-agent PyTorch; {:.1} GFLOP/s{}",
-            b.flex_updates_per_s,
-            b.ratio,
-            b.ratio_per_agent,
-            b.flex_gflops,
-            b.core_peak_gflops
-                .map(|p| format!(" of a {p:.0} GFLOP/s core peak"))
-                .unwrap_or_default()
-        );
-        println!(
-            "ACS-ACL update (the same with the ALE policy as the actors, observations with the channel)"
-        );
-        println!(
-            "  PyTorch stacked     {:>8.1}  (the reference)",
-            b.reference_acs_acl_updates_per_s
-        );
-        println!(
-            "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch; {:.2}× our PDRM-MADDPG step's rate",
-            b.acs_acl_updates_per_s,
-            b.ratio_acs_acl,
-            b.acs_acl_updates_per_s / b.flex_updates_per_s
-        );
-        println!(
-            "  both teams' step    {:>8.1} sequential, {:.1} on two threads ({:.2}×)",
-            b.both_teams_sequential_per_s,
-            b.both_teams_parallel_per_s,
-            b.both_teams_parallel_per_s / b.both_teams_sequential_per_s
-        );
-        if let (Some(r), Some(path)) = (b.restored_updates_per_s, &b.restored_from) {
-            println!(
-                "  restored learner    {r:>8.1}  {:.2}× the fresh one ({path})",
-                r / b.flex_updates_per_s
-            );
-        }
-        if let Some(nd) = b.ndarray_updates_per_s {
-            println!("  burn-ndarray        {nd:>8.1}");
-        }
+        print_learner_bench(&b);
     }
     Ok(())
+}
+
+fn print_learner_bench(b: &LearnerBench) {
+    let threads = b.threads;
+    println!(
+        "PDRM-MADDPG update (6 UAVs, batch 128, paper networks), updates per second, {threads} thread(s)"
+    );
+    println!(
+        "  PyTorch stacked     {:>8.1}  {} (the reference)",
+        b.reference_updates_per_s, b.reference
+    );
+    println!(
+        "  PyTorch per-agent   {:>8.1}",
+        b.reference_per_agent_updates_per_s
+    );
+    println!(
+        "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch, {:.2}× per-agent PyTorch; {:.1} GFLOP/s{}",
+        b.flex_updates_per_s,
+        b.ratio,
+        b.ratio_per_agent,
+        b.flex_gflops,
+        b.core_peak_gflops
+            .map(|p| format!(" of a {p:.0} GFLOP/s core peak"))
+            .unwrap_or_default()
+    );
+    println!(
+        "ACS-ACL update (the same with the ALE policy as the actors, observations with the channel)"
+    );
+    println!(
+        "  PyTorch stacked     {:>8.1}  (the reference)",
+        b.reference_acs_acl_updates_per_s
+    );
+    println!(
+        "  burn-flex stacked   {:>8.1}  {:.2}× stacked PyTorch; {:.2}× our PDRM-MADDPG step's rate",
+        b.acs_acl_updates_per_s,
+        b.ratio_acs_acl,
+        b.acs_acl_updates_per_s / b.flex_updates_per_s
+    );
+    println!(
+        "  both teams' step    {:>8.1} sequential, {:.1} on two threads ({:.2}×)",
+        b.both_teams_sequential_per_s,
+        b.both_teams_parallel_per_s,
+        b.both_teams_parallel_per_s / b.both_teams_sequential_per_s
+    );
+    if let (Some(r), Some(path)) = (b.restored_updates_per_s, &b.restored_from) {
+        println!(
+            "  restored learner    {r:>8.1}  {:.2}× the fresh one ({path})",
+            r / b.flex_updates_per_s
+        );
+    }
+    if let Some(nd) = b.ndarray_updates_per_s {
+        println!("  burn-ndarray        {nd:>8.1}");
+    }
 }
 
 // ---------------------------------------------------------------------------------------

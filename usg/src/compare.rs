@@ -330,14 +330,28 @@ fn colour(k: usize) -> RGBColor {
     C[k % C.len()]
 }
 
-fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A white image one column per group wide, its title drawn: the whole image, the area
+/// below the title, and the groups' labels.
+fn canvas<'a>(
+    results: &[GroupResult],
+    title: &str,
+    out: &'a Path,
+) -> Result<(Area<'a>, Area<'a>, Vec<String>)> {
     register_font();
     let width = 200 + 160 * results.len() as u32;
     let root = BitMapBackend::new(out, (width, 640)).into_drawing_area();
-    let e = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
-    root.fill(&WHITE).map_err(e)?;
+    root.fill(&WHITE)
+        .map_err(|e| anyhow::anyhow!("drawing {}: {e}", out.display()))?;
     let body = crate::plot::titled(&root, title, width)?;
-    let labels: Vec<String> = results.iter().map(|g| g.label.clone()).collect();
+    let labels = results.iter().map(|g| g.label.clone()).collect();
+    Ok((root, body, labels))
+}
+
+fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
+    let (root, body, labels) = canvas(results, title, out)?;
+    let e = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
     let mut chart = group_axes(&body, &labels, 0.0..100.0, "win rate (%)")?;
     for (i, g) in results.iter().enumerate() {
         let x = i as f64;
@@ -384,13 +398,8 @@ fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
 }
 
 fn draw_rewards(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
-    register_font();
-    let width = 200 + 160 * results.len() as u32;
-    let root = BitMapBackend::new(out, (width, 640)).into_drawing_area();
+    let (root, body, labels) = canvas(results, title, out)?;
     let e = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
-    root.fill(&WHITE).map_err(e)?;
-    let body = crate::plot::titled(&root, title, width)?;
-    let labels: Vec<String> = results.iter().map(|g| g.label.clone()).collect();
     let finite = |v: &f64| v.is_finite();
     let lo = results
         .iter()
