@@ -565,7 +565,7 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
         while t0.elapsed() < Duration::from_secs(30) {
             if let Ok(Some(s)) = status.recv_timeout(Duration::from_millis(200))
                 && let Ok(st) = bus::decode_json::<bus::Status>(&s.payload().to_bytes())
-                && st.state == "running"
+                && st.state == bus::RoleState::Running
             {
                 return;
             }
@@ -926,4 +926,192 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
     );
     w.close().wait().ok();
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// Waits for a process to exit (killing it at the deadline); it must fail. Its stderr.
+fn failure(mut c: Child, limit: Duration, what: &str) -> String {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = c.try_wait().unwrap() {
+            let mut err = String::new();
+            c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            assert!(
+                !st.success(),
+                "{what} succeeded where it should have failed"
+            );
+            return err;
+        }
+        if t0.elapsed() > limit {
+            c.kill().ok();
+            panic!("{what} did not stop within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Kill -9 of the learner under a running actor process: the actor waits for a learner,
+/// and when one is back (resumed from the checkpoint, so its weights versions start lower
+/// than those the actor last held) it follows the new one's weights and goes on, until
+/// that learner finishes the run.
+#[test]
+fn an_actor_outlives_a_killed_learner_and_follows_its_successor() {
+    let d = dir("outlive");
+    let run = "t-outlive";
+    let (port, l, w, sub, _keys) = learner_watched(&d, run);
+    let a = actor(&d, run, port, 0, 100_000);
+    wait_metrics(&sub, Duration::from_secs(90), "25 updates", |m| {
+        v(m, "uav_updates") >= 25.0 && v(m, "bus_actors_alive") == 1.0
+    });
+    let mut l = l;
+    l.kill().unwrap();
+    l.wait().unwrap();
+    let c1 = usg_learner::checkpoint::Checkpoint::load(&d.join("out"))
+        .unwrap()
+        .counters;
+    // The successor on the same endpoint, from the same folder; the actor reconnects.
+    let l2 = learner(
+        &d,
+        run,
+        port,
+        &["--episodes", &(c1.episodes + 12).to_string()],
+    );
+    let c2 = finish(l2, Duration::from_secs(150), "the successor learner");
+    let s = finish(
+        a,
+        Duration::from_secs(30),
+        "the actor, once the run finished",
+    );
+    assert!(
+        c2["episodes"].as_u64().unwrap() >= c1.episodes + 12,
+        "the same actor fed the successor: {c2}"
+    );
+    assert_eq!(s["learner_losses"], 1, "{s}");
+    assert_eq!(s["incarnations_seen"], 2, "it followed the successor: {s}");
+    drop(sub);
+    w.close().wait().ok();
+}
+
+/// An actor of another scenario than the learner's, even one with the same shapes (here
+/// shorter episodes), refuses its weights and stops with an error naming both.
+#[test]
+fn an_actor_of_another_scenario_refuses_the_learners_weights() {
+    let d = dir("other-scenario");
+    let run = "t-other";
+    std::fs::write(
+        d.join("other.toml"),
+        "name = \"other\"\n[episode]\nsteps = 120\n",
+    )
+    .unwrap();
+    let port = free_port();
+    let mut l = learner(&d, run, port, &[]);
+    let a = spawn(
+        &[
+            "actor",
+            "--id",
+            "0",
+            "--scenario",
+            d.join("other.toml").to_str().unwrap(),
+            "--episodes",
+            "10",
+            "--run",
+            run,
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+        ]
+        .map(String::from),
+    );
+    let err = failure(a, Duration::from_secs(60), "an actor of another scenario");
+    l.kill().unwrap();
+    l.wait().unwrap();
+    assert!(
+        err.contains("trains on scenario `short#") && err.contains("plays `other#"),
+        "{err}"
+    );
+}
+
+/// `usg monitor` against a `usg train` on loopback: it sees the roles alive, the topics'
+/// rates, the learner's metrics and each actor's weights lag, as JSON lines.
+#[test]
+fn the_monitor_shows_a_training_run_live() {
+    let d = dir("monitor");
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let train = spawn(
+        &[
+            "train",
+            "--algo",
+            "pdrm-maddpg",
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--config",
+            d.join("learner.toml").to_str().unwrap(),
+            "--out",
+            d.join("out").to_str().unwrap(),
+            "--episodes",
+            "16",
+            "--actors",
+            "2",
+            "--envs",
+            "2",
+            "--listen",
+            &ep,
+        ]
+        .map(String::from),
+    );
+    let monitor = spawn(
+        &[
+            "monitor",
+            "--run",
+            "train",
+            "--connect",
+            &ep,
+            "--json",
+            "--interval",
+            "0.5",
+            "--duration",
+            "120",
+        ]
+        .map(String::from),
+    );
+    finish(train, Duration::from_secs(150), "usg train");
+    sigterm(&monitor);
+    let mut monitor = monitor;
+    let mut out = String::new();
+    monitor
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(monitor.wait().unwrap().success());
+    let lines: Vec<Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(!lines.is_empty(), "the monitor printed nothing");
+    let busy = lines
+        .iter()
+        .find(|s| {
+            s["alive"]["actor"].as_array().is_some_and(|a| a.len() == 2)
+                && s["alive"]["learner"] == serde_json::json!([0])
+                && s["learner"]["uav_updates"].as_f64().unwrap_or(0.0) > 0.0
+        })
+        .unwrap_or_else(|| panic!("no snapshot with the learner, both actors and updates: {out}"));
+    let rate = busy["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|k| k["key"] == "transitions/uav")
+        .unwrap_or_else(|| panic!("no transitions key: {busy}"));
+    assert!(rate["msgs"].as_u64().unwrap() > 0, "{rate}");
+    let last = lines.last().unwrap();
+    let actors = last["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 2, "{last}");
+    assert!(
+        actors
+            .iter()
+            .all(|a| a["lag"].is_u64() && a["episodes"].as_u64().unwrap() > 0),
+        "{last}"
+    );
+    assert_eq!(last["status"]["learner/0"]["state"], "finished", "{last}");
 }

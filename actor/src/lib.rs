@@ -14,10 +14,11 @@
 //! * On joining it asks the learner's queryable for the current weights, so a late joiner
 //!   starts at once instead of waiting for the next publication; afterwards it follows
 //!   every new version from the weights subscriber.
-//! * It reads the learner's queue fill and episode count from `metrics/learner/0`: it
-//!   pauses while the queue is above one quarter full or the learner has been silent for
-//!   [`LEARNER_SILENCE`] (flow control, so that many actors do not flood one learner, nor
-//!   a stalled one), and sets its noise from the count.
+//! * It reads its credit and the episode count from `flow` ([`bus::Flow`]): it pauses
+//!   while its batches in flight fill its window, while the learner has been silent for
+//!   [`LEARNER_SILENCE`], or while no learner is alive (flow control, so that many actors
+//!   do not flood one learner, nor a stalled or dead one), and sets its noise from the
+//!   count. A learner that is gone is waited for; a new incarnation of it is followed.
 //! * It stops when its shutdown is set, when it has run `max_episodes`, or when the
 //!   learner's status says `stopped`.
 
@@ -38,7 +39,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
-use usg_bus_schema::{self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team};
+use usg_bus_schema::{
+    self as bus, Flow, Keys, Metrics, Role, RoleState, SCHEMA_VERSION, Status, Team,
+};
 use usg_policy::TeamPolicy;
 use usg_sim::{Scenario, UAV_ACT_DIM, UGV_ACT_DIM, World};
 use weights::WeightsClient;
@@ -158,22 +161,85 @@ pub struct ActorSummary {
     pub interaction: InteractionCounts,
     /// Answers off the bus that failed to decode.
     pub rejected_intentions: u64,
+    /// Times the actor lost its learner and waited for one ([`LEARNER_LOST`]).
+    pub learner_losses: u64,
+    /// Learner incarnations whose weights it acted with (1 unless a learner was replaced).
+    pub incarnations_seen: u64,
 }
 
-/// An actor pauses when it has not heard the learner's metrics for this long: a learner
+/// An actor pauses when it has not heard the learner's flow control for this long: a learner
 /// that stalls (a long checkpoint, a busy machine) then stalls its actors instead of
-/// overflowing its queue. The learner publishes them every 100 ms at the slowest.
+/// overflowing its queue. The learner publishes it every 100 ms at the slowest.
 pub const LEARNER_SILENCE: Duration = Duration::from_millis(400);
+
+/// An actor whose credit has not moved for this long, with the learner alive and heard,
+/// takes its batches in flight as lost (dropped on the way, or settled by a learner that
+/// could not name it) and sends again.
+pub const CREDIT_RESYNC: Duration = Duration::from_secs(2);
+
+/// The actor's side of its credit: batches sent before this incarnation of the learner
+/// (`base`), and when the learner last settled one.
+struct Credit {
+    incarnation: u64,
+    base: u64,
+    settled: u64,
+    moved: Instant,
+}
+
+impl Credit {
+    fn new() -> Credit {
+        Credit {
+            incarnation: 0,
+            base: 0,
+            settled: 0,
+            moved: Instant::now(),
+        }
+    }
+
+    /// Whether `sent` batches leave no credit.
+    fn spent(&mut self, l: &LearnerState, sent: u64) -> bool {
+        let inc = l.incarnation.load(Ordering::SeqCst);
+        if inc != self.incarnation {
+            // A new learner: what went to the old one is not in flight to this one.
+            (self.incarnation, self.base, self.settled) = (inc, sent, 0);
+            self.moved = Instant::now();
+        }
+        let settled = l.settled.load(Ordering::Relaxed);
+        if settled != self.settled {
+            self.settled = settled;
+            self.moved = Instant::now();
+        }
+        let in_flight = sent.saturating_sub(self.base).saturating_sub(settled);
+        let window = l.window.load(Ordering::Relaxed).max(1);
+        if in_flight >= window && self.moved.elapsed() > CREDIT_RESYNC {
+            tracing::warn!("{in_flight} batches unsettled for {CREDIT_RESYNC:?}: taken as lost");
+            self.base += in_flight;
+            self.moved = Instant::now();
+            return false;
+        }
+        in_flight >= window
+    }
+}
+
+/// An actor paused this long by a silent learner says so in its status (`joining`,
+/// "waiting for a learner") until one is back; it waits as long as it takes.
+pub const LEARNER_LOST: Duration = Duration::from_secs(3);
 
 /// What the actor hears from the learner besides weights.
 struct LearnerState {
-    /// Queue fill as f64 bits.
-    fill: AtomicU64,
     /// When the learner's metrics were last heard, in ms since `t0`.
     heard_ms: AtomicU64,
     t0: Instant,
     /// Episodes of the whole run.
     episodes: AtomicU64,
+    /// The newest learner incarnation heard ([`Flow::incarnation`]).
+    incarnation: AtomicU64,
+    /// Whether a learner's liveliness token is up (it vanishes when the learner dies).
+    alive: AtomicBool,
+    /// This actor's credit ([`Flow::window`]) and its batches the learner has settled
+    /// ([`Flow::settled`]), both of the newest incarnation.
+    window: AtomicU64,
+    settled: AtomicU64,
     stopped: AtomicBool,
     /// The pools' snapshot ids, by [`Team::index`].
     pools: [Mutex<Vec<u64>>; 2],
@@ -182,26 +248,57 @@ struct LearnerState {
 impl LearnerState {
     fn new() -> LearnerState {
         LearnerState {
-            fill: AtomicU64::new(0f64.to_bits()),
             heard_ms: AtomicU64::new(0),
             t0: Instant::now(),
             episodes: AtomicU64::new(0),
+            incarnation: AtomicU64::new(0),
+            alive: AtomicBool::new(false),
+            window: AtomicU64::new(1),
+            settled: AtomicU64::new(0),
             stopped: AtomicBool::new(false),
             pools: Default::default(),
         }
     }
 
-    fn heard(&self) {
+    /// The learner's flow control for actor `id`. Of an older incarnation than one already
+    /// heard, it is a learner that has been replaced, and ignored; the episode count of a
+    /// newer one replaces the old (a learner resumed from an older checkpoint counts from
+    /// there).
+    fn on_flow(&self, f: &Flow, id: u32) {
+        let held = self.incarnation.fetch_max(f.incarnation, Ordering::SeqCst);
+        if f.incarnation < held {
+            return;
+        }
         let ms = self.t0.elapsed().as_millis() as u64;
         self.heard_ms.fetch_max(ms, Ordering::Relaxed);
+        self.window.store(f.window as u64, Ordering::Relaxed);
+        self.settled
+            .store(f.settled.get(&id).copied().unwrap_or(0), Ordering::Relaxed);
+        if f.incarnation > held {
+            self.episodes.store(f.episodes, Ordering::Relaxed);
+        } else {
+            self.episodes.fetch_max(f.episodes, Ordering::Relaxed);
+        }
     }
 
-    /// Whether to hold back transitions: the learner's queue is over a quarter full, or
-    /// the learner has been silent for [`LEARNER_SILENCE`].
-    fn should_pause(&self) -> bool {
-        let silent = self.t0.elapsed().as_millis() as u64
-            > self.heard_ms.load(Ordering::Relaxed) + LEARNER_SILENCE.as_millis() as u64;
-        silent || f64::from_bits(self.fill.load(Ordering::Relaxed)) > 0.25
+    /// Whether to hold back transitions: no learner is alive, the learner has been silent
+    /// for [`LEARNER_SILENCE`], or this actor has used its credit (`credit`'s batches in
+    /// flight to the learner are as many as its window).
+    fn should_pause(&self, credit: &mut Credit, sent: u64) -> bool {
+        !self.alive.load(Ordering::SeqCst) || self.silent() || credit.spent(self, sent)
+    }
+
+    fn silent(&self) -> bool {
+        self.t0.elapsed().as_millis() as u64
+            > self.heard_ms.load(Ordering::Relaxed) + LEARNER_SILENCE.as_millis() as u64
+    }
+
+    /// Whether the actor has lost its learner: no liveliness token, or a learner silent
+    /// for [`LEARNER_LOST`] (hung, or cut off by a partition Zenoh has not noticed yet).
+    fn lost(&self) -> bool {
+        !self.alive.load(Ordering::SeqCst)
+            || self.t0.elapsed().as_millis() as u64
+                > self.heard_ms.load(Ordering::Relaxed) + LEARNER_LOST.as_millis() as u64
     }
 }
 
@@ -216,7 +313,7 @@ pub fn episode_metrics(
     uav_version: u64,
 ) -> Metrics {
     let mut v = BTreeMap::new();
-    v.insert("episode_reward".into(), team);
+    v.insert(bus::EPISODE_REWARD.into(), team);
     v.insert("member_reward".into(), member);
     v.insert("ugv_reward".into(), ugv);
     v.insert("win".into(), if w.uav_win() { 1.0 } else { 0.0 });
@@ -285,11 +382,20 @@ pub fn run(
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
     // Bus in: weights, the learner's metrics, status and pool.
-    let client = Arc::new(WeightsClient::new(uav_shape, ugv_shape));
+    let client = Arc::new(WeightsClient::new(
+        uav_shape,
+        ugv_shape,
+        bus::scenario_fingerprint(&sc.name, &sc),
+    ));
     let learner = Arc::new(LearnerState::new());
-    let subs = subscribe(session, &keys, &client, &learner)?;
+    let subs = subscribe(session, &keys, opts.id, &client, &learner)?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Actor, opts.id))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the actor's liveliness token: {e}"))?;
     let status =
-        |state: &str, detail: String| publish_status(session, &keys, opts.id, state, detail);
+        |state: RoleState, detail: String| publish_status(session, &keys, opts.id, state, detail);
     let stop_now = || shutdown.is_set() || learner.stopped.load(Ordering::SeqCst);
     let mut summary = ActorSummary {
         id: opts.id,
@@ -297,7 +403,7 @@ pub fn run(
     };
 
     // Join: ask for the current weights until both teams' have arrived.
-    status("joining", "waiting for weights".into());
+    status(RoleState::Joining, "waiting for weights".into());
     let t0 = Instant::now();
     let Some((mut uav_pol, mut ugv_pol)) = join(session, &keys, &client, &opts, &stop_now)? else {
         summary.rejected_weights = client.rejected();
@@ -305,7 +411,8 @@ pub fn run(
     };
     summary.first_version = uav_pol.version;
     summary.versions_seen = 1;
-    status("running", format!("weights v{}", uav_pol.version));
+    summary.incarnations_seen = 1;
+    status(RoleState::Running, format!("weights v{}", uav_pol.version));
     tracing::info!(
         "actor {} joined with weights v{} after {:.2} s",
         opts.id,
@@ -338,6 +445,7 @@ pub fn run(
         ugv_shape,
         opts.flush_steps.max(1) * rollout.copies(),
     );
+    let mut credit = Credit::new();
     'episodes: loop {
         let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
         // Each copy draws whom it plays this episode.
@@ -358,10 +466,29 @@ pub fn run(
                 break 'episodes;
             }
             // Flow control: wait while the learner's queue is more than a quarter full, or
-            // while the learner is silent.
+            // while the learner is silent or gone; a learner that is gone is waited for,
+            // and its successor (a new incarnation) followed.
             let pause = Instant::now();
-            while learner.should_pause() && !stop_now() {
+            let mut waiting = false;
+            while learner.should_pause(&mut credit, summary.sent_batches) && !stop_now() {
+                if !waiting && learner.lost() {
+                    waiting = true;
+                    summary.learner_losses += 1;
+                    tracing::warn!("actor {}: lost the learner; waiting for one", opts.id);
+                    status(RoleState::Joining, "waiting for a learner".into());
+                }
                 std::thread::sleep(Duration::from_millis(2));
+            }
+            if waiting && !stop_now() {
+                follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
+                tracing::info!(
+                    "actor {}: a learner is back after {:.1} s, weights v{} of incarnation {}",
+                    opts.id,
+                    pause.elapsed().as_secs_f64(),
+                    uav_pol.version,
+                    uav_pol.incarnation
+                );
+                status(RoleState::Running, format!("weights v{}", uav_pol.version));
             }
             summary.paused_s += pause.elapsed().as_secs_f64();
             follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
@@ -427,7 +554,7 @@ pub fn run(
     summary.interaction = rollout.interaction.total;
     summary.rejected_intentions = inbox.rejected.load(Ordering::Relaxed);
     status(
-        "stopped",
+        RoleState::Stopped,
         serde_json::to_string(&summary).unwrap_or_default(),
     );
     drop(subs);
@@ -584,13 +711,19 @@ fn ask(session: &zenoh::Session, keys: &Keys, id: u32, asks: Vec<Outgoing>) {
     }
 }
 
-/// Publishes the actor's status (`joining`, `running`, `stopped`); a failure is logged.
-fn publish_status(session: &zenoh::Session, keys: &Keys, id: u32, state: &str, detail: String) {
+/// Publishes the actor's status; a failure is logged.
+fn publish_status(
+    session: &zenoh::Session,
+    keys: &Keys,
+    id: u32,
+    state: RoleState,
+    detail: String,
+) {
     let s = Status {
         schema_version: SCHEMA_VERSION,
         role: Role::Actor,
         id,
-        state: state.into(),
+        state,
         detail,
     };
     if let Err(e) = session
@@ -609,8 +742,11 @@ fn follow(
 ) {
     let (u, g) = client.latest();
     if let Some(u) = u
-        && u.version != uav.version
+        && (u.incarnation, u.version) != (uav.incarnation, uav.version)
     {
+        if u.incarnation != uav.incarnation {
+            summary.incarnations_seen += 1;
+        }
         *uav = u;
         summary.versions_seen += 1;
     }
@@ -675,6 +811,7 @@ type Subscribers = Vec<zenoh::pubsub::Subscriber<()>>;
 fn subscribe(
     session: &zenoh::Session,
     keys: &Keys,
+    id: u32,
     client: &Arc<WeightsClient>,
     learner: &Arc<LearnerState>,
 ) -> anyhow::Result<Subscribers> {
@@ -694,38 +831,50 @@ fn subscribe(
     let l = learner.clone();
     subs.push(
         session
-            .declare_subscriber(keys.metrics(Role::Learner, 0))
-            .callback(move |s| {
-                if let Ok(m) = bus::decode_json::<Metrics>(&s.payload().to_bytes()) {
-                    l.heard();
-                    if let Some(f) = m.values.get("queue_fill") {
-                        l.fill.store(f.to_bits(), Ordering::Relaxed);
-                    }
-                    if let Some(&e) = m.values.get("episodes")
-                        && e.is_finite()
-                        && e >= 0.0
-                    {
-                        l.episodes.fetch_max(e as u64, Ordering::Relaxed);
-                    }
-                }
-            })
+            .declare_subscriber(keys.flow())
+            .callback(
+                move |s| match bus::decode_json::<Flow>(&s.payload().to_bytes()) {
+                    Ok(f) => l.on_flow(&f, id),
+                    Err(e) => tracing::warn!("dropped a flow-control message: {e}"),
+                },
+            )
             .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to learner metrics: {e}"))?,
+            .map_err(|e| anyhow::anyhow!("subscribing to the learner's flow control: {e}"))?,
     );
     let l = learner.clone();
     subs.push(
         session
             .declare_subscriber(keys.status(Role::Learner, 0))
             .callback(move |s| {
-                if let Ok(st) = bus::decode_json::<Status>(&s.payload().to_bytes())
-                    && st.state == "stopped"
-                {
-                    l.stopped.store(true, Ordering::SeqCst);
+                match bus::decode_json::<Status>(&s.payload().to_bytes()).map(|s| s.state) {
+                    // The run is over: the actors leave.
+                    Ok(RoleState::Finished) => l.stopped.store(true, Ordering::SeqCst),
+                    // This learner is gone, another may come: wait for it.
+                    Ok(RoleState::Stopped) => l.alive.store(false, Ordering::SeqCst),
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("dropped a learner status message: {e}"),
                 }
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to learner status: {e}"))?,
     );
+    let l = learner.clone();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(keys.alive(Role::Learner, 0))
+        .history(true)
+        .callback(move |s| {
+            let up = s.kind() == zenoh::sample::SampleKind::Put;
+            l.alive.store(up, Ordering::SeqCst);
+            if up {
+                // A fresh learner gets the silence allowance from now.
+                l.heard_ms
+                    .fetch_max(l.t0.elapsed().as_millis() as u64, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to the learner's liveliness: {e}"))?;
+    subs.push(alive);
     for team in Team::ALL {
         let l = learner.clone();
         subs.push(
@@ -766,6 +915,15 @@ fn join(
         if stop_now() {
             return Ok(None);
         }
+        if let Some(other) = client.other_scenario() {
+            anyhow::bail!(
+                "actor {}: the learner of run `{}` trains on scenario `{other}`, this actor \
+                 plays `{}`: give the actor the learner's --scenario (and --config)",
+                opts.id,
+                opts.run,
+                bus::scenario_fingerprint(&opts.scenario.name, &opts.scenario)
+            );
+        }
         if t0.elapsed() > opts.join_timeout {
             anyhow::bail!(
                 "actor {}: no weights from a learner of run `{}` within {:?}",
@@ -803,6 +961,32 @@ mod tests {
     }
 
     #[test]
+    fn credit_bounds_the_batches_in_flight_and_follows_a_new_learner() {
+        let l = LearnerState::new();
+        let flow = |incarnation, settled| Flow {
+            schema_version: SCHEMA_VERSION,
+            incarnation,
+            queue_fill: 0.0,
+            episodes: 0,
+            window: 2,
+            settled: [(4, settled), (5, 99)].into_iter().collect(),
+        };
+        l.on_flow(&flow(10, 0), 4);
+        let mut c = Credit::new();
+        assert!(!c.spent(&l, 0) && !c.spent(&l, 1));
+        assert!(c.spent(&l, 2), "two in flight fill a window of two");
+        l.on_flow(&flow(10, 1), 4);
+        assert!(!c.spent(&l, 2) && c.spent(&l, 3));
+        // A new incarnation: what was in flight to the old learner is not waited for.
+        l.on_flow(&flow(11, 0), 4);
+        assert!(!c.spent(&l, 3) && !c.spent(&l, 4) && c.spent(&l, 5));
+        // A late message of the old incarnation changes nothing.
+        l.on_flow(&flow(10, 50), 4);
+        assert!(c.spent(&l, 5));
+        assert_eq!(l.episodes.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
     fn an_episode_reports_its_opponent_and_reward_terms() {
         let sc = Scenario::default();
         let mut w = World::new(&sc, 3);
@@ -823,6 +1007,10 @@ mod tests {
             .map(|(_, v)| v)
             .sum();
         assert!((terms - team).abs() < 1e-3, "{terms} vs {team}");
+        // Every value has a name the learner knows, or it would refuse the report.
+        for k in m.values.keys() {
+            assert!(bus::EPISODE_VALUES.contains(&k.as_str()), "{k}");
+        }
         let back: Metrics = bus::decode_json(&bus::encode_json(&m)).unwrap();
         assert_eq!(back, m);
     }

@@ -213,6 +213,8 @@ mod tests {
             team: usg_bus_schema::Team::Ugv,
             version: 5,
             algo: "il-ddpg".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: usg_policy::actor_config(1, 2, 1)
                 .init(3, &burn::tensor::Device::flex())
                 .to_bus(usg_policy::ACTOR),

@@ -328,6 +328,8 @@ mod tests {
             team,
             version: 1,
             algo: "test".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: usg_policy::actor_config(n, obs, act)
                 .init(seed, &burn::tensor::Device::flex())
                 .to_bus(usg_policy::ACTOR),
@@ -439,6 +441,8 @@ mod tests {
             team: Team::Uav,
             version: 1,
             algo: "acs-acl".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: AleNet::init(&shape, 4, &burn::tensor::Device::flex()).to_bus("actor"),
         };
         let uav = TeamPolicy::from_weights(&w, (n, o, UAV_ACT_DIM)).unwrap();

@@ -10,21 +10,38 @@ use usg_policy::TeamPolicy;
 pub type Shape = (usize, usize, usize);
 
 /// The newest weights of both teams. Shared between the bus callbacks and the rollout loop.
+/// "Newest" orders by `(incarnation, version)`: a learner resumed from a checkpoint starts
+/// a new incarnation whose versions may be lower than the last one's, and its weights
+/// replace the old ones all the same.
 pub struct WeightsClient {
     uav_shape: Shape,
     ugv_shape: Shape,
+    /// The actor's scenario ([`bus::scenario_fingerprint`]): weights of another are refused.
+    scenario: String,
     latest: Mutex<(Option<Arc<TeamPolicy>>, Option<Arc<TeamPolicy>>)>,
     rejected: AtomicU64,
+    /// The scenario of the last weights refused for being of another, if any.
+    other_scenario: Mutex<Option<String>>,
 }
 
 impl WeightsClient {
-    pub fn new(uav_shape: Shape, ugv_shape: Shape) -> WeightsClient {
+    pub fn new(uav_shape: Shape, ugv_shape: Shape, scenario: String) -> WeightsClient {
         WeightsClient {
             uav_shape,
             ugv_shape,
+            scenario,
             latest: Mutex::new((None, None)),
             rejected: AtomicU64::new(0),
+            other_scenario: Mutex::new(None),
         }
+    }
+
+    /// The scenario of the last weights refused because the learner plays another one.
+    pub fn other_scenario(&self) -> Option<String> {
+        self.other_scenario
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     fn shape(&self, team: Team) -> Shape {
@@ -49,6 +66,19 @@ impl WeightsClient {
                         t.as_str()
                     ));
                 }
+                if w.scenario != self.scenario {
+                    *self
+                        .other_scenario
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner()) = Some(w.scenario.clone());
+                    return Err(format!(
+                        "{} weights v{} are of scenario `{}`, this actor plays `{}`",
+                        w.team.as_str(),
+                        w.version,
+                        w.scenario,
+                        self.scenario
+                    ));
+                }
                 TeamPolicy::from_weights(&w, self.shape(w.team))
                     .map(|p| (w.team, p))
                     .map_err(|e| {
@@ -65,17 +95,20 @@ impl WeightsClient {
         r
     }
 
-    /// Takes a published weights message: kept if it is newer than what is held. Returns
-    /// the team and version, or why it was refused.
+    /// Takes a published weights message: kept if it is newer than what is held (by
+    /// incarnation, then version). Returns the team and version, or why it was refused.
     pub fn accept(&self, bytes: &[u8]) -> Result<(Team, u64), String> {
         let (team, p) = self.decode(bytes, None)?;
-        let version = p.version;
+        let (incarnation, version) = (p.incarnation, p.version);
         let mut l = self.latest.lock().unwrap_or_else(|p| p.into_inner());
         let slot = match team {
             Team::Uav => &mut l.0,
             Team::Ugv => &mut l.1,
         };
-        if slot.as_ref().is_none_or(|old| old.version < version) {
+        if slot
+            .as_ref()
+            .is_none_or(|old| (old.incarnation, old.version) < (incarnation, version))
+        {
             *slot = Some(Arc::new(p));
         }
         Ok((team, version))
@@ -92,5 +125,60 @@ impl WeightsClient {
     /// Messages refused so far.
     pub fn rejected(&self) -> u64 {
         self.rejected.load(Ordering::Relaxed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SHAPE: Shape = (2, 3, 1);
+
+    fn message(incarnation: u64, version: u64, scenario: &str) -> Vec<u8> {
+        let (n, obs, act) = SHAPE;
+        bus::encode_bulk(&bus::Bulk::Weights(bus::Weights {
+            team: Team::Uav,
+            version,
+            algo: "test".into(),
+            incarnation,
+            scenario: scenario.into(),
+            tensors: usg_policy::actor_config(n, obs, act)
+                .init(version, &burn::tensor::Device::flex())
+                .to_bus(usg_policy::ACTOR),
+        }))
+    }
+
+    fn held(c: &WeightsClient) -> (u64, u64) {
+        let p = c.latest().0.unwrap();
+        (p.incarnation, p.version)
+    }
+
+    #[test]
+    fn a_new_incarnation_replaces_higher_versions_of_the_old_one() {
+        let c = WeightsClient::new(SHAPE, SHAPE, "s#1".into());
+        c.accept(&message(10, 50, "s#1")).unwrap();
+        c.accept(&message(10, 40, "s#1")).unwrap();
+        assert_eq!(
+            held(&c),
+            (10, 50),
+            "an older version of one learner is ignored"
+        );
+        // The learner restarted from a checkpoint taken at version 30.
+        c.accept(&message(11, 30, "s#1")).unwrap();
+        assert_eq!(held(&c), (11, 30));
+        // A late message of the dead learner does not take the actor back.
+        c.accept(&message(10, 51, "s#1")).unwrap();
+        assert_eq!(held(&c), (11, 30));
+        assert_eq!(c.rejected(), 0);
+    }
+
+    #[test]
+    fn weights_of_another_scenario_are_refused_and_named() {
+        let c = WeightsClient::new(SHAPE, SHAPE, "mine#1".into());
+        let e = c.accept(&message(1, 1, "theirs#2")).unwrap_err();
+        assert!(e.contains("`theirs#2`") && e.contains("`mine#1`"), "{e}");
+        assert!(c.latest().0.is_none());
+        assert_eq!(c.other_scenario().as_deref(), Some("theirs#2"));
+        assert_eq!(c.rejected(), 1);
     }
 }

@@ -30,7 +30,9 @@ use std::collections::BTreeMap;
 /// 2: float arrays of bulk messages travel as little-endian byte strings.
 /// 3: the commander's messages ([`command`]): situation reports with beliefs and requests,
 /// intentions with supplements and orders, and the oracle's ground truth.
-pub const SCHEMA_VERSION: u16 = 3;
+/// 4: typed role states ([`RoleState`]), the learner's flow control on its own key
+/// ([`Flow`]), and weights stamped with the learner's incarnation and scenario.
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// Four bytes that open every bulk message: "USG" and a format byte.
 const BULK_MAGIC: [u8; 4] = *b"USGb";
@@ -148,6 +150,10 @@ impl Keys {
     pub fn metrics(&self, role: Role, id: u32) -> String {
         format!("{}/metrics/{}/{id}", self.root, role.as_str())
     }
+    /// The learner's flow control for the actors (JSON, [`Flow`]).
+    pub fn flow(&self) -> String {
+        format!("{}/flow", self.root)
+    }
     /// Every metrics key of the run, for a subscriber.
     pub fn all_metrics(&self) -> String {
         format!("{}/metrics/**", self.root)
@@ -159,6 +165,21 @@ impl Keys {
     /// Status of one process (JSON).
     pub fn status(&self, role: Role, id: u32) -> String {
         format!("{}/status/{}/{id}", self.root, role.as_str())
+    }
+    /// The liveliness token of one process: Zenoh withdraws it when the process ends or
+    /// its link is lost, however it died.
+    pub fn alive(&self, role: Role, id: u32) -> String {
+        format!("{}/alive/{}/{id}", self.root, role.as_str())
+    }
+    /// Every liveliness token of one role (`alive/actor/*`).
+    pub fn role_alive(&self, role: Role) -> String {
+        format!("{}/alive/{}/*", self.root, role.as_str())
+    }
+    /// The process id in a liveliness key of `role` ([`alive`](Self::alive)), if it is one.
+    pub fn alive_id(&self, role: Role, key: &str) -> Option<u32> {
+        key.strip_prefix(&format!("{}/alive/{}/", self.root, role.as_str()))?
+            .parse()
+            .ok()
     }
     /// Situation reports from one actor to the commander (JSON, [`SituationReport`]).
     pub fn report(&self, actor: u32) -> String {
@@ -272,8 +293,9 @@ impl TransitionBatch {
 
     /// Checks that every array has the length its shape says and holds only finite values.
     pub fn validate(&self) -> Result<(), DecodeError> {
-        let (s, n) = (self.steps as usize, self.n_agents as usize);
-        let (o, a) = (self.obs_dim as usize, self.act_dim as usize);
+        // u64 products of a u32 and two u16 cannot overflow (< 2^64).
+        let (s, n) = (self.steps as u64, self.n_agents as u64);
+        let (o, a) = (self.obs_dim as u64, self.act_dim as u64);
         let want = [
             ("obs", self.obs.len(), s * n * o),
             ("next_obs", self.next_obs.len(), s * n * o),
@@ -284,7 +306,7 @@ impl TransitionBatch {
             ("volition", self.volition.len(), s),
         ];
         for (name, got, expect) in want {
-            if got != expect {
+            if got as u64 != expect {
                 return Err(DecodeError::Invalid(format!(
                     "`{name}` has {got} values, its shape says {expect}"
                 )));
@@ -325,19 +347,30 @@ pub struct Weights {
     pub version: u64,
     /// Algorithm that produced them (`maddpg`, `pdrm-maddpg`, `il-ddpg`, …).
     pub algo: String,
+    /// Which start of the learner published them ([`Flow::incarnation`]); 0 for weights
+    /// read from a file. Versions restart with a learner resumed from an older checkpoint,
+    /// so actors order weights by `(incarnation, version)`.
+    pub incarnation: u64,
+    /// The scenario the learner trains on ([`scenario_fingerprint`]); empty for weights
+    /// read from a file. An actor of another scenario refuses them.
+    pub scenario: String,
     pub tensors: Vec<Tensor>,
 }
 
 impl Weights {
     pub fn validate(&self) -> Result<(), DecodeError> {
         for t in &self.tensors {
-            let n: u64 = t.shape.iter().map(|&d| d as u64).product();
-            if n != t.data.len() as u64 {
+            let n = t
+                .shape
+                .iter()
+                .try_fold(1u64, |n, &d| n.checked_mul(d as u64));
+            if n != Some(t.data.len() as u64) {
                 return Err(DecodeError::Invalid(format!(
-                    "tensor `{}` has {} values, its shape {:?} says {n}",
+                    "tensor `{}` has {} values, its shape {:?} says {}",
                     t.name,
                     t.data.len(),
-                    t.shape
+                    t.shape,
+                    n.map_or("more than 2^64".to_string(), |n| n.to_string())
                 )));
             }
             if t.data.iter().any(|x| !x.is_finite()) {
@@ -487,15 +520,131 @@ pub struct Metrics {
     pub values: BTreeMap<String, f64>,
 }
 
+/// Where one process is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RoleState {
+    /// Up, not yet working: an actor waiting for weights, a learner loading its checkpoint.
+    Joining,
+    /// Working.
+    Running,
+    /// This process has stopped (a learner after saving its last checkpoint, an actor after
+    /// flushing its last batch); another may take its place. Actors wait for the next
+    /// learner.
+    Stopped,
+    /// The run is over: a learner that has met its episode budget and saved. Its actors
+    /// stop on hearing it.
+    Finished,
+}
+
+/// The value an actor's episode report ([`Metrics`] on `metrics/actor/<id>`) is known by:
+/// the UAV team's reward over the episode. A message with it is an episode report.
+pub const EPISODE_REWARD: &str = "episode_reward";
+
+/// Every value an episode report may carry, as `episodes.csv` and TensorBoard
+/// (`episode/*`) name them: the rewards, the outcome, the opponent drawn, the reward by
+/// term (`r_…`) and the commander's exchanges (`ci_…`). A report with any other value is
+/// refused, so no peer can make names without bound.
+pub const EPISODE_VALUES: &[&str] = &[
+    "weights_version",
+    "episode_reward",
+    "member_reward",
+    "ugv_reward",
+    "win",
+    "lock_events",
+    "first_lock_s",
+    "scripted_ugvs",
+    "noise_std",
+    "opponent",
+    "opponent_id",
+    "r_team_detect",
+    "r_team_lock",
+    "r_team_all_locked",
+    "r_team_lock_event",
+    "r_team_separation",
+    "r_member_approach",
+    "r_member_lock",
+    "r_member_separation",
+    "r_member_wall",
+    "ci_requests",
+    "ci_applied",
+    "ci_unanswered",
+    "ci_told",
+    "ci_error_before_m",
+    "ci_error_after_m",
+    "ci_error_after_known_m",
+    "ci_latency_s",
+    "ci_answers",
+    "ci_dropped",
+];
+
+impl Metrics {
+    /// The UAV team's episode reward, if this is an episode report.
+    pub fn episode_reward(&self) -> Option<f64> {
+        self.values.get(EPISODE_REWARD).copied()
+    }
+}
+
 /// Liveness and progress of one process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Status {
     pub schema_version: u16,
     pub role: Role,
     pub id: u32,
-    /// `starting`, `running`, `stopping`, …
-    pub state: String,
+    pub state: RoleState,
+    /// For a person: what the process is doing, or its summary when it stops.
     pub detail: String,
+}
+
+/// The learner's flow control, for every actor, a few times a second: how full its
+/// inbound queue is, so that actors hold transitions back instead of having them dropped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Flow {
+    pub schema_version: u16,
+    /// This start of the learner: microseconds since the UNIX epoch when it started, so a
+    /// restarted learner has a larger one than the last (given a clock that does not go
+    /// back). Actors follow the weights of the newest incarnation they hear.
+    pub incarnation: u64,
+    /// The learner's inbound queue, full fraction in [0, 1].
+    pub queue_fill: f64,
+    /// Episodes reported to the learner so far.
+    pub episodes: u64,
+    /// Per-actor credit: each actor may have this many batches sent and not yet settled.
+    /// The learner sizes it so that every live actor's share fits half its queue.
+    pub window: u32,
+    /// Batches of each actor (by id) this incarnation has settled: taken from its queue,
+    /// or dropped or rejected with the actor named. An actor's batches in flight are those
+    /// it sent to this incarnation less these.
+    pub settled: BTreeMap<u32, u64>,
+}
+
+impl JsonMessage for Flow {
+    fn validate(&self) -> Result<(), DecodeError> {
+        if !(0.0..=1.0).contains(&self.queue_fill) {
+            return Err(DecodeError::Invalid(format!(
+                "queue_fill is {}, not a fraction in [0, 1]",
+                self.queue_fill
+            )));
+        }
+        if self.window == 0 {
+            return Err(DecodeError::Invalid(
+                "window is 0: no actor could ever send".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A short, stable name of a scenario configuration: `NAME#HASH`, HASH the 64-bit FNV-1a of
+/// its JSON, so two roles can check that they play the same game.
+pub fn scenario_fingerprint<T: Serialize>(name: &str, config: &T) -> String {
+    let json = serde_json::to_string(config).unwrap_or_default();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in json.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{name}#{h:016x}")
 }
 
 /// The frozen past policies of one team that actors may draw as opponents (league /

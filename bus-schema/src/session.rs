@@ -1,8 +1,14 @@
 //! Opening a Zenoh session the way every USG role does.
 //!
 //! Defaults suit one machine with no router: peer mode, multicast scouting off (so that two
-//! runs on one LAN do not find each other by accident), and explicit TCP endpoints on
-//! loopback. Toward a `zenohd` router, use `mode = client` and `connect = tcp/ROUTER:7447`.
+//! runs on one LAN do not find each other by accident), and listening on loopback only
+//! (`tcp/127.0.0.1:0` for a peer, where Zenoh's own default is every interface): to be
+//! reachable from other machines, say so with `--listen tcp/0.0.0.0:7447`. Toward a
+//! `zenohd` router, use `mode = client` and `connect = tcp/ROUTER:7447`. Zenoh drops a
+//! reassembled message above [`MAX_MESSAGE_BYTES`] (its own default is 1 GiB).
+//! `--zenoh-config FILE` starts from a Zenoh configuration file (JSON5) for everything else
+//! (TLS, access control); the options above are then applied over it, and the loopback
+//! default only where the file names no listen endpoint.
 
 use serde::{Deserialize, Serialize};
 
@@ -17,13 +23,29 @@ pub struct BusOptions {
     pub listen: Vec<String>,
     /// Turn multicast scouting on (off by default).
     pub multicast_scouting: bool,
+    /// A Zenoh configuration file (JSON5) to start from, as `--zenoh-config` gives it.
+    #[serde(default)]
+    pub config_file: Option<std::path::PathBuf>,
 }
+
+/// The largest message Zenoh reassembles for a USG role, bytes: the largest bulk message
+/// plus room for its header. Zenoh's default, 1 GiB, would let one peer make every
+/// subscriber buffer a gigabyte.
+pub const MAX_MESSAGE_BYTES: usize = crate::MAX_BULK_BYTES + (1 << 20);
 
 impl BusOptions {
     /// The Zenoh configuration these options stand for. Fails, naming the option, on a
     /// mode or endpoint Zenoh does not accept.
     pub fn config(&self) -> Result<zenoh::Config, String> {
-        let mut c = zenoh::Config::default();
+        let mut c = match &self.config_file {
+            Some(f) => zenoh::Config::from_file(f)
+                .map_err(|e| format!("--zenoh-config {}: {e}", f.display()))?,
+            None => zenoh::Config::default(),
+        };
+        // Whether the file chose listen endpoints of its own (differs from Zenoh's default).
+        let file_listens = self.config_file.is_some()
+            && c.get_json("listen/endpoints").ok()
+                != zenoh::Config::default().get_json("listen/endpoints").ok();
         let mode = self.mode.as_deref().unwrap_or("peer");
         if !["peer", "client", "router"].contains(&mode) {
             return Err(format!(
@@ -52,7 +74,27 @@ impl BusOptions {
         }
         if !self.listen.is_empty() {
             set(&mut c, "listen/endpoints", list(&self.listen), "--listen")?;
+        } else if !file_listens {
+            let local = match mode {
+                "router" => "tcp/127.0.0.1:7447",
+                "peer" => "tcp/127.0.0.1:0",
+                _ => "",
+            };
+            if !local.is_empty() {
+                set(
+                    &mut c,
+                    "listen/endpoints",
+                    list(&[local.into()]),
+                    "--listen",
+                )?;
+            }
         }
+        set(
+            &mut c,
+            "transport/link/rx/max_message_size",
+            MAX_MESSAGE_BYTES.to_string(),
+            "the largest message",
+        )?;
         Ok(c)
     }
 

@@ -34,6 +34,8 @@ fn weights() -> Weights {
         team: Team::Ugv,
         version: 4,
         algo: "il-ddpg".into(),
+        incarnation: 0,
+        scenario: String::new(),
         tensors: vec![Tensor {
             name: "actor.0.weight".into(),
             shape: vec![2, 3],
@@ -361,4 +363,84 @@ fn bad_commander_messages_are_refused_with_the_field_named() {
     ] {
         assert!(decode_json::<Intention>(bad).is_err());
     }
+}
+
+#[test]
+fn flow_control_and_states_are_typed_on_the_wire() {
+    let f = Flow {
+        schema_version: SCHEMA_VERSION,
+        incarnation: 1_700_000_000_000_000,
+        queue_fill: 0.5,
+        episodes: 12,
+        window: 16,
+        settled: [(0, 40), (3, 2)].into_iter().collect(),
+    };
+    let bytes = encode_json(&f);
+    assert_eq!(decode_json::<Flow>(&bytes).unwrap(), f);
+    let e = decode_json::<Flow>(
+        String::from_utf8(bytes.clone())
+            .unwrap()
+            .replace("\"window\":16", "\"window\":0")
+            .as_bytes(),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("window"), "{e}");
+    // A fill outside [0, 1] would pause every actor for good, or never: refused.
+    for bad in ["1.5", "-0.1"] {
+        let s = String::from_utf8(bytes.clone())
+            .unwrap()
+            .replace("0.5", bad);
+        let e = decode_json::<Flow>(s.as_bytes()).unwrap_err();
+        assert!(e.to_string().contains("queue_fill"), "{e}");
+    }
+    let st = Status {
+        schema_version: SCHEMA_VERSION,
+        role: Role::Learner,
+        id: 0,
+        state: RoleState::Finished,
+        detail: String::new(),
+    };
+    let json = String::from_utf8(encode_json(&st)).unwrap();
+    assert!(json.contains("\"state\":\"finished\""), "{json}");
+    // A state outside the contract is a decode error, not a string that no one matches.
+    let e = decode_json::<Status>(json.replace("finished", "stoped").as_bytes()).unwrap_err();
+    assert!(matches!(e, DecodeError::Malformed(_)), "{e}");
+}
+
+#[test]
+fn shapes_whose_products_overflow_are_refused_not_panicked_on() {
+    let mut w = weights();
+    w.tensors[0].shape = vec![u32::MAX, u32::MAX, u32::MAX];
+    let e = decode_weights(&encode_bulk(&Bulk::Weights(w))).unwrap_err();
+    assert!(e.to_string().contains("more than 2^64"), "{e}");
+    let mut b = batch(1);
+    (b.steps, b.n_agents, b.obs_dim) = (u32::MAX, u16::MAX, u16::MAX);
+    let e = decode_transitions(&encode_bulk(&Bulk::Transitions(b))).unwrap_err();
+    assert!(matches!(e, DecodeError::Invalid(_)), "{e}");
+}
+
+#[test]
+fn a_scenario_fingerprint_tells_configurations_apart_and_is_stable() {
+    #[derive(serde::Serialize)]
+    struct Sc {
+        steps: u32,
+    }
+    let a = scenario_fingerprint("short", &Sc { steps: 150 });
+    assert_eq!(a, scenario_fingerprint("short", &Sc { steps: 150 }));
+    assert_ne!(a, scenario_fingerprint("short", &Sc { steps: 120 }));
+    assert!(
+        a.starts_with("short#") && a.len() == "short#".len() + 16,
+        "{a}"
+    );
+}
+
+#[test]
+fn liveliness_keys_name_their_process() {
+    let k = Keys::new("r1").unwrap();
+    assert_eq!(k.alive(Role::Actor, 7), "usg/r1/alive/actor/7");
+    assert_eq!(k.alive_id(Role::Actor, "usg/r1/alive/actor/7"), Some(7));
+    assert_eq!(k.alive_id(Role::Learner, "usg/r1/alive/actor/7"), None);
+    assert_eq!(k.alive_id(Role::Actor, "usg/r2/alive/actor/7"), None);
+    assert_eq!(k.alive_id(Role::Actor, "usg/r1/alive/actor/x"), None);
+    assert_eq!(k.flow(), "usg/r1/flow");
 }

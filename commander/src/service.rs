@@ -217,8 +217,13 @@ pub fn run(
         window,
         s: CommanderSummary::default(),
     };
+    let _token = session
+        .liveliness()
+        .declare_token(c.keys.alive(Role::Commander, 0))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the commander's liveliness token: {e}"))?;
     let mut last_status = Instant::now() - Duration::from_secs(1);
-    c.status("running");
+    c.status(bus::RoleState::Running);
     while !shutdown.is_set() {
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(m) => c.take(m),
@@ -228,10 +233,10 @@ pub fn run(
         c.turn(&human_rx)?;
         if last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
-            c.status("running");
+            c.status(bus::RoleState::Running);
         }
     }
-    c.status("stopped");
+    c.status(bus::RoleState::Stopped);
     Ok(c.s)
 }
 
@@ -421,12 +426,12 @@ impl Commander<'_> {
     }
 
     /// The commander's status, with its counts, on `status/commander/0`.
-    fn status(&self, state: &str) {
+    fn status(&self, state: bus::RoleState) {
         let st = Status {
             schema_version: SCHEMA_VERSION,
             role: Role::Commander,
             id: 0,
-            state: state.into(),
+            state,
             detail: serde_json::to_string(&self.s).unwrap_or_default(),
         };
         if let Err(e) = self

@@ -65,6 +65,8 @@ impl TeamState {
             team,
             version,
             algo: self.spec.algo.clone(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: crate::maddpg::with_channel_marker(
                 &self.spec,
                 self.tensors
@@ -359,6 +361,8 @@ mod tests {
             team,
             version: 0,
             algo: "x".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: vec![],
         };
         ugv_pool.add(10, w(bus::Team::Ugv));

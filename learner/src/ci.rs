@@ -324,6 +324,8 @@ impl CiLearner {
             team: Team::Uav,
             version,
             algo: "mu-ci".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors,
         }
     }

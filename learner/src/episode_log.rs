@@ -4,49 +4,24 @@
 use crate::tensorboard::EventWriter;
 use anyhow::Context;
 use std::io::Write;
-use usg_bus_schema::Metrics;
+use usg_bus_schema::{self as bus, Metrics};
 
-/// The columns of `OUT/episodes.csv` after `episode` (an empty cell: not reached).
-pub const EPISODE_COLUMNS: &[&str] = &[
-    "actor",
-    "weights_version",
-    "episode_reward",
-    "member_reward",
-    "ugv_reward",
-    "win",
-    "lock_events",
-    "first_lock_s",
-    "scripted_ugvs",
-    "noise_std",
-    "opponent",
-    "opponent_id",
-    "r_team_detect",
-    "r_team_lock",
-    "r_team_all_locked",
-    "r_team_lock_event",
-    "r_team_separation",
-    "r_member_approach",
-    "r_member_lock",
-    "r_member_separation",
-    "r_member_wall",
-    "ci_requests",
-    "ci_applied",
-    "ci_unanswered",
-    "ci_told",
-    "ci_error_before_m",
-    "ci_error_after_m",
-    "ci_error_after_known_m",
-    "ci_latency_s",
-];
-
+/// The columns of `OUT/episodes.csv` after `episode` (an empty cell: not reached): the
+/// reporting actor, then every value an episode report may carry ([`bus::EPISODE_VALUES`]).
+pub fn episode_columns() -> Vec<&'static str> {
+    std::iter::once("actor")
+        .chain(bus::EPISODE_VALUES.iter().copied())
+        .collect()
+}
 pub struct EpisodeLog {
     csv: std::io::BufWriter<std::fs::File>,
-    /// The file's columns after `episode`: [`EPISODE_COLUMNS`] for a new file, an existing
+    /// The file's columns after `episode`: [`episode_columns`] for a new file, an existing
     /// file's own header when appending (so a run resumed by a newer build stays aligned).
     columns: Vec<String>,
     /// Episodes per opponent kind (scripted, past UGVs, current, past UAVs against the
     /// current UGVs) since the start of this process.
     pub draws: [u64; 4],
+    failures: u64,
 }
 
 impl EpisodeLog {
@@ -54,7 +29,7 @@ impl EpisodeLog {
     pub fn open(path: &std::path::Path) -> anyhow::Result<EpisodeLog> {
         let fresh = !path.exists();
         let columns: Vec<String> = if fresh {
-            EPISODE_COLUMNS.iter().map(|c| c.to_string()).collect()
+            episode_columns().iter().map(|c| c.to_string()).collect()
         } else {
             let mut head = String::new();
             std::io::BufRead::read_line(
@@ -83,24 +58,25 @@ impl EpisodeLog {
                 .with_context(|| format!("opening {}", path.display()))?,
         );
         if fresh {
-            writeln!(csv, "episode,{}", EPISODE_COLUMNS.join(","))?;
+            writeln!(csv, "episode,{}", episode_columns().join(","))?;
         }
         Ok(EpisodeLog {
             csv,
             columns,
             draws: [0; 4],
+            failures: 0,
         })
     }
 
-    /// Records episode number `episode`.
-    pub fn record(
-        &mut self,
-        tb: &mut EventWriter,
-        episode: u64,
-        m: &Metrics,
-    ) -> anyhow::Result<()> {
+    /// Records episode number `episode`: its known values ([`bus::EPISODE_VALUES`]) to
+    /// TensorBoard (`episode/*`) and the file's columns to the CSV. A value of any other
+    /// name is left out, so a peer cannot make tags without bound. A failed write is
+    /// counted ([`failures`](Self::failures)) and does not stop the caller.
+    pub fn record(&mut self, tb: &mut EventWriter, episode: u64, m: &Metrics) {
         for (k, v) in &m.values {
-            tb.scalar(&format!("episode/{k}"), episode, *v as f32)?;
+            if bus::EPISODE_VALUES.contains(&k.as_str()) {
+                tb.scalar(&format!("episode/{k}"), episode, *v as f32);
+            }
         }
         if let Some(&o) = m.values.get("opponent")
             && (0.0..4.0).contains(&o)
@@ -116,12 +92,29 @@ impl EpisodeLog {
                 line.push_str(&v.to_string());
             }
         }
-        writeln!(self.csv, "{line}")?;
-        Ok(())
+        if let Err(e) = writeln!(self.csv, "{line}") {
+            self.failed(e);
+        }
     }
 
-    pub fn flush(&mut self) -> anyhow::Result<()> {
-        self.csv.flush()?;
-        Ok(())
+    pub fn flush(&mut self) {
+        if let Err(e) = self.csv.flush() {
+            self.failed(e);
+        }
+    }
+
+    /// Writes to the CSV that failed so far.
+    pub fn failures(&self) -> u64 {
+        self.failures
+    }
+
+    fn failed(&mut self, e: std::io::Error) {
+        self.failures += 1;
+        if self.failures == 1 || self.failures.is_power_of_two() {
+            tracing::warn!(
+                "writing the episode log failed ({} failures so far): {e}",
+                self.failures
+            );
+        }
     }
 }

@@ -14,9 +14,15 @@ use usg_bus_schema::{self as bus, Metrics, Team, TransitionBatch};
 /// Episode reports held for the loop at most; more are counted as rejected.
 pub const MAX_PENDING_EPISODES: usize = 65_536;
 
+/// `(agents, observation width, action width)` of one team's transitions.
+pub type Shape = (usize, usize, usize);
+
 /// The callbacks' side of the inlet. Cheap to share between callbacks (`Arc`).
 pub struct Inlet {
     tx: SyncSender<TransitionBatch>,
+    /// Each team's transition shape, by [`Team::index`]: a batch of another shape is
+    /// rejected here, before it takes a slot of the queue.
+    shapes: [Shape; 2],
     capacity: usize,
     queued: AtomicU64,
     dropped_batches: AtomicU64,
@@ -33,14 +39,25 @@ pub struct Inlet {
     episodes: Mutex<Vec<Metrics>>,
     /// The actors' finished requests, for D_CI.
     ci_records: Mutex<Vec<bus::CiRecord>>,
+    /// The actors whose liveliness tokens are up.
+    alive: Mutex<std::collections::BTreeSet<u32>>,
+    /// Batches settled per actor (taken, dropped, or rejected with the actor named): the
+    /// actors' credit ([`bus::Flow::settled`]). At most [`MAX_ACTORS`] actors.
+    settled: Mutex<std::collections::BTreeMap<u32, u64>>,
 }
 
+/// Actors whose credit the learner tracks at most; a batch of another is still taken,
+/// and that actor falls back to its own resync (actor crate, `CREDIT_RESYNC`).
+pub const MAX_ACTORS: usize = 4096;
+
 impl Inlet {
-    /// An inlet whose queue holds `capacity` batches, and the loop's end of that queue.
-    pub fn new(capacity: usize) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
+    /// An inlet whose queue holds `capacity` batches of the teams' `shapes` (by
+    /// [`Team::index`]), and the loop's end of that queue.
+    pub fn new(capacity: usize, shapes: [Shape; 2]) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity);
         let inlet = Inlet {
             tx,
+            shapes,
             capacity: capacity.max(1),
             queued: AtomicU64::new(0),
             dropped_batches: AtomicU64::new(0),
@@ -53,20 +70,39 @@ impl Inlet {
             last_seq: Mutex::new(HashMap::new()),
             episodes: Mutex::new(Vec::new()),
             ci_records: Mutex::new(Vec::new()),
+            alive: Mutex::new(Default::default()),
+            settled: Mutex::new(Default::default()),
         };
         (Arc::new(inlet), rx)
     }
 
     /// A message on `team`'s transitions key.
     pub fn on_transitions(&self, team: Team, bytes: &[u8]) {
+        let want = self.shapes[team.index()];
         match bus::decode_transitions(bytes) {
+            Ok(b)
+                if b.team == team
+                    && (b.n_agents as usize, b.obs_dim as usize, b.act_dim as usize) != want =>
+            {
+                self.rejected.fetch_add(1, Ordering::Relaxed);
+                self.settle(b.actor_id);
+                tracing::warn!(
+                    "rejected a {} batch from actor {} of (agents, obs, act) = {:?}: this \
+                     learner's are {want:?} (another scenario?)",
+                    team.as_str(),
+                    b.actor_id,
+                    (b.n_agents, b.obs_dim, b.act_dim)
+                );
+            }
             Ok(b) if b.team == team => {
                 let steps = b.steps as u64;
                 {
                     let mut seen = self.last_seq.lock().unwrap_or_else(|p| p.into_inner());
                     let key = (b.actor_id, b.team);
+                    // A gap counts the batches between; any sequence number, u64::MAX
+                    // included, is arithmetic that cannot overflow.
                     if let Some(&prev) = seen.get(&key)
-                        && b.seq > prev + 1
+                        && b.seq > prev.saturating_add(1)
                     {
                         self.lost_batches
                             .fetch_add(b.seq - prev - 1, Ordering::Relaxed);
@@ -76,6 +112,7 @@ impl Inlet {
                 }
                 self.queued.fetch_add(1, Ordering::Relaxed);
                 let commanded = b.commanded_steps() as u64;
+                let actor = b.actor_id;
                 match self.tx.try_send(b) {
                     Ok(()) if team == Team::Uav => {
                         self.uav_steps.fetch_add(steps, Ordering::Relaxed);
@@ -86,6 +123,7 @@ impl Inlet {
                         self.queued.fetch_sub(1, Ordering::Relaxed);
                         self.dropped_batches.fetch_add(1, Ordering::Relaxed);
                         self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
+                        self.settle(actor);
                     }
                 }
             }
@@ -107,10 +145,34 @@ impl Inlet {
         }
     }
 
+    /// An actor's liveliness token came up or went.
+    pub fn on_actor_alive(&self, id: u32, up: bool) {
+        let mut a = self.alive.lock().unwrap_or_else(|p| p.into_inner());
+        if up {
+            a.insert(id);
+        } else {
+            a.remove(&id);
+        }
+    }
+
+    /// How many actors are alive.
+    pub fn actors_alive(&self) -> usize {
+        self.alive.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
     /// A message on an actor's metrics key: episode reports are kept for the loop.
     pub fn on_actor_metrics(&self, bytes: &[u8]) {
         match bus::decode_json::<Metrics>(bytes) {
-            Ok(m) if m.values.contains_key("episode_reward") => {
+            Ok(m) if m.episode_reward().is_some() => {
+                if let Some(k) = m
+                    .values
+                    .keys()
+                    .find(|k| !bus::EPISODE_VALUES.contains(&k.as_str()))
+                {
+                    self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("dropped an episode report with an unknown value `{k}`");
+                    return;
+                }
                 let mut q = self.episodes.lock().unwrap_or_else(|p| p.into_inner());
                 if q.len() < MAX_PENDING_EPISODES {
                     q.push(m);
@@ -153,9 +215,32 @@ impl Inlet {
         std::mem::take(&mut *self.ci_records.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
-    /// The loop took a batch from the queue.
-    pub fn took(&self) {
+    /// The loop took a batch of `actor` from the queue.
+    pub fn took(&self, actor: u32) {
         self.queued.fetch_sub(1, Ordering::Relaxed);
+        self.settle(actor);
+    }
+
+    fn settle(&self, actor: u32) {
+        let mut s = self.settled.lock().unwrap_or_else(|p| p.into_inner());
+        if s.contains_key(&actor) || s.len() < MAX_ACTORS {
+            *s.entry(actor).or_insert(0) += 1;
+        }
+    }
+
+    /// Each actor's settled batches, for the flow control.
+    pub fn settled(&self) -> std::collections::BTreeMap<u32, u64> {
+        self.settled
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Each actor's credit, batches in flight: half the queue shared by the live actors,
+    /// at least one.
+    pub fn window(&self) -> u32 {
+        let alive = self.actors_alive().max(1);
+        ((self.capacity / 2) / alive).max(1) as u32
     }
 
     /// How full the queue is, 0 to 1 (the actors' flow control).
@@ -179,12 +264,15 @@ impl Inlet {
 
     /// Adds what the counters gained since the last call to `c`.
     pub fn sync(&self, c: &mut Counters) {
-        let take = |a: &AtomicU64| a.swap(0, Ordering::Relaxed);
-        c.dropped_batches += take(&self.dropped_batches);
-        c.dropped_steps += take(&self.dropped_steps);
-        c.rejected += take(&self.rejected);
-        c.rejected_metrics += take(&self.rejected_metrics);
-        c.lost_batches += take(&self.lost_batches);
+        // Saturating: a peer's sequence numbers can claim any number of lost batches.
+        let take = |to: &mut u64, a: &AtomicU64| {
+            *to = to.saturating_add(a.swap(0, Ordering::Relaxed));
+        };
+        take(&mut c.dropped_batches, &self.dropped_batches);
+        take(&mut c.dropped_steps, &self.dropped_steps);
+        take(&mut c.rejected, &self.rejected);
+        take(&mut c.rejected_metrics, &self.rejected_metrics);
+        take(&mut c.lost_batches, &self.lost_batches);
     }
 }
 
@@ -216,7 +304,7 @@ mod tests {
 
     #[test]
     fn counts_every_batch_it_does_not_queue() {
-        let (inlet, rx) = Inlet::new(2);
+        let (inlet, rx) = Inlet::new(2, [(2, 3, 1); 2]);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
         inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 5)));
         // A gap of two sequence numbers: two batches lost.
@@ -242,16 +330,53 @@ mod tests {
             (2, 1, 6, 3)
         );
         assert_eq!(rx.try_recv().unwrap().seq, 0);
-        inlet.took();
+        inlet.took(7);
         assert_eq!(inlet.fill(), 0.5);
+        // The actor's batches settled: the one taken and the one dropped.
+        assert_eq!(inlet.settled()[&7], 2);
         // Synced counters start again from zero.
         inlet.sync(&mut c);
         assert_eq!(c.rejected, 3);
     }
 
     #[test]
+    fn a_batch_of_another_shape_is_rejected_before_it_takes_a_queue_slot() {
+        let (inlet, rx) = Inlet::new(1, [(2, 3, 1), (2, 4, 1)]);
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        // The UGVs' observations are 4 wide here: a batch 3 wide is another scenario's.
+        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 5)));
+        assert_eq!(
+            inlet.fill(),
+            0.0,
+            "the wrong-shape batch took the queue's one slot"
+        );
+        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 5)));
+        assert_eq!(inlet.fill(), 1.0);
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!((c.rejected, c.dropped_batches), (1, 0));
+        assert_eq!(rx.try_recv().unwrap().team, Team::Uav);
+    }
+
+    #[test]
+    fn sequence_numbers_at_the_ends_of_u64_are_counted_not_panicked_on() {
+        let (inlet, _rx) = Inlet::new(8, [(2, 3, 1); 2]);
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, u64::MAX, 1)));
+        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, u64::MAX, 1)));
+        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 1)));
+        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 1)));
+        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, u64::MAX, 1)));
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        // Only the UGVs' jump from 0 to u64::MAX is a gap: u64::MAX - 1 batches between.
+        assert_eq!(c.lost_batches, u64::MAX - 1);
+        assert_eq!(inlet.fill(), 5.0 / 8.0, "every batch is queued");
+    }
+
+    #[test]
     fn counts_the_uav_steps_taken_under_an_intention() {
-        let (inlet, _rx) = Inlet::new(8);
+        let (inlet, _rx) = Inlet::new(8, [(2, 3, 1); 2]);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
         let mut b = batch(Team::Uav, 0, 4);
         b.volition[1] = bus::Volition::Commanded {
@@ -274,7 +399,7 @@ mod tests {
 
     #[test]
     fn keeps_episode_reports_and_rejects_bad_ones() {
-        let (inlet, _rx) = Inlet::new(1);
+        let (inlet, _rx) = Inlet::new(1, [(2, 3, 1); 2]);
         let mut m = Metrics {
             schema_version: bus::SCHEMA_VERSION,
             role: bus::Role::Actor,
@@ -283,14 +408,18 @@ mod tests {
             values: Default::default(),
         };
         inlet.on_actor_metrics(&bus::encode_json(&m));
-        m.values.insert("episode_reward".into(), 3.0);
+        m.values.insert(bus::EPISODE_REWARD.into(), 3.0);
         inlet.on_actor_metrics(&bus::encode_json(&m));
         inlet.on_actor_metrics(b"{\"schema_version\": 99}");
         inlet.on_actor_metrics(b"not json");
+        // A report with a value of no known name would make a TensorBoard tag of it.
+        let mut odd = m.clone();
+        odd.values.insert("made_up_1".into(), 1.0);
+        inlet.on_actor_metrics(&bus::encode_json(&odd));
         assert_eq!(inlet.take_episodes(), vec![m]);
         assert!(inlet.take_episodes().is_empty());
         let mut c = Counters::default();
         inlet.sync(&mut c);
-        assert_eq!(c.rejected_metrics, 2);
+        assert_eq!(c.rejected_metrics, 3);
     }
 }

@@ -616,6 +616,8 @@ impl TeamLearner {
             team,
             version,
             algo: self.spec.algo.clone(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: with_channel_marker(
                 &self.spec,
                 self.actor_avg.as_ref().unwrap_or(&self.actor).to_bus(ACTOR),

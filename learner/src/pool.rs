@@ -90,6 +90,8 @@ mod tests {
             team: Team::Ugv,
             version: v,
             algo: "il-ddpg".into(),
+            incarnation: 0,
+            scenario: String::new(),
             tensors: vec![],
         };
         assert!(!p.due(0) && !p.due(50) && p.due(100) && p.due(300));

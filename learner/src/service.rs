@@ -5,7 +5,7 @@
 //!   rejections and gaps are counted, never silent.
 //! * [`Learners`] — both teams' learners and replay pools, and the rate limiter: the loop
 //!   takes a batch from the queue only when the updates owed for what it already inserted
-//!   (`updates_per_step`) are done. It publishes its queue fill on `metrics/learner/0`;
+//!   (`updates_per_step`) are done. It publishes its queue fill on `flow` ([`bus::Flow`]);
 //!   actors pause while it is above a quarter (the flow control that Reverb's rate limiter
 //!   gets by blocking inserts).
 //! * [`Outlet`] — weights every `publish_every` UAV updates, and queryables that answer a
@@ -35,12 +35,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
 use usg_bus_schema::{
-    self as bus, Keys, Metrics, Role, SCHEMA_VERSION, Status, Team, TransitionBatch,
+    self as bus, Keys, Metrics, Role, RoleState, SCHEMA_VERSION, Status, Team, TransitionBatch,
 };
 use usg_sim::Scenario;
 use zenoh::Wait;
 
-pub use crate::episode_log::EPISODE_COLUMNS;
+pub use crate::episode_log::episode_columns;
 pub use crate::validate::{BEST_FILE, VALIDATION_COLUMNS};
 
 /// What the learner process is told to do.
@@ -72,6 +72,9 @@ pub struct LearnerSummary {
     /// The best validation so far (win rate against the scripted evader, and its updates),
     /// kept as `OUT/best.usgc`.
     pub best: Option<(f64, u64)>,
+    /// Writes and chores of the loop that failed and were survived (TensorBoard, the
+    /// episode log, checkpoints along the way).
+    pub failures: u64,
 }
 
 /// Progress as the learner sees it, for a progress bar.
@@ -441,6 +444,10 @@ type Served = Arc<Mutex<BTreeMap<String, Vec<u8>>>>;
 pub struct Outlet<'a> {
     session: &'a zenoh::Session,
     keys: Keys,
+    /// This start of the learner ([`bus::Flow::incarnation`]) and its scenario's
+    /// fingerprint, stamped on every weights message it sends.
+    pub incarnation: u64,
+    pub scenario: String,
     weights: Served,
     /// Each team's pool snapshots, by [`Team::index`].
     snapshots: [Served; 2],
@@ -448,7 +455,12 @@ pub struct Outlet<'a> {
 }
 
 impl<'a> Outlet<'a> {
-    pub fn declare(session: &'a zenoh::Session, keys: &Keys) -> anyhow::Result<Outlet<'a>> {
+    pub fn declare(
+        session: &'a zenoh::Session,
+        keys: &Keys,
+        incarnation: u64,
+        scenario: String,
+    ) -> anyhow::Result<Outlet<'a>> {
         let weights: Served = Arc::default();
         let snapshots: [Served; 2] = Default::default();
         let mut q = Vec::new();
@@ -490,19 +502,24 @@ impl<'a> Outlet<'a> {
         Ok(Outlet {
             session,
             keys: keys.clone(),
+            incarnation,
+            scenario,
             weights,
             snapshots,
             _queryables: q,
         })
     }
 
+    /// Publishes without waiting on a congested subscriber: everything the learner sends
+    /// along the way is superseded by its next publication (weights by the next version,
+    /// which a joiner can also query), so one stuck peer (a stopped actor, a slow link)
+    /// costs that peer messages, not the learner its loop.
     fn put(&self, key: String, bytes: Vec<u8>) {
-        if let Err(e) = self
-            .session
-            .put(&key, bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-        {
+        self.put_with(key, bytes, zenoh::qos::CongestionControl::Drop);
+    }
+
+    fn put_with(&self, key: String, bytes: Vec<u8>, cc: zenoh::qos::CongestionControl) {
+        if let Err(e) = self.session.put(&key, bytes).congestion_control(cc).wait() {
             tracing::warn!("publishing on {key}: {e}");
         }
     }
@@ -524,7 +541,7 @@ impl<'a> Outlet<'a> {
             all.push((self.keys.ci_weights(), ci.weights(version)));
         }
         for (key, w) in all {
-            let bytes = bus::encode_bulk(&bus::Bulk::Weights(w));
+            let bytes = bus::encode_bulk(&bus::Bulk::Weights(self.stamp(w)));
             self.weights
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
@@ -547,7 +564,9 @@ impl<'a> Outlet<'a> {
             });
             for m in &pool.members {
                 s.entry(self.keys.pool_weights(pool.team, m.updates))
-                    .or_insert_with(|| bus::encode_bulk(&bus::Bulk::Weights(m.weights.clone())));
+                    .or_insert_with(|| {
+                        bus::encode_bulk(&bus::Bulk::Weights(self.stamp(m.weights.clone())))
+                    });
             }
         }
         self.put(self.keys.pool(pool.team), bus::encode_json(&pool.message()));
@@ -559,19 +578,47 @@ impl<'a> Outlet<'a> {
         self.pool(&l.uav_pool);
     }
 
+    /// Weights as this learner sends them: with its incarnation and scenario.
+    fn stamp(&self, w: bus::Weights) -> bus::Weights {
+        bus::Weights {
+            incarnation: self.incarnation,
+            scenario: self.scenario.clone(),
+            ..w
+        }
+    }
+
     pub fn metrics(&self, m: &Metrics) {
         self.put(self.keys.metrics(Role::Learner, 0), bus::encode_json(m));
     }
 
-    pub fn status(&self, state: &str, detail: String) {
+    /// The flow control: each actor's credit, the queue fill and the episodes.
+    pub fn flow(&self, inlet: &Inlet, episodes: u64) {
+        let f = bus::Flow {
+            schema_version: SCHEMA_VERSION,
+            incarnation: self.incarnation,
+            queue_fill: inlet.fill().clamp(0.0, 1.0),
+            episodes,
+            window: inlet.window(),
+            settled: inlet.settled(),
+        };
+        self.put(self.keys.flow(), bus::encode_json(&f));
+    }
+
+    /// The learner's status. The last one (`stopped`, `finished`) waits out congestion:
+    /// actors act on it, and nothing supersedes it.
+    pub fn status(&self, state: RoleState, detail: String) {
         let s = Status {
             schema_version: SCHEMA_VERSION,
             role: Role::Learner,
             id: 0,
-            state: state.into(),
+            state,
             detail,
         };
-        self.put(self.keys.status(Role::Learner, 0), bus::encode_json(&s));
+        let cc = match state {
+            RoleState::Stopped | RoleState::Finished => zenoh::qos::CongestionControl::Block,
+            _ => zenoh::qos::CongestionControl::Drop,
+        };
+        self.put_with(self.keys.status(Role::Learner, 0), bus::encode_json(&s), cc);
     }
 }
 
@@ -608,6 +655,20 @@ fn subscribe(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to CI records: {e}"))?,
     );
+    let (i, k) = (inlet.clone(), keys.clone());
+    subs.push(
+        session
+            .liveliness()
+            .declare_subscriber(keys.role_alive(Role::Actor))
+            .history(true)
+            .callback(move |s| {
+                if let Some(id) = k.alive_id(Role::Actor, s.key_expr().as_str()) {
+                    i.on_actor_alive(id, s.kind() == zenoh::sample::SampleKind::Put);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to the actors' liveliness: {e}"))?,
+    );
     Ok(subs)
 }
 
@@ -621,27 +682,43 @@ pub fn run(
     opts.config.validate().map_err(anyhow::Error::msg)?;
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
     let (l, resumed) = Learners::restore_or_new(&opts)?;
-    let (inlet, rx) = Inlet::new(opts.config.queue_batches);
+    let shape = |r: &Replay| (r.n, r.obs_dim, r.act_dim);
+    let (inlet, rx) = Inlet::new(
+        opts.config.queue_batches,
+        [shape(&l.uav_replay), shape(&l.ugv_replay)],
+    );
     let subs = subscribe(session, &keys, &inlet)?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Learner, 0))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the learner's liveliness token: {e}"))?;
     let mut svc = Service::start(session, &keys, &opts, l, inlet)?;
+    let mut finished = false;
     loop {
-        if shutdown.is_set() || opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
+        if shutdown.is_set() {
+            break;
+        }
+        if opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
+            finished = true;
             break;
         }
         let turn = Instant::now();
         let s = svc.l.step(&opts.config);
-        svc.after_step(&s)?;
+        let r = svc.after_step(&s);
+        svc.survive("the update's chores", r);
         svc.turns.note(Chore::Update, turn);
         let t = Instant::now();
         if let Some(v) = svc.evals.poll() {
-            svc.record_eval(v)?;
+            let r = svc.record_eval(v);
+            svc.survive("recording a validation", r);
         }
         svc.turns.note(Chore::Eval, t);
         if s.uav.is_none() && s.ugv.is_none() {
             // Nothing owed: take the next batch (waiting a little if there is none).
             match rx.recv_timeout(Duration::from_millis(20)) {
                 Ok(b) => {
-                    svc.inlet.took();
+                    svc.inlet.took(b.actor_id);
                     svc.l.insert(&b);
                 }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
@@ -649,15 +726,18 @@ pub fn run(
             }
         }
         let t = Instant::now();
-        svc.log_episodes()?;
+        let r = svc.log_episodes();
+        svc.survive("logging episodes", r);
         svc.turns.note(Chore::Episodes, t);
         let t = Instant::now();
-        svc.ci_tick()?;
+        let r = svc.ci_tick();
+        svc.survive("the interaction strategy's chores", r);
         svc.turns.note(Chore::Ci, t);
-        svc.bus_tick(progress.as_ref())?;
+        let r = svc.bus_tick(progress.as_ref());
+        svc.survive("the bus chores", r);
         svc.turns.note(Chore::Turn, turn);
     }
-    let summary = svc.finish(resumed, progress.as_ref())?;
+    let summary = svc.finish(resumed, progress.as_ref(), finished)?;
     drop(subs);
     Ok(summary)
 }
@@ -680,6 +760,8 @@ struct Service<'a> {
     started: Instant,
     steps_at_start: u64,
     last_bus_metrics: Instant,
+    /// When the metrics (for people watching) last went out: at most every 100 ms.
+    last_metrics: Instant,
     last_tb_bus: Instant,
     published_fill: f64,
     /// UAV steps taken under a commander's intention, since this process started.
@@ -688,6 +770,9 @@ struct Service<'a> {
     /// TensorBoard write (`learner/longest_*_ms`): a loop that stalls leaves the actors'
     /// flow control blind, and the queue overflows.
     turns: Turns,
+    /// Chores of the loop that failed (a write to a full disk, a checkpoint that could
+    /// not be saved): counted and logged, and the loop goes on.
+    chore_failures: u64,
 }
 
 /// The loop's chores, timed for [`Turns`].
@@ -721,6 +806,25 @@ impl Turns {
 }
 
 impl<'a> Service<'a> {
+    /// Counts and logs a chore that failed; training goes on (the first failure and then
+    /// every power of two are logged, so a full disk does not flood the log).
+    fn survive(&mut self, what: &str, r: anyhow::Result<()>) {
+        if let Err(e) = r {
+            self.chore_failures += 1;
+            if self.chore_failures.is_power_of_two() {
+                tracing::error!(
+                    "{what} failed ({} failures so far), training goes on: {e:#}",
+                    self.chore_failures
+                );
+            }
+        }
+    }
+
+    /// Every failed write and chore so far: the loop's, TensorBoard's and the episode log's.
+    fn failures(&self) -> u64 {
+        self.chore_failures + self.tb.failures() + self.log.failures()
+    }
+
     /// Opens the run's records and outlet, and announces the current weights and pools.
     fn start(
         session: &'a zenoh::Session,
@@ -733,11 +837,17 @@ impl<'a> Service<'a> {
             EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
         let log = EpisodeLog::open(&opts.out.join("episodes.csv"))?;
         let evals = Evals::open(&opts.out)?;
-        let out = Outlet::declare(session, keys)?;
+        let out = Outlet::declare(
+            session,
+            keys,
+            incarnation_now(),
+            bus::scenario_fingerprint(&opts.scenario.name, &opts.scenario),
+        )?;
         out.weights(&l, l.counters.version);
         out.pools(&l);
+        out.flow(&inlet, l.counters.episodes);
         out.status(
-            "running",
+            RoleState::Running,
             format!(
                 "{} vs {} on `{}`, weights v{}",
                 opts.algo, l.ugv.spec.algo, opts.scenario.name, l.counters.version
@@ -758,6 +868,8 @@ impl<'a> Service<'a> {
             ckpt_path: opts.out.join(FILE_NAME),
             started: Instant::now(),
             last_bus_metrics: long_ago,
+            last_metrics: long_ago,
+            chore_failures: 0,
             last_tb_bus: long_ago,
             published_fill: 0.0,
             commanded_steps: 0,
@@ -836,7 +948,7 @@ impl<'a> Service<'a> {
             self.save(&snap)?;
         }
         if u % cfg.checkpoint_every == 0 {
-            self.log.flush()?;
+            self.log.flush();
             let path = self.ckpt_path.clone();
             self.save(&path)?;
         }
@@ -852,22 +964,21 @@ impl<'a> Service<'a> {
         for (k, name) in [(0, "uav"), (1, "ugv")] {
             for (key, v) in self.acc[k].take() {
                 let tag = format!("{name}/{key}");
-                self.tb.scalar(&tag, u, v as f32)?;
+                self.tb.scalar(&tag, u, v as f32);
                 self.diagnostics.insert(tag, v);
             }
         }
         let secs = self.started.elapsed().as_secs_f64().max(1e-9);
         let rate = (self.l.counters.uav_steps - self.steps_at_start) as f64 / secs;
-        self.tb
-            .scalar("throughput/env_steps_per_s", u, rate as f32)?;
+        self.tb.scalar("throughput/env_steps_per_s", u, rate as f32);
         let pools = [
             ("pool/ugv_snapshots", &self.l.pool),
             ("pool/uav_snapshots", &self.l.uav_pool),
         ];
         for (tag, p) in pools {
-            self.tb.scalar(tag, u, p.members.len() as f32)?;
+            self.tb.scalar(tag, u, p.members.len() as f32);
         }
-        self.tb.flush()?;
+        self.tb.flush();
         Ok(())
     }
 
@@ -876,9 +987,8 @@ impl<'a> Service<'a> {
         let steps = self.opts.scenario.episode.steps.max(1) as f64;
         for m in self.inlet.take_episodes() {
             self.l.counters.episodes += 1;
-            self.log
-                .record(&mut self.tb, self.l.counters.episodes, &m)?;
-            if let (Some(ci), Some(r)) = (&mut self.l.ci, m.values.get("episode_reward")) {
+            self.log.record(&mut self.tb, self.l.counters.episodes, &m);
+            if let (Some(ci), Some(r)) = (&mut self.l.ci, m.episode_reward()) {
                 ci.observe_episode(r / steps);
             }
         }
@@ -898,8 +1008,8 @@ impl<'a> Service<'a> {
         };
         let u = self.l.counters.uav_updates;
         if let Some(s) = ci.update_at_most(1) {
-            self.tb.scalar("ci/mu_loss", u, s.loss)?;
-            self.tb.scalar("ci/mu_value", u, s.value_mean)?;
+            self.tb.scalar("ci/mu_loss", u, s.loss);
+            self.tb.scalar("ci/mu_value", u, s.value_mean);
             self.diagnostics.insert("ci/mu_loss".into(), s.loss as f64);
         }
         if records.is_empty() {
@@ -922,23 +1032,22 @@ impl<'a> Service<'a> {
             .iter()
             .zip(sums)
         {
-            self.tb.scalar(&format!("ci/{name}"), u, (s / n) as f32)?;
+            self.tb.scalar(&format!("ci/{name}"), u, (s / n) as f32);
         }
         self.tb
-            .scalar("ci/answered_fraction", u, (answered / n) as f32)?;
+            .scalar("ci/answered_fraction", u, (answered / n) as f32);
         self.tb
-            .scalar("ci/explored_fraction", u, (explored / n) as f32)?;
-        self.tb
-            .scalar("ci/interactions", u, ci.interactions as f32)?;
-        self.tb.scalar("ci/records", u, ci.records as f32)?;
+            .scalar("ci/explored_fraction", u, (explored / n) as f32);
+        self.tb.scalar("ci/interactions", u, ci.interactions as f32);
+        self.tb.scalar("ci/records", u, ci.records as f32);
         self.diagnostics
             .insert("ci/interactions".into(), ci.interactions as f64);
         Ok(())
     }
 
-    /// Metrics on the bus every 100 ms, every 5 ms while the queue is filling (the actors'
-    /// flow control reads `queue_fill` from them), fast while either the queue or the fill
-    /// last published is high, so that paused actors hear promptly that it has drained.
+    /// The flow control ([`bus::Flow`]) on the bus every 100 ms, every 5 ms while either the
+    /// queue or the fill last published is high, so that paused actors hear promptly that
+    /// it has drained; the metrics every 100 ms.
     /// Once a second, the bus counters, the pools and the draws go to TensorBoard.
     fn bus_tick(&mut self, progress: Option<&Progress>) -> anyhow::Result<()> {
         let fill = self.inlet.fill();
@@ -952,37 +1061,45 @@ impl<'a> Service<'a> {
         }
         self.last_bus_metrics = Instant::now();
         self.inlet.sync(&mut self.l.counters);
-        let m = learner_metrics(&self.l.counters, fill, self.started, self.steps_at_start);
-        self.out.metrics(&m);
+        self.out.flow(&self.inlet, self.l.counters.episodes);
         self.published_fill = fill;
+        let mut m = learner_metrics(&self.l.counters, fill, self.started, self.steps_at_start);
+        m.values
+            .insert("bus_actors_alive".into(), self.inlet.actors_alive() as f64);
+        m.values
+            .insert("learner_failures".into(), self.failures() as f64);
+        if self.last_metrics.elapsed() >= Duration::from_millis(100) {
+            self.last_metrics = Instant::now();
+            self.out.metrics(&m);
+        }
         if self.last_tb_bus.elapsed() >= Duration::from_secs(1) {
             self.last_tb_bus = Instant::now();
             let u = self.l.counters.uav_updates;
             for (k, v) in &m.values {
                 if let Some(name) = k.strip_prefix("bus_") {
-                    self.tb.scalar(&format!("bus/{name}"), u, *v as f32)?;
+                    self.tb.scalar(&format!("bus/{name}"), u, *v as f32);
                 }
             }
             for (k, n) in ["scripted", "past", "current", "past_uavs"]
                 .iter()
                 .zip(self.log.draws)
             {
-                self.tb.scalar(&format!("pool/draws_{k}"), u, n as f32)?;
+                self.tb.scalar(&format!("pool/draws_{k}"), u, n as f32);
             }
             let (steps, commanded) = self.inlet.take_volition();
             self.commanded_steps += commanded;
             self.tb
-                .scalar("volition/commanded_steps", u, self.commanded_steps as f32)?;
+                .scalar("volition/commanded_steps", u, self.commanded_steps as f32);
             if steps > 0 {
                 let f = commanded as f32 / steps as f32;
-                self.tb.scalar("volition/commanded_fraction", u, f)?;
+                self.tb.scalar("volition/commanded_fraction", u, f);
             }
             if let Some(v) = &self.l.vsbp {
-                self.tb.scalar("volition/vsbp_steps", u, v.len() as f32)?;
+                self.tb.scalar("volition/vsbp_steps", u, v.len() as f32);
             }
             for (name, ms) in Turns::NAMES.iter().zip(self.turns.take()) {
                 self.tb
-                    .scalar(&format!("learner/longest_{name}_ms"), u, ms as f32)?;
+                    .scalar(&format!("learner/longest_{name}_ms"), u, ms as f32);
             }
             self.out.pools(&self.l);
         }
@@ -993,50 +1110,82 @@ impl<'a> Service<'a> {
     }
 
     /// The final checkpoint (and the replay pools), a last validation, and a last word on
-    /// the bus.
+    /// the bus: `finished` where the run met its budget (the actors leave), `stopped`
+    /// otherwise (they wait for a successor). Every step is tried whatever failed before
+    /// it; a checkpoint that could not be saved is the error returned, after the status
+    /// has said so.
     fn finish(
         mut self,
         resumed: bool,
         progress: Option<&Progress>,
+        finished: bool,
     ) -> anyhow::Result<LearnerSummary> {
-        self.log.flush()?;
+        self.log.flush();
         let path = self.ckpt_path.clone();
-        self.save(&path)?;
+        let saved = self.save(&path);
         if self.opts.config.save_replay {
             self.l.save_replays(&self.opts.out);
         }
         if let Some(v) = self.evals.finish() {
-            self.record_eval(v)?;
+            let r = self.record_eval(v);
+            self.survive("recording the last validation", r);
         }
         let u = self.l.counters.uav_updates;
         if self.opts.config.eval_every > 0 && u > 0 && self.evals.last_updates != Some(u) {
-            self.start_eval()?;
+            let r = self.start_eval();
+            self.survive("starting the last validation", r);
             if let Some(v) = self.evals.finish() {
-                self.record_eval(v)?;
+                let r = self.record_eval(v);
+                self.survive("recording the last validation", r);
             }
         }
-        self.tb.flush()?;
+        self.tb.flush();
         self.out.metrics(&learner_metrics(
             &self.l.counters,
             0.0,
             self.started,
             self.steps_at_start,
         ));
+        self.out.flow(&self.inlet, self.l.counters.episodes);
         self.out.status(
-            "stopped",
-            format!(
-                "{} updates, {} episodes, checkpoint {}",
-                u,
-                self.l.counters.episodes,
-                self.ckpt_path.display()
-            ),
+            if finished {
+                RoleState::Finished
+            } else {
+                RoleState::Stopped
+            },
+            match &saved {
+                Ok(()) => format!(
+                    "{} updates, {} episodes, checkpoint {}",
+                    u,
+                    self.l.counters.episodes,
+                    self.ckpt_path.display()
+                ),
+                Err(e) => format!(
+                    "{} updates, {} episodes, the last checkpoint FAILED: {e:#}",
+                    u, self.l.counters.episodes
+                ),
+            },
         );
         if let Some(p) = progress {
             p(&self.l.counters);
         }
+        saved.with_context(|| {
+            format!(
+                "the learner stopped after {u} updates without its last checkpoint ({})",
+                self.ckpt_path.display()
+            )
+        })?;
+        if self.failures() > 0 {
+            tracing::warn!(
+                "the learner survived {} failed writes or chores (learner_failures)",
+                self.failures()
+            );
+        }
+        let failures = self.failures();
         Ok(LearnerSummary {
             counters: self.l.counters,
             resumed,
+            failures,
             checkpoint: self.ckpt_path,
             diagnostics: self.diagnostics,
             best: self.evals.best,
@@ -1055,6 +1204,14 @@ pub fn replay_path(out: &std::path::Path, team: Team) -> PathBuf {
         Team::Uav => "replay-uav.bin",
         Team::Ugv => "replay-ugv.bin",
     })
+}
+
+/// A fresh incarnation: microseconds since the UNIX epoch (at least 1).
+fn incarnation_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_micros() as u64)
+        .max(1)
 }
 
 fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Metrics {

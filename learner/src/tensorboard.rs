@@ -7,10 +7,13 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-/// An open `events.out.tfevents.*` file.
+/// An open `events.out.tfevents.*` file. A failed write (a full disk) does not stop the
+/// caller: it is counted ([`failures`](Self::failures)), the first is logged, and the
+/// writer goes on with the next record.
 pub struct EventWriter {
     out: BufWriter<File>,
     path: PathBuf,
+    failures: u64,
 }
 
 impl EventWriter {
@@ -27,6 +30,7 @@ impl EventWriter {
         let mut w = EventWriter {
             out: BufWriter::new(File::create(&path)?),
             path,
+            failures: 0,
         };
         let mut ev = Vec::new();
         put_double(&mut ev, 1, now);
@@ -40,8 +44,31 @@ impl EventWriter {
         &self.path
     }
 
+    /// Writes that failed so far.
+    pub fn failures(&self) -> u64 {
+        self.failures
+    }
+
+    fn failed(&mut self, e: std::io::Error) {
+        self.failures += 1;
+        if self.failures == 1 || self.failures.is_power_of_two() {
+            tracing::warn!(
+                "writing {} failed ({} failures so far): {e}",
+                self.path.display(),
+                self.failures
+            );
+        }
+    }
+
     /// Appends one scalar `tag` = `value` at `step`.
-    pub fn scalar(&mut self, tag: &str, step: u64, value: f32) -> std::io::Result<()> {
+    pub fn scalar(&mut self, tag: &str, step: u64, value: f32) {
+        let ev = Self::scalar_event(tag, step, value);
+        if let Err(e) = self.record(&ev) {
+            self.failed(e);
+        }
+    }
+
+    fn scalar_event(tag: &str, step: u64, value: f32) -> Vec<u8> {
         let mut val = Vec::new();
         put_bytes(&mut val, 1, tag.as_bytes());
         put_key(&mut val, 2, 5);
@@ -53,11 +80,13 @@ impl EventWriter {
         put_key(&mut ev, 2, 0);
         put_varint(&mut ev, step);
         put_bytes(&mut ev, 5, &summary);
-        self.record(&ev)
+        ev
     }
 
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
+    pub fn flush(&mut self) {
+        if let Err(e) = self.out.flush() {
+            self.failed(e);
+        }
     }
 
     fn record(&mut self, data: &[u8]) -> std::io::Result<()> {
@@ -134,8 +163,9 @@ mod tests {
     fn records_are_framed() {
         let dir = std::env::temp_dir().join(format!("usg-tb-{}", std::process::id()));
         let mut w = EventWriter::create(&dir).unwrap();
-        w.scalar("a/b", 7, 1.5).unwrap();
-        w.flush().unwrap();
+        w.scalar("a/b", 7, 1.5);
+        w.flush();
+        assert_eq!(w.failures(), 0);
         let bytes = std::fs::read(w.path()).unwrap();
         // Walk the records: every length and CRC must check out.
         let mut at = 0;

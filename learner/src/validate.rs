@@ -372,7 +372,7 @@ impl Evals {
         ] {
             let Some(x) = x else { continue };
             let tag = format!("eval/{k}");
-            tb.scalar(&tag, u, x as f32)?;
+            tb.scalar(&tag, u, x as f32);
             diag.insert(tag, x);
         }
         writeln!(
@@ -389,7 +389,7 @@ impl Evals {
             u8::from(is_best)
         )?;
         self.csv.flush()?;
-        tb.flush()?;
+        tb.flush();
         let own = match v.win_self {
             Some(w) => format!("{:.1}% against the current UGVs", 100.0 * w),
             None => "the current UGVs not played (never updated)".into(),

@@ -143,6 +143,8 @@ fn channel_marker_of(tensors: &[bus::Tensor]) -> Result<usize, WeightsError> {
 #[derive(Debug, Clone)]
 pub struct TeamPolicy {
     pub version: u64,
+    /// The learner start that published it ([`bus::Weights::incarnation`]).
+    pub incarnation: u64,
     pub algo: String,
     pub n: usize,
     /// One agent's observation width, without the channel.
@@ -183,6 +185,7 @@ impl TeamPolicy {
         };
         Ok(TeamPolicy {
             version: w.version,
+            incarnation: w.incarnation,
             algo: w.algo.clone(),
             n,
             obs_dim,

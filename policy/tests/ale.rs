@@ -38,6 +38,8 @@ fn weights(net: &AleNet) -> bus::Weights {
         team: bus::Team::Uav,
         version: 3,
         algo: "acs-acl".into(),
+        incarnation: 0,
+        scenario: String::new(),
         tensors: net.to_bus("actor"),
     }
 }

@@ -120,6 +120,8 @@ fn weights_round_trip_over_the_wire() {
         team: bus::Team::Uav,
         version: 9,
         algo: "maddpg".into(),
+        incarnation: 0,
+        scenario: String::new(),
         tensors: net.to_bus(ACTOR),
     };
     let bytes = bus::encode_bulk(&bus::Bulk::Weights(w.clone()));

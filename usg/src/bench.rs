@@ -733,7 +733,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::{Arc, Mutex};
     use usg_bus_schema::session::Shutdown;
-    use usg_bus_schema::{Keys, Metrics, Role, Team};
+    use usg_bus_schema::{Keys, Team};
     use zenoh::Wait;
     let (ls, ps) = loopback_pair()?;
     let out = std::env::temp_dir().join(format!("usg-bench-bus-{}", std::process::id()));
@@ -764,12 +764,12 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
     let fill = Arc::new(AtomicU64::new(0f64.to_bits()));
     let f2 = fill.clone();
     let _sub = ps
-        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .declare_subscriber(keys.flow())
         .callback(move |s| {
-            if let Ok(m) = usg_bus_schema::decode_json::<Metrics>(&s.payload().to_bytes())
-                && let Some(v) = m.values.get("queue_fill")
+            if let Ok(f) =
+                usg_bus_schema::decode_json::<usg_bus_schema::Flow>(&s.payload().to_bytes())
             {
-                f2.store(v.to_bits(), Ordering::Relaxed);
+                f2.store(f.queue_fill.to_bits(), Ordering::Relaxed);
             }
         })
         .wait()
@@ -1015,8 +1015,9 @@ fn time_train(
         pace: None,
     };
     eprintln!("timing usg train with {k} actor(s) for {seconds} s …");
-    let h =
-        std::thread::spawn(move || crate::roles::run_local(opts, k, &a, None, sd, Some(progress)));
+    let h = std::thread::spawn(move || {
+        crate::roles::run_local(opts, k, &a, None, sd, Some(progress), None)
+    });
     // Measure from the first steps in to `seconds` later.
     let t0 = Instant::now();
     loop {

@@ -30,6 +30,8 @@ pub fn mu_ci_of(path: &Path, n_uav: usize) -> Result<Option<CiPolicy>> {
         team: usg_bus_schema::Team::Uav,
         version: c.counters.version,
         algo: "mu-ci".into(),
+        incarnation: 0,
+        scenario: String::new(),
         tensors,
     };
     let mut p = CiPolicy::from_weights(&w, n_uav).map_err(|e| anyhow::anyhow!("{e}"))?;

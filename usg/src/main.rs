@@ -4,6 +4,7 @@ mod bench;
 mod ci_eval;
 mod compare;
 mod curves;
+mod monitor;
 mod plot;
 mod roles;
 
@@ -50,6 +51,10 @@ enum Cmd {
         commander: Option<roles::CommanderMode>,
         #[command(flatten)]
         c: roles::CommanderArgs,
+        /// The learner's endpoint, for `usg monitor` to connect to (default: a free
+        /// loopback port, logged at the start).
+        #[arg(long)]
+        listen: Option<String>,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -88,6 +93,22 @@ enum Cmd {
         c: roles::CommanderArgs,
         #[command(flatten)]
         bus: roles::BusArgs,
+    },
+    /// Watch every topic of a run live: message rates and bytes per key, which roles are
+    /// alive, each actor's weights lag, drops and rejections, the learner's metrics, the
+    /// commander's traffic. Refreshes in place, or one JSON line per interval.
+    Monitor {
+        #[command(flatten)]
+        bus: roles::BusArgs,
+        /// Seconds between refreshes.
+        #[arg(long, default_value_t = 1.0)]
+        interval: f64,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// One JSON line per interval instead of the terminal view.
+        #[arg(long)]
+        json: bool,
     },
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
@@ -297,7 +318,8 @@ fn main() -> Result<()> {
             run,
             commander,
             c,
-        } => roles::train(t, episodes, actors, a, run, commander, c)?,
+            listen,
+        } => roles::train(t, episodes, actors, a, run, commander, c, listen)?,
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
         Cmd::Actor {
             id,
@@ -308,6 +330,12 @@ fn main() -> Result<()> {
             bus,
         } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
+        Cmd::Monitor {
+            bus,
+            interval,
+            duration,
+            json,
+        } => roles::monitor(bus, interval, duration, json)?,
         Cmd::Eval {
             m,
             episodes,

@@ -29,19 +29,25 @@ pub struct BusArgs {
     /// Endpoint to listen on (repeatable), e.g. `tcp/0.0.0.0:7447`.
     #[arg(long)]
     pub listen: Vec<String>,
+    /// A Zenoh configuration file (JSON5) to start from: TLS, access control, anything else
+    /// of Zenoh's; `--mode`, `--connect` and `--listen` apply over it, and the role's default
+    /// endpoint (`tcp/127.0.0.1:7447`) gives way to the file's.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 impl BusArgs {
     /// The options, with a role's default endpoints where none were given: the learner
     /// listens on `tcp/127.0.0.1:7447`, an actor connects there.
-    fn options(&self, learner: bool) -> BusOptions {
+    pub(crate) fn options(&self, learner: bool) -> BusOptions {
         let mut o = BusOptions {
             mode: Some(self.mode.clone()),
             connect: self.connect.clone(),
             listen: self.listen.clone(),
             multicast_scouting: false,
+            config_file: self.zenoh_config.clone(),
         };
-        if o.connect.is_empty() && o.listen.is_empty() {
+        if o.connect.is_empty() && o.listen.is_empty() && o.config_file.is_none() {
             let ep = "tcp/127.0.0.1:7447".to_string();
             if learner {
                 o.listen.push(ep);
@@ -414,6 +420,31 @@ pub fn commander(c: CommanderArgs, bus: BusArgs) -> Result<()> {
     Ok(())
 }
 
+/// `usg monitor`: a session toward the learner's endpoint (or a router, `--mode client`),
+/// watching run `--run` until Ctrl-C or `duration` seconds.
+pub fn monitor(bus: BusArgs, interval: f64, duration: Option<f64>, json: bool) -> Result<()> {
+    if !(interval.is_finite() && interval > 0.0) {
+        bail!("--interval is {interval}: it must be a number of seconds > 0");
+    }
+    if let Some(d) = duration
+        && !(d.is_finite() && d >= 0.0)
+    {
+        bail!("--duration is {d}: it must be a number of seconds ≥ 0");
+    }
+    let keys = usg_bus_schema::Keys::new(&bus.run).map_err(anyhow::Error::msg)?;
+    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    let opts = crate::monitor::MonitorOptions {
+        interval: std::time::Duration::from_secs_f64(interval),
+        duration: duration.map(std::time::Duration::from_secs_f64),
+        json,
+    };
+    let r = crate::monitor::run(&session, &keys, &opts, shutdown);
+    session.close().wait_or_warn();
+    r
+}
+
 /// Which commander `usg train` runs in its process.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CommanderMode {
@@ -423,6 +454,7 @@ pub enum CommanderMode {
 
 /// `usg train`: the learner and K actors in this process, Zenoh peers on loopback, and a
 /// commander where one is asked for.
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     t: TrainArgs,
     episodes: u64,
@@ -431,6 +463,7 @@ pub fn train(
     run: String,
     commander: Option<CommanderMode>,
     c: CommanderArgs,
+    listen: Option<String>,
 ) -> Result<()> {
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
@@ -468,7 +501,15 @@ pub fn train(
             bar.set_message(format!("v{} {} updates", c.version, c.uav_updates));
         })
     };
-    let s = run_local(opts, actors, &a, commander, shutdown, Some(progress));
+    let s = run_local(
+        opts,
+        actors,
+        &a,
+        commander,
+        shutdown,
+        Some(progress),
+        listen,
+    );
     bar.finish_and_clear();
     let s = s?;
     print_learner_summary(&s)?;
@@ -480,8 +521,8 @@ pub fn train(
 }
 
 /// The learner, `actors` actors and the commander (if any) as threads of this process, each
-/// with its own Zenoh session (peers on a free loopback port, no router). Returns when the
-/// learner stops: at its episode budget or when `shutdown` is set.
+/// with its own Zenoh session (peers on a free loopback port, or on `listen`, no router).
+/// Returns when the learner stops: at its episode budget or when `shutdown` is set.
 pub fn run_local(
     opts: LearnerOptions,
     actors: u32,
@@ -489,9 +530,19 @@ pub fn run_local(
     commander: Option<CommanderOptions>,
     shutdown: Shutdown,
     progress: Option<usg_learner::service::Progress>,
+    listen: Option<String>,
 ) -> Result<LearnerSummary> {
-    let port = free_port().context("finding a free loopback port")?;
-    let ep = format!("tcp/127.0.0.1:{port}");
+    let ep = match listen {
+        Some(ep) => ep,
+        None => format!(
+            "tcp/127.0.0.1:{}",
+            free_port().context("finding a free loopback port")?
+        ),
+    };
+    tracing::info!(
+        "bus on {ep}: watch it with `usg monitor --run {} --connect {ep}`",
+        opts.run
+    );
     let learner_bus = BusOptions {
         mode: Some("peer".into()),
         listen: vec![ep.clone()],
