@@ -172,9 +172,9 @@ pub struct ActorSummary {
 /// overflowing its queue. The learner publishes it every 100 ms at the slowest.
 pub const LEARNER_SILENCE: Duration = Duration::from_millis(400);
 
-/// An actor whose credit has not moved for this long, with the learner alive and heard,
-/// takes its batches in flight as lost (dropped on the way, or settled by a learner that
-/// could not name it) and sends again.
+/// An actor whose credit has not moved for this long, with the learner alive, heard and
+/// its queue under a quarter full, takes its batches in flight as lost (dropped on the way,
+/// or settled by a learner that could not name it) and sends again.
 pub const CREDIT_RESYNC: Duration = Duration::from_secs(2);
 
 /// The actor's side of its credit: batches sent before this incarnation of the learner
@@ -211,7 +211,8 @@ impl Credit {
         }
         let in_flight = sent.saturating_sub(self.base).saturating_sub(settled);
         let window = l.window.load(Ordering::Relaxed).max(1);
-        if in_flight >= window && self.moved.elapsed() > CREDIT_RESYNC {
+        // Unsettled for long while the learner's queue has room: lost, not waiting.
+        if in_flight >= window && self.moved.elapsed() > CREDIT_RESYNC && l.fill() < 0.25 {
             tracing::warn!("{in_flight} batches unsettled for {CREDIT_RESYNC:?}: taken as lost");
             self.base += in_flight;
             self.moved = Instant::now();
@@ -236,6 +237,8 @@ struct LearnerState {
     incarnation: AtomicU64,
     /// Whether a learner's liveliness token is up (it vanishes when the learner dies).
     alive: AtomicBool,
+    /// The learner's queue fill ([`Flow::queue_fill`]) as f64 bits.
+    fill: AtomicU64,
     /// This actor's credit ([`Flow::window`]) and its batches the learner has settled
     /// ([`Flow::settled`]), both of the newest incarnation.
     window: AtomicU64,
@@ -253,6 +256,7 @@ impl LearnerState {
             episodes: AtomicU64::new(0),
             incarnation: AtomicU64::new(0),
             alive: AtomicBool::new(false),
+            fill: AtomicU64::new(0f64.to_bits()),
             window: AtomicU64::new(1),
             settled: AtomicU64::new(0),
             stopped: AtomicBool::new(false),
@@ -271,6 +275,7 @@ impl LearnerState {
         }
         let ms = self.t0.elapsed().as_millis() as u64;
         self.heard_ms.fetch_max(ms, Ordering::Relaxed);
+        self.fill.store(f.queue_fill.to_bits(), Ordering::Relaxed);
         self.window.store(f.window as u64, Ordering::Relaxed);
         self.settled
             .store(f.settled.get(&id).copied().unwrap_or(0), Ordering::Relaxed);
@@ -282,10 +287,19 @@ impl LearnerState {
     }
 
     /// Whether to hold back transitions: no learner is alive, the learner has been silent
-    /// for [`LEARNER_SILENCE`], or this actor has used its credit (`credit`'s batches in
-    /// flight to the learner are as many as its window).
+    /// for [`LEARNER_SILENCE`], this actor has used its credit (`credit`'s batches in
+    /// flight to the learner are as many as its window), or the learner's queue is over
+    /// half full (the credits keep it below that; the backstop for when they are off: a
+    /// learner that has not yet counted a new actor, or one starved of CPU).
     fn should_pause(&self, credit: &mut Credit, sent: u64) -> bool {
-        !self.alive.load(Ordering::SeqCst) || self.silent() || credit.spent(self, sent)
+        !self.alive.load(Ordering::SeqCst)
+            || self.silent()
+            || self.fill() > 0.5
+            || credit.spent(self, sent)
+    }
+
+    fn fill(&self) -> f64 {
+        f64::from_bits(self.fill.load(Ordering::Relaxed))
     }
 
     fn silent(&self) -> bool {
@@ -984,6 +998,18 @@ mod tests {
         l.on_flow(&flow(10, 50), 4);
         assert!(c.spent(&l, 5));
         assert_eq!(l.episodes.load(Ordering::Relaxed), 0);
+        // With credit left, a queue over half full still pauses (the backstop).
+        l.alive.store(true, Ordering::SeqCst);
+        l.on_flow(&flow(11, 3), 4);
+        assert!(!l.should_pause(&mut c, 4));
+        l.on_flow(
+            &Flow {
+                queue_fill: 0.6,
+                ..flow(11, 3)
+            },
+            4,
+        );
+        assert!(l.should_pause(&mut c, 4));
     }
 
     #[test]
