@@ -172,6 +172,44 @@ pub struct ActorSummary {
 /// overflowing its queue. The learner publishes it every 100 ms at the slowest.
 pub const LEARNER_SILENCE: Duration = Duration::from_millis(400);
 
+/// A gap this long between two turns of the actor's loop means the process was suspended
+/// (SIGSTOP, a frozen machine) for about as long as Zenoh's lease (10 s): its peers may
+/// have closed their sessions with it while it kept its own, and such a half-closed session
+/// was seen to deliver messages on the wrong keys afterwards. [`run`] then returns
+/// [`Suspended`], and `usg actor` rejoins on a fresh session.
+pub const SUSPENDED: Duration = Duration::from_secs(5);
+
+/// The actor's loop stood still for this long: see [`SUSPENDED`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Suspended(pub Duration);
+
+impl std::fmt::Display for Suspended {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the actor stood still for {:.1} s (suspended?): its bus session may be half closed",
+            self.0.as_secs_f64()
+        )
+    }
+}
+
+impl std::error::Error for Suspended {}
+
+/// When the actor's loop last turned, to tell a suspension from a wait.
+struct Turning(Instant);
+
+impl Turning {
+    fn turn(&mut self) -> Result<(), Suspended> {
+        let gap = self.0.elapsed();
+        self.0 = Instant::now();
+        if gap >= SUSPENDED {
+            Err(Suspended(gap))
+        } else {
+            Ok(())
+        }
+    }
+}
+
 /// An actor whose credit has not moved for this long, with the learner alive, heard and
 /// its queue under a quarter full, takes its batches in flight as lost (dropped on the way,
 /// or settled by a learner that could not name it) and sends again.
@@ -460,6 +498,7 @@ pub fn run(
         opts.flush_steps.max(1) * rollout.copies(),
     );
     let mut credit = Credit::new();
+    let mut turning = Turning(Instant::now());
     'episodes: loop {
         let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
         // Each copy draws whom it plays this episode.
@@ -482,9 +521,11 @@ pub fn run(
             // Flow control: wait while the learner's queue is more than a quarter full, or
             // while the learner is silent or gone; a learner that is gone is waited for,
             // and its successor (a new incarnation) followed.
+            turning.turn()?;
             let pause = Instant::now();
             let mut waiting = false;
             while learner.should_pause(&mut credit, summary.sent_batches) && !stop_now() {
+                turning.turn()?;
                 if !waiting && learner.lost() {
                     waiting = true;
                     summary.learner_losses += 1;

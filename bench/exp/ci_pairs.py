@@ -49,6 +49,17 @@ def ci_test(name):
     return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}] ({j['interaction']['requests_per_episode']:.1f} requests an episode)"
 
 
+def oracle5(name):
+    """The final checkpoint with the oracle asked every 5 s at test, whatever its training
+    (`test-final-scripted-oracle5.json`: usg eval ... --commander oracle --ask-every 5)."""
+    try:
+        j = json.load(open(f"runs/exp/{name}/test-final-scripted-oracle5.json"))
+    except (FileNotFoundError, ValueError):
+        return "–"
+    lo, hi = j["win_ci"]
+    return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}]"
+
+
 def dropped(name):
     try:
         j = json.load(open(f"runs/exp/{name}/train.json"))
@@ -67,8 +78,8 @@ def main():
     ap.add_argument("--pd", default="PDr")
     a = ap.parse_args()
     t = trials()
-    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test (μ_CI asks) | with the oracle every 5 s at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in a.seeds:
         for p in (a.prefix, a.pd, a.ci):
             name = f"{p}-s{a.scenario}-pdrm-{s}"
@@ -76,7 +87,7 @@ def main():
             algo = r["algo"] if r else "–"
             upd = f"{r['uav_updates']:,}" if r else "–"
             secs = str(r["train_s"]) if r else "–"
-            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if p == a.ci else '–'} | {locks(r)} | {course(name)} |")
+            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if p == a.ci else '–'} | {oracle5(name)} | {locks(r)} | {course(name)} |")
 
 
 if __name__ == "__main__":

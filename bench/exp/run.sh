@@ -12,7 +12,7 @@
 # INIT_FROM (the 9th argument, or the environment) starts a fresh trial from another run's
 # networks (`usg train --init-from`).
 # A trial of an algorithm with CI (`pdrm-maddpg-ci`, `acs-acl`, `fre-ale`) is also tested with the oracle commander in the loop
-# (test-final-scripted-ci.json).
+# (test-final-scripted-ci.json), and every trial with the oracle asked every 5 s (test-final-scripted-oracle5.json).
 set -euo pipefail
 NAME=$1; ALGO=$2; SC=$3; SEED=$4; EPISODES=$5; MIX=$6
 IFS=: read -r SCRIPTED PAST PAST_UAVS <<< "$MIX"
@@ -41,6 +41,9 @@ fi
 "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
+# Every trial is also tested with the oracle asked every 5 s, whatever its training: what the
+# commander's information alone gives a policy at test.
+"$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --ask-every 5 --json > "$D/test-final-scripted-oracle5.json" 2>/dev/null
 if [ "$ALGO" = pdrm-maddpg-ci ] || [ "$ALGO" = acs-acl ] || [ "$ALGO" = fre-ale ]; then
   "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
 fi

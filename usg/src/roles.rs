@@ -307,16 +307,30 @@ pub fn actor(
     bus: BusArgs,
 ) -> Result<()> {
     let sc = Scenario::resolve(scenario)?;
-    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     a.check()?;
     let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
-    let s = usg_actor::run(&session, o, shutdown)?;
-    println!("{}", serde_json::to_string(&s)?);
-    session.close().wait_or_warn();
-    Ok(())
+    // An actor that was suspended (SIGSTOP) rejoins on a fresh session: its old one may be
+    // half closed by peers whose lease on it expired.
+    let mut rejoins = 0u32;
+    loop {
+        let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+        let r = usg_actor::run(&session, o.clone(), shutdown.clone());
+        session.close().wait_or_warn();
+        match r {
+            Ok(s) => {
+                println!("{}", serde_json::to_string(&s)?);
+                return Ok(());
+            }
+            Err(e) if rejoins < 1000 && e.downcast_ref::<usg_actor::Suspended>().is_some() => {
+                rejoins += 1;
+                tracing::warn!("actor {id}: {e:#}; rejoining on a fresh session ({rejoins})");
+            }
+            Err(e) => return Err(e),
+        }
+    }
 }
 
 /// Options of `usg commander` (and of the one `usg train --commander oracle` runs).
