@@ -1115,3 +1115,45 @@ fn the_monitor_shows_a_training_run_live() {
     );
     assert_eq!(last["status"]["learner/0"]["state"], "finished", "{last}");
 }
+
+/// An actor suspended (SIGSTOP) for longer than `SUSPENDED` rejoins on a fresh Zenoh session
+/// when continued, and goes on feeding the learner until the run finishes.
+#[test]
+fn a_suspended_actor_rejoins_on_a_fresh_session() {
+    let d = dir("suspended");
+    let run = "t-suspended";
+    let (port, l, w, sub, _keys) = learner_watched(&d, run);
+    let a = actor(&d, run, port, 0, 100_000);
+    let m = wait_metrics(&sub, Duration::from_secs(90), "training", |m| {
+        v(m, "uav_updates") >= 10.0
+    });
+    let signal = |s: &str| {
+        let ok = Command::new("kill")
+            .args([s, &a.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {s} failed");
+    };
+    signal("-STOP");
+    // The fault itself: the actor stands still past the 5 s that mark a suspension.
+    std::thread::sleep(usg_actor::SUSPENDED + Duration::from_secs(1));
+    signal("-CONT");
+    let e0 = v(&m, "episodes");
+    wait_metrics(
+        &sub,
+        Duration::from_secs(90),
+        "episodes after the suspension",
+        |m| v(m, "episodes") >= e0 + 6.0,
+    );
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
+    let mut a = a;
+    a.kill().unwrap();
+    a.wait().unwrap();
+    let mut err = String::new();
+    a.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+    assert!(err.contains("rejoining on a fresh session (1)"), "{err}");
+    drop(sub);
+    w.close().wait().ok();
+}

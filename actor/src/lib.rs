@@ -535,6 +535,19 @@ pub fn run(
                 std::thread::sleep(Duration::from_millis(2));
             }
             if waiting && !stop_now() {
+                // The learner that is back may have published its first weights before
+                // this actor heard it: ask for them, as on joining.
+                let t = Instant::now();
+                while client
+                    .latest()
+                    .0
+                    .is_some_and(|p| p.incarnation < learner.incarnation.load(Ordering::SeqCst))
+                    && t.elapsed() < Duration::from_secs(5)
+                    && !stop_now()
+                {
+                    query_weights(session, &keys, &client)?;
+                }
+                turning = Turning(Instant::now());
                 follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
                 tracing::info!(
                     "actor {}: a learner is back after {:.1} s, weights v{} of incarnation {}",
@@ -953,6 +966,28 @@ fn subscribe(
     Ok(subs)
 }
 
+/// Asks the learner's queryable for the current weights (waiting up to 500 ms for the
+/// answers), and takes what comes.
+fn query_weights(
+    session: &zenoh::Session,
+    keys: &Keys,
+    client: &WeightsClient,
+) -> anyhow::Result<()> {
+    let replies = session
+        .get(keys.all_weights())
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("querying weights: {e}"))?;
+    while let Ok(r) = replies.recv() {
+        if let Ok(s) = r.result()
+            && let Err(e) = client.accept(&s.payload().to_bytes())
+        {
+            tracing::warn!("dropped a weights reply: {e}");
+        }
+    }
+    Ok(())
+}
+
 /// Asks for the current weights until both teams' have arrived; `None` if told to stop
 /// first.
 fn join(
@@ -987,18 +1022,7 @@ fn join(
                 opts.join_timeout
             );
         }
-        let replies = session
-            .get(keys.all_weights())
-            .timeout(Duration::from_millis(500))
-            .wait()
-            .map_err(|e| anyhow::anyhow!("querying weights: {e}"))?;
-        while let Ok(r) = replies.recv() {
-            if let Ok(s) = r.result()
-                && let Err(e) = client.accept(&s.payload().to_bytes())
-            {
-                tracing::warn!("dropped a weights reply: {e}");
-            }
-        }
+        query_weights(session, keys, client)?;
         std::thread::sleep(Duration::from_millis(50));
     }
 }
