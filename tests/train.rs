@@ -93,9 +93,13 @@ fn actor_with(d: &Path, run: &str, port: u16, id: u32, episodes: u32, extra: &[&
     spawn(&a)
 }
 
-/// Waits for a process to exit (killing it at the deadline) and returns its last stdout
-/// line as JSON.
-fn finish(mut c: Child, limit: Duration, what: &str) -> Value {
+/// Waits for a process to exit, killing it and failing at the deadline; its status, stdout
+/// and stderr.
+fn wait_exit(
+    mut c: Child,
+    limit: Duration,
+    what: &str,
+) -> (std::process::ExitStatus, String, String) {
     let t0 = Instant::now();
     loop {
         if let Some(st) = c.try_wait().unwrap() {
@@ -103,12 +107,7 @@ fn finish(mut c: Child, limit: Duration, what: &str) -> Value {
             let mut err = String::new();
             c.stdout.take().unwrap().read_to_string(&mut out).unwrap();
             c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            assert!(st.success(), "{what} failed ({st}): {err}");
-            let last = out
-                .lines()
-                .last()
-                .unwrap_or_else(|| panic!("{what} printed nothing: {err}"));
-            return serde_json::from_str(last).unwrap();
+            return (st, out, err);
         }
         if t0.elapsed() > limit {
             c.kill().ok();
@@ -118,6 +117,18 @@ fn finish(mut c: Child, limit: Duration, what: &str) -> Value {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Waits for a process to exit (killing it at the deadline); it must succeed. Its last
+/// stdout line as JSON.
+fn finish(c: Child, limit: Duration, what: &str) -> Value {
+    let (st, out, err) = wait_exit(c, limit, what);
+    assert!(st.success(), "{what} failed ({st}): {err}");
+    let last = out
+        .lines()
+        .last()
+        .unwrap_or_else(|| panic!("{what} printed nothing: {err}"));
+    serde_json::from_str(last).unwrap()
 }
 
 /// Runs `usg ARGS` to its end; it must succeed; its stdout as JSON.
@@ -929,24 +940,13 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
 }
 
 /// Waits for a process to exit (killing it at the deadline); it must fail. Its stderr.
-fn failure(mut c: Child, limit: Duration, what: &str) -> String {
-    let t0 = Instant::now();
-    loop {
-        if let Some(st) = c.try_wait().unwrap() {
-            let mut err = String::new();
-            c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            assert!(
-                !st.success(),
-                "{what} succeeded where it should have failed"
-            );
-            return err;
-        }
-        if t0.elapsed() > limit {
-            c.kill().ok();
-            panic!("{what} did not stop within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+fn failure(c: Child, limit: Duration, what: &str) -> String {
+    let (st, _, err) = wait_exit(c, limit, what);
+    assert!(
+        !st.success(),
+        "{what} succeeded where it should have failed"
+    );
+    err
 }
 
 /// Kill -9 of the learner under a running actor process: the actor waits for a learner,

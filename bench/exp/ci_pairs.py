@@ -40,24 +40,26 @@ def course(name):
     return ", ".join(f"{100 * float(r['win_scripted']):.0f}" for r in rows)
 
 
-def ci_test(name):
+def test_win(name, file):
+    """A test's win rate and interval from runs/exp/NAME/FILE, and the test itself (None
+    where there is none)."""
     try:
-        j = json.load(open(f"runs/exp/{name}/test-final-scripted-ci.json"))
+        j = json.load(open(f"runs/exp/{name}/{file}"))
     except (FileNotFoundError, ValueError):
-        return "–"
+        return "–", None
     lo, hi = j["win_ci"]
-    return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}] ({j['interaction']['requests_per_episode']:.1f} requests an episode)"
+    return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}]", j
+
+
+def ci_test(name):
+    w, j = test_win(name, "test-final-scripted-ci.json")
+    return w if j is None else f"{w} ({j['interaction']['requests_per_episode']:.1f} requests an episode)"
 
 
 def oracle5(name):
     """The final checkpoint with the oracle asked every 5 s at test, whatever its training
     (`test-final-scripted-oracle5.json`: usg eval ... --commander oracle --ask-every 5)."""
-    try:
-        j = json.load(open(f"runs/exp/{name}/test-final-scripted-oracle5.json"))
-    except (FileNotFoundError, ValueError):
-        return "–"
-    lo, hi = j["win_ci"]
-    return f"{100 * j['win_rate']:.1f}% [{100 * lo:.1f}–{100 * hi:.1f}]"
+    return test_win(name, "test-final-scripted-oracle5.json")[0]
 
 
 def dropped(name):

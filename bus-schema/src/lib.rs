@@ -150,6 +150,18 @@ impl Keys {
     pub fn metrics(&self, role: Role, id: u32) -> String {
         format!("{}/metrics/{}/{id}", self.root, role.as_str())
     }
+    /// The run's root, `usg/<run>/`: what every key of the run starts with.
+    pub fn root(&self) -> String {
+        format!("{}/", self.root)
+    }
+    /// Every key of the run, for a monitor.
+    pub fn all(&self) -> String {
+        format!("{}/**", self.root)
+    }
+    /// Every liveliness token of the run.
+    pub fn all_alive(&self) -> String {
+        format!("{}/alive/**", self.root)
+    }
     /// The learner's flow control for the actors (JSON, [`Flow`]).
     pub fn flow(&self) -> String {
         format!("{}/flow", self.root)

@@ -21,7 +21,7 @@ pub struct EpisodeLog {
     /// Episodes per opponent kind (scripted, past UGVs, current, past UAVs against the
     /// current UGVs) since the start of this process.
     pub draws: [u64; 4],
-    failures: u64,
+    failures: crate::failures::Failures,
 }
 
 impl EpisodeLog {
@@ -64,7 +64,7 @@ impl EpisodeLog {
             csv,
             columns,
             draws: [0; 4],
-            failures: 0,
+            failures: Default::default(),
         })
     }
 
@@ -105,16 +105,12 @@ impl EpisodeLog {
 
     /// Writes to the CSV that failed so far.
     pub fn failures(&self) -> u64 {
-        self.failures
+        self.failures.get()
     }
 
     fn failed(&mut self, e: std::io::Error) {
-        self.failures += 1;
-        if self.failures == 1 || self.failures.is_power_of_two() {
-            tracing::warn!(
-                "writing the episode log failed ({} failures so far): {e}",
-                self.failures
-            );
+        if let Some(n) = self.failures.count() {
+            tracing::warn!("writing the episode log failed ({n} failures so far): {e}");
         }
     }
 }

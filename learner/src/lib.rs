@@ -18,6 +18,7 @@
 pub mod checkpoint;
 pub mod ci;
 pub mod episode_log;
+pub mod failures;
 pub mod inlet;
 pub mod maddpg;
 pub mod pool;

@@ -772,7 +772,7 @@ struct Service<'a> {
     turns: Turns,
     /// Chores of the loop that failed (a write to a full disk, a checkpoint that could
     /// not be saved): counted and logged, and the loop goes on.
-    chore_failures: u64,
+    chore_failures: crate::failures::Failures,
 }
 
 /// The loop's chores, timed for [`Turns`].
@@ -809,20 +809,16 @@ impl<'a> Service<'a> {
     /// Counts and logs a chore that failed; training goes on (the first failure and then
     /// every power of two are logged, so a full disk does not flood the log).
     fn survive(&mut self, what: &str, r: anyhow::Result<()>) {
-        if let Err(e) = r {
-            self.chore_failures += 1;
-            if self.chore_failures.is_power_of_two() {
-                tracing::error!(
-                    "{what} failed ({} failures so far), training goes on: {e:#}",
-                    self.chore_failures
-                );
-            }
+        if let Err(e) = r
+            && let Some(n) = self.chore_failures.count()
+        {
+            tracing::error!("{what} failed ({n} failures so far), training goes on: {e:#}");
         }
     }
 
     /// Every failed write and chore so far: the loop's, TensorBoard's and the episode log's.
     fn failures(&self) -> u64 {
-        self.chore_failures + self.tb.failures() + self.log.failures()
+        self.chore_failures.get() + self.tb.failures() + self.log.failures()
     }
 
     /// Opens the run's records and outlet, and announces the current weights and pools.
@@ -869,7 +865,7 @@ impl<'a> Service<'a> {
             started: Instant::now(),
             last_bus_metrics: long_ago,
             last_metrics: long_ago,
-            chore_failures: 0,
+            chore_failures: Default::default(),
             last_tb_bus: long_ago,
             published_fill: 0.0,
             commanded_steps: 0,
@@ -1063,16 +1059,15 @@ impl<'a> Service<'a> {
         self.inlet.sync(&mut self.l.counters);
         self.out.flow(&self.inlet, self.l.counters.episodes);
         self.published_fill = fill;
-        let mut m = learner_metrics(&self.l.counters, fill, self.started, self.steps_at_start);
-        m.values
-            .insert("bus_actors_alive".into(), self.inlet.actors_alive() as f64);
-        m.values
-            .insert("learner_failures".into(), self.failures() as f64);
-        if self.last_metrics.elapsed() >= Duration::from_millis(100) {
+        let publish = self.last_metrics.elapsed() >= Duration::from_millis(100);
+        let write = self.last_tb_bus.elapsed() >= Duration::from_secs(1);
+        // Built only when it goes somewhere: this runs every 5 ms while the queue is high.
+        let m = (publish || write).then(|| self.metrics(fill));
+        if let (true, Some(m)) = (publish, &m) {
             self.last_metrics = Instant::now();
-            self.out.metrics(&m);
+            self.out.metrics(m);
         }
-        if self.last_tb_bus.elapsed() >= Duration::from_secs(1) {
+        if let (true, Some(m)) = (write, &m) {
             self.last_tb_bus = Instant::now();
             let u = self.l.counters.uav_updates;
             for (k, v) in &m.values {
@@ -1109,6 +1104,17 @@ impl<'a> Service<'a> {
         Ok(())
     }
 
+    /// The learner's metrics now, with the queue at `fill`.
+    fn metrics(&self, fill: f64) -> Metrics {
+        learner_metrics(
+            &self.l.counters,
+            fill,
+            self.started,
+            self.steps_at_start,
+            (self.inlet.actors_alive(), self.failures()),
+        )
+    }
+
     /// The final checkpoint (and the replay pools), a last validation, and a last word on
     /// the bus: `finished` where the run met its budget (the actors leave), `stopped`
     /// otherwise (they wait for a successor). Every step is tried whatever failed before
@@ -1140,12 +1146,7 @@ impl<'a> Service<'a> {
             }
         }
         self.tb.flush();
-        self.out.metrics(&learner_metrics(
-            &self.l.counters,
-            0.0,
-            self.started,
-            self.steps_at_start,
-        ));
+        self.out.metrics(&self.metrics(0.0));
         self.out.flow(&self.inlet, self.l.counters.episodes);
         self.out.status(
             if finished {
@@ -1214,7 +1215,14 @@ fn incarnation_now() -> u64 {
         .max(1)
 }
 
-fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Metrics {
+/// The learner's metrics; `(actors_alive, failures)` from the inlet and the loop.
+fn learner_metrics(
+    c: &Counters,
+    fill: f64,
+    started: Instant,
+    steps0: u64,
+    (actors_alive, failures): (usize, u64),
+) -> Metrics {
     let secs = started.elapsed().as_secs_f64().max(1e-9);
     let mut v = BTreeMap::new();
     for (k, x) in [
@@ -1232,6 +1240,8 @@ fn learner_metrics(c: &Counters, fill: f64, started: Instant, steps0: u64) -> Me
         ("bus_rejected", c.rejected as f64),
         ("bus_lost_batches", c.lost_batches as f64),
         ("bus_rejected_metrics", c.rejected_metrics as f64),
+        ("bus_actors_alive", actors_alive as f64),
+        ("learner_failures", failures as f64),
     ] {
         v.insert(k.to_string(), x);
     }

@@ -13,7 +13,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 pub struct EventWriter {
     out: BufWriter<File>,
     path: PathBuf,
-    failures: u64,
+    failures: crate::failures::Failures,
 }
 
 impl EventWriter {
@@ -30,7 +30,7 @@ impl EventWriter {
         let mut w = EventWriter {
             out: BufWriter::new(File::create(&path)?),
             path,
-            failures: 0,
+            failures: Default::default(),
         };
         let mut ev = Vec::new();
         put_double(&mut ev, 1, now);
@@ -46,16 +46,14 @@ impl EventWriter {
 
     /// Writes that failed so far.
     pub fn failures(&self) -> u64 {
-        self.failures
+        self.failures.get()
     }
 
     fn failed(&mut self, e: std::io::Error) {
-        self.failures += 1;
-        if self.failures == 1 || self.failures.is_power_of_two() {
+        if let Some(n) = self.failures.count() {
             tracing::warn!(
-                "writing {} failed ({} failures so far): {e}",
-                self.path.display(),
-                self.failures
+                "writing {} failed ({n} failures so far): {e}",
+                self.path.display()
             );
         }
     }

@@ -107,10 +107,8 @@ pub struct Snapshot {
 impl Monitor {
     pub fn new(keys: &Keys) -> Monitor {
         let now = Instant::now();
-        // The run's root, from a key built the one way keys are built.
-        let root = keys.flow().trim_end_matches("/flow").to_string() + "/";
         Monitor {
-            root,
+            root: keys.root(),
             started: now,
             last: now,
             keys: BTreeMap::new(),
@@ -390,7 +388,7 @@ pub fn run(
     shutdown: Shutdown,
 ) -> Result<()> {
     let m = std::sync::Arc::new(std::sync::Mutex::new(Monitor::new(keys)));
-    let all = keys.flow().trim_end_matches("/flow").to_string() + "/**";
+    let all = keys.all();
     let m1 = m.clone();
     let _sub = session
         .declare_subscriber(&all)
@@ -401,7 +399,7 @@ pub fn run(
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to {all}: {e}"))?;
-    let alive = all.trim_end_matches("**").to_string() + "alive/**";
+    let alive = keys.all_alive();
     let m2 = m.clone();
     let _alive = session
         .liveliness()
