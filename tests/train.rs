@@ -220,7 +220,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     wait_metrics(&sub, Duration::from_secs(60), "updates", |m| {
         v(m, "uav_updates") >= 5.0
     });
-    let tkey = keys.transitions(Team::Uav);
+    let tkey = keys.transitions(Team::Uav, 77);
     w.put(&tkey, b"definitely not a batch".to_vec())
         .wait()
         .unwrap();
@@ -245,6 +245,13 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         terminal: vec![false],
         volition: vec![bus::Volition::Autonomous],
     };
+    // A well-formed batch that says it is actor 77's, on actor 0's key.
+    w.put(
+        keys.transitions(Team::Uav, 0),
+        bus::encode_bulk(&bus::Bulk::Transitions(nan.clone())),
+    )
+    .wait()
+    .unwrap();
     nan.obs[3] = f32::NAN;
     // encode_bulk does not validate; decode_bulk on the learner side must refuse it.
     w.put(
@@ -260,8 +267,8 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     w.put(&tkey, bus::encode_bulk(&bus::Bulk::Transitions(narrow)))
         .wait()
         .unwrap();
-    let before = wait_metrics(&sub, Duration::from_secs(30), "4 rejected", |m| {
-        v(m, "bus_rejected") >= 4.0
+    let before = wait_metrics(&sub, Duration::from_secs(30), "5 rejected", |m| {
+        v(m, "bus_rejected") >= 5.0
     });
 
     let s0 = finish(a0, Duration::from_secs(120), "actor 0");
@@ -284,7 +291,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     let dropped = c["dropped_steps"].as_u64().unwrap();
     assert_eq!(inserted + dropped, sent, "learner {c}, actors {s0} {s1}");
     assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
-    assert_eq!(c["rejected"].as_u64().unwrap(), 4, "{c}");
+    assert_eq!(c["rejected"].as_u64().unwrap(), 5, "{c}");
     assert_eq!(
         c["episodes"].as_u64().unwrap(),
         24,
@@ -1101,7 +1108,7 @@ fn the_monitor_shows_a_training_run_live() {
         .as_array()
         .unwrap()
         .iter()
-        .find(|k| k["key"] == "transitions/uav")
+        .find(|k| k["key"] == "transitions/uav/0")
         .unwrap_or_else(|| panic!("no transitions key: {busy}"));
     assert!(rate["msgs"].as_u64().unwrap() > 0, "{rate}");
     let last = lines.last().unwrap();
@@ -1156,4 +1163,307 @@ fn a_suspended_actor_rejoins_on_a_fresh_session() {
     assert!(err.contains("rejoining on a fresh session (1)"), "{err}");
     drop(sub);
     w.close().wait().ok();
+}
+
+// ---- A closed bus (`--secure`): TLS with mutual authentication and access control ----
+
+/// `usg certs DIR --actors N`: a CA and every identity's certificate.
+fn certs(dir: &Path, actors: u32) {
+    let m = usg_json(&[
+        "certs",
+        dir.to_str().unwrap(),
+        "--actors",
+        &actors.to_string(),
+    ]);
+    assert_eq!(
+        m["identities"].as_array().unwrap().len(),
+        4 + actors as usize,
+        "{m}"
+    );
+}
+
+/// A process of the closed bus: `usg ROLE … --secure CERTS` on TLS endpoints.
+fn secure_role(d: &Path, certs: &Path, run: &str, port: u16, role: &[&str]) -> Child {
+    let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
+    let ep = format!("tls/127.0.0.1:{port}");
+    let learner = role[0] == "learner";
+    a.extend(
+        [
+            "--scenario",
+            d.join("short.toml").to_str().unwrap(),
+            "--run",
+            run,
+            if learner { "--listen" } else { "--connect" },
+            &ep,
+            "--secure",
+            certs.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string()),
+    );
+    if learner {
+        a.extend(
+            [
+                "--config",
+                d.join("learner.toml").to_str().unwrap(),
+                "--out",
+                d.join("out").to_str().unwrap(),
+            ]
+            .iter()
+            .map(|s| s.to_string()),
+        );
+    }
+    spawn(&a)
+}
+
+/// A test's own session toward `port`: `identity` from `certs`, or a client that offers
+/// TLS with no certificate of its own (`identity` None, trusting `certs`' CA).
+fn secure_session(
+    certs: &Path,
+    identity: Option<&str>,
+    mode: &str,
+    port: u16,
+) -> Result<zenoh::Session, String> {
+    let o = usg_bus_schema::session::BusOptions {
+        mode: Some(mode.into()),
+        connect: vec![format!("tls/127.0.0.1:{port}")],
+        secure: identity.map(|n| usg_bus_schema::secure::Secure::new(certs, n)),
+        ..Default::default()
+    };
+    let mut c = o.config()?;
+    if identity.is_none() {
+        let ca = certs.join("ca.pem");
+        c.insert_json5(
+            "transport/link/tls/root_ca_certificate",
+            &serde_json::to_string(ca.to_str().unwrap()).unwrap(),
+        )
+        .unwrap();
+        c.insert_json5("transport/link/tls/verify_name_on_connect", "false")
+            .unwrap();
+    }
+    zenoh::open(c).wait().map_err(|e| e.to_string())
+}
+
+#[test]
+fn a_closed_bus_lets_in_only_its_own_certificates() {
+    let d = dir("closed");
+    let (mine, theirs) = (d.join("certs"), d.join("other-ca"));
+    certs(&mine, 2);
+    certs(&theirs, 2);
+    // Making a directory's CA again would strand its certificates: refused, nothing lost.
+    let before = std::fs::read(mine.join("ca.pem")).unwrap();
+    let again = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(["certs", mine.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    assert_eq!(std::fs::read(mine.join("ca.pem")).unwrap(), before);
+    let port = free_port();
+    let run = "t-closed";
+    let l = secure_role(&d, &mine, run, port, &["learner"]);
+    // A monitor with its certificate joins (in client mode, opening fails if it cannot):
+    // the learner is up and its port speaks TLS.
+    let t0 = Instant::now();
+    let monitor = loop {
+        match secure_session(&mine, Some("monitor"), "client", port) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed() < Duration::from_secs(30) => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => panic!("the monitor never joined: {e}"),
+        }
+    };
+    // No certificate, a certificate of another CA, plain TCP: none gets a session.
+    let no_cert = secure_session(&mine, None, "client", port);
+    assert!(no_cert.is_err(), "a client without a certificate joined");
+    let foreign = secure_session(&theirs, Some("actor-0"), "client", port);
+    assert!(foreign.is_err(), "a certificate of another CA joined");
+    let plain = usg_bus_schema::session::BusOptions {
+        mode: Some("client".into()),
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        ..Default::default()
+    }
+    .open();
+    assert!(plain.is_err(), "a plain TCP client joined");
+    // An endpoint that is not TLS is refused on a closed bus, naming it.
+    let e = usg_bus_schema::session::BusOptions {
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        secure: Some(usg_bus_schema::secure::Secure::new(&mine, "actor-0")),
+        ..Default::default()
+    }
+    .config()
+    .unwrap_err();
+    assert!(e.contains("not TLS"), "{e}");
+    // An identity the roles file does not know is refused, naming it.
+    let e = usg_bus_schema::session::BusOptions {
+        secure: Some(usg_bus_schema::secure::Secure::new(&mine, "actor-7")),
+        ..Default::default()
+    }
+    .config()
+    .unwrap_err();
+    assert!(e.contains("actor-7"), "{e}");
+    monitor.close().wait().ok();
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
+    let d = dir("intruder");
+    let c = d.join("certs");
+    certs(&c, 2);
+    let port = free_port();
+    let run = "t-intruder";
+    let keys = Keys::new(run).unwrap();
+    // The learner trains 40 episodes and ends the run; the actor plays until it does.
+    let l = secure_role(&d, &c, run, port, &["learner", "--episodes", "40"]);
+    let t0 = Instant::now();
+    let monitor = loop {
+        match secure_session(&c, Some("monitor"), "peer", port) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{e}"),
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    };
+    let seen = monitor.declare_subscriber(keys.all()).wait().unwrap();
+    // actor-1 holds a valid certificate of this bus and is not running: an insider.
+    let x = secure_session(&c, Some("actor-1"), "peer", port).unwrap();
+    let a0_status = x
+        .declare_subscriber(keys.status(Role::Actor, 0))
+        .wait()
+        .unwrap();
+    let a0 = secure_role(&d, &c, run, port, &["actor", "--id", "0", "--envs", "2"]);
+    // The learner's weights reach the monitor over TLS: a copy of them is what an intruder
+    // would forge.
+    let t0 = Instant::now();
+    let real = loop {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no weights seen");
+        if let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200))
+            && s.key_expr().as_str() == keys.weights(Team::Uav)
+        {
+            break bus::decode_weights(&s.payload().to_bytes()).unwrap();
+        }
+    };
+    let own = |detail: &str| bus::Status {
+        schema_version: bus::SCHEMA_VERSION,
+        role: Role::Actor,
+        id: 1,
+        state: bus::RoleState::Running,
+        detail: detail.into(),
+    };
+    let put = |k: String, b: Vec<u8>| x.put(k, b).wait().unwrap();
+    // The intruder hears actor 0 (so it has a link to it and knows its subscriptions),
+    // and the monitor hears the intruder's own status: the links are up.
+    let t0 = Instant::now();
+    while !matches!(
+        a0_status.recv_timeout(Duration::from_millis(200)),
+        Ok(Some(_))
+    ) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the intruder never heard actor 0"
+        );
+    }
+    let own_status = |detail: &str| {
+        let t0 = Instant::now();
+        loop {
+            put(keys.status(Role::Actor, 1), bus::encode_json(&own(detail)));
+            while let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(100)) {
+                if s.key_expr().as_str() == keys.status(Role::Actor, 1) {
+                    return;
+                }
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "actor-1's own status `{detail}` never reached the monitor"
+            );
+        }
+    };
+    own_status("before");
+    let mut forged_w = real.clone();
+    forged_w.version = u64::MAX;
+    put(
+        keys.weights(Team::Uav),
+        bus::encode_bulk(&bus::Bulk::Weights(forged_w)),
+    );
+    put(
+        keys.status(Role::Learner, 0),
+        bus::encode_json(&bus::Status {
+            schema_version: bus::SCHEMA_VERSION,
+            role: Role::Learner,
+            id: 0,
+            state: bus::RoleState::Finished,
+            detail: "FORGED".into(),
+        }),
+    );
+    put(
+        keys.flow(),
+        bus::encode_json(&bus::Flow {
+            schema_version: bus::SCHEMA_VERSION,
+            incarnation: u64::MAX,
+            queue_fill: 1.0,
+            episodes: 0,
+            window: 1,
+            settled: Default::default(),
+        }),
+    );
+    put(keys.intention(0), b"{\"FORGED\": true}".to_vec());
+    put(keys.transitions(Team::Uav, 0), b"FORGED".to_vec());
+    put(keys.metrics(Role::Actor, 0), b"FORGED".to_vec());
+    put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
+    // One link, in order: once "after" is in, everything the intruder sent before it that
+    // was let through is in too.
+    let mut got = Vec::new();
+    let t0 = Instant::now();
+    let mut after = false;
+    while !after {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "actor-1's own status never came: {got:?}"
+        );
+        let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200)) else {
+            continue;
+        };
+        let (k, b) = (s.key_expr().as_str().to_string(), s.payload().to_bytes());
+        let forged = if k == keys.weights(Team::Uav) {
+            bus::decode_weights(&b).is_ok_and(|w| w.version == u64::MAX)
+        } else if k == keys.flow() {
+            bus::decode_json::<bus::Flow>(&b).is_ok_and(|f| f.incarnation == u64::MAX)
+        } else if k == keys.status(Role::Actor, 1) {
+            let st = bus::decode_json::<bus::Status>(&b).unwrap();
+            after = st.detail == "after";
+            got.push(st.detail);
+            false
+        } else {
+            b.windows(6).any(|w| w == b"FORGED")
+        };
+        assert!(
+            !forged,
+            "a forged message on {k} got through the access rules"
+        );
+    }
+    assert_eq!(
+        got.last().unwrap(),
+        "after",
+        "actor-1's own keys are open to it"
+    );
+    // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
+    // `finished` would have sent the actor away before), the actor followed the learner's
+    // weights, not the forged ones, and the learner saw nothing to reject.
+    let ls = finish(l, Duration::from_secs(180), "learner");
+    let s = finish(a0, Duration::from_secs(60), "actor 0");
+    assert!(s["episodes"].as_u64().unwrap() >= 40, "{s}");
+    assert!(s["versions_seen"].as_u64().unwrap() > 1, "{s}");
+    assert!(s["last_version"].as_u64().unwrap() < u64::MAX, "{s}");
+    assert_eq!(s["incarnations_seen"], 1, "{s}");
+    assert_eq!(s["rejected_intentions"], 0, "{s}");
+    assert_eq!(ls["episodes"], 40, "{ls}");
+    assert_eq!(ls["rejected"], 0, "{ls}");
+    assert_eq!(ls["rejected_metrics"], 0, "{ls}");
+    x.close().wait().ok();
+    monitor.close().wait().ok();
+    let _ = std::fs::remove_dir_all(&d);
 }

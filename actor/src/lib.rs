@@ -838,7 +838,7 @@ fn publish(
         }
         session
             .put(
-                keys.transitions(b.team),
+                keys.transitions(b.team, b.actor_id),
                 bus::encode_bulk(&bus::Bulk::Transitions(b)),
             )
             .congestion_control(zenoh::qos::CongestionControl::Block)

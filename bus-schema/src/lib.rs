@@ -16,6 +16,7 @@
 //!   line (`--mode`, `--connect`, `--listen`).
 
 pub mod command;
+pub mod secure;
 pub mod session;
 
 pub use command::{
@@ -32,7 +33,7 @@ use std::collections::BTreeMap;
 /// intentions with supplements and orders, and the oracle's ground truth.
 /// 4: typed role states ([`RoleState`]), the learner's flow control on its own key
 /// ([`Flow`]), and weights stamped with the learner's incarnation and scenario.
-pub const SCHEMA_VERSION: u16 = 4;
+pub const SCHEMA_VERSION: u16 = 5;
 
 /// Four bytes that open every bulk message: "USG" and a format byte.
 const BULK_MAGIC: [u8; 4] = *b"USGb";
@@ -134,9 +135,35 @@ impl Keys {
             root: format!("usg/{run}"),
         })
     }
-    /// Transition batches of one team, from every actor (binary).
-    pub fn transitions(&self, team: Team) -> String {
-        format!("{}/transitions/{}", self.root, team.as_str())
+    /// Transition batches of one team from one actor (binary): the key names the actor, so
+    /// a closed bus can let each actor publish under its own id only, and the learner
+    /// checks that the batch says the same.
+    pub fn transitions(&self, team: Team, actor: u32) -> String {
+        format!("{}/transitions/{}/{actor}", self.root, team.as_str())
+    }
+    /// Every actor's transition batches of one team, for the learner.
+    pub fn all_transitions(&self, team: Team) -> String {
+        format!("{}/transitions/{}/*", self.root, team.as_str())
+    }
+    /// The actor a per-actor key of this run belongs to (its last segment: transitions,
+    /// metrics and status of an actor, reports, truth, CI records), if it is one.
+    pub fn actor_of(&self, key: &str) -> Option<u32> {
+        let rest = key.strip_prefix(&self.root)?.strip_prefix('/')?;
+        let (head, id) = rest.rsplit_once('/')?;
+        let per_actor = head == "transitions/uav"
+            || head == "transitions/ugv"
+            || head == "metrics/actor"
+            || head == "status/actor"
+            || head == "reports"
+            || head == "truth"
+            || head == "ci/records";
+        if !per_actor
+            || !id.bytes().all(|b| b.is_ascii_digit())
+            || (id.len() > 1 && id.starts_with('0'))
+        {
+            return None;
+        }
+        id.parse().ok()
     }
     /// Versioned policy weights of one team, from the learner (binary).
     pub fn weights(&self, team: Team) -> String {

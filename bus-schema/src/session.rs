@@ -8,7 +8,9 @@
 //! reassembled message above [`MAX_MESSAGE_BYTES`] (its own default is 1 GiB).
 //! `--zenoh-config FILE` starts from a Zenoh configuration file (JSON5) for everything else
 //! (TLS, access control); the options above are then applied over it, and the loopback
-//! default only where the file names no listen endpoint.
+//! default only where the file names no listen endpoint. `--secure DIR` closes the bus
+//! (TLS with mutual authentication and access control, [`crate::secure`]); the loopback
+//! default is then `tls/127.0.0.1:0`.
 
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +28,10 @@ pub struct BusOptions {
     /// A Zenoh configuration file (JSON5) to start from, as `--zenoh-config` gives it.
     #[serde(default)]
     pub config_file: Option<std::path::PathBuf>,
+    /// A closed bus: TLS with mutual authentication and access control, as `--secure DIR`
+    /// gives it ([`crate::secure`]). Every endpoint must then be `tls/…`.
+    #[serde(default)]
+    pub secure: Option<crate::secure::Secure>,
 }
 
 /// The largest message Zenoh reassembles for a USG role, bytes: the largest bulk message
@@ -75,18 +81,14 @@ impl BusOptions {
         if !self.listen.is_empty() {
             set(&mut c, "listen/endpoints", list(&self.listen), "--listen")?;
         } else if !file_listens {
+            let proto = if self.secure.is_some() { "tls" } else { "tcp" };
             let local = match mode {
-                "router" => "tcp/127.0.0.1:7447",
-                "peer" => "tcp/127.0.0.1:0",
-                _ => "",
+                "router" => format!("{proto}/127.0.0.1:7447"),
+                "peer" => format!("{proto}/127.0.0.1:0"),
+                _ => String::new(),
             };
             if !local.is_empty() {
-                set(
-                    &mut c,
-                    "listen/endpoints",
-                    list(&[local.into()]),
-                    "--listen",
-                )?;
+                set(&mut c, "listen/endpoints", list(&[local]), "--listen")?;
             }
         }
         set(
@@ -95,6 +97,9 @@ impl BusOptions {
             MAX_MESSAGE_BYTES.to_string(),
             "the largest message",
         )?;
+        if let Some(sec) = &self.secure {
+            sec.apply(&mut c)?;
+        }
         Ok(c)
     }
 

@@ -177,7 +177,20 @@ fn json_messages_round_trip_and_check_the_version_first() {
 #[test]
 fn keys_live_under_the_run_namespace() {
     let k = Keys::new("exp-1").unwrap();
-    assert_eq!(k.transitions(Team::Uav), "usg/exp-1/transitions/uav");
+    assert_eq!(k.transitions(Team::Uav, 4), "usg/exp-1/transitions/uav/4");
+    assert_eq!(k.all_transitions(Team::Ugv), "usg/exp-1/transitions/ugv/*");
+    // Per-actor keys name their actor; others, other runs' and odd ids do not.
+    assert_eq!(k.actor_of(&k.transitions(Team::Ugv, 12)), Some(12));
+    assert_eq!(k.actor_of(&k.metrics(Role::Actor, 3)), Some(3));
+    assert_eq!(k.actor_of(&k.ci_records(5)), Some(5));
+    assert_eq!(k.actor_of(&k.report(2)), Some(2));
+    assert_eq!(k.actor_of(&k.metrics(Role::Learner, 0)), None);
+    assert_eq!(k.actor_of(&k.intention(2)), None);
+    assert_eq!(k.actor_of("usg/exp-2/reports/2"), None);
+    assert_eq!(k.actor_of("usg/exp-1/reports/02"), None);
+    assert_eq!(k.actor_of("usg/exp-1/reports/-1"), None);
+    assert_eq!(k.actor_of("usg/exp-1/reports/+1"), None);
+    assert_eq!(k.actor_of("usg/exp-1/reports/99999999999"), None);
     assert_eq!(k.weights(Team::Ugv), "usg/exp-1/weights/ugv");
     assert_eq!(k.metrics(Role::Actor, 3), "usg/exp-1/metrics/actor/3");
     assert_eq!(k.all_metrics(), "usg/exp-1/metrics/**");

@@ -164,18 +164,25 @@ pub fn run(
     };
     let (tx, rx) = mpsc::channel::<Incoming>();
     let sub = |key: String, truth: bool| {
-        let tx = tx.clone();
+        let (tx, k) = (tx.clone(), keys.clone());
         session
             .declare_subscriber(key)
             .callback(move |s| {
                 let b = s.payload().to_bytes();
+                let from = k.actor_of(s.key_expr().as_str());
                 let m = if truth {
-                    bus::decode_json::<GroundTruth>(&b).map(Incoming::Truth)
+                    bus::decode_json::<GroundTruth>(&b).and_then(|t| {
+                        speaks_for(from, t.actor_id)?;
+                        Ok(Incoming::Truth(t))
+                    })
                 } else {
-                    bus::decode_json::<SituationReport>(&b).map(Incoming::Report)
+                    bus::decode_json::<SituationReport>(&b).and_then(|r| {
+                        speaks_for(from, r.actor_id)?;
+                        Ok(Incoming::Report(r))
+                    })
                 };
                 let _ = tx.send(m.unwrap_or_else(|e| {
-                    tracing::warn!("commander: dropped a message: {e}");
+                    tracing::warn!("commander: dropped a message on {}: {e}", s.key_expr());
                     Incoming::Rejected
                 }));
             })
@@ -238,6 +245,18 @@ pub fn run(
     }
     c.status(bus::RoleState::Stopped);
     Ok(c.s)
+}
+
+/// A report or truth must come on its own actor's key: an actor cannot speak for another.
+fn speaks_for(from: Option<u32>, actor_id: u32) -> Result<(), bus::DecodeError> {
+    if from == Some(actor_id) {
+        Ok(())
+    } else {
+        Err(bus::DecodeError::Invalid(format!(
+            "it says it is actor {actor_id}'s, on {}",
+            from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
+        )))
+    }
 }
 
 /// The commander's state between messages: what waits for its truth or for a person.

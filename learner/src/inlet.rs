@@ -76,10 +76,19 @@ impl Inlet {
         (Arc::new(inlet), rx)
     }
 
-    /// A message on `team`'s transitions key.
-    pub fn on_transitions(&self, team: Team, bytes: &[u8]) {
+    /// A message on `team`'s transitions key of actor `from` (`None`: not an actor's key).
+    pub fn on_transitions(&self, team: Team, from: Option<u32>, bytes: &[u8]) {
         let want = self.shapes[team.index()];
         match bus::decode_transitions(bytes) {
+            Ok(b) if Some(b.actor_id) != from => {
+                self.rejected.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "rejected a {} batch that says it is actor {}'s on {}",
+                    team.as_str(),
+                    b.actor_id,
+                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
+                );
+            }
             Ok(b)
                 if b.team == team
                     && (b.n_agents as usize, b.obs_dim as usize, b.act_dim as usize) != want =>
@@ -160,9 +169,18 @@ impl Inlet {
         self.alive.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
-    /// A message on an actor's metrics key: episode reports are kept for the loop.
-    pub fn on_actor_metrics(&self, bytes: &[u8]) {
+    /// A message on actor `from`'s metrics key: episode reports are kept for the loop.
+    pub fn on_actor_metrics(&self, from: Option<u32>, bytes: &[u8]) {
         match bus::decode_json::<Metrics>(bytes) {
+            Ok(m) if m.role != bus::Role::Actor || Some(m.id) != from => {
+                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "dropped metrics that say they are {} {}'s on {}",
+                    m.role.as_str(),
+                    m.id,
+                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
+                );
+            }
             Ok(m) if m.episode_reward().is_some() => {
                 if let Some(k) = m
                     .values
@@ -191,8 +209,16 @@ impl Inlet {
     /// A message on an actor's CI records key: the records are kept for the loop (at most
     /// [`MAX_PENDING_EPISODES`]; beyond, and a message that fails to decode, counted as
     /// rejected metrics).
-    pub fn on_ci_records(&self, bytes: &[u8]) {
+    pub fn on_ci_records(&self, from: Option<u32>, bytes: &[u8]) {
         match bus::decode_json::<bus::CiRecords>(bytes) {
+            Ok(m) if Some(m.actor_id) != from => {
+                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "dropped CI records that say they are actor {}'s on {}",
+                    m.actor_id,
+                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
+                );
+            }
             Ok(m) => {
                 let mut q = self.ci_records.lock().unwrap_or_else(|p| p.into_inner());
                 for r in m.records {
@@ -306,17 +332,17 @@ mod tests {
     fn counts_every_batch_it_does_not_queue() {
         let (inlet, rx) = Inlet::new(2, [(2, 3, 1); 2]);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 5)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 0, 5)));
         // A gap of two sequence numbers: two batches lost.
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 3, 5)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 3, 5)));
         // The queue (2) is full now: dropped, with its steps.
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 4, 6)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 4, 6)));
         // A UGV batch on the UAV key, and garbage: rejected.
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Ugv, 0, 5)));
-        inlet.on_transitions(Team::Uav, b"USGb garbage");
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Ugv, 0, 5)));
+        inlet.on_transitions(Team::Uav, Some(7), b"USGb garbage");
         let mut bad = batch(Team::Ugv, 0, 2);
         bad.obs[0] = f32::NAN;
-        inlet.on_transitions(Team::Ugv, &enc(bad));
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(bad));
         assert_eq!(inlet.fill(), 1.0);
         let mut c = Counters::default();
         inlet.sync(&mut c);
@@ -344,13 +370,13 @@ mod tests {
         let (inlet, rx) = Inlet::new(1, [(2, 3, 1), (2, 4, 1)]);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
         // The UGVs' observations are 4 wide here: a batch 3 wide is another scenario's.
-        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 5)));
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(batch(Team::Ugv, 0, 5)));
         assert_eq!(
             inlet.fill(),
             0.0,
             "the wrong-shape batch took the queue's one slot"
         );
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 5)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 0, 5)));
         assert_eq!(inlet.fill(), 1.0);
         let mut c = Counters::default();
         inlet.sync(&mut c);
@@ -362,11 +388,11 @@ mod tests {
     fn sequence_numbers_at_the_ends_of_u64_are_counted_not_panicked_on() {
         let (inlet, _rx) = Inlet::new(8, [(2, 3, 1); 2]);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, u64::MAX, 1)));
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, u64::MAX, 1)));
-        inlet.on_transitions(Team::Uav, &enc(batch(Team::Uav, 0, 1)));
-        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 1)));
-        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, u64::MAX, 1)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, u64::MAX, 1)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, u64::MAX, 1)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 0, 1)));
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(batch(Team::Ugv, 0, 1)));
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(batch(Team::Ugv, u64::MAX, 1)));
         let mut c = Counters::default();
         inlet.sync(&mut c);
         // Only the UGVs' jump from 0 to u64::MAX is a gap: u64::MAX - 1 batches between.
@@ -384,17 +410,21 @@ mod tests {
             request: 3,
         };
         b.volition[2] = b.volition[1];
-        inlet.on_transitions(Team::Uav, &enc(b));
-        inlet.on_transitions(Team::Ugv, &enc(batch(Team::Ugv, 0, 4)));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(b));
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(batch(Team::Ugv, 0, 4)));
         assert_eq!(inlet.take_volition(), (4, 2));
         assert_eq!(inlet.take_volition(), (0, 0));
         // A tag per step, or the batch is refused.
         let mut bad = batch(Team::Uav, 1, 4);
         bad.volition.pop();
-        inlet.on_transitions(Team::Uav, &enc(bad));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(bad));
+        // Actor 7's batch on actor 3's key is refused before it is counted or queued.
+        inlet.on_transitions(Team::Uav, Some(3), &enc(batch(Team::Uav, 2, 4)));
+        inlet.on_transitions(Team::Uav, None, &enc(batch(Team::Uav, 3, 4)));
+        assert_eq!(inlet.take_volition(), (0, 0));
         let mut c = Counters::default();
         inlet.sync(&mut c);
-        assert_eq!(c.rejected, 1);
+        assert_eq!(c.rejected, 3);
     }
 
     #[test]
@@ -407,19 +437,22 @@ mod tests {
             step: 10,
             values: Default::default(),
         };
-        inlet.on_actor_metrics(&bus::encode_json(&m));
+        inlet.on_actor_metrics(Some(1), &bus::encode_json(&m));
         m.values.insert(bus::EPISODE_REWARD.into(), 3.0);
-        inlet.on_actor_metrics(&bus::encode_json(&m));
-        inlet.on_actor_metrics(b"{\"schema_version\": 99}");
-        inlet.on_actor_metrics(b"not json");
+        inlet.on_actor_metrics(Some(1), &bus::encode_json(&m));
+        inlet.on_actor_metrics(Some(1), b"{\"schema_version\": 99}");
+        inlet.on_actor_metrics(Some(1), b"not json");
         // A report with a value of no known name would make a TensorBoard tag of it.
         let mut odd = m.clone();
         odd.values.insert("made_up_1".into(), 1.0);
-        inlet.on_actor_metrics(&bus::encode_json(&odd));
+        inlet.on_actor_metrics(Some(1), &bus::encode_json(&odd));
+        // Actor 1's report on actor 2's key, or on a key of no actor, speaks for another.
+        inlet.on_actor_metrics(Some(2), &bus::encode_json(&m));
+        inlet.on_actor_metrics(None, &bus::encode_json(&m));
         assert_eq!(inlet.take_episodes(), vec![m]);
         assert!(inlet.take_episodes().is_empty());
         let mut c = Counters::default();
         inlet.sync(&mut c);
-        assert_eq!(c.rejected_metrics, 3);
+        assert_eq!(c.rejected_metrics, 5);
     }
 }

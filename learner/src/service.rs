@@ -630,28 +630,35 @@ fn subscribe(
 ) -> anyhow::Result<Vec<zenoh::pubsub::Subscriber<()>>> {
     let mut subs = Vec::new();
     for team in [Team::Uav, Team::Ugv] {
-        let inlet = inlet.clone();
+        let (inlet, k) = (inlet.clone(), keys.clone());
         subs.push(
             session
-                .declare_subscriber(keys.transitions(team))
-                .callback(move |s| inlet.on_transitions(team, &s.payload().to_bytes()))
+                .declare_subscriber(keys.all_transitions(team))
+                .callback(move |s| {
+                    let from = k.actor_of(s.key_expr().as_str());
+                    inlet.on_transitions(team, from, &s.payload().to_bytes())
+                })
                 .wait()
                 .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?,
         );
     }
-    let i = inlet.clone();
+    let (i, k) = (inlet.clone(), keys.clone());
     subs.push(
         session
             .declare_subscriber(keys.role_metrics(Role::Actor))
-            .callback(move |s| i.on_actor_metrics(&s.payload().to_bytes()))
+            .callback(move |s| {
+                i.on_actor_metrics(k.actor_of(s.key_expr().as_str()), &s.payload().to_bytes())
+            })
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to actor metrics: {e}"))?,
     );
-    let i = inlet.clone();
+    let (i, k) = (inlet.clone(), keys.clone());
     subs.push(
         session
             .declare_subscriber(keys.all_ci_records())
-            .callback(move |s| i.on_ci_records(&s.payload().to_bytes()))
+            .callback(move |s| {
+                i.on_ci_records(k.actor_of(s.key_expr().as_str()), &s.payload().to_bytes())
+            })
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to CI records: {e}"))?,
     );

@@ -775,7 +775,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let publ = ps
-        .declare_publisher(keys.transitions(Team::Uav))
+        .declare_publisher(keys.transitions(Team::Uav, 0))
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -471,6 +471,33 @@ fn draw_rewards(results: &[GroupResult], title: &str, out: &Path) -> Result<()> 
 mod tests {
     use super::*;
 
+    /// The cache must give back the very figures it was made from: every reward read back
+    /// is the one written, to the bit (serde_json's default float parser may be one ulp
+    /// off; the workspace turns on `float_roundtrip`).
+    #[test]
+    fn a_cached_result_reads_back_to_the_bit() {
+        // Team rewards as episodes sum them: many small per-step terms.
+        let mut x = 0.0f64;
+        let rewards: Vec<f64> = (0..20_000)
+            .map(|k| {
+                x += 0.0013 * ((k % 7) as f64 - 3.0) + 1e-4 * (k % 13) as f64;
+                x
+            })
+            .collect();
+        let r = RunResult {
+            uav_policy: "a".into(),
+            ugv_policy: "b".into(),
+            episodes: rewards.len() as u64,
+            wins: 0,
+            lock_times: vec![rewards[..100].to_vec()],
+            team_rewards: rewards,
+        };
+        let back: RunResult = serde_json::from_slice(&serde_json::to_vec(&r).unwrap()).unwrap();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&back.team_rewards), bits(&r.team_rewards));
+        assert_eq!(bits(&back.lock_times[0]), bits(&r.lock_times[0]));
+    }
+
     #[test]
     fn a_group_pools_its_runs() {
         let r = |wins, rewards: Vec<f64>, locks: Vec<Vec<f64>>| RunResult {

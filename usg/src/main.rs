@@ -1,6 +1,7 @@
 //! `usg`: the one executable of the system. Thin: parse, dispatch, report errors.
 
 mod bench;
+mod certs;
 mod ci_eval;
 mod compare;
 mod curves;
@@ -91,6 +92,34 @@ enum Cmd {
     Commander {
         #[command(flatten)]
         c: roles::CommanderArgs,
+        #[command(flatten)]
+        bus: roles::BusArgs,
+    },
+    /// Make the certificates of a closed bus (`--secure DIR`): a CA of its own and one
+    /// certificate and key per identity (learner, commander, monitor, router, actor-0 …).
+    /// Copy `ca.pem`, `roles.json` and a process's own `<name>.pem` and `<name>.key` to the
+    /// machine that runs it.
+    Certs {
+        /// Directory to write them to.
+        dir: PathBuf,
+        /// Actor identities to make: actor-0 … actor-<N-1>.
+        #[arg(long, default_value_t = 16)]
+        actors: u32,
+        /// Days the certificates stay valid.
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+        /// More subject names (DNS names or IP addresses) for every certificate, beside
+        /// localhost and 127.0.0.1 (repeatable; host names are not checked by the roles).
+        #[arg(long)]
+        host: Vec<String>,
+        /// Replace the certificates already in DIR.
+        #[arg(long)]
+        force: bool,
+    },
+    /// A Zenoh router for the roles to reach in client mode (`--mode client --connect …`):
+    /// listens on `tcp/127.0.0.1:7447` (`tls/…` with --secure) until Ctrl-C, and with
+    /// --secure enforces the closed bus's access rules on what it forwards.
+    Router {
         #[command(flatten)]
         bus: roles::BusArgs,
     },
@@ -304,7 +333,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,usg=info,usg_learner=info,usg_actor=info,usg_commander=info".into()),
+                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,zenoh_link_tls::utils=error,usg=info,usg_learner=info,usg_actor=info,usg_commander=info".into()),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -330,6 +359,25 @@ fn main() -> Result<()> {
             bus,
         } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
+        Cmd::Certs {
+            dir,
+            actors,
+            days,
+            host,
+            force,
+        } => {
+            let m = certs::make(&dir, actors, days, &host, force)?;
+            eprintln!(
+                "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
+                 and a process's own NAME.pem and NAME.key to its machine",
+                m.identities.len(),
+                m.dir.display(),
+                m.valid_days,
+                m.identities[..m.identities.len().min(5)].join(", ")
+            );
+            println!("{}", serde_json::to_string(&m)?);
+        }
+        Cmd::Router { bus } => roles::router(bus)?,
         Cmd::Monitor {
             bus,
             interval,

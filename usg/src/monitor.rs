@@ -139,7 +139,7 @@ impl Monitor {
         c.window_bytes += bytes.len() as u64;
         let parts: Vec<&str> = rel.split('/').collect();
         let ok = match parts.as_slice() {
-            ["transitions", _] => bus::decode_transitions(bytes)
+            ["transitions", _, _] => bus::decode_transitions(bytes)
                 .map(|b| self.batch(&b))
                 .is_ok(),
             ["weights", team] => bus::decode_weights(bytes)
@@ -217,6 +217,18 @@ impl Monitor {
             && (self.alive.contains_key(who) || self.alive.len() < MAX_KEYS)
         {
             self.alive.insert(who.to_string(), up);
+        }
+    }
+
+    /// The tokens a liveliness query found just now: these are alive, no other is. (The
+    /// subscription alone misses a token declared before a peer's link to this monitor
+    /// came up, since Zenoh peers pass on only their own tokens.)
+    pub fn alive_now(&mut self, found: &[String]) {
+        for up in self.alive.values_mut() {
+            *up = false;
+        }
+        for k in found {
+            self.liveliness(k, true);
         }
     }
 
@@ -417,8 +429,31 @@ pub fn run(
     let tty = std::io::IsTerminal::is_terminal(&std::io::stdout());
     loop {
         let wake = Instant::now() + opts.interval;
+        let query = session
+            .liveliness()
+            .get(&alive)
+            .timeout(opts.interval.mul_f64(0.8))
+            .wait()
+            .ok();
         while Instant::now() < wake && !shutdown.is_set() {
             std::thread::sleep(Duration::from_millis(20));
+        }
+        // Who answered the liveliness query of this interval: with the query over, that is
+        // who is alive, tokens the subscription missed included.
+        if let Some(q) = &query {
+            let mut found = Vec::new();
+            let over = loop {
+                match q.try_recv() {
+                    Ok(Some(r)) => found.extend(r.result().ok().map(|s| s.key_expr().to_string())),
+                    Ok(None) => break false,
+                    Err(_) => break true,
+                }
+            };
+            if over {
+                m.lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .alive_now(&found);
+            }
         }
         let s = m.lock().unwrap_or_else(|p| p.into_inner()).snapshot();
         if opts.json {
@@ -476,30 +511,44 @@ mod tests {
             &k.weights(Team::Uav),
             &bus::encode_bulk(&bus::Bulk::Weights(w)),
         );
-        m.observe(&k.transitions(Team::Uav), &batch(0, 7));
-        m.observe(&k.transitions(Team::Uav), &batch(1, 9));
-        m.observe(&k.transitions(Team::Uav), b"garbage");
+        m.observe(&k.transitions(Team::Uav, 0), &batch(0, 7));
+        m.observe(&k.transitions(Team::Uav, 1), &batch(1, 9));
+        m.observe(&k.transitions(Team::Uav, 0), b"garbage");
         m.observe("usg/other-run/flow", b"{}");
         m.liveliness(&k.alive(Role::Actor, 1), true);
         m.liveliness(&k.alive(Role::Actor, 0), true);
         m.liveliness(&k.alive(Role::Actor, 0), false);
         m.liveliness(&k.alive(Role::Learner, 0), true);
         let s = m.snapshot();
+        // A liveliness query's answer is the truth of the moment.
+        m.alive_now(&[k.alive(Role::Actor, 0), k.alive(Role::Commander, 0)]);
+        let now = m.snapshot();
+        assert_eq!(now.alive["actor"], vec![0]);
+        assert_eq!(now.alive["commander"], vec![0]);
+        assert!(!now.alive.contains_key("learner"), "{:?}", now.alive);
         assert_eq!(s.run, "r");
         assert_eq!(s.alive["actor"], vec![1]);
         assert_eq!(s.alive["learner"], vec![0]);
         let lags: Vec<_> = s.actors.iter().map(|a| (a.id, a.lag)).collect();
         assert_eq!(lags, vec![(0, Some(2)), (1, Some(0))]);
-        let t = s.keys.iter().find(|r| r.key == "transitions/uav").unwrap();
-        assert_eq!(t.msgs, 3);
+        let t = s
+            .keys
+            .iter()
+            .find(|r| r.key == "transitions/uav/0")
+            .unwrap();
+        assert_eq!(t.msgs, 2);
         assert!(t.msgs_per_s > 0.0);
         assert_eq!(s.undecoded, 1);
         assert!(s.keys.iter().all(|r| !r.key.contains("other-run")));
         // The window starts again: no new messages, no rate; the totals stay.
         let s2 = m.snapshot();
-        let t = s2.keys.iter().find(|r| r.key == "transitions/uav").unwrap();
-        assert_eq!((t.msgs, t.msgs_per_s), (3, 0.0));
-        assert!(render(&s2).contains("transitions/uav"));
+        let t = s2
+            .keys
+            .iter()
+            .find(|r| r.key == "transitions/uav/0")
+            .unwrap();
+        assert_eq!((t.msgs, t.msgs_per_s), (2, 0.0));
+        assert!(render(&s2).contains("transitions/uav/1"));
     }
 
     #[test]

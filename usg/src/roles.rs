@@ -34,22 +34,34 @@ pub struct BusArgs {
     /// endpoint (`tcp/127.0.0.1:7447`) gives way to the file's.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// A closed bus: TLS with mutual authentication and access control, with the
+    /// certificates `usg certs DIR` made (this process's identity is its role: `learner`,
+    /// `commander`, `actor-<id>`, `monitor`, `router`). Every endpoint is then `tls/…`, the
+    /// default one `tls/127.0.0.1:7447`.
+    #[arg(long, value_name = "DIR")]
+    pub secure: Option<PathBuf>,
 }
 
 impl BusArgs {
-    /// The options, with a role's default endpoints where none were given: the learner
-    /// listens on `tcp/127.0.0.1:7447`, an actor connects there.
-    pub(crate) fn options(&self, learner: bool) -> BusOptions {
+    /// The options of the process whose identity is `name`, with a role's default
+    /// endpoints where none were given: the learner (and a router) listens on
+    /// `tcp/127.0.0.1:7447` (`tls/…` on a closed bus), the others connect there.
+    pub(crate) fn options(&self, name: &str) -> BusOptions {
         let mut o = BusOptions {
             mode: Some(self.mode.clone()),
             connect: self.connect.clone(),
             listen: self.listen.clone(),
             multicast_scouting: false,
             config_file: self.zenoh_config.clone(),
+            secure: self
+                .secure
+                .as_ref()
+                .map(|d| usg_bus_schema::secure::Secure::new(d, name)),
         };
         if o.connect.is_empty() && o.listen.is_empty() && o.config_file.is_none() {
-            let ep = "tcp/127.0.0.1:7447".to_string();
-            if learner {
+            let proto = if o.secure.is_some() { "tls" } else { "tcp" };
+            let ep = format!("{proto}/127.0.0.1:7447");
+            if name == "learner" || name == "router" {
                 o.listen.push(ep);
             } else {
                 o.connect.push(ep);
@@ -183,7 +195,7 @@ fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
 /// `usg learner`.
 pub fn learner(t: TrainArgs, bus: BusArgs, episodes: Option<u64>) -> Result<()> {
     let opts = t.learner_options(&bus.run, episodes)?;
-    let session = bus.options(true).open().map_err(anyhow::Error::msg)?;
+    let session = bus.options("learner").open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     eprintln!(
@@ -316,7 +328,10 @@ pub fn actor(
     // half closed by peers whose lease on it expired.
     let mut rejoins = 0u32;
     loop {
-        let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+        let session = bus
+            .options(&usg_bus_schema::secure::actor_name(id))
+            .open()
+            .map_err(anyhow::Error::msg)?;
         let r = usg_actor::run(&session, o.clone(), shutdown.clone());
         session.close().wait_or_warn();
         match r {
@@ -417,7 +432,10 @@ impl CommanderArgs {
 /// `usg commander`.
 pub fn commander(c: CommanderArgs, bus: BusArgs) -> Result<()> {
     let opts = c.options(&bus.run)?;
-    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+    let session = bus
+        .options("commander")
+        .open()
+        .map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     eprintln!(
@@ -434,6 +452,33 @@ pub fn commander(c: CommanderArgs, bus: BusArgs) -> Result<()> {
     Ok(())
 }
 
+/// `usg router`: a Zenoh router session (identity `router` on a closed bus) until Ctrl-C.
+pub fn router(mut bus: BusArgs) -> Result<()> {
+    if bus.mode != "peer" && bus.mode != "router" {
+        bail!("usg router runs in mode `router`, not `{}`", bus.mode);
+    }
+    bus.mode = "router".into();
+    let o = bus.options("router");
+    let session = o.open().map_err(anyhow::Error::msg)?;
+    let shutdown = Shutdown::new();
+    shutdown_on_signal(shutdown.clone());
+    eprintln!(
+        "router: {} on {}{}",
+        session.zid(),
+        o.listen.join(", "),
+        if o.secure.is_some() {
+            " (closed bus)"
+        } else {
+            ""
+        }
+    );
+    while !shutdown.is_set() {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    session.close().wait_or_warn();
+    Ok(())
+}
+
 /// `usg monitor`: a session toward the learner's endpoint (or a router, `--mode client`),
 /// watching run `--run` until Ctrl-C or `duration` seconds.
 pub fn monitor(bus: BusArgs, interval: f64, duration: Option<f64>, json: bool) -> Result<()> {
@@ -446,7 +491,7 @@ pub fn monitor(bus: BusArgs, interval: f64, duration: Option<f64>, json: bool) -
         bail!("--duration is {d}: it must be a number of seconds ≥ 0");
     }
     let keys = usg_bus_schema::Keys::new(&bus.run).map_err(anyhow::Error::msg)?;
-    let session = bus.options(false).open().map_err(anyhow::Error::msg)?;
+    let session = bus.options("monitor").open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     let opts = crate::monitor::MonitorOptions {
