@@ -1183,18 +1183,32 @@ fn certs(dir: &Path, actors: u32) {
 }
 
 /// A process of the closed bus: `usg ROLE … --secure CERTS` on TLS endpoints.
-fn secure_role(d: &Path, certs: &Path, run: &str, port: u16, role: &[&str]) -> Child {
+/// With `via_router`, every role is a client of a `usg router` on `port`; else the learner
+/// listens there and the others are its peers.
+fn secure_role(
+    d: &Path,
+    certs: &Path,
+    run: &str,
+    port: u16,
+    via_router: bool,
+    role: &[&str],
+) -> Child {
     let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
     let ep = format!("tls/127.0.0.1:{port}");
     let learner = role[0] == "learner";
+    let how: &[&str] = match (via_router, learner) {
+        (true, _) => &["--mode", "client", "--connect"],
+        (false, true) => &["--listen"],
+        (false, false) => &["--connect"],
+    };
+    a.extend(how.iter().map(|s| s.to_string()));
     a.extend(
         [
+            &ep,
             "--scenario",
             d.join("short.toml").to_str().unwrap(),
             "--run",
             run,
-            if learner { "--listen" } else { "--connect" },
-            &ep,
             "--secure",
             certs.to_str().unwrap(),
         ]
@@ -1261,7 +1275,7 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     assert_eq!(std::fs::read(mine.join("ca.pem")).unwrap(), before);
     let port = free_port();
     let run = "t-closed";
-    let l = secure_role(&d, &mine, run, port, &["learner"]);
+    let l = secure_role(&d, &mine, run, port, false, &["learner"]);
     // A monitor with its certificate joins (in client mode, opening fails if it cannot):
     // the learner is up and its port speaks TLS.
     let t0 = Instant::now();
@@ -1312,17 +1326,44 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
 
 #[test]
 fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
-    let d = dir("intruder");
+    intruder_case(false);
+}
+
+#[test]
+fn through_a_router_an_authenticated_actor_cannot_publish_what_is_not_its_own() {
+    intruder_case(true);
+}
+
+/// The closed bus against an insider: peers of the learner, or clients of a router.
+fn intruder_case(via_router: bool) {
+    let d = dir(if via_router { "intruder-r" } else { "intruder" });
     let c = d.join("certs");
     certs(&c, 2);
     let port = free_port();
     let run = "t-intruder";
     let keys = Keys::new(run).unwrap();
+    let mode = if via_router { "client" } else { "peer" };
+    let router = via_router.then(|| {
+        spawn(&[
+            "router".into(),
+            "--listen".into(),
+            format!("tls/127.0.0.1:{port}"),
+            "--secure".into(),
+            c.to_str().unwrap().into(),
+        ])
+    });
     // The learner trains 40 episodes and ends the run; the actor plays until it does.
-    let l = secure_role(&d, &c, run, port, &["learner", "--episodes", "40"]);
+    let l = secure_role(
+        &d,
+        &c,
+        run,
+        port,
+        via_router,
+        &["learner", "--episodes", "40"],
+    );
     let t0 = Instant::now();
     let monitor = loop {
-        match secure_session(&c, Some("monitor"), "peer", port) {
+        match secure_session(&c, Some("monitor"), mode, port) {
             Ok(s) => break s,
             Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{e}"),
             Err(_) => std::thread::sleep(Duration::from_millis(100)),
@@ -1330,12 +1371,19 @@ fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
     };
     let seen = monitor.declare_subscriber(keys.all()).wait().unwrap();
     // actor-1 holds a valid certificate of this bus and is not running: an insider.
-    let x = secure_session(&c, Some("actor-1"), "peer", port).unwrap();
+    let x = secure_session(&c, Some("actor-1"), mode, port).unwrap();
     let a0_status = x
         .declare_subscriber(keys.status(Role::Actor, 0))
         .wait()
         .unwrap();
-    let a0 = secure_role(&d, &c, run, port, &["actor", "--id", "0", "--envs", "2"]);
+    let a0 = secure_role(
+        &d,
+        &c,
+        run,
+        port,
+        via_router,
+        &["actor", "--id", "0", "--envs", "2"],
+    );
     // The learner's weights reach the monitor over TLS: a copy of them is what an intruder
     // would forge.
     let t0 = Instant::now();
@@ -1465,5 +1513,92 @@ fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
     assert_eq!(ls["rejected_metrics"], 0, "{ls}");
     x.close().wait().ok();
     monitor.close().wait().ok();
+    if let Some(r) = router {
+        sigterm(&r);
+        let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
+        assert!(st.success(), "router: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn clients_of_a_killed_router_carry_on_through_its_successor() {
+    let d = dir("router");
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let run = "t-router";
+    let keys = Keys::new(run).unwrap();
+    let router = || spawn(&["router".into(), "--listen".into(), ep.clone()]);
+    let client = |role: &[&str]| {
+        let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
+        a.extend(
+            [
+                "--scenario",
+                d.join("short.toml").to_str().unwrap(),
+                "--run",
+                run,
+                "--mode",
+                "client",
+                "--connect",
+                &ep,
+            ]
+            .iter()
+            .map(|s| s.to_string()),
+        );
+        spawn(&a)
+    };
+    let mut r = router();
+    let out = d.join("out");
+    let l = client(&[
+        "learner",
+        "--config",
+        d.join("learner.toml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--episodes",
+        "60",
+    ]);
+    let a0 = client(&["actor", "--id", "0", "--envs", "2"]);
+    // A watcher through the router sees training start, well before the run's end.
+    let t0 = Instant::now();
+    let w = loop {
+        let o = usg_bus_schema::session::BusOptions {
+            mode: Some("client".into()),
+            connect: vec![ep.clone()],
+            ..Default::default()
+        };
+        match o.open() {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{e}"),
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    };
+    let sub = w
+        .declare_subscriber(keys.metrics(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    let m = wait_metrics(&sub, Duration::from_secs(60), "updates", |m| {
+        v(m, "uav_updates") >= 5.0
+    });
+    assert!(
+        v(&m, "episodes") < 60.0,
+        "the run ended before the fault: {m:?}"
+    );
+    // kill -9 of the router, and a new one on the same endpoint.
+    r.kill().unwrap();
+    r.wait().unwrap();
+    let r = router();
+    // The learner's 60 episodes can only come through the new router.
+    let ls = finish(l, Duration::from_secs(180), "learner");
+    assert_eq!(ls["episodes"], 60, "{ls}");
+    assert_eq!(ls["lost_batches"], 0, "{ls}");
+    assert_eq!(ls["rejected"], 0, "{ls}");
+    let s = finish(a0, Duration::from_secs(60), "actor 0");
+    assert!(s["episodes"].as_u64().unwrap() >= 60, "{s}");
+    assert_eq!(s["incarnations_seen"], 1, "{s}");
+    w.close().wait().ok();
+    sigterm(&r);
+    let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
+    assert!(st.success(), "router: {err}");
     let _ = std::fs::remove_dir_all(&d);
 }

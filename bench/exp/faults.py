@@ -8,7 +8,13 @@ commander and its restart, SIGSTOP of an actor for STOP_S seconds, and FLOOD act
 Each fault prints what was lost and how long recovery took, as seen on the bus by the
 monitor (and the learner's counters), and one JSON line per fault at the end.
 
-Usage: bench/exp/faults.py [USG] [--stop-s 60] [--flood 16] [--out DIR]
+Then, with every role a client of a `usg router` (a fresh run): kill -9 of the router and
+its restart on the same endpoint.
+
+--secure runs it all on a closed bus (`usg certs`, every role `--secure`, TLS endpoints).
+--only-router skips the peer-to-peer faults.
+
+Usage: bench/exp/faults.py [USG] [--stop-s 60] [--flood 16] [--out DIR] [--secure] [--only-router]
 """
 import argparse
 import json
@@ -33,9 +39,9 @@ def free_port():
 class Watch:
     """The monitor's JSON lines, as they come: the latest snapshot and a waiter."""
 
-    def __init__(self, usg, ep, log):
+    def __init__(self, usg, bus, log, run="faults"):
         self.p = subprocess.Popen(
-            [usg, "monitor", "--run", "faults", "--connect", ep, "--json", "--interval", "0.25"],
+            [usg, "monitor", "--run", run, *bus, "--json", "--interval", "0.25"],
             stdout=subprocess.PIPE, stderr=log, text=True)
         self.last = {}
         self.lock = threading.Lock()
@@ -88,33 +94,103 @@ def main():
     ap.add_argument("--stop-s", type=float, default=60)
     ap.add_argument("--flood", type=int, default=16)
     ap.add_argument("--out", default="runs/faults")
+    ap.add_argument("--secure", action="store_true")
+    ap.add_argument("--only-router", action="store_true")
     a = ap.parse_args()
     shutil.rmtree(a.out, ignore_errors=True)
     os.makedirs(a.out)
     open(f"{a.out}/faults.toml", "w").write(SCENARIO)
     open(f"{a.out}/learner.toml", "w").write(CONFIG)
     log = open(f"{a.out}/roles.log", "w")
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    common = ["--run", "faults", "--scenario", f"{a.out}/faults.toml"]
+    proto = "tcp"
+    sec = []
+    if a.secure:
+        subprocess.run([a.usg, "certs", f"{a.out}/certs", "--actors", str(a.flood + 12)], check=True,
+                       stdout=subprocess.DEVNULL, stderr=log)
+        proto, sec = "tls", ["--secure", f"{a.out}/certs"]
+    rows = []
+    if not a.only_router:
+        rows += peer_faults(a, log, proto, sec)
+    rows += router_fault(a, log, proto, sec)
+    for r in rows:
+        print(json.dumps(r))
+    json.dump(rows, open(f"{a.out}/faults{'-secure' if a.secure else ''}.json", "w"), indent=1)
+
+
+def roles(a, log, run, sec, learner_bus, bus):
+    """Starters of the learner, an actor and the commander of `run`."""
+    common = ["--run", run, "--scenario", f"{a.out}/faults.toml", *sec]
 
     def learner():
         return subprocess.Popen([a.usg, "learner", "--algo", "pdrm-maddpg", *common, "--config", f"{a.out}/learner.toml",
-                                 "--out", f"{a.out}/run", "--listen", ep], stdout=log, stderr=log)
+                                 "--out", f"{a.out}/{run}", *learner_bus], stdout=log, stderr=log)
 
     def actor_p(i):
-        return subprocess.Popen([a.usg, "actor", "--id", str(i), *common, "--connect", ep, "--envs", "2",
+        return subprocess.Popen([a.usg, "actor", "--id", str(i), *common, *bus, "--envs", "2",
                                  "--ask-every", "5", "--oracle-truth"], stdout=log, stderr=log)
 
     def commander():
-        return subprocess.Popen([a.usg, "commander", "--run", "faults", "--connect", ep,
-                                 "--log", f"{a.out}/interactions.jsonl"], stdout=log, stderr=log)
+        return subprocess.Popen([a.usg, "commander", "--run", run, *sec, *bus,
+                                 "--log", f"{a.out}/{run}-interactions.jsonl"], stdout=log, stderr=log)
+    return learner, actor_p, commander
 
+
+def router_fault(a, log, proto, sec):
+    """kill -9 of the router every role reaches as a client, and its restart."""
+    port = free_port()
+    ep = f"{proto}/127.0.0.1:{port}"
+    bus = ["--mode", "client", "--connect", ep]
+
+    def router():
+        return subprocess.Popen([a.usg, "router", "--listen", ep, *sec], stdout=log, stderr=log)
+    learner, actor_p, commander = roles(a, log, "faults-r", sec, bus, bus)
+    R = router()
+    time.sleep(0.5)
+    L = learner()
+    actors = {i: actor_p(i) for i in (0, 1)}
+    C = commander()
+    W = Watch(a.usg, [*bus, *sec], log, run="faults-r")
+    t, s = W.wait("the learner training with both actors through the router",
+                  lambda s: learner_value(s, "uav_updates") > 300 and len(alive(s, "actor")) == 2, 600)
+    print(f"router: warm after {t:.1f} s: {learner_value(s, 'uav_updates'):.0f} updates")
+    s = W.now()
+    u0, lost0, drop0 = (learner_value(s, k) for k in ("uav_updates", "bus_lost_batches", "bus_dropped_steps"))
+    b0 = {i: actor(s, i).get("batches", 0) for i in (0, 1)}
+    R.kill()
+    R.wait()
+    t_kill = time.time()
+    time.sleep(5)
+    R = router()
+    t_up = time.time()  # the waits below count from here
+    # Everyone reconnects: the monitor hears the learner and both actors' batches again.
+    t_back, s = W.wait("both actors' batches through the new router",
+                       lambda s: all(actor(s, i).get("batches", 0) > b0[i] for i in (0, 1))
+                       and len(alive(s, "actor")) == 2 and alive(s, "learner") == [0], 300)
+    t_train, s = W.wait("the learner updating again", lambda s: learner_value(s, "uav_updates") > u0 + 50, 300)
+    time.sleep(3)
+    s = W.now()
+    row = dict(fault=f"kill -9 of the router (all roles clients{', closed bus' if sec else ''}), restarted after 5 s",
+               reconnected_s_after_restart=round(t_back, 2),
+               training_again_s_after_restart=round(t_back + t_train, 2),
+               down_s=round(t_up - t_kill, 1),
+               lost_batches=learner_value(s, "bus_lost_batches") - lost0,
+               dropped_steps=learner_value(s, "bus_dropped_steps") - drop0,
+               statuses={k: v.get("detail") for k, v in s.get("status", {}).items()})
+    print(row)
+    for p in [*actors.values(), C, L, W.p, R]:
+        p.kill()
+    return [row]
+
+
+def peer_faults(a, log, proto, sec):
+    port = free_port()
+    ep = f"{proto}/127.0.0.1:{port}"
+    learner, actor_p, commander = roles(a, log, "faults", sec, ["--listen", ep], ["--connect", ep])
     rows = []
     L = learner()
     actors = {i: actor_p(i) for i in (0, 1)}
     C = commander()
-    W = Watch(a.usg, ep, log)
+    W = Watch(a.usg, ["--connect", ep, *sec], log)
     t, s = W.wait("the learner training with both actors",
                   lambda s: learner_value(s, "uav_updates") > 300 and len(alive(s, "actor")) == 2, 600)
     print(f"warm after {t:.1f} s: {learner_value(s, 'uav_updates'):.0f} updates")
@@ -220,9 +296,7 @@ def main():
 
     for p in [*actors.values(), C, L, W.p]:
         p.kill()
-    for r in rows:
-        print(json.dumps(r))
-    json.dump(rows, open(f"{a.out}/faults.json", "w"), indent=1)
+    return rows
 
 
 if __name__ == "__main__":
