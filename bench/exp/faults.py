@@ -12,9 +12,9 @@ Then, with every role a client of a `usg router` (a fresh run): kill -9 of the r
 its restart on the same endpoint.
 
 --secure runs it all on a closed bus (`usg certs`, every role `--secure`, TLS endpoints).
---only-router skips the peer-to-peer faults.
+--only-router skips the peer-to-peer faults, --only-flood runs the flood alone.
 
-Usage: bench/exp/faults.py [USG] [--stop-s 60] [--flood 16] [--out DIR] [--secure] [--only-router]
+Usage: bench/exp/faults.py [USG] [--stop-s 60] [--flood 16] [--out DIR] [--secure] [--only-router | --only-flood]
 """
 import argparse
 import json
@@ -96,6 +96,7 @@ def main():
     ap.add_argument("--out", default="runs/faults")
     ap.add_argument("--secure", action="store_true")
     ap.add_argument("--only-router", action="store_true")
+    ap.add_argument("--only-flood", action="store_true")
     a = ap.parse_args()
     shutil.rmtree(a.out, ignore_errors=True)
     os.makedirs(a.out)
@@ -111,7 +112,8 @@ def main():
     rows = []
     if not a.only_router:
         rows += peer_faults(a, log, proto, sec)
-    rows += router_fault(a, log, proto, sec)
+    if not a.only_flood:
+        rows += router_fault(a, log, proto, sec)
     for r in rows:
         print(json.dumps(r))
     json.dump(rows, open(f"{a.out}/faults{'-secure' if a.secure else ''}.json", "w"), indent=1)
@@ -195,6 +197,9 @@ def peer_faults(a, log, proto, sec):
                   lambda s: learner_value(s, "uav_updates") > 300 and len(alive(s, "actor")) == 2, 600)
     print(f"warm after {t:.1f} s: {learner_value(s, 'uav_updates'):.0f} updates")
 
+    if a.only_flood:
+        return rows + flood_fault(a, W, L, actor_p) + stop(actors, C, L, W)
+
     # 1. kill -9 of an actor, then its restart.
     u0 = learner_value(W.now(), "uav_updates")
     actors[1].kill()
@@ -271,7 +276,18 @@ def peer_faults(a, log, proto, sec):
                      lost_batches=learner_value(W.now(), "bus_lost_batches") - lost0))
     print(rows[-1])
 
-    # 5. FLOOD more actors at once.
+    return rows + flood_fault(a, W, L, actor_p) + stop(actors, C, L, W)
+
+
+def stop(actors, C, L, W):
+    for p in [*actors.values(), C, L, W.p]:
+        p.kill()
+    return []
+
+
+def flood_fault(a, W, L, actor_p):
+    """FLOOD more actors at once, for 60 s."""
+    rows = []
     rss = []
     d0 = learner_value(W.now(), "bus_dropped_steps")
     s0 = learner_value(W.now(), "uav_steps")
@@ -292,9 +308,6 @@ def peer_faults(a, log, proto, sec):
                      queue_fill=s.get("queue_fill")))
     print(rows[-1])
     for p in flood:
-        p.kill()
-
-    for p in [*actors.values(), C, L, W.p]:
         p.kill()
     return rows
 
