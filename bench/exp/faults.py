@@ -305,7 +305,9 @@ def flood_fault(a, W, L, actor_p):
                      learner_rss_mb_first_last_max=[rss[0], rss[-1], max(rss)] if rss else None,
                      steps_in=learner_value(s, "uav_steps") - s0,
                      steps_dropped=learner_value(s, "bus_dropped_steps") - d0,
-                     queue_fill=s.get("queue_fill")))
+                     queue_fill=s.get("queue_fill"),
+                     actors_alive_by_learner=learner_value(s, "bus_actors_alive"),
+                     actors_alive_by_monitor=len(alive(s, "actor"))))
     print(rows[-1])
     for p in flood:
         p.kill()
