@@ -216,10 +216,13 @@ impl Turning {
 pub const CREDIT_RESYNC: Duration = Duration::from_secs(2);
 
 /// The actor's side of its credit: batches sent before this incarnation of the learner
-/// (`base`), and when the learner last settled one.
+/// (`base`), what the learner had settled under this actor's id when the actor first heard
+/// it (`settled0`: batches of an earlier life of this id, before a restart or a rejoin,
+/// which are not this life's), and when the learner last settled one.
 struct Credit {
     incarnation: u64,
     base: u64,
+    settled0: u64,
     settled: u64,
     moved: Instant,
 }
@@ -229,6 +232,7 @@ impl Credit {
         Credit {
             incarnation: 0,
             base: 0,
+            settled0: 0,
             settled: 0,
             moved: Instant::now(),
         }
@@ -237,17 +241,21 @@ impl Credit {
     /// Whether `sent` batches leave no credit.
     fn spent(&mut self, l: &LearnerState, sent: u64) -> bool {
         let inc = l.incarnation.load(Ordering::SeqCst);
+        let settled = l.settled.load(Ordering::Relaxed);
         if inc != self.incarnation {
-            // A new learner: what went to the old one is not in flight to this one.
-            (self.incarnation, self.base, self.settled) = (inc, sent, 0);
+            // A learner first heard (on joining, or its successor): what went to another
+            // is not in flight to it, and what it settled before is not ours.
+            (self.incarnation, self.base) = (inc, sent);
+            (self.settled0, self.settled) = (settled, settled);
             self.moved = Instant::now();
         }
-        let settled = l.settled.load(Ordering::Relaxed);
         if settled != self.settled {
             self.settled = settled;
             self.moved = Instant::now();
         }
-        let in_flight = sent.saturating_sub(self.base).saturating_sub(settled);
+        let in_flight = sent
+            .saturating_sub(self.base)
+            .saturating_sub(settled.saturating_sub(self.settled0));
         let window = l.window.load(Ordering::Relaxed).max(1);
         // Unsettled for long while the learner's queue has room: lost, not waiting.
         if in_flight >= window && self.moved.elapsed() > CREDIT_RESYNC && l.fill() < 0.25 {
@@ -1062,19 +1070,31 @@ mod tests {
         // A late message of the old incarnation changes nothing.
         l.on_flow(&flow(10, 50), 4);
         assert!(c.spent(&l, 5));
+        // An actor restarted (or rejoined) under the same learner: what the learner settled
+        // of its id's earlier life is not this life's credit.
+        let mut again = Credit::new();
+        l.on_flow(&flow(11, 40), 4);
+        assert!(!again.spent(&l, 0) && !again.spent(&l, 1));
+        assert!(
+            again.spent(&l, 2),
+            "the earlier life's 40 settled batches are no credit"
+        );
+        l.on_flow(&flow(11, 41), 4);
+        assert!(!again.spent(&l, 2) && again.spent(&l, 3));
         assert_eq!(l.episodes.load(Ordering::Relaxed), 0);
         // With credit left, a queue over half full still pauses (the backstop).
         l.alive.store(true, Ordering::SeqCst);
-        l.on_flow(&flow(11, 3), 4);
-        assert!(!l.should_pause(&mut c, 4));
+        let mut c = Credit::new();
+        l.on_flow(&flow(11, 41), 4);
+        assert!(!l.should_pause(&mut c, 0));
         l.on_flow(
             &Flow {
                 queue_fill: 0.6,
-                ..flow(11, 3)
+                ..flow(11, 41)
             },
             4,
         );
-        assert!(l.should_pause(&mut c, 4));
+        assert!(l.should_pause(&mut c, 0));
     }
 
     #[test]
