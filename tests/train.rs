@@ -1329,13 +1329,7 @@ fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
     intruder_case(false);
 }
 
-/// Flaky, so not in CI yet: in 2 of 7 runs on a loaded 2-core machine a message through the
-/// router never arrived (the learner's weights at the monitor within 60 s, or the
-/// intruder's own status after the refused ones within 30 s), while 5 runs passed and the
-/// forged messages were never delivered. Run it with `--run-ignored all`; see
-/// docs/operations.md.
 #[test]
-#[ignore = "flaky through a TLS router: a message sometimes never arrives (docs/operations.md)"]
 fn through_a_router_an_authenticated_actor_cannot_publish_what_is_not_its_own() {
     intruder_case(true);
 }
@@ -1358,15 +1352,20 @@ fn intruder_case(via_router: bool) {
             c.to_str().unwrap().into(),
         ])
     });
-    // The learner trains 40 episodes and ends the run; the actor plays until it does.
-    let l = secure_role(
-        &d,
-        &c,
-        run,
-        port,
-        via_router,
-        &["learner", "--episodes", "40"],
-    );
+    // The learner trains 40 episodes and ends the run; the actor plays until it does. A
+    // client that finds no router fails at once, so through a router the learner starts
+    // once the monitor has joined.
+    let start_learner = || {
+        secure_role(
+            &d,
+            &c,
+            run,
+            port,
+            via_router,
+            &["learner", "--episodes", "40"],
+        )
+    };
+    let early = (!via_router).then(start_learner);
     let t0 = Instant::now();
     let monitor = loop {
         match secure_session(&c, Some("monitor"), mode, port) {
@@ -1375,6 +1374,7 @@ fn intruder_case(via_router: bool) {
             Err(_) => std::thread::sleep(Duration::from_millis(100)),
         }
     };
+    let l = early.unwrap_or_else(start_learner);
     let seen = monitor.declare_subscriber(keys.all()).wait().unwrap();
     // actor-1 holds a valid certificate of this bus and is not running: an insider.
     let x = secure_session(&c, Some("actor-1"), mode, port).unwrap();
@@ -1554,18 +1554,8 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
         spawn(&a)
     };
     let mut r = router();
-    let out = d.join("out");
-    let l = client(&[
-        "learner",
-        "--config",
-        d.join("learner.toml").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--episodes",
-        "60",
-    ]);
-    let a0 = client(&["actor", "--id", "0", "--envs", "2"]);
-    // A watcher through the router sees training start, well before the run's end.
+    // A watcher through the router (a client that finds no router fails at once: the
+    // roles start once it has joined), to see training start well before the run's end.
     let t0 = Instant::now();
     let w = loop {
         let o = usg_bus_schema::session::BusOptions {
@@ -1579,6 +1569,17 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
             Err(_) => std::thread::sleep(Duration::from_millis(100)),
         }
     };
+    let out = d.join("out");
+    let l = client(&[
+        "learner",
+        "--config",
+        d.join("learner.toml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--episodes",
+        "60",
+    ]);
+    let a0 = client(&["actor", "--id", "0", "--envs", "2"]);
     let sub = w
         .declare_subscriber(keys.metrics(Role::Learner, 0))
         .wait()
