@@ -1258,6 +1258,19 @@ fn secure_session(
     zenoh::open(c).wait().map_err(|e| e.to_string())
 }
 
+/// Opens a session with `open` until it succeeds (30 s at most): its peer may still be
+/// starting, and a client that finds no router fails at once.
+fn joined(what: &str, open: impl Fn() -> Result<zenoh::Session, String>) -> zenoh::Session {
+    let t0 = Instant::now();
+    loop {
+        match open() {
+            Ok(s) => return s,
+            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{what} never joined: {e}"),
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    }
+}
+
 #[test]
 fn a_closed_bus_lets_in_only_its_own_certificates() {
     let d = dir("closed");
@@ -1278,17 +1291,9 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     let l = secure_role(&d, &mine, run, port, false, &["learner"]);
     // A monitor with its certificate joins (in client mode, opening fails if it cannot):
     // the learner is up and its port speaks TLS.
-    let t0 = Instant::now();
-    let monitor = loop {
-        match secure_session(&mine, Some("monitor"), "client", port) {
-            Ok(s) => break s,
-            Err(e) if t0.elapsed() < Duration::from_secs(30) => {
-                let _ = e;
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            Err(e) => panic!("the monitor never joined: {e}"),
-        }
-    };
+    let monitor = joined("the monitor", || {
+        secure_session(&mine, Some("monitor"), "client", port)
+    });
     // No certificate, a certificate of another CA, plain TCP: none gets a session.
     let no_cert = secure_session(&mine, None, "client", port);
     assert!(no_cert.is_err(), "a client without a certificate joined");
@@ -1366,14 +1371,9 @@ fn intruder_case(via_router: bool) {
         )
     };
     let early = (!via_router).then(start_learner);
-    let t0 = Instant::now();
-    let monitor = loop {
-        match secure_session(&c, Some("monitor"), mode, port) {
-            Ok(s) => break s,
-            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{e}"),
-            Err(_) => std::thread::sleep(Duration::from_millis(100)),
-        }
-    };
+    let monitor = joined("the monitor", || {
+        secure_session(&c, Some("monitor"), mode, port)
+    });
     let l = early.unwrap_or_else(start_learner);
     let seen = monitor.declare_subscriber(keys.all()).wait().unwrap();
     // actor-1 holds a valid certificate of this bus and is not running: an insider.
@@ -1437,6 +1437,43 @@ fn intruder_case(via_router: bool) {
         }
     };
     own_status("before");
+    forge_everything(&put, &keys, &real);
+    put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
+    // One link, in order: once "after" is in, everything the intruder sent before it that
+    // was let through is in too.
+    let got = none_forged_until_after(&seen, &keys);
+    assert_eq!(
+        got.last().unwrap(),
+        "after",
+        "actor-1's own keys are open to it"
+    );
+    // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
+    // `finished` would have sent the actor away before), the actor followed the learner's
+    // weights, not the forged ones, and the learner saw nothing to reject.
+    let ls = finish(l, Duration::from_secs(180), "learner");
+    let s = finish(a0, Duration::from_secs(60), "actor 0");
+    assert!(s["episodes"].as_u64().unwrap() >= 40, "{s}");
+    assert!(s["versions_seen"].as_u64().unwrap() > 1, "{s}");
+    assert!(s["last_version"].as_u64().unwrap() < u64::MAX, "{s}");
+    assert_eq!(s["incarnations_seen"], 1, "{s}");
+    assert_eq!(s["rejected_intentions"], 0, "{s}");
+    assert_eq!(ls["episodes"], 40, "{ls}");
+    assert_eq!(ls["rejected"], 0, "{ls}");
+    assert_eq!(ls["rejected_metrics"], 0, "{ls}");
+    x.close().wait().ok();
+    monitor.close().wait().ok();
+    if let Some(r) = router {
+        sigterm(&r);
+        let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
+        assert!(st.success(), "router: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// What an insider with actor 1's certificate forges: the learner's weights at version
+/// u64::MAX, a learner `finished` status, a full-queue flow, an intention, and transitions
+/// and metrics on actor 0's keys. Each is marked so the monitor can tell it from the real.
+fn forge_everything(put: &dyn Fn(String, Vec<u8>), keys: &Keys, real: &bus::Weights) {
     let mut forged_w = real.clone();
     forged_w.version = u64::MAX;
     put(
@@ -1467,13 +1504,14 @@ fn intruder_case(via_router: bool) {
     put(keys.intention(0), b"{\"FORGED\": true}".to_vec());
     put(keys.transitions(Team::Uav, 0), b"FORGED".to_vec());
     put(keys.metrics(Role::Actor, 0), b"FORGED".to_vec());
-    put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
-    // One link, in order: once "after" is in, everything the intruder sent before it that
-    // was let through is in too.
+}
+
+/// Reads what the monitor hears until actor 1's own status says "after", failing on any
+/// forged message; the details of actor 1's statuses seen.
+fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
     let mut got = Vec::new();
     let t0 = Instant::now();
-    let mut after = false;
-    while !after {
+    while got.last().map(String::as_str) != Some("after") {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
             "actor-1's own status never came: {got:?}"
@@ -1487,9 +1525,7 @@ fn intruder_case(via_router: bool) {
         } else if k == keys.flow() {
             bus::decode_json::<bus::Flow>(&b).is_ok_and(|f| f.incarnation == u64::MAX)
         } else if k == keys.status(Role::Actor, 1) {
-            let st = bus::decode_json::<bus::Status>(&b).unwrap();
-            after = st.detail == "after";
-            got.push(st.detail);
+            got.push(bus::decode_json::<bus::Status>(&b).unwrap().detail);
             false
         } else {
             b.windows(6).any(|w| w == b"FORGED")
@@ -1499,32 +1535,7 @@ fn intruder_case(via_router: bool) {
             "a forged message on {k} got through the access rules"
         );
     }
-    assert_eq!(
-        got.last().unwrap(),
-        "after",
-        "actor-1's own keys are open to it"
-    );
-    // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
-    // `finished` would have sent the actor away before), the actor followed the learner's
-    // weights, not the forged ones, and the learner saw nothing to reject.
-    let ls = finish(l, Duration::from_secs(180), "learner");
-    let s = finish(a0, Duration::from_secs(60), "actor 0");
-    assert!(s["episodes"].as_u64().unwrap() >= 40, "{s}");
-    assert!(s["versions_seen"].as_u64().unwrap() > 1, "{s}");
-    assert!(s["last_version"].as_u64().unwrap() < u64::MAX, "{s}");
-    assert_eq!(s["incarnations_seen"], 1, "{s}");
-    assert_eq!(s["rejected_intentions"], 0, "{s}");
-    assert_eq!(ls["episodes"], 40, "{ls}");
-    assert_eq!(ls["rejected"], 0, "{ls}");
-    assert_eq!(ls["rejected_metrics"], 0, "{ls}");
-    x.close().wait().ok();
-    monitor.close().wait().ok();
-    if let Some(r) = router {
-        sigterm(&r);
-        let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
-        assert!(st.success(), "router: {err}");
-    }
-    let _ = std::fs::remove_dir_all(&d);
+    got
 }
 
 #[test]
@@ -1556,19 +1567,14 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     let mut r = router();
     // A watcher through the router (a client that finds no router fails at once: the
     // roles start once it has joined), to see training start well before the run's end.
-    let t0 = Instant::now();
-    let w = loop {
-        let o = usg_bus_schema::session::BusOptions {
+    let w = joined("the watcher", || {
+        usg_bus_schema::session::BusOptions {
             mode: Some("client".into()),
             connect: vec![ep.clone()],
             ..Default::default()
-        };
-        match o.open() {
-            Ok(s) => break s,
-            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{e}"),
-            Err(_) => std::thread::sleep(Duration::from_millis(100)),
         }
-    };
+        .open()
+    });
     let out = d.join("out");
     let l = client(&[
         "learner",

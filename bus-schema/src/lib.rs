@@ -273,6 +273,18 @@ impl Keys {
     }
 }
 
+/// Whether a message that says it is actor `actor_id`'s came on that actor's key (`from`,
+/// from [`Keys::actor_of`]; `None`: a key of no actor): an actor cannot speak for another.
+pub fn speaks_for(from: Option<u32>, actor_id: u32) -> Result<(), DecodeError> {
+    if from == Some(actor_id) {
+        return Ok(());
+    }
+    Err(DecodeError::Invalid(format!(
+        "it says it is actor {actor_id}'s, on {}",
+        from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
+    )))
+}
+
 /// A batch of transitions of one team from one actor. Arrays are flat and step-major:
 /// `obs[(s * n_agents + a) * obs_dim + k]`.
 ///

@@ -49,6 +49,15 @@ pub struct Roles {
     pub actors: u32,
 }
 
+/// The learner's identity.
+pub const LEARNER: &str = "learner";
+/// The commander's identity.
+pub const COMMANDER: &str = "commander";
+/// A monitor's identity: it may watch, never publish.
+pub const MONITOR: &str = "monitor";
+/// A router's identity.
+pub const ROUTER: &str = "router";
+
 /// The identity of an actor.
 pub fn actor_name(id: u32) -> String {
     format!("actor-{id}")
@@ -56,7 +65,7 @@ pub fn actor_name(id: u32) -> String {
 
 /// Every identity of a bus with `actors` actors.
 pub fn identities(actors: u32) -> Vec<String> {
-    let mut v: Vec<String> = ["learner", "commander", "monitor", "router"]
+    let mut v: Vec<String> = [LEARNER, COMMANDER, MONITOR, ROUTER]
         .iter()
         .map(|s| s.to_string())
         .collect();
@@ -219,6 +228,7 @@ const ALL_MESSAGES: [&str; 9] = [
 /// Zenoh's `access_control` section for a bus with `actors` actor identities (see the
 /// module's table). Default deny; only TLS links are subjects at all.
 pub fn access_control(actors: u32) -> Value {
+    let k = |s: &str| format!("usg/*/{s}");
     let mut rules = vec![
         json!({"id": "send", "messages": ALL_MESSAGES, "flows": ["egress"],
                "permission": "allow", "key_exprs": ["**"]}),
@@ -229,78 +239,68 @@ pub fn access_control(actors: u32) -> Value {
         json!({"id": "forward", "flows": ["ingress"], "permission": "allow",
                "messages": ALL_MESSAGES, "key_exprs": ["**"]}),
     ];
-    let own = |id: &str, puts: Vec<String>, answers: Vec<String>, token: String| {
-        let mut r = vec![
-            json!({"id": format!("{id}-put"), "flows": ["ingress"], "permission": "allow",
+    let mut subjects = vec![json!({"id": "anyone", "link_protocols": ["tls"]})];
+    let mut policies = vec![json!({"rules": ["send", "watch"], "subjects": ["anyone"]})];
+    // One identity: its certificate's name as a subject, and the rules of what it may
+    // publish (`puts`), answer queries on (`answers`) and hold a liveliness token on.
+    let mut identity = |name: &str, puts: Vec<String>, answers: Vec<String>, token: String| {
+        subjects.push(json!({"id": name, "link_protocols": ["tls"], "cert_common_names": [name]}));
+        let mut own = vec![
+            json!({"id": format!("{name}-put"), "flows": ["ingress"], "permission": "allow",
                    "messages": ["put"], "key_exprs": puts}),
-            json!({"id": format!("{id}-alive"), "flows": ["ingress"], "permission": "allow",
+            json!({"id": format!("{name}-alive"), "flows": ["ingress"], "permission": "allow",
                    "messages": ["liveliness_token", "reply"], "key_exprs": [token]}),
         ];
         if !answers.is_empty() {
-            r.push(json!({"id": format!("{id}-answer"), "flows": ["ingress"],
-                          "permission": "allow", "messages": ["declare_queryable", "reply"],
-                          "key_exprs": answers}));
+            own.push(json!({"id": format!("{name}-answer"), "flows": ["ingress"],
+                            "permission": "allow", "messages": ["declare_queryable", "reply"],
+                            "key_exprs": answers}));
         }
-        r
+        let ids: Vec<Value> = own.iter().map(|r| r["id"].clone()).collect();
+        policies.push(json!({"rules": ids, "subjects": [name]}));
+        rules.extend(own);
     };
-    let k = |s: &str| format!("usg/*/{s}");
-    rules.extend(own(
-        "learner",
-        [
+    let list = |v: &[&str]| v.iter().map(|s| k(s)).collect::<Vec<_>>();
+    identity(
+        LEARNER,
+        list(&[
             "weights/*",
             "flow",
             "pool/**",
             "ci/weights",
             "status/learner/*",
             "metrics/learner/*",
-        ]
-        .map(k)
-        .into(),
-        ["weights/*", "pool/**", "ci/weights"].map(k).into(),
+        ]),
+        list(&["weights/*", "pool/**", "ci/weights"]),
         k("alive/learner/*"),
-    ));
-    rules.extend(own(
-        "commander",
-        ["intentions/*", "status/commander/*", "metrics/commander/*"]
-            .map(k)
-            .into(),
+    );
+    identity(
+        COMMANDER,
+        list(&["intentions/*", "status/commander/*", "metrics/commander/*"]),
         Vec::new(),
         k("alive/commander/*"),
-    ));
-    let mut subjects = vec![
-        json!({"id": "anyone", "link_protocols": ["tls"]}),
-        json!({"id": "learner", "link_protocols": ["tls"], "cert_common_names": ["learner"]}),
-        json!({"id": "commander", "link_protocols": ["tls"], "cert_common_names": ["commander"]}),
-        json!({"id": "router", "link_protocols": ["tls"], "cert_common_names": ["router"]}),
-    ];
-    let mut policies = vec![
-        json!({"rules": ["send", "watch"], "subjects": ["anyone"]}),
-        json!({"rules": ["forward"], "subjects": ["router"]}),
-        json!({"rules": ["learner-put", "learner-alive", "learner-answer"],
-               "subjects": ["learner"]}),
-        json!({"rules": ["commander-put", "commander-alive"], "subjects": ["commander"]}),
-    ];
+    );
     for a in 0..actors {
-        let id = actor_name(a);
-        rules.extend(own(
-            &id,
-            vec![
-                k(&format!("transitions/*/{a}")),
-                k(&format!("reports/{a}")),
-                k(&format!("truth/{a}")),
-                k(&format!("ci/records/{a}")),
-                k(&format!("status/actor/{a}")),
-                k(&format!("metrics/actor/{a}")),
-            ],
+        let per = |s: &str| k(&format!("{s}/{a}"));
+        identity(
+            &actor_name(a),
+            [
+                "transitions/*",
+                "reports",
+                "truth",
+                "ci/records",
+                "status/actor",
+                "metrics/actor",
+            ]
+            .map(per)
+            .into(),
             Vec::new(),
-            k(&format!("alive/actor/{a}")),
-        ));
-        subjects.push(json!({"id": id, "link_protocols": ["tls"], "cert_common_names": [id]}));
-        policies.push(
-            json!({"rules": [format!("{id}-put"), format!("{id}-alive")],
-                             "subjects": [id]}),
+            per("alive/actor"),
         );
     }
+    // The router forwards what it let in: the sessions behind it take all it sends.
+    subjects.push(json!({"id": ROUTER, "link_protocols": ["tls"], "cert_common_names": [ROUTER]}));
+    policies.push(json!({"rules": ["forward"], "subjects": [ROUTER]}));
     json!({
         "enabled": true,
         "default_permission": "deny",

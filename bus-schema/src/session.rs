@@ -81,7 +81,7 @@ impl BusOptions {
         if !self.listen.is_empty() {
             set(&mut c, "listen/endpoints", list(&self.listen), "--listen")?;
         } else if !file_listens {
-            let proto = if self.secure.is_some() { "tls" } else { "tcp" };
+            let proto = self.scheme();
             let local = match mode {
                 "router" => format!("{proto}/127.0.0.1:7447"),
                 "peer" => format!("{proto}/127.0.0.1:0"),
@@ -101,6 +101,11 @@ impl BusOptions {
             sec.apply(&mut c)?;
         }
         Ok(c)
+    }
+
+    /// The link protocol of this process's endpoints: `tls` on a closed bus, else `tcp`.
+    pub fn scheme(&self) -> &'static str {
+        if self.secure.is_some() { "tls" } else { "tcp" }
     }
 
     /// Opens the session.

@@ -172,12 +172,12 @@ pub fn run(
                 let from = k.actor_of(s.key_expr().as_str());
                 let m = if truth {
                     bus::decode_json::<GroundTruth>(&b).and_then(|t| {
-                        speaks_for(from, t.actor_id)?;
+                        bus::speaks_for(from, t.actor_id)?;
                         Ok(Incoming::Truth(t))
                     })
                 } else {
                     bus::decode_json::<SituationReport>(&b).and_then(|r| {
-                        speaks_for(from, r.actor_id)?;
+                        bus::speaks_for(from, r.actor_id)?;
                         Ok(Incoming::Report(r))
                     })
                 };
@@ -245,18 +245,6 @@ pub fn run(
     }
     c.status(bus::RoleState::Stopped);
     Ok(c.s)
-}
-
-/// A report or truth must come on its own actor's key: an actor cannot speak for another.
-fn speaks_for(from: Option<u32>, actor_id: u32) -> Result<(), bus::DecodeError> {
-    if from == Some(actor_id) {
-        Ok(())
-    } else {
-        Err(bus::DecodeError::Invalid(format!(
-            "it says it is actor {actor_id}'s, on {}",
-            from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
-        )))
-    }
 }
 
 /// The commander's state between messages: what waits for its truth or for a person.

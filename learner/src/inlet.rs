@@ -79,16 +79,9 @@ impl Inlet {
     /// A message on `team`'s transitions key of actor `from` (`None`: not an actor's key).
     pub fn on_transitions(&self, team: Team, from: Option<u32>, bytes: &[u8]) {
         let want = self.shapes[team.index()];
-        match bus::decode_transitions(bytes) {
-            Ok(b) if Some(b.actor_id) != from => {
-                self.rejected.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(
-                    "rejected a {} batch that says it is actor {}'s on {}",
-                    team.as_str(),
-                    b.actor_id,
-                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
-                );
-            }
+        let batch = bus::decode_transitions(bytes)
+            .and_then(|b| bus::speaks_for(from, b.actor_id).map(|()| b));
+        match batch {
             Ok(b)
                 if b.team == team
                     && (b.n_agents as usize, b.obs_dim as usize, b.act_dim as usize) != want =>
@@ -171,16 +164,16 @@ impl Inlet {
 
     /// A message on actor `from`'s metrics key: episode reports are kept for the loop.
     pub fn on_actor_metrics(&self, from: Option<u32>, bytes: &[u8]) {
-        match bus::decode_json::<Metrics>(bytes) {
-            Ok(m) if m.role != bus::Role::Actor || Some(m.id) != from => {
-                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(
-                    "dropped metrics that say they are {} {}'s on {}",
-                    m.role.as_str(),
-                    m.id,
-                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
-                );
+        let metrics = bus::decode_json::<Metrics>(bytes).and_then(|m| {
+            if m.role != bus::Role::Actor {
+                return Err(bus::DecodeError::Invalid(format!(
+                    "a {}'s metrics on an actor's key",
+                    m.role.as_str()
+                )));
             }
+            bus::speaks_for(from, m.id).map(|()| m)
+        });
+        match metrics {
             Ok(m) if m.episode_reward().is_some() => {
                 if let Some(k) = m
                     .values
@@ -210,15 +203,9 @@ impl Inlet {
     /// [`MAX_PENDING_EPISODES`]; beyond, and a message that fails to decode, counted as
     /// rejected metrics).
     pub fn on_ci_records(&self, from: Option<u32>, bytes: &[u8]) {
-        match bus::decode_json::<bus::CiRecords>(bytes) {
-            Ok(m) if Some(m.actor_id) != from => {
-                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(
-                    "dropped CI records that say they are actor {}'s on {}",
-                    m.actor_id,
-                    from.map_or("a key of no actor".into(), |a| format!("actor {a}'s key"))
-                );
-            }
+        let records = bus::decode_json::<bus::CiRecords>(bytes)
+            .and_then(|m| bus::speaks_for(from, m.actor_id).map(|()| m));
+        match records {
             Ok(m) => {
                 let mut q = self.ci_records.lock().unwrap_or_else(|p| p.into_inner());
                 for r in m.records {

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use usg_actor::interaction::{AskRule, InteractionOptions};
 use usg_actor::{ActorOptions, ActorSummary};
+use usg_bus_schema::secure;
 use usg_bus_schema::session::{BusOptions, Shutdown};
 use usg_commander::{CommanderOptions, OracleConfig};
 use usg_learner::checkpoint::CheckpointPolicy;
@@ -53,15 +54,11 @@ impl BusArgs {
             listen: self.listen.clone(),
             multicast_scouting: false,
             config_file: self.zenoh_config.clone(),
-            secure: self
-                .secure
-                .as_ref()
-                .map(|d| usg_bus_schema::secure::Secure::new(d, name)),
+            secure: self.secure.as_ref().map(|d| secure::Secure::new(d, name)),
         };
         if o.connect.is_empty() && o.listen.is_empty() && o.config_file.is_none() {
-            let proto = if o.secure.is_some() { "tls" } else { "tcp" };
-            let ep = format!("{proto}/127.0.0.1:7447");
-            if name == "learner" || name == "router" {
+            let ep = format!("{}/127.0.0.1:7447", o.scheme());
+            if name == secure::LEARNER || name == secure::ROUTER {
                 o.listen.push(ep);
             } else {
                 o.connect.push(ep);
@@ -195,7 +192,10 @@ fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
 /// `usg learner`.
 pub fn learner(t: TrainArgs, bus: BusArgs, episodes: Option<u64>) -> Result<()> {
     let opts = t.learner_options(&bus.run, episodes)?;
-    let session = bus.options("learner").open().map_err(anyhow::Error::msg)?;
+    let session = bus
+        .options(secure::LEARNER)
+        .open()
+        .map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     eprintln!(
@@ -329,7 +329,7 @@ pub fn actor(
     let mut rejoins = 0u32;
     loop {
         let session = bus
-            .options(&usg_bus_schema::secure::actor_name(id))
+            .options(&secure::actor_name(id))
             .open()
             .map_err(anyhow::Error::msg)?;
         let r = usg_actor::run(&session, o.clone(), shutdown.clone());
@@ -433,7 +433,7 @@ impl CommanderArgs {
 pub fn commander(c: CommanderArgs, bus: BusArgs) -> Result<()> {
     let opts = c.options(&bus.run)?;
     let session = bus
-        .options("commander")
+        .options(secure::COMMANDER)
         .open()
         .map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
@@ -458,7 +458,7 @@ pub fn router(mut bus: BusArgs) -> Result<()> {
         bail!("usg router runs in mode `router`, not `{}`", bus.mode);
     }
     bus.mode = "router".into();
-    let o = bus.options("router");
+    let o = bus.options(secure::ROUTER);
     let session = o.open().map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
@@ -491,7 +491,10 @@ pub fn monitor(bus: BusArgs, interval: f64, duration: Option<f64>, json: bool) -
         bail!("--duration is {d}: it must be a number of seconds ≥ 0");
     }
     let keys = usg_bus_schema::Keys::new(&bus.run).map_err(anyhow::Error::msg)?;
-    let session = bus.options("monitor").open().map_err(anyhow::Error::msg)?;
+    let session = bus
+        .options(secure::MONITOR)
+        .open()
+        .map_err(anyhow::Error::msg)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     let opts = crate::monitor::MonitorOptions {
