@@ -1357,9 +1357,9 @@ fn intruder_case(via_router: bool) {
             c.to_str().unwrap().into(),
         ])
     });
-    // The learner trains 40 episodes and ends the run; the actor plays until it does. A
-    // client that finds no router fails at once, so through a router the learner starts
-    // once the monitor has joined.
+    // The learner trains 40 episodes and ends the run; the actor plays until it does.
+    // Through a router the learner starts once the monitor has joined, so that the monitor
+    // sees the run from its start.
     let start_learner = || {
         secure_role(
             &d,
@@ -1538,6 +1538,216 @@ fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
     got
 }
 
+/// `${NAME:-default}` in a compose file's argument, filled from `vars` or the default, as
+/// docker compose does.
+fn compose_fill(arg: &str, vars: &[(&str, String)]) -> String {
+    let mut out = String::new();
+    let mut rest = arg;
+    while let Some(i) = rest.find("${") {
+        out.push_str(&rest[..i]);
+        let end = rest[i..]
+            .find('}')
+            .expect("an unclosed ${ in the compose file")
+            + i;
+        let (name, default) = rest[i + 2..end]
+            .split_once(":-")
+            .expect("every setting in the compose file has a default");
+        match vars.iter().find(|(n, _)| *n == name) {
+            Some((_, v)) => out.push_str(v),
+            None => out.push_str(default),
+        }
+        rest = &rest[end + 1..];
+    }
+    out.push_str(rest);
+    out
+}
+
+/// The docker compose cluster (`deploy/docker-compose.yml`) as processes: every service's
+/// command as the file writes it, with its settings filled (the short scenario, 24
+/// episodes, a temporary run folder), the router's host name replaced by loopback and the
+/// learner given the tests' small settings; all started together, the router last. This
+/// machine has no container engine, so what is tested is the file's commands and wiring,
+/// not the image.
+#[test]
+fn the_compose_clusters_services_train_together() {
+    let d = dir("compose");
+    let port = free_port();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../deploy/docker-compose.yml"
+    ))
+    .unwrap();
+    let mut doc: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+    // Anchors merged into anchors (`x-actor` holds `x-role`, which holds `x-image`): one
+    // pass per level.
+    for _ in 0..4 {
+        doc.apply_merge().unwrap();
+    }
+    let out = d.join("out");
+    let vars = [
+        (
+            "USG_SCENARIO",
+            d.join("short.toml").to_str().unwrap().to_string(),
+        ),
+        ("USG_EPISODES", "24".to_string()),
+        ("USG_OUT", out.to_str().unwrap().to_string()),
+    ];
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let services = doc["services"].as_mapping().unwrap();
+    let mut commands: Vec<(String, Vec<String>)> = services
+        .iter()
+        .map(|(name, svc)| {
+            let name = name.as_str().unwrap().to_string();
+            let mut args: Vec<String> = svc["command"]
+                .as_sequence()
+                .unwrap_or_else(|| panic!("service {name} has no command list"))
+                .iter()
+                .map(|a| {
+                    compose_fill(a.as_str().unwrap(), &vars)
+                        .replace("tcp/router:7447", &ep)
+                        .replace("tcp/0.0.0.0:7447", &ep)
+                })
+                .collect();
+            if name != "router" {
+                assert!(
+                    args.windows(2).any(|w| w == ["--mode", "client"]),
+                    "{name} is not a client of the router: {args:?}"
+                );
+                assert_eq!(svc["restart"].as_str(), Some("on-failure"), "{name}");
+            }
+            if args[0] == "learner" {
+                args.extend([
+                    "--config".into(),
+                    d.join("learner.toml").to_str().unwrap().into(),
+                ]);
+            }
+            (name, args)
+        })
+        .collect();
+    let ids: std::collections::BTreeSet<String> = commands
+        .iter()
+        .filter(|(_, a)| a[0] == "actor")
+        .map(|(_, a)| a[a.iter().position(|x| x == "--id").unwrap() + 1].clone())
+        .collect();
+    assert_eq!(ids.len(), 4, "four actors with distinct ids: {ids:?}");
+    // The router last: the others wait for it.
+    commands.sort_by_key(|(n, _)| n == "router");
+    let mut procs: Vec<(String, Child)> =
+        commands.into_iter().map(|(n, a)| (n, spawn(&a))).collect();
+    let learner_at = procs.iter().position(|(n, _)| n == "learner").unwrap();
+    let (_, l) = procs.remove(learner_at);
+    let ls = finish(l, Duration::from_secs(300), "learner");
+    assert_eq!(ls["episodes"], 24, "{ls}");
+    assert_eq!(ls["rejected"], 0, "{ls}");
+    assert!(ls["uav_updates"].as_u64().unwrap() > 0, "{ls}");
+    let mut router = None;
+    let mut commander = None;
+    for (n, c) in procs {
+        match n.as_str() {
+            "router" => router = Some(c),
+            "commander" => commander = Some(c),
+            _ => {
+                // An actor stops when the learner does.
+                let s = finish(c, Duration::from_secs(60), &n);
+                assert!(
+                    s["episodes"].as_u64().unwrap() > 0,
+                    "{n} played nothing: {s}"
+                );
+            }
+        }
+    }
+    // acs-acl (the file's default): the actors asked as μ_CI said, the commander answered
+    // and logged it in the run folder.
+    let c = commander.unwrap();
+    sigterm(&c);
+    let cs = finish(c, Duration::from_secs(30), "commander");
+    assert!(cs["answered"].as_u64().unwrap() > 0, "{cs}");
+    let log = std::fs::read_to_string(out.join("commander.jsonl")).unwrap();
+    assert!(
+        log.lines().count() as u64 >= cs["answered"].as_u64().unwrap(),
+        "{cs}"
+    );
+    let r = router.unwrap();
+    sigterm(&r);
+    let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
+    assert!(st.success(), "router: {err}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A role in client mode waits for its router (`--connect-timeout`, 60 s by default), so
+/// that a cluster (docker compose starts its services together) may come up in any order;
+/// with `--connect-timeout 0` it fails at once, naming the endpoint it tried.
+#[test]
+fn clients_started_before_their_router_wait_for_it() {
+    let d = dir("router-late");
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let run = "t-router-late";
+    let client = |role: &[&str]| {
+        let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
+        a.extend(
+            [
+                "--scenario",
+                d.join("short.toml").to_str().unwrap(),
+                "--run",
+                run,
+                "--mode",
+                "client",
+                "--connect",
+                &ep,
+            ]
+            .iter()
+            .map(|s| s.to_string()),
+        );
+        spawn(&a)
+    };
+    let impatient = client(&["actor", "--id", "1", "--connect-timeout", "0"]);
+    let (st, _, err) = wait_exit(impatient, Duration::from_secs(30), "the impatient actor");
+    assert!(
+        !st.success(),
+        "an actor with no router and no wait ran: {err}"
+    );
+    assert!(
+        err.contains("no router answered") && err.contains(&ep),
+        "the error does not name the missing router: {err}"
+    );
+    let out = d.join("out");
+    let mut l = client(&[
+        "learner",
+        "--config",
+        d.join("learner.toml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--episodes",
+        "20",
+    ]);
+    let mut a0 = client(&["actor", "--id", "0", "--envs", "2"]);
+    // With no router for 3 s, both are still there (the impatient one above was gone
+    // within that).
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(3) {
+        assert!(
+            l.try_wait().unwrap().is_none(),
+            "the learner gave up on the router"
+        );
+        assert!(
+            a0.try_wait().unwrap().is_none(),
+            "the actor gave up on the router"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let r = spawn(&["router".into(), "--listen".into(), ep.clone()]);
+    let ls = finish(l, Duration::from_secs(180), "learner");
+    assert_eq!(ls["episodes"], 20, "{ls}");
+    assert_eq!(ls["rejected"], 0, "{ls}");
+    let s = finish(a0, Duration::from_secs(60), "actor 0");
+    assert!(s["episodes"].as_u64().unwrap() >= 20, "{s}");
+    sigterm(&r);
+    let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
+    assert!(st.success(), "router: {err}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn clients_of_a_killed_router_carry_on_through_its_successor() {
     let d = dir("router");
@@ -1565,8 +1775,8 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
         spawn(&a)
     };
     let mut r = router();
-    // A watcher through the router (a client that finds no router fails at once: the
-    // roles start once it has joined), to see training start well before the run's end.
+    // A watcher through the router, to see training start well before the run's end (the
+    // roles start once it has joined, so that none waits out its connect timeout).
     let w = joined("the watcher", || {
         usg_bus_schema::session::BusOptions {
             mode: Some("client".into()),

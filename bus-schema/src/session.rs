@@ -32,6 +32,13 @@ pub struct BusOptions {
     /// gives it ([`crate::secure`]). Every endpoint must then be `tls/…`.
     #[serde(default)]
     pub secure: Option<crate::secure::Secure>,
+    /// How long a `client` waits at the start for its router, milliseconds, as
+    /// `--connect-timeout` gives it. `None` keeps Zenoh's client default (0: fail at once if
+    /// no router answers); a peer or a router keeps retrying its `connect` endpoints in any
+    /// case. Trade-off: a long wait lets a cluster start in any order (docker compose starts
+    /// its services together); a short one reports a wrong endpoint sooner.
+    #[serde(default)]
+    pub connect_timeout_ms: Option<u64>,
 }
 
 /// The largest message Zenoh reassembles for a USG role, bytes: the largest bulk message
@@ -97,6 +104,14 @@ impl BusOptions {
             MAX_MESSAGE_BYTES.to_string(),
             "the largest message",
         )?;
+        if let (Some(ms), "client") = (self.connect_timeout_ms, mode) {
+            set(
+                &mut c,
+                "connect/timeout_ms",
+                ms.to_string(),
+                "--connect-timeout",
+            )?;
+        }
         if let Some(sec) = &self.secure {
             sec.apply(&mut c)?;
         }
@@ -112,9 +127,25 @@ impl BusOptions {
     pub fn open(&self) -> Result<zenoh::Session, String> {
         use zenoh::Wait;
         let c = self.config()?;
-        zenoh::open(c)
-            .wait()
-            .map_err(|e| format!("opening the Zenoh session ({self:?}): {e}"))
+        let client = self.mode.as_deref() == Some("client");
+        if client {
+            tracing::info!(
+                "joining the bus as a client of {:?}, waiting up to {} s for a router",
+                self.connect,
+                self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0
+            );
+        }
+        zenoh::open(c).wait().map_err(|e| {
+            if client {
+                format!(
+                    "no router answered at {:?} within {} s (--connect-timeout): {e}",
+                    self.connect,
+                    self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0
+                )
+            } else {
+                format!("opening the Zenoh session ({self:?}): {e}")
+            }
+        })
     }
 }
 

@@ -128,6 +128,10 @@ fn write_line(
 pub fn open_log(p: &std::path::Path) -> anyhow::Result<std::fs::File> {
     use std::io::{Read, Seek, SeekFrom};
     let what = || format!("opening the interaction log {}", p.display());
+    // Its folder may not be there yet (the run folder a learner has still to create).
+    if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: {e}", what()))?;
+    }
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .read(true)

@@ -41,6 +41,10 @@ pub struct BusArgs {
     /// default one `tls/127.0.0.1:7447`.
     #[arg(long, value_name = "DIR")]
     pub secure: Option<PathBuf>,
+    /// In client mode, how long to wait at the start for the router, seconds: a cluster's
+    /// roles may then start in any order. 0 fails at once when no router answers.
+    #[arg(long, value_name = "SECS", default_value_t = 60.0)]
+    pub connect_timeout: f64,
 }
 
 impl BusArgs {
@@ -55,6 +59,7 @@ impl BusArgs {
             multicast_scouting: false,
             config_file: self.zenoh_config.clone(),
             secure: self.secure.as_ref().map(|d| secure::Secure::new(d, name)),
+            connect_timeout_ms: Some((self.connect_timeout.max(0.0) * 1000.0).round() as u64),
         };
         if o.connect.is_empty() && o.listen.is_empty() && o.config_file.is_none() {
             let ep = format!("{}/127.0.0.1:7447", o.scheme());
@@ -109,7 +114,8 @@ pub fn shutdown_on_signal(shutdown: Shutdown) {
 /// What `usg learner` and `usg train` share.
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// UAV algorithm: `maddpg` or `pdrm-maddpg`.
+    /// UAV algorithm: `maddpg`, `pdrm-maddpg`, `pdrm-maddpg-ci` (with CI), `acs-acl` (CI and
+    /// ALE), or the ablations `fre-ci` and `fre-ale` (docs/acs-acl.md).
     #[arg(long, default_value = "pdrm-maddpg")]
     pub algo: UavAlgo,
     /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
