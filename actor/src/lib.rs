@@ -426,18 +426,16 @@ pub fn run(
     opts: ActorOptions,
     shutdown: Shutdown,
 ) -> anyhow::Result<ActorSummary> {
-    let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
+    let link = Link {
+        session,
+        keys: Keys::new(&opts.run).map_err(anyhow::Error::msg)?,
+        id: opts.id,
+    };
     let sc = opts.scenario.clone();
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     opts.opponents.validate().map_err(anyhow::Error::msg)?;
     opts.interaction.validate().map_err(anyhow::Error::msg)?;
-    if let Some(p) = opts.pace
-        && !(p.is_finite() && p > 0.0)
-    {
-        anyhow::bail!("the pace is {p}: it must be a finite number > 0 (simulated s per s)");
-    }
-    let paced = Instant::now();
-    let mut sim_steps = 0u64;
+    let mut pacer = Pacer::new(opts.pace, sc.episode.dt)?;
     let uav_shape = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
@@ -448,14 +446,12 @@ pub fn run(
         bus::scenario_fingerprint(&sc.name, &sc),
     ));
     let learner = Arc::new(LearnerState::new());
-    let subs = subscribe(session, &keys, opts.id, &client, &learner)?;
+    let subs = subscribe(session, &link.keys, opts.id, &client, &learner)?;
     let _token = session
         .liveliness()
-        .declare_token(keys.alive(Role::Actor, opts.id))
+        .declare_token(link.keys.alive(Role::Actor, opts.id))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the actor's liveliness token: {e}"))?;
-    let status =
-        |state: RoleState, detail: String| publish_status(session, &keys, opts.id, state, detail);
     let stop_now = || shutdown.is_set() || learner.stopped.load(Ordering::SeqCst);
     let mut summary = ActorSummary {
         id: opts.id,
@@ -463,16 +459,17 @@ pub fn run(
     };
 
     // Join: ask for the current weights until both teams' have arrived.
-    status(RoleState::Joining, "waiting for weights".into());
+    link.status(RoleState::Joining, "waiting for weights".into());
     let t0 = Instant::now();
-    let Some((mut uav_pol, mut ugv_pol)) = join(session, &keys, &client, &opts, &stop_now)? else {
+    let Some((mut uav_pol, mut ugv_pol)) = join(session, &link.keys, &client, &opts, &stop_now)?
+    else {
         summary.rejected_weights = client.rejected();
         return Ok(summary);
     };
     summary.first_version = uav_pol.version;
     summary.versions_seen = 1;
     summary.incarnations_seen = 1;
-    status(RoleState::Running, format!("weights v{}", uav_pol.version));
+    link.status(RoleState::Running, format!("weights v{}", uav_pol.version));
     tracing::info!(
         "actor {} joined with weights v{} after {:.2} s",
         opts.id,
@@ -483,19 +480,7 @@ pub fn run(
     let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
     let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
         .with_interaction(interaction, opts.id);
-    let inbox = Arc::new(Inbox::default());
-    let _answers = if rollout.interaction.active() {
-        Some(subscribe_answers(session, &keys, opts.id, &inbox)?)
-    } else {
-        None
-    };
-    let learned = matches!(interaction.ask, interaction::AskRule::Learned { .. });
-    let mu_ci = Arc::new(MuCi::default());
-    let _mu_ci = if learned {
-        Some(subscribe_mu_ci(session, &keys, sc.uav.count, &mu_ci)?)
-    } else {
-        None
-    };
+    let commander = CommanderLink::open(&link, &rollout, sc.uav.count)?;
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
     // The UAVs' steps carry the channel their policy reads (ALE and its ablations).
     let (n, o, a) = uav_shape;
@@ -517,7 +502,9 @@ pub fn run(
                 .clone()
         });
         let draws = rollout.draw(&opts.opponents, [&pools[0], &pools[1]], |team, id| {
-            caches[team.index()].get(id, |id| fetch_snapshot(session, &keys, &client, team, id))
+            caches[team.index()].get(id, |id| {
+                fetch_snapshot(session, &link.keys, &client, team, id)
+            })
         });
         for d in draws {
             summary.opponent_draws[d.code() as usize] += 1;
@@ -526,115 +513,250 @@ pub fn run(
             if stop_now() {
                 break 'episodes;
             }
-            // Flow control: wait while the learner's queue is more than a quarter full, or
-            // while the learner is silent or gone; a learner that is gone is waited for,
-            // and its successor (a new incarnation) followed.
-            turning.turn()?;
-            let pause = Instant::now();
-            let mut waiting = false;
-            while learner.should_pause(&mut credit, summary.sent_batches) && !stop_now() {
-                turning.turn()?;
-                if !waiting && learner.lost() {
-                    waiting = true;
-                    summary.learner_losses += 1;
-                    tracing::warn!("actor {}: lost the learner; waiting for one", opts.id);
-                    status(RoleState::Joining, "waiting for a learner".into());
-                }
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            if waiting && !stop_now() {
-                // The learner that is back may have published its first weights before
-                // this actor heard it: ask for them, as on joining.
-                let t = Instant::now();
-                while client
-                    .latest()
-                    .0
-                    .is_some_and(|p| p.incarnation < learner.incarnation.load(Ordering::SeqCst))
-                    && t.elapsed() < Duration::from_secs(5)
-                    && !stop_now()
-                {
-                    query_weights(session, &keys, &client)?;
-                }
-                turning = Turning(Instant::now());
-                follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
-                tracing::info!(
-                    "actor {}: a learner is back after {:.1} s, weights v{} of incarnation {}",
-                    opts.id,
-                    pause.elapsed().as_secs_f64(),
-                    uav_pol.version,
-                    uav_pol.incarnation
-                );
-                status(RoleState::Running, format!("weights v{}", uav_pol.version));
-            }
-            summary.paused_s += pause.elapsed().as_secs_f64();
+            let mut loop_state = Held {
+                credit: &mut credit,
+                turning: &mut turning,
+                pols: (&mut uav_pol, &mut ugv_pol),
+                summary: &mut summary,
+            };
+            hold_back(&link, &learner, &client, &mut loop_state, &stop_now)?;
             follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
-            for i in inbox.take() {
-                rollout.deliver(i);
-            }
-            if let Some(p) = mu_ci.newer_than(rollout.interaction.policy_version()) {
-                rollout.interaction.set_policy(p);
-            }
+            commander.deliver(&mut rollout);
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
-            ask(session, &keys, opts.id, asks);
-            sim_steps += 1;
-            if let Some(pace) = opts.pace {
-                // Keep simulated time at `pace` × wall time (every copy steps together).
-                let due = Duration::from_secs_f64(sim_steps as f64 * sc.episode.dt / pace);
-                if let Some(wait) = due.checked_sub(paced.elapsed()) {
-                    std::thread::sleep(wait);
-                }
-            }
+            ask(session, &link.keys, opts.id, asks);
+            pacer.step();
             summary.env_steps += rollout.copies() as u64;
             if adder.due() {
-                publish(
-                    session,
-                    &keys,
-                    &mut adder,
-                    (uav_pol.version, ugv_pol.version),
-                    &mut summary,
-                )?;
+                let versions = (uav_pol.version, ugv_pol.version);
+                publish(session, &link.keys, &mut adder, versions, &mut summary)?;
             }
         }
-        for m in rollout.finish(opts.id, summary.env_steps, sigma as f64, uav_pol.version) {
-            session
-                .put(keys.metrics(Role::Actor, opts.id), bus::encode_json(&m))
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("publishing episode metrics: {e}"))?;
-            summary.episodes += 1;
-        }
-        // D_CI is for a learner that fits μ_CI: only learned asking sends it.
-        let records = rollout.interaction.take_records();
-        if learned {
-            send_records(session, &keys, opts.id, records);
-        }
+        end_episode(
+            &link,
+            &mut rollout,
+            &commander,
+            sigma,
+            uav_pol.version,
+            &mut summary,
+        )?;
         if opts.max_episodes.is_some_and(|m| summary.episodes >= m) {
             break;
         }
     }
     // Whatever is buffered goes out before leaving.
     if !adder.is_empty() && !learner.stopped.load(Ordering::SeqCst) {
-        publish(
-            session,
-            &keys,
-            &mut adder,
-            (uav_pol.version, ugv_pol.version),
-            &mut summary,
-        )
-        .context("flushing the last batch")?;
+        let versions = (uav_pol.version, ugv_pol.version);
+        publish(session, &link.keys, &mut adder, versions, &mut summary)
+            .context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
     summary.rejected_weights = client.rejected();
     summary.snapshots_fetched = caches.iter().map(|c| c.fetched).sum();
     summary.snapshot_failures = caches.iter().map(|c| c.failed).sum();
     summary.interaction = rollout.interaction.total;
-    summary.rejected_intentions = inbox.rejected.load(Ordering::Relaxed);
-    status(
+    summary.rejected_intentions = commander.inbox.rejected.load(Ordering::Relaxed);
+    link.status(
         RoleState::Stopped,
         serde_json::to_string(&summary).unwrap_or_default(),
     );
     drop(subs);
     Ok(summary)
+}
+
+/// This actor's link to the bus: its session, the run's keys and its id.
+struct Link<'a> {
+    session: &'a zenoh::Session,
+    keys: Keys,
+    id: u32,
+}
+
+impl Link<'_> {
+    /// Publishes the actor's status; a failure is logged.
+    fn status(&self, state: RoleState, detail: String) {
+        publish_status(self.session, &self.keys, self.id, state, detail)
+    }
+}
+
+/// Keeps simulated time at `pace` × wall time when a pace is set (every copy steps
+/// together), for a person following a copy at the console.
+struct Pacer {
+    start: Instant,
+    steps: u64,
+    dt: f64,
+    pace: Option<f64>,
+}
+
+impl Pacer {
+    /// Refuses a pace that is not a finite number above 0.
+    fn new(pace: Option<f64>, dt: f64) -> anyhow::Result<Pacer> {
+        if let Some(p) = pace
+            && !(p.is_finite() && p > 0.0)
+        {
+            anyhow::bail!("the pace is {p}: it must be a finite number > 0 (simulated s per s)");
+        }
+        Ok(Pacer {
+            start: Instant::now(),
+            steps: 0,
+            dt,
+            pace,
+        })
+    }
+
+    /// Counts one step of the copies, and sleeps until it is due.
+    fn step(&mut self) {
+        self.steps += 1;
+        if let Some(pace) = self.pace {
+            let due = Duration::from_secs_f64(self.steps as f64 * self.dt / pace);
+            if let Some(wait) = due.checked_sub(self.start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+}
+
+/// The commander's side of the loop: its answers to this actor, and μ_CI's weights from
+/// the learner when the copies ask as μ_CI says.
+struct CommanderLink {
+    inbox: Arc<Inbox>,
+    mu_ci: Arc<MuCi>,
+    /// Learned asking: the D_CI records go to the learner.
+    learned: bool,
+    _answers: Option<zenoh::pubsub::Subscriber<()>>,
+    _mu_ci: Option<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl CommanderLink {
+    /// Subscribes to what the rollout's interaction needs: answers when it asks at all,
+    /// μ_CI's weights when it asks as μ_CI says.
+    fn open(link: &Link, rollout: &Rollout, n_uav: usize) -> anyhow::Result<CommanderLink> {
+        let inbox = Arc::new(Inbox::default());
+        let mu_ci = Arc::new(MuCi::default());
+        let learned = matches!(
+            rollout.interaction.opts.ask,
+            interaction::AskRule::Learned { .. }
+        );
+        let _answers = if rollout.interaction.active() {
+            Some(subscribe_answers(
+                link.session,
+                &link.keys,
+                link.id,
+                &inbox,
+            )?)
+        } else {
+            None
+        };
+        let _mu_ci = if learned {
+            Some(subscribe_mu_ci(link.session, &link.keys, n_uav, &mu_ci)?)
+        } else {
+            None
+        };
+        Ok(CommanderLink {
+            inbox,
+            mu_ci,
+            learned,
+            _answers,
+            _mu_ci,
+        })
+    }
+
+    /// Hands the copies the answers that came in, and a newer μ_CI if one did.
+    fn deliver(&self, rollout: &mut Rollout) {
+        for i in self.inbox.take() {
+            rollout.deliver(i);
+        }
+        if let Some(p) = self.mu_ci.newer_than(rollout.interaction.policy_version()) {
+            rollout.interaction.set_policy(p);
+        }
+    }
+}
+
+/// What flow control may change while it holds the loop.
+struct Held<'a> {
+    credit: &'a mut Credit,
+    turning: &'a mut Turning,
+    pols: (&'a mut Arc<TeamPolicy>, &'a mut Arc<TeamPolicy>),
+    summary: &'a mut ActorSummary,
+}
+
+/// Flow control: holds the loop while the learner's queue is over half full, this actor's
+/// credit is spent, or the learner is silent or gone. A learner that is gone is waited for,
+/// and its successor (a new incarnation) followed: its first weights are asked for, as on
+/// joining. Fails with [`Suspended`] when the loop itself stopped turning for too long.
+fn hold_back(
+    link: &Link,
+    learner: &LearnerState,
+    client: &WeightsClient,
+    h: &mut Held,
+    stop_now: &dyn Fn() -> bool,
+) -> anyhow::Result<()> {
+    h.turning.turn()?;
+    let pause = Instant::now();
+    let mut waiting = false;
+    while learner.should_pause(h.credit, h.summary.sent_batches) && !stop_now() {
+        h.turning.turn()?;
+        if !waiting && learner.lost() {
+            waiting = true;
+            h.summary.learner_losses += 1;
+            tracing::warn!("actor {}: lost the learner; waiting for one", link.id);
+            link.status(RoleState::Joining, "waiting for a learner".into());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if waiting && !stop_now() {
+        // The learner that is back may have published its first weights before this
+        // actor heard it: ask for them, as on joining.
+        let t = Instant::now();
+        while client
+            .latest()
+            .0
+            .is_some_and(|p| p.incarnation < learner.incarnation.load(Ordering::SeqCst))
+            && t.elapsed() < Duration::from_secs(5)
+            && !stop_now()
+        {
+            query_weights(link.session, &link.keys, client)?;
+        }
+        *h.turning = Turning(Instant::now());
+        follow(client, (&mut *h.pols.0, &mut *h.pols.1), h.summary);
+        tracing::info!(
+            "actor {}: a learner is back after {:.1} s, weights v{} of incarnation {}",
+            link.id,
+            pause.elapsed().as_secs_f64(),
+            h.pols.0.version,
+            h.pols.0.incarnation
+        );
+        link.status(RoleState::Running, format!("weights v{}", h.pols.0.version));
+    }
+    h.summary.paused_s += pause.elapsed().as_secs_f64();
+    Ok(())
+}
+
+/// The end of an episode of every copy: each copy's metrics to the learner, and the
+/// interaction records of the episode to D_CI when μ_CI chose the requests.
+fn end_episode(
+    link: &Link,
+    rollout: &mut Rollout,
+    commander: &CommanderLink,
+    sigma: f32,
+    uav_version: u64,
+    summary: &mut ActorSummary,
+) -> anyhow::Result<()> {
+    for m in rollout.finish(link.id, summary.env_steps, sigma as f64, uav_version) {
+        link.session
+            .put(
+                link.keys.metrics(Role::Actor, link.id),
+                bus::encode_json(&m),
+            )
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("publishing episode metrics: {e}"))?;
+        summary.episodes += 1;
+    }
+    // D_CI is for a learner that fits μ_CI: only learned asking sends it.
+    let records = rollout.interaction.take_records();
+    if commander.learned {
+        send_records(link.session, &link.keys, link.id, records);
+    }
+    Ok(())
 }
 
 /// The commander's answers to this actor, as they arrive.
