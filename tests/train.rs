@@ -833,6 +833,37 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
         .output()
         .unwrap();
     assert!(!out.status.success());
+    // Then ALE, as the paper's schedule goes: `acs-acl` from the CI run, its critics
+    // widened by the channel, its replay padded, its UAV actors fresh.
+    let acs = d.join("acs");
+    let mut a = common(&acs);
+    a.extend(
+        [
+            "--algo",
+            "acs-acl",
+            "--episodes",
+            "4",
+            "--init-from",
+            ci.to_str().unwrap(),
+        ]
+        .map(String::from),
+    );
+    let c: Value =
+        serde_json::from_str(run(&a.iter().map(String::as_str).collect::<Vec<_>>()).trim())
+            .unwrap();
+    assert!(c["episodes"].as_u64().unwrap() >= 4, "{c}");
+    assert!(c["uav_updates"].as_u64().unwrap() > 0, "{c}");
+    let err = stderr.borrow().clone();
+    assert!(
+        err.contains("its critics widened by the channel, the UAVs' actors fresh"),
+        "{err}"
+    );
+    let from = ci.join("replay-uav.bin").display().to_string();
+    assert!(
+        err.lines()
+            .any(|l| l.contains("replay: restored") && l.contains(&from)),
+        "no UAV replay restored from {from}: {err}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 

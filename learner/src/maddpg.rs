@@ -649,10 +649,6 @@ impl TeamLearner {
     /// Restores what [`state`](Self::state) saved, into a learner of the same spec.
     pub fn load_state(&mut self, t: &[bus::Tensor], steps: &[u64]) -> Result<(), WeightsError> {
         let dev = self.device.clone();
-        let load = |net: &mut StackedMlp, prefix: &str| -> Result<(), WeightsError> {
-            *net = StackedMlp::from_bus(&net.cfg.clone(), t, prefix, &dev)?;
-            Ok(())
-        };
         self.actor = self.actor.reload(t, ACTOR, &dev)?;
         self.actor_target = self.actor_target.reload(t, "actor_target", &dev)?;
         self.actor_opt.load_bus(t, "actor_opt")?;
@@ -664,8 +660,56 @@ impl TeamLearner {
                 self.actor.clone()
             };
         }
-        let mut k = 0;
         self.actor_opt.t = steps.first().copied().unwrap_or(0);
+        self.load_critics(t, steps)
+    }
+
+    /// Starts this learner's critics, with their targets, optimiser moments and step
+    /// counts, from those a learner of the same spec but for observations `channel`
+    /// columns narrower (no channel after each agent's observation) saved in `t` ([`state`]
+    /// order of `steps`). The channel's first-layer weights, and their moments, start at
+    /// zero, so each widened critic values every state and action as the narrow one did,
+    /// whatever the channel holds. The actors are left as they are. How `acs-acl` starts
+    /// from a trained `pdrm-maddpg` (the paper's schedule: PDRM-MADDPG, then CI, then ALE).
+    ///
+    /// [`state`]: Self::state
+    pub fn load_critics_widened(
+        &mut self,
+        t: &[bus::Tensor],
+        steps: &[u64],
+        channel: usize,
+    ) -> Result<(), WeightsError> {
+        let (n, o, a) = (self.spec.n, self.spec.obs_dim, self.spec.act_dim);
+        let rows = |input| widened_rows(input, n, o, a, channel);
+        let (pb_rows, pd_rows) = (rows(self.spec.critic_input), rows(CriticInput::Local));
+        let mut wide = Vec::new();
+        for x in t {
+            let rows = if x.name.starts_with("pb") {
+                &pb_rows
+            } else if x.name.starts_with("pd") {
+                &pd_rows
+            } else {
+                continue;
+            };
+            // The first layer's weights (parameter 0 of the stack, and so moment 0).
+            let first = [".0.w", ".m.0", ".v.0"].iter().any(|e| x.name.ends_with(e));
+            wide.push(if first {
+                widen_rows(x, n, rows)?
+            } else {
+                x.clone()
+            });
+        }
+        self.load_critics(&wide, steps)
+    }
+
+    /// The critics' part of [`load_state`](Self::load_state).
+    fn load_critics(&mut self, t: &[bus::Tensor], steps: &[u64]) -> Result<(), WeightsError> {
+        let dev = self.device.clone();
+        let load = |net: &mut StackedMlp, prefix: &str| -> Result<(), WeightsError> {
+            *net = StackedMlp::from_bus(&net.cfg.clone(), t, prefix, &dev)?;
+            Ok(())
+        };
+        let mut k = 0;
         for (kind, c) in [("pb", Some(&mut self.pb)), ("pd", self.pd.as_mut())] {
             let Some(c) = c else { continue };
             let mut head = Some(c);
@@ -682,6 +726,73 @@ impl TeamLearner {
         }
         Ok(())
     }
+}
+
+/// For a critic whose agents' observations are `o` wide, of which the last `channel`
+/// columns of each are a channel that a narrower learner did not have: the row of the
+/// narrow critic's input that each row of the wide one takes, or `None` for a channel
+/// column.
+///
+/// # Shapes
+/// Joint input: `[obs_0 … obs_{n-1}, act_0 … act_{n-1}]` (`n·(o + a)`); local: `[obs, act]`.
+fn widened_rows(
+    input: CriticInput,
+    n: usize,
+    o: usize,
+    a: usize,
+    channel: usize,
+) -> Vec<Option<usize>> {
+    let narrow = o - channel;
+    let agents = match input {
+        CriticInput::Joint => n,
+        CriticInput::Local => 1,
+    };
+    let mut rows = Vec::with_capacity(agents * (o + a));
+    for j in 0..agents {
+        rows.extend((0..o).map(|c| (c < narrow).then_some(j * narrow + c)));
+    }
+    rows.extend((0..agents * a).map(|k| Some(agents * narrow + k)));
+    rows
+}
+
+/// A first-layer tensor `[n, narrow rows, out]` as `[n, rows.len(), out]`: each row taken
+/// from the narrow row `rows` names, zero where it names none.
+fn widen_rows(
+    x: &bus::Tensor,
+    n: usize,
+    rows: &[Option<usize>],
+) -> Result<bus::Tensor, WeightsError> {
+    let narrow = rows.iter().flatten().count();
+    let [tn, tr, out] = x.shape[..] else {
+        return Err(WeightsError::Shape {
+            name: x.name.clone(),
+            got: x.shape.clone(),
+            want: vec![n as u32, narrow as u32, 0],
+        });
+    };
+    if tn as usize != n || tr as usize != narrow || x.data.len() != n * narrow * out as usize {
+        return Err(WeightsError::Shape {
+            name: x.name.clone(),
+            got: x.shape.clone(),
+            want: vec![n as u32, narrow as u32, out],
+        });
+    }
+    let out = out as usize;
+    let mut data = vec![0.0f32; n * rows.len() * out];
+    for i in 0..n {
+        for (r, from) in rows.iter().enumerate() {
+            if let Some(f) = from {
+                let src = (i * narrow + f) * out;
+                let dst = (i * rows.len() + r) * out;
+                data[dst..dst + out].copy_from_slice(&x.data[src..src + out]);
+            }
+        }
+    }
+    Ok(bus::Tensor {
+        name: x.name.clone(),
+        shape: vec![n as u32, rows.len() as u32, out as u32],
+        data,
+    })
 }
 
 /// A plain actor stack that reads a channel after the observation (`fre-ale`) says so
@@ -730,4 +841,107 @@ fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
 
 fn scalar(t: Tensor<1>) -> f32 {
     tensor_vec(&t).first().copied().unwrap_or(f32::NAN)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(obs_dim: usize) -> TeamSpec {
+        TeamSpec {
+            algo: "pdrm-maddpg".into(),
+            n: 3,
+            obs_dim,
+            act_dim: 2,
+            critic_input: CriticInput::Joint,
+            critic_reward: CriticReward::Team,
+            pd_critic: true,
+        }
+    }
+
+    fn tensor(rng: &mut Rng, dims: [usize; 3], dev: &Device) -> Tensor<3> {
+        let v: Vec<f32> = (0..dims.iter().product())
+            .map(|_| rng.symmetric_f32())
+            .collect();
+        Tensor::from_data(TensorData::new(v, dims), dev)
+    }
+
+    fn values(t: Tensor<3>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    fn pd(l: &TeamLearner) -> &Critic {
+        l.pd.as_ref().unwrap()
+    }
+
+    /// A learner started from a narrower one's critics (`acs-acl` from `pdrm-maddpg`)
+    /// values every state and action as the narrow critics did, whatever the channel holds,
+    /// for the PB- and PD-Critics and their targets; its own actors are untouched.
+    #[test]
+    fn widened_critics_value_as_the_narrow_ones_whatever_the_channel() {
+        let dev = Device::flex();
+        let (n, o, g, a, b) = (3, 5, 4, 2, 7);
+        let hyper = Hyper {
+            twin_critics: true,
+            ..Hyper::default()
+        };
+        let narrow = TeamLearner::new(spec(o), hyper, 1, &dev);
+        let mut wide = TeamLearner::new(spec(o + g), hyper, 2, &dev);
+        let actor_before = values(wide.actor.params()[0].clone());
+        let (t, steps) = narrow.state();
+        wide.load_critics_widened(&t, &steps, g).unwrap();
+        assert_eq!(values(wide.actor.params()[0].clone()), actor_before);
+        let mut rng = Rng::new(3, 0);
+        let obs = tensor(&mut rng, [n, b, o], &dev);
+        let act = tensor(&mut rng, [n, b, a], &dev);
+        for trial in 0..3 {
+            let channel = tensor(&mut rng, [n, b, g], &dev).mul_scalar(trial as f32);
+            let wide_obs = Tensor::cat(vec![obs.clone(), channel], 2);
+            let x_narrow = narrow.critic_input(obs.clone(), act.clone());
+            let x_wide = wide.critic_input(wide_obs.clone(), act.clone());
+            let l_narrow = Tensor::cat(vec![obs.clone(), act.clone()], 2);
+            let l_wide = Tensor::cat(vec![wide_obs, act.clone()], 2);
+            let twin = |c: &Critic| c.twin.as_ref().unwrap().q.clone();
+            let pairs = [
+                (
+                    narrow.pb.q.forward(x_narrow.clone()),
+                    wide.pb.q.forward(x_wide.clone()),
+                ),
+                (
+                    narrow.pb.target.forward(x_narrow.clone()),
+                    wide.pb.target.forward(x_wide.clone()),
+                ),
+                (
+                    twin(&narrow.pb).forward(x_narrow),
+                    twin(&wide.pb).forward(x_wide),
+                ),
+                (
+                    pd(&narrow).q.forward(l_narrow.clone()),
+                    pd(&wide).q.forward(l_wide.clone()),
+                ),
+                (
+                    pd(&narrow).target.forward(l_narrow),
+                    pd(&wide).target.forward(l_wide),
+                ),
+            ];
+            for (k, (x, y)) in pairs.into_iter().enumerate() {
+                let (x, y) = (values(x), values(y));
+                let worst = x
+                    .iter()
+                    .zip(&y)
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0, f32::max);
+                assert!(worst < 1e-5, "critic {k}, channel ×{trial}: off by {worst}");
+            }
+        }
+        // The step counts and first-layer moments came along too.
+        let (wt, wsteps) = wide.state();
+        assert_eq!(&wsteps[1..], &steps[1..]);
+        let m0 = wt.iter().find(|x| x.name == "pb_opt.m.0").unwrap();
+        assert_eq!(m0.shape, vec![n as u32, (n * (o + g + a)) as u32, 128]);
+        // A critic of another width is refused, naming the tensor.
+        let mut other = TeamLearner::new(spec(o + g + 1), hyper, 2, &dev);
+        let e = other.load_critics_widened(&t, &steps, g).unwrap_err();
+        assert!(e.to_string().contains("pb"), "{e}");
+    }
 }

@@ -182,6 +182,14 @@ impl Replay {
     /// is wrong and inserting nothing, a file of another shape, a truncated or padded one,
     /// or one holding a non-finite value. Returns the steps restored.
     pub fn restore(&mut self, path: &Path) -> Result<usize, String> {
+        self.restore_padded(path, 0)
+    }
+
+    /// [`restore`](Self::restore) from a pool whose observations were `pad` columns
+    /// narrower than this one's: each agent's observation (and next observation) is
+    /// followed by `pad` zeros. How a channel algorithm starts from the replay of a run
+    /// without a channel (the channel it would have read is empty).
+    pub fn restore_padded(&mut self, path: &Path, pad: usize) -> Result<usize, String> {
         let name = path.display();
         let f = std::fs::File::open(path).map_err(|e| format!("opening {name}: {e}"))?;
         let size = f.metadata().map_err(|e| format!("{name}: {e}"))?.len();
@@ -200,14 +208,26 @@ impl Replay {
         }
         let u = |i: usize| u64::from_le_bytes(head[6 + 8 * i..14 + 8 * i].try_into().unwrap());
         let shape = (u(0), u(1), u(2));
-        let want = (self.n as u64, self.obs_dim as u64, self.act_dim as u64);
+        let Some(file_obs) = self.obs_dim.checked_sub(pad) else {
+            return Err(format!(
+                "{name}: a pad of {pad} is wider than this pool's {} observation columns",
+                self.obs_dim
+            ));
+        };
+        let want = (self.n as u64, file_obs as u64, self.act_dim as u64);
         if shape != want {
             return Err(format!(
-                "{name} holds (agents, obs, act) = {shape:?}, this learner's pool holds {want:?}"
+                "{name} holds (agents, obs, act) = {shape:?}, this learner's pool holds {want:?}{}",
+                if pad > 0 {
+                    format!(" before its {pad}-wide channel")
+                } else {
+                    String::new()
+                }
             ));
         }
         let (count, inserted) = (u(3), u(4));
-        let rec_bytes = self.floats_per_record() as u64 * 4 + 8;
+        let fl = self.floats_per_record() - 2 * self.n * pad;
+        let rec_bytes = fl as u64 * 4 + 8;
         let expect = count
             .checked_mul(rec_bytes)
             .and_then(|b| b.checked_add(head.len() as u64));
@@ -218,7 +238,6 @@ impl Replay {
             ));
         }
         // Read everything first, so that a bad value leaves the pool untouched.
-        let fl = self.floats_per_record();
         let keep = count.min(self.capacity as u64) as usize;
         let skip = count as usize - keep;
         let mut floats = Vec::with_capacity(keep * fl);
@@ -246,14 +265,20 @@ impl Replay {
             stamps.push(stamp);
         }
         let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
+        let fo = file_obs;
         for (rec, &stamp) in floats.chunks_exact(fl).zip(&stamps) {
             let k = self.next;
-            let (obs, rest) = rec.split_at(n * o);
-            let (next_obs, rest) = rest.split_at(n * o);
+            let (obs, rest) = rec.split_at(n * fo);
+            let (next_obs, rest) = rest.split_at(n * fo);
             let (act, rest) = rest.split_at(n * a);
             let (reward, rest) = rest.split_at(n);
-            self.obs[k * n * o..(k + 1) * n * o].copy_from_slice(obs);
-            self.next_obs[k * n * o..(k + 1) * n * o].copy_from_slice(next_obs);
+            for (to, from) in [(&mut self.obs, obs), (&mut self.next_obs, next_obs)] {
+                let slot = &mut to[k * n * o..(k + 1) * n * o];
+                for (i, agent) in from.chunks_exact(fo).enumerate() {
+                    slot[i * o..i * o + fo].copy_from_slice(agent);
+                    slot[i * o + fo..(i + 1) * o].fill(0.0);
+                }
+            }
             self.act[k * n * a..(k + 1) * n * a].copy_from_slice(act);
             self.reward[k * n..(k + 1) * n].copy_from_slice(reward);
             self.team_reward[k] = rest[0];

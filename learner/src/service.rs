@@ -134,8 +134,10 @@ impl Learners {
             .ci()
             .then(|| CiLearner::new(cfg.ci, sc.uav.count, opts.seed, &device));
         let resumed = ckpt_path.exists();
-        // The run folder `--init-from` names (its replay pools lie beside its checkpoint).
+        // The run folder `--init-from` names (its replay pools lie beside its checkpoint),
+        // and the channel its UAV steps lack.
         let mut init_dir = None;
+        let mut uav_pad = 0;
         if resumed {
             let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
             if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
@@ -184,7 +186,18 @@ impl Learners {
                         ..b.clone()
                     }
                 };
-                if !same(&c.uav.spec, &uav_spec) || !same(&c.ugv.spec, &ugv_spec) {
+                // The paper's schedule (PDRM-MADDPG, then CI, then ALE): a channel
+                // algorithm from a run of the same critics without the channel. Its critics
+                // are widened (zero weights on the channel) and the actors start fresh, the
+                // ALE policy being another network.
+                let channel = opts.algo.channel();
+                let narrow_uav = crate::maddpg::TeamSpec {
+                    obs_dim: uav_spec.obs_dim - channel,
+                    ..uav_spec.clone()
+                };
+                let source_channel = c.algo.parse::<crate::UavAlgo>().map_or(0, |a| a.channel());
+                let widen = channel > 0 && source_channel == 0 && same(&c.uav.spec, &narrow_uav);
+                if !(same(&c.uav.spec, &uav_spec) || widen) || !same(&c.ugv.spec, &ugv_spec) {
                     bail!(
                         "--init-from {}: its networks (`{}` on `{}`) do not fit a `{}` learner on `{}`",
                         from.display(),
@@ -194,10 +207,21 @@ impl Learners {
                         sc.name
                     );
                 }
-                uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
-                    .context("--init-from: the UAV networks")?;
+                if widen {
+                    uav.load_critics_widened(&c.uav.tensors, &c.uav.opt_steps, channel)
+                        .context("--init-from: the UAV critics, widened by the channel")?;
+                    uav_pad = channel;
+                } else {
+                    uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
+                        .context("--init-from: the UAV networks")?;
+                }
                 ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
                     .context("--init-from: the UGV networks")?;
+                // μ_CI too, from a run with CI (Algorithm 2 starts from Algorithm 1's).
+                if let (Some(l), Some((t, k))) = (&mut ci, &c.ci) {
+                    l.load_state(t, k)
+                        .context("--init-from: the interaction strategy μ_CI")?;
+                }
                 let (algo, updates, episodes) =
                     (c.algo.clone(), c.counters.uav_updates, c.counters.episodes);
                 pool.adopt(c.ugv_pool);
@@ -206,11 +230,16 @@ impl Learners {
                     .parent()
                     .map(|d| d.to_path_buf());
                 tracing::info!(
-                    "initialised from {} (`{}`, {} UAV updates, {} episodes)",
+                    "initialised from {} (`{}`, {} UAV updates, {} episodes){}",
                     from.display(),
                     algo,
                     updates,
-                    episodes
+                    episodes,
+                    if widen {
+                        ": its critics widened by the channel, the UAVs' actors fresh"
+                    } else {
+                        ""
+                    }
                 );
             }
         }
@@ -249,35 +278,38 @@ impl Learners {
             mb_ugv: Minibatch::default(),
         };
         if resumed && cfg.save_replay {
-            l.restore_replays(&opts.out);
+            l.restore_replays(&opts.out, 0);
         } else if let (Some(dir), true) = (&init_dir, cfg.init_replay) {
-            l.restore_replays(dir);
+            l.restore_replays(dir, uav_pad);
         }
         Ok((l, resumed))
     }
 
-    /// Reads the replay pools a clean exit left in `out`, where there are some. The
-    /// networks are restored either way; a bad file only costs data, and says why.
-    fn restore_replays(&mut self, out: &std::path::Path) {
+    /// Reads the replay pools a clean exit left in `out`, where there are some; the UAV
+    /// steps of a run without this one's channel padded by `uav_pad` zeros. The networks
+    /// are restored either way; a bad file only costs data, and says why.
+    fn restore_replays(&mut self, out: &std::path::Path, uav_pad: usize) {
         let pools = [
             (
                 "UAV",
                 replay_path(out, Team::Uav),
                 Some(&mut self.uav_replay),
+                uav_pad,
             ),
             (
                 "UGV",
                 replay_path(out, Team::Ugv),
                 Some(&mut self.ugv_replay),
+                0,
             ),
-            ("volition-pool", vsbp_path(out), self.vsbp.as_mut()),
+            ("volition-pool", vsbp_path(out), self.vsbp.as_mut(), uav_pad),
         ];
-        for (team, path, pool) in pools {
+        for (team, path, pool, pad) in pools {
             let Some(pool) = pool else { continue };
             if !path.exists() {
                 continue;
             }
-            match pool.restore(&path) {
+            match pool.restore_padded(&path, pad) {
                 Ok(n) => {
                     tracing::info!("replay: restored {n} {team} steps from {}", path.display())
                 }

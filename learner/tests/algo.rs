@@ -253,6 +253,27 @@ fn replay_survives_a_save_and_restore_and_refuses_bad_files() {
     let head = 4 + 2 + 5 * 8;
     let rec = (bytes.len() - head) / 100;
     assert_eq!(small_bytes[head..], bytes[bytes.len() - 40 * rec..]);
+    // Into a pool two columns wider (a channel after each agent's observation): the same
+    // steps, each observation followed by zeros; a pad that does not fit is refused.
+    let mut wide = Replay::new(100, 3, 5, 1, 1);
+    assert_eq!(wide.restore_padded(&path, 2).unwrap(), 100);
+    let (mut mb_n, mut mb_w) = (Minibatch::default(), Minibatch::default());
+    let mut narrow = Replay::new(100, 3, 3, 1, 1);
+    narrow.restore(&path).unwrap();
+    narrow.sample(16, &mut mb_n);
+    wide.sample(16, &mut mb_w);
+    for (n, w) in [(&mb_n.obs, &mb_w.obs), (&mb_n.next_obs, &mb_w.next_obs)] {
+        for (rn, rw) in n.chunks_exact(3).zip(w.chunks_exact(5)) {
+            assert_eq!(rn, &rw[..3]);
+            assert_eq!(&rw[3..], &[0.0, 0.0]);
+        }
+    }
+    assert_eq!(mb_n.act, mb_w.act);
+    assert_eq!(mb_n.team_reward, mb_w.team_reward);
+    let e = Replay::new(100, 3, 5, 1, 1)
+        .restore_padded(&path, 1)
+        .unwrap_err();
+    assert!(e.contains("before its 1-wide channel"), "{e}");
     // Refused, naming the fault, and nothing inserted: another shape, a truncated file,
     // a non-finite value, not a replay file at all.
     let mut other = Replay::new(100, 2, 3, 1, 1);

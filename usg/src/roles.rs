@@ -132,9 +132,12 @@ pub struct TrainArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Start a fresh run from another run's trained networks (its folder or checkpoint):
-    /// both teams' actors, critics and optimiser moments, and its opponent pools; not its
-    /// counters or replay. How `pdrm-maddpg-ci` starts from a trained `pdrm-maddpg`, as the
-    /// paper's Algorithm 1 does. Ignored when OUT already holds a checkpoint (that resumes).
+    /// both teams' actors, critics and optimiser moments, μ_CI, its opponent pools and
+    /// (`init_replay`, on by default) its replay pools; not its counters. How
+    /// `pdrm-maddpg-ci` starts from a trained `pdrm-maddpg`, as the paper's Algorithm 1
+    /// does; `acs-acl`, `fre-ale` and `fre-ci` start from a `pdrm-maddpg(-ci)` run with its
+    /// critics widened by the channel (zero weights) and fresh UAV actors, as Algorithm 2
+    /// follows Algorithm 1. Ignored when OUT already holds a checkpoint (that resumes).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
 }
