@@ -664,30 +664,38 @@ impl TeamLearner {
         self.load_critics(t, steps)
     }
 
-    /// Starts this learner's critics, with their targets, optimiser moments and step
-    /// counts, from those a learner of the same spec but for observations `channel`
-    /// columns narrower (no channel after each agent's observation) saved in `t` ([`state`]
-    /// order of `steps`). The channel's first-layer weights, and their moments, start at
-    /// zero, so each widened critic values every state and action as the narrow one did,
-    /// whatever the channel holds. The actors are left as they are. How `acs-acl` starts
-    /// from a trained `pdrm-maddpg` (the paper's schedule: PDRM-MADDPG, then CI, then ALE).
+    /// Starts this learner from what a learner of the same spec but for observations
+    /// `channel` columns narrower (no channel after each agent's observation) saved in `t`
+    /// ([`state`] order of `steps`): its critics, with their targets, optimiser moments and
+    /// step counts, and its actors too where this learner's are the same plain stack
+    /// reading the channel after the observation (`fre-ale`). The channel's first-layer
+    /// weights, and their moments, start at zero, so each widened network computes what
+    /// the narrow one did, whatever the channel holds. ALE actors (`acs-acl`, `fre-ci`) are
+    /// another network and are left as they are. Returns whether the actors came too. How
+    /// the channel algorithms start from a trained `pdrm-maddpg` (the paper's schedule:
+    /// PDRM-MADDPG, then CI, then ALE).
     ///
     /// [`state`]: Self::state
-    pub fn load_critics_widened(
+    pub fn load_widened(
         &mut self,
         t: &[bus::Tensor],
         steps: &[u64],
         channel: usize,
-    ) -> Result<(), WeightsError> {
+    ) -> Result<bool, WeightsError> {
         let (n, o, a) = (self.spec.n, self.spec.obs_dim, self.spec.act_dim);
         let rows = |input| widened_rows(input, n, o, a, channel);
         let (pb_rows, pd_rows) = (rows(self.spec.critic_input), rows(CriticInput::Local));
+        let plain = matches!(self.actor, ActorNet::Mlp(_));
+        // The actor reads the observation alone: the local layout without the action.
+        let actor_rows = &pd_rows[..o];
         let mut wide = Vec::new();
         for x in t {
             let rows = if x.name.starts_with("pb") {
-                &pb_rows
+                &pb_rows[..]
             } else if x.name.starts_with("pd") {
-                &pd_rows
+                &pd_rows[..]
+            } else if plain && x.name.starts_with(ACTOR) {
+                actor_rows
             } else {
                 continue;
             };
@@ -699,7 +707,12 @@ impl TeamLearner {
                 x.clone()
             });
         }
-        self.load_critics(&wide, steps)
+        if plain {
+            self.load_state(&wide, steps)?;
+        } else {
+            self.load_critics(&wide, steps)?;
+        }
+        Ok(plain)
     }
 
     /// The critics' part of [`load_state`](Self::load_state).
@@ -874,9 +887,10 @@ mod tests {
         l.pd.as_ref().unwrap()
     }
 
-    /// A learner started from a narrower one's critics (`acs-acl` from `pdrm-maddpg`)
+    /// A learner started from a narrower one (`fre-ale` or `acs-acl` from `pdrm-maddpg`)
     /// values every state and action as the narrow critics did, whatever the channel holds,
-    /// for the PB- and PD-Critics and their targets; its own actors are untouched.
+    /// for the PB- and PD-Critics, their twins and targets; plain actors act as the narrow
+    /// ones did, ALE actors are untouched.
     #[test]
     fn widened_critics_value_as_the_narrow_ones_whatever_the_channel() {
         let dev = Device::flex();
@@ -886,11 +900,24 @@ mod tests {
             ..Hyper::default()
         };
         let narrow = TeamLearner::new(spec(o), hyper, 1, &dev);
-        let mut wide = TeamLearner::new(spec(o + g), hyper, 2, &dev);
-        let actor_before = values(wide.actor.params()[0].clone());
         let (t, steps) = narrow.state();
-        wide.load_critics_widened(&t, &steps, g).unwrap();
-        assert_eq!(values(wide.actor.params()[0].clone()), actor_before);
+        // ALE actors (acs-acl) are left as they were.
+        let ale = AleShape {
+            n,
+            obs: o,
+            act: a,
+            channel: g,
+            expect: 4,
+            env_cols: vec![0, 1],
+            pol_cols: vec![2, 3, 4],
+        };
+        let mut with_ale = TeamLearner::with_actors(spec(o + g), Some(&ale), hyper, 2, &dev);
+        let before = values(with_ale.actor.params()[0].clone());
+        assert!(!with_ale.load_widened(&t, &steps, g).unwrap());
+        assert_eq!(values(with_ale.actor.params()[0].clone()), before);
+        // Plain actors reading the channel (fre-ale) come along, widened.
+        let mut wide = TeamLearner::new(spec(o + g), hyper, 2, &dev);
+        assert!(wide.load_widened(&t, &steps, g).unwrap());
         let mut rng = Rng::new(3, 0);
         let obs = tensor(&mut rng, [n, b, o], &dev);
         let act = tensor(&mut rng, [n, b, a], &dev);
@@ -900,9 +927,21 @@ mod tests {
             let x_narrow = narrow.critic_input(obs.clone(), act.clone());
             let x_wide = wide.critic_input(wide_obs.clone(), act.clone());
             let l_narrow = Tensor::cat(vec![obs.clone(), act.clone()], 2);
-            let l_wide = Tensor::cat(vec![wide_obs, act.clone()], 2);
+            let l_wide = Tensor::cat(vec![wide_obs.clone(), act.clone()], 2);
             let twin = |c: &Critic| c.twin.as_ref().unwrap().q.clone();
             let pairs = [
+                (
+                    narrow.actor.forward(obs.clone()),
+                    wide.actor.forward(wide_obs.clone()),
+                ),
+                (
+                    narrow.actor_target.forward(obs.clone()),
+                    wide.actor_target.forward(wide_obs.clone()),
+                ),
+                (
+                    with_ale.pb.q.forward(x_wide.clone()),
+                    wide.pb.q.forward(x_wide.clone()),
+                ),
                 (
                     narrow.pb.q.forward(x_narrow.clone()),
                     wide.pb.q.forward(x_wide.clone()),
@@ -936,12 +975,13 @@ mod tests {
         }
         // The step counts and first-layer moments came along too.
         let (wt, wsteps) = wide.state();
-        assert_eq!(&wsteps[1..], &steps[1..]);
+        assert_eq!(wsteps, steps);
+        assert_eq!(&with_ale.state().1[1..], &steps[1..]);
         let m0 = wt.iter().find(|x| x.name == "pb_opt.m.0").unwrap();
         assert_eq!(m0.shape, vec![n as u32, (n * (o + g + a)) as u32, 128]);
         // A critic of another width is refused, naming the tensor.
         let mut other = TeamLearner::new(spec(o + g + 1), hyper, 2, &dev);
-        let e = other.load_critics_widened(&t, &steps, g).unwrap_err();
-        assert!(e.to_string().contains("pb"), "{e}");
+        let e = other.load_widened(&t, &steps, g).unwrap_err();
+        assert!(e.to_string().contains("`actor.0.w` has shape"), "{e}");
     }
 }

@@ -207,9 +207,11 @@ impl Learners {
                         sc.name
                     );
                 }
+                let mut actors_came = true;
                 if widen {
-                    uav.load_critics_widened(&c.uav.tensors, &c.uav.opt_steps, channel)
-                        .context("--init-from: the UAV critics, widened by the channel")?;
+                    actors_came = uav
+                        .load_widened(&c.uav.tensors, &c.uav.opt_steps, channel)
+                        .context("--init-from: the UAV networks, widened by the channel")?;
                     uav_pad = channel;
                 } else {
                     uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
@@ -235,10 +237,12 @@ impl Learners {
                     algo,
                     updates,
                     episodes,
-                    if widen {
-                        ": its critics widened by the channel, the UAVs' actors fresh"
-                    } else {
-                        ""
+                    match (widen, actors_came) {
+                        (true, false) => {
+                            ": its critics widened by the channel, the UAVs' actors fresh"
+                        }
+                        (true, true) => ": its critics and actors widened by the channel",
+                        _ => "",
                     }
                 );
             }
