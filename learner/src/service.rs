@@ -108,165 +108,210 @@ pub struct Stepped {
     pub ugv: Option<UpdateStats>,
 }
 
-impl Learners {
-    /// Fresh learners for `opts`, or the ones of `OUT/checkpoint.usgc` if it exists (which
-    /// must be of the same algorithm and scenario shapes). Returns whether it resumed.
-    pub fn restore_or_new(opts: &LearnerOptions) -> anyhow::Result<(Learners, bool)> {
+/// The learners' networks, pools and counters, before their replay pools: what a
+/// checkpoint restores and `--init-from` starts from.
+struct Nets {
+    uav: TeamLearner,
+    ugv: TeamLearner,
+    pool: OpponentPool,
+    uav_pool: OpponentPool,
+    counters: Counters,
+    ci: Option<CiLearner>,
+}
+
+impl Nets {
+    /// Fresh networks and empty pools for `opts`.
+    fn new(opts: &LearnerOptions) -> Nets {
         let cfg = &opts.config;
         let device = burn::tensor::Device::flex();
         let sc = &opts.scenario;
-        let uav_spec = uav_spec(opts.algo, sc);
-        let ugv_spec = ugv_spec(sc);
-        let mut uav = TeamLearner::with_actors(
-            uav_spec.clone(),
-            crate::uav_ale_shape(opts.algo, sc).as_ref(),
-            cfg.uav,
-            opts.seed,
-            &device,
+        Nets {
+            uav: TeamLearner::with_actors(
+                uav_spec(opts.algo, sc),
+                crate::uav_ale_shape(opts.algo, sc).as_ref(),
+                cfg.uav,
+                opts.seed,
+                &device,
+            ),
+            ugv: TeamLearner::new(ugv_spec(sc), cfg.ugv, opts.seed ^ 0x51ed, &device),
+            pool: OpponentPool::new(Team::Ugv, cfg.pool_every, cfg.pool_size),
+            uav_pool: OpponentPool::new(Team::Uav, cfg.uav_pool_every, cfg.pool_size),
+            counters: Counters::default(),
+            ci: opts
+                .algo
+                .ci()
+                .then(|| CiLearner::new(cfg.ci, sc.uav.count, opts.seed, &device)),
+        }
+    }
+
+    /// Everything of this run's own checkpoint at `path`, which must be of the same
+    /// algorithm and shapes.
+    fn resume(&mut self, path: &std::path::Path, opts: &LearnerOptions) -> anyhow::Result<()> {
+        let c = Checkpoint::load(path).map_err(anyhow::Error::msg)?;
+        if c.algo != opts.algo.name() || c.uav.spec != self.uav.spec || c.ugv.spec != self.ugv.spec
+        {
+            bail!(
+                "{} was written by a `{}` learner on scenario `{}`; this one is `{}` on `{}`: use another --out",
+                path.display(),
+                c.algo,
+                c.scenario,
+                opts.algo,
+                opts.scenario.name
+            );
+        }
+        self.uav
+            .load_state(&c.uav.tensors, &c.uav.opt_steps)
+            .context("restoring the UAV learner")?;
+        self.ugv
+            .load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+            .context("restoring the UGV learner")?;
+        if let (Some(l), Some((t, k))) = (&mut self.ci, &c.ci) {
+            l.load_state(t, k)
+                .context("restoring the interaction strategy μ_CI")?;
+        }
+        self.counters = c.counters;
+        self.uav.updates = self.counters.uav_updates;
+        self.ugv.updates = self.counters.ugv_updates;
+        self.pool.adopt(c.ugv_pool);
+        self.uav_pool.adopt(c.uav_pool);
+        tracing::info!(
+            "resumed from {} at {} updates, weights version {}, {} episodes, {} UGV and {} UAV pool snapshots",
+            path.display(),
+            self.counters.uav_updates,
+            self.counters.version,
+            self.counters.episodes,
+            self.pool.members.len(),
+            self.uav_pool.members.len()
         );
-        let mut ugv = TeamLearner::new(ugv_spec.clone(), cfg.ugv, opts.seed ^ 0x51ed, &device);
-        let mut pool = OpponentPool::new(Team::Ugv, cfg.pool_every, cfg.pool_size);
-        let mut uav_pool = OpponentPool::new(Team::Uav, cfg.uav_pool_every, cfg.pool_size);
+        Ok(())
+    }
+
+    /// A fresh run's start from another run's checkpoint (`--init-from`): its networks,
+    /// μ_CI and opponent pools, not its counters. A channel algorithm starts from a run of
+    /// the same critics without the channel (the paper's schedule: PDRM-MADDPG, then CI,
+    /// then ALE), its networks widened ([`TeamLearner::load_widened`]). Returns the source
+    /// run's folder (its replay pools lie there) and the channel its UAV steps lack.
+    fn initialise_from(
+        &mut self,
+        from: &std::path::Path,
+        opts: &LearnerOptions,
+    ) -> anyhow::Result<(Option<std::path::PathBuf>, usize)> {
+        let c = Checkpoint::load(from).map_err(anyhow::Error::msg)?;
+        // The same networks, whatever the algorithm's name (pdrm-maddpg → -ci).
+        let same = |a: &crate::maddpg::TeamSpec, b: &crate::maddpg::TeamSpec| {
+            crate::maddpg::TeamSpec {
+                algo: String::new(),
+                ..a.clone()
+            } == crate::maddpg::TeamSpec {
+                algo: String::new(),
+                ..b.clone()
+            }
+        };
+        let channel = opts.algo.channel();
+        let narrow_uav = crate::maddpg::TeamSpec {
+            obs_dim: self.uav.spec.obs_dim - channel,
+            ..self.uav.spec.clone()
+        };
+        let source_channel = c.algo.parse::<UavAlgo>().map_or(0, |a| a.channel());
+        let widen = channel > 0 && source_channel == 0 && same(&c.uav.spec, &narrow_uav);
+        if !(same(&c.uav.spec, &self.uav.spec) || widen) || !same(&c.ugv.spec, &self.ugv.spec) {
+            bail!(
+                "--init-from {}: its networks (`{}` on `{}`) do not fit a `{}` learner on `{}`",
+                from.display(),
+                c.algo,
+                c.scenario,
+                opts.algo,
+                opts.scenario.name
+            );
+        }
+        let mut actors_came = true;
+        if widen {
+            actors_came = self
+                .uav
+                .load_widened(&c.uav.tensors, &c.uav.opt_steps, channel)
+                .context("--init-from: the UAV networks, widened by the channel")?;
+        } else {
+            self.uav
+                .load_state(&c.uav.tensors, &c.uav.opt_steps)
+                .context("--init-from: the UAV networks")?;
+        }
+        self.ugv
+            .load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+            .context("--init-from: the UGV networks")?;
+        // μ_CI too, from a run with CI (Algorithm 2 starts from Algorithm 1's).
+        if let (Some(l), Some((t, k))) = (&mut self.ci, &c.ci) {
+            l.load_state(t, k)
+                .context("--init-from: the interaction strategy μ_CI")?;
+        }
+        self.pool.adopt(c.ugv_pool);
+        self.uav_pool.adopt(c.uav_pool);
+        tracing::info!(
+            "initialised from {} (`{}`, {} UAV updates, {} episodes){}",
+            from.display(),
+            c.algo,
+            c.counters.uav_updates,
+            c.counters.episodes,
+            match (widen, actors_came) {
+                (true, false) => ": its critics widened by the channel, the UAVs' actors fresh",
+                (true, true) => ": its critics and actors widened by the channel",
+                _ => "",
+            }
+        );
+        let dir = crate::checkpoint::resolve(from)
+            .parent()
+            .map(|d| d.to_path_buf());
+        Ok((dir, if widen { channel } else { 0 }))
+    }
+}
+
+impl Learners {
+    /// Fresh learners for `opts`, or the ones of `OUT/checkpoint.usgc` if it exists (which
+    /// must be of the same algorithm and scenario shapes), or, fresh, started from the run
+    /// `--init-from` names. Returns whether it resumed.
+    pub fn restore_or_new(opts: &LearnerOptions) -> anyhow::Result<(Learners, bool)> {
+        let cfg = &opts.config;
+        let mut nets = Nets::new(opts);
         let ckpt_path = opts.out.join(FILE_NAME);
-        let mut counters = Counters::default();
-        let mut ci = opts
-            .algo
-            .ci()
-            .then(|| CiLearner::new(cfg.ci, sc.uav.count, opts.seed, &device));
         let resumed = ckpt_path.exists();
         // The run folder `--init-from` names (its replay pools lie beside its checkpoint),
         // and the channel its UAV steps lack.
-        let mut init_dir = None;
-        let mut uav_pad = 0;
+        let mut init = None;
         if resumed {
-            let c = Checkpoint::load(&ckpt_path).map_err(anyhow::Error::msg)?;
-            if c.algo != opts.algo.name() || c.uav.spec != uav_spec || c.ugv.spec != ugv_spec {
-                bail!(
-                    "{} was written by a `{}` learner on scenario `{}`; this one is `{}` on `{}`: use another --out",
-                    ckpt_path.display(),
-                    c.algo,
-                    c.scenario,
-                    opts.algo,
-                    sc.name
-                );
-            }
-            uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
-                .context("restoring the UAV learner")?;
-            ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
-                .context("restoring the UGV learner")?;
-            if let (Some(l), Some((t, k))) = (&mut ci, &c.ci) {
-                l.load_state(t, k)
-                    .context("restoring the interaction strategy μ_CI")?;
-            }
-            counters = c.counters;
-            uav.updates = counters.uav_updates;
-            ugv.updates = counters.ugv_updates;
-            pool.adopt(c.ugv_pool);
-            uav_pool.adopt(c.uav_pool);
-            tracing::info!(
-                "resumed from {} at {} updates, weights version {}, {} episodes, {} UGV and {} UAV pool snapshots",
-                ckpt_path.display(),
-                counters.uav_updates,
-                counters.version,
-                counters.episodes,
-                pool.members.len(),
-                uav_pool.members.len()
-            );
+            nets.resume(&ckpt_path, opts)?;
         } else {
-            counters.version = 1;
+            nets.counters.version = 1;
             if let Some(from) = &opts.init_from {
-                let c = Checkpoint::load(from).map_err(anyhow::Error::msg)?;
-                // The same networks, whatever the algorithm's name (pdrm-maddpg → -ci).
-                let same = |a: &crate::maddpg::TeamSpec, b: &crate::maddpg::TeamSpec| {
-                    crate::maddpg::TeamSpec {
-                        algo: String::new(),
-                        ..a.clone()
-                    } == crate::maddpg::TeamSpec {
-                        algo: String::new(),
-                        ..b.clone()
-                    }
-                };
-                // The paper's schedule (PDRM-MADDPG, then CI, then ALE): a channel
-                // algorithm from a run of the same critics without the channel. Its critics
-                // are widened (zero weights on the channel) and the actors start fresh, the
-                // ALE policy being another network.
-                let channel = opts.algo.channel();
-                let narrow_uav = crate::maddpg::TeamSpec {
-                    obs_dim: uav_spec.obs_dim - channel,
-                    ..uav_spec.clone()
-                };
-                let source_channel = c.algo.parse::<crate::UavAlgo>().map_or(0, |a| a.channel());
-                let widen = channel > 0 && source_channel == 0 && same(&c.uav.spec, &narrow_uav);
-                if !(same(&c.uav.spec, &uav_spec) || widen) || !same(&c.ugv.spec, &ugv_spec) {
-                    bail!(
-                        "--init-from {}: its networks (`{}` on `{}`) do not fit a `{}` learner on `{}`",
-                        from.display(),
-                        c.algo,
-                        c.scenario,
-                        opts.algo,
-                        sc.name
-                    );
-                }
-                let mut actors_came = true;
-                if widen {
-                    actors_came = uav
-                        .load_widened(&c.uav.tensors, &c.uav.opt_steps, channel)
-                        .context("--init-from: the UAV networks, widened by the channel")?;
-                    uav_pad = channel;
-                } else {
-                    uav.load_state(&c.uav.tensors, &c.uav.opt_steps)
-                        .context("--init-from: the UAV networks")?;
-                }
-                ugv.load_state(&c.ugv.tensors, &c.ugv.opt_steps)
-                    .context("--init-from: the UGV networks")?;
-                // μ_CI too, from a run with CI (Algorithm 2 starts from Algorithm 1's).
-                if let (Some(l), Some((t, k))) = (&mut ci, &c.ci) {
-                    l.load_state(t, k)
-                        .context("--init-from: the interaction strategy μ_CI")?;
-                }
-                let (algo, updates, episodes) =
-                    (c.algo.clone(), c.counters.uav_updates, c.counters.episodes);
-                pool.adopt(c.ugv_pool);
-                uav_pool.adopt(c.uav_pool);
-                init_dir = crate::checkpoint::resolve(from)
-                    .parent()
-                    .map(|d| d.to_path_buf());
-                tracing::info!(
-                    "initialised from {} (`{}`, {} UAV updates, {} episodes){}",
-                    from.display(),
-                    algo,
-                    updates,
-                    episodes,
-                    match (widen, actors_came) {
-                        (true, false) => {
-                            ": its critics widened by the channel, the UAVs' actors fresh"
-                        }
-                        (true, true) => ": its critics and actors widened by the channel",
-                        _ => "",
-                    }
-                );
+                init = Some(nets.initialise_from(from, opts)?);
             }
         }
-        let replay = |spec: &crate::maddpg::TeamSpec, seed: u64| {
-            Replay::new(
-                cfg.replay_capacity,
-                spec.n,
-                spec.obs_dim,
-                spec.act_dim,
-                seed,
-            )
+        let Nets {
+            uav,
+            ugv,
+            pool,
+            uav_pool,
+            counters,
+            ci,
+        } = nets;
+        let replay = |spec: &crate::maddpg::TeamSpec, capacity: usize, seed: u64| {
+            Replay::new(capacity, spec.n, spec.obs_dim, spec.act_dim, seed)
         };
-        let uav_replay = replay(&uav_spec, opts.seed ^ counters.uav_updates);
+        let uav_replay = replay(
+            &uav.spec,
+            cfg.replay_capacity,
+            opts.seed ^ counters.uav_updates,
+        );
         let vsbp = opts.algo.vsbp().then(|| {
-            Replay::new(
+            replay(
+                &uav.spec,
                 cfg.vsbp.capacity,
-                uav_spec.n,
-                uav_spec.obs_dim,
-                uav_spec.act_dim,
                 opts.seed ^ 0x5b5b ^ counters.uav_updates,
             )
         });
-        let ugv_replay = replay(&ugv_spec, opts.seed ^ 0xa5 ^ counters.ugv_updates);
+        let ugv_replay = replay(
+            &ugv.spec,
+            cfg.replay_capacity,
+            opts.seed ^ 0xa5 ^ counters.ugv_updates,
+        );
         let mut l = Learners {
             uav,
             ugv,
@@ -283,8 +328,8 @@ impl Learners {
         };
         if resumed && cfg.save_replay {
             l.restore_replays(&opts.out, 0);
-        } else if let (Some(dir), true) = (&init_dir, cfg.init_replay) {
-            l.restore_replays(dir, uav_pad);
+        } else if let (Some((Some(dir), uav_pad)), true) = (&init, cfg.init_replay) {
+            l.restore_replays(dir, *uav_pad);
         }
         Ok((l, resumed))
     }
