@@ -4,10 +4,17 @@
 from runs/exp/trials.jsonl) and their validation courses (validation.csv).
 
 Usage: bench/exp/ci_pairs.py SCENARIO SEED... [--prefix S9 --ci CIr --pd PDr]
+       [--arms PDr:pdrm,CIx:pdrm,AS:acs,FAs:fale,FCs:fci]
+(`--arms`: every continuation of the source, PREFIX:TAG for runs/exp/PREFIX-sSCENARIO-TAG-SEED;
+by default the --pd and --ci pair.)
 """
 import argparse
 import csv
 import json
+
+
+# The algorithms whose actors ask as μ_CI says (tested with the oracle in the loop too).
+CI_ALGOS = ("pdrm-maddpg-ci", "acs-acl", "fre-ale")
 
 
 def trials():
@@ -78,18 +85,20 @@ def main():
     ap.add_argument("--prefix", default="S9")
     ap.add_argument("--ci", default="CIr")
     ap.add_argument("--pd", default="PDr")
+    ap.add_argument("--arms", default=None)
     a = ap.parse_args()
+    arms = [tuple(x.split(":")) for x in (a.arms or f"{a.pd}:pdrm,{a.ci}:pdrm").split(",")]
     t = trials()
     print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test (μ_CI asks) | with the oracle every 5 s at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in a.seeds:
-        for p in (a.prefix, a.pd, a.ci):
-            name = f"{p}-s{a.scenario}-pdrm-{s}"
+        for p, tag in [(a.prefix, "pdrm")] + arms:
+            name = f"{p}-s{a.scenario}-{tag}-{s}"
             r = t.get(name)
             algo = r["algo"] if r else "–"
             upd = f"{r['uav_updates']:,}" if r else "–"
             secs = str(r["train_s"]) if r else "–"
-            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if p == a.ci else '–'} | {oracle5(name)} | {locks(r)} | {course(name)} |")
+            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if algo in CI_ALGOS else '–'} | {oracle5(name)} | {locks(r)} | {course(name)} |")
 
 
 if __name__ == "__main__":

@@ -388,7 +388,8 @@ fn draw_wins(results: &[GroupResult], title: &str, out: &Path) -> Result<()> {
         chart
             .draw_series(std::iter::once(Text::new(
                 format!("{mean:.1}%"),
-                (x - 0.12, mean + 2.5),
+                // Right of the runs' min–max line, just above the bar.
+                (x + 0.06, mean + 3.5),
                 ("sans-serif", 16),
             )))
             .map_err(e)?;
