@@ -833,27 +833,34 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    // Then ALE, as the paper's schedule goes: `acs-acl` from the CI run, its critics
-    // widened by the channel, its replay padded, its UAV actors fresh.
-    let acs = d.join("acs");
-    let mut a = common(&acs);
-    a.extend(
-        [
+    acs_acl_follows(&d, &ci);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// Then ALE, as the paper's schedule goes: `acs-acl` from the CI run `ci`, its critics
+/// widened by the channel, its replay padded, its UAV actors fresh.
+fn acs_acl_follows(d: &Path, ci: &Path) {
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args([
+            "train",
             "--algo",
             "acs-acl",
             "--episodes",
             "4",
-            "--init-from",
-            ci.to_str().unwrap(),
-        ]
-        .map(String::from),
-    );
-    let c: Value =
-        serde_json::from_str(run(&a.iter().map(String::as_str).collect::<Vec<_>>()).trim())
-            .unwrap();
+            "--actors",
+            "1",
+        ])
+        .args(["--envs", "2", "--init-from", ci.to_str().unwrap()])
+        .args(["--scenario", d.join("short.toml").to_str().unwrap()])
+        .args(["--config", d.join("learner.toml").to_str().unwrap()])
+        .args(["--out", d.join("acs").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "acs-acl --init-from: {err}");
+    let c: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(c["episodes"].as_u64().unwrap() >= 4, "{c}");
     assert!(c["uav_updates"].as_u64().unwrap() > 0, "{c}");
-    let err = stderr.borrow().clone();
     assert!(
         err.contains("its critics widened by the channel, the UAVs' actors fresh"),
         "{err}"
@@ -864,7 +871,6 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
             .any(|l| l.contains("replay: restored") && l.contains(&from)),
         "no UAV replay restored from {from}: {err}"
     );
-    let _ = std::fs::remove_dir_all(&d);
 }
 
 /// The ACS-ACL family over the bus, as separate processes: a `fre-ci` learner's actor never
@@ -1705,6 +1711,24 @@ fn the_compose_clusters_services_train_together() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `usg ROLE…` on the short scenario as a client of the router at `ep`, in run `run`.
+fn client_role(d: &Path, run: &str, ep: &str, role: &[&str]) -> Child {
+    let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
+    let scenario = d.join("short.toml");
+    let more = [
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--run",
+        run,
+        "--mode",
+        "client",
+        "--connect",
+        ep,
+    ];
+    a.extend(more.iter().map(|s| s.to_string()));
+    spawn(&a)
+}
+
 /// A role in client mode waits for its router (`--connect-timeout`, 60 s by default), so
 /// that a cluster (docker compose starts its services together) may come up in any order;
 /// with `--connect-timeout 0` it fails at once, naming the endpoint it tried.
@@ -1714,24 +1738,7 @@ fn clients_started_before_their_router_wait_for_it() {
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let run = "t-router-late";
-    let client = |role: &[&str]| {
-        let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
-        a.extend(
-            [
-                "--scenario",
-                d.join("short.toml").to_str().unwrap(),
-                "--run",
-                run,
-                "--mode",
-                "client",
-                "--connect",
-                &ep,
-            ]
-            .iter()
-            .map(|s| s.to_string()),
-        );
-        spawn(&a)
-    };
+    let client = |role: &[&str]| client_role(&d, run, &ep, role);
     let impatient = client(&["actor", "--id", "1", "--connect-timeout", "0"]);
     let (st, _, err) = wait_exit(impatient, Duration::from_secs(30), "the impatient actor");
     assert!(
@@ -1787,24 +1794,7 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     let run = "t-router";
     let keys = Keys::new(run).unwrap();
     let router = || spawn(&["router".into(), "--listen".into(), ep.clone()]);
-    let client = |role: &[&str]| {
-        let mut a: Vec<String> = role.iter().map(|s| s.to_string()).collect();
-        a.extend(
-            [
-                "--scenario",
-                d.join("short.toml").to_str().unwrap(),
-                "--run",
-                run,
-                "--mode",
-                "client",
-                "--connect",
-                &ep,
-            ]
-            .iter()
-            .map(|s| s.to_string()),
-        );
-        spawn(&a)
-    };
+    let client = |role: &[&str]| client_role(&d, run, &ep, role);
     let mut r = router();
     // A watcher through the router, to see training start well before the run's end (the
     // roles start once it has joined, so that none waits out its connect timeout).

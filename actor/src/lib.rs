@@ -458,24 +458,10 @@ pub fn run(
         ..Default::default()
     };
 
-    // Join: ask for the current weights until both teams' have arrived.
-    link.status(RoleState::Joining, "waiting for weights".into());
-    let t0 = Instant::now();
-    let Some((mut uav_pol, mut ugv_pol)) = join(session, &link.keys, &client, &opts, &stop_now)?
+    let Some((mut uav_pol, mut ugv_pol)) = join(&link, &client, &opts, &stop_now, &mut summary)?
     else {
-        summary.rejected_weights = client.rejected();
         return Ok(summary);
     };
-    summary.first_version = uav_pol.version;
-    summary.versions_seen = 1;
-    summary.incarnations_seen = 1;
-    link.status(RoleState::Running, format!("weights v{}", uav_pol.version));
-    tracing::info!(
-        "actor {} joined with weights v{} after {:.2} s",
-        opts.id,
-        uav_pol.version,
-        t0.elapsed().as_secs_f64()
-    );
 
     let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
     let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
@@ -1118,21 +1104,33 @@ fn query_weights(
     Ok(())
 }
 
-/// Asks for the current weights until both teams' have arrived; `None` if told to stop
-/// first.
+/// Joins the run: asks for the current weights until both teams' have arrived, and says
+/// so in the actor's status, its log and `summary`; `None` if told to stop first.
 fn join(
-    session: &zenoh::Session,
-    keys: &Keys,
+    link: &Link,
     client: &WeightsClient,
     opts: &ActorOptions,
     stop_now: &dyn Fn() -> bool,
+    summary: &mut ActorSummary,
 ) -> anyhow::Result<Option<(Arc<TeamPolicy>, Arc<TeamPolicy>)>> {
+    link.status(RoleState::Joining, "waiting for weights".into());
     let t0 = Instant::now();
     loop {
         if let (Some(u), Some(g)) = client.latest() {
+            summary.first_version = u.version;
+            summary.versions_seen = 1;
+            summary.incarnations_seen = 1;
+            link.status(RoleState::Running, format!("weights v{}", u.version));
+            tracing::info!(
+                "actor {} joined with weights v{} after {:.2} s",
+                opts.id,
+                u.version,
+                t0.elapsed().as_secs_f64()
+            );
             return Ok(Some((u, g)));
         }
         if stop_now() {
+            summary.rejected_weights = client.rejected();
             return Ok(None);
         }
         if let Some(other) = client.other_scenario() {
@@ -1152,7 +1150,7 @@ fn join(
                 opts.join_timeout
             );
         }
-        query_weights(session, keys, client)?;
+        query_weights(link.session, &link.keys, client)?;
         std::thread::sleep(Duration::from_millis(50));
     }
 }

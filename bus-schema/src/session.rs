@@ -128,19 +128,18 @@ impl BusOptions {
         use zenoh::Wait;
         let c = self.config()?;
         let client = self.mode.as_deref() == Some("client");
+        let wait_s = self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0;
         if client {
             tracing::info!(
-                "joining the bus as a client of {:?}, waiting up to {} s for a router",
-                self.connect,
-                self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0
+                "joining the bus as a client of {:?}, waiting up to {wait_s} s for a router",
+                self.connect
             );
         }
         zenoh::open(c).wait().map_err(|e| {
             if client {
                 format!(
-                    "no router answered at {:?} within {} s (--connect-timeout): {e}",
-                    self.connect,
-                    self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0
+                    "no router answered at {:?} within {wait_s} s (--connect-timeout): {e}",
+                    self.connect
                 )
             } else {
                 format!("opening the Zenoh session ({self:?}): {e}")

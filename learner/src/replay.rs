@@ -208,13 +208,13 @@ impl Replay {
         }
         let u = |i: usize| u64::from_le_bytes(head[6 + 8 * i..14 + 8 * i].try_into().unwrap());
         let shape = (u(0), u(1), u(2));
-        let Some(file_obs) = self.obs_dim.checked_sub(pad) else {
+        let Some(fo) = self.obs_dim.checked_sub(pad).filter(|&o| o > 0) else {
             return Err(format!(
-                "{name}: a pad of {pad} is wider than this pool's {} observation columns",
+                "{name}: a pad of {pad} leaves none of this pool's {} observation columns",
                 self.obs_dim
             ));
         };
-        let want = (self.n as u64, file_obs as u64, self.act_dim as u64);
+        let want = (self.n as u64, fo as u64, self.act_dim as u64);
         if shape != want {
             return Err(format!(
                 "{name} holds (agents, obs, act) = {shape:?}, this learner's pool holds {want:?}{}",
@@ -265,7 +265,6 @@ impl Replay {
             stamps.push(stamp);
         }
         let (n, o, a) = (self.n, self.obs_dim, self.act_dim);
-        let fo = file_obs;
         for (rec, &stamp) in floats.chunks_exact(fl).zip(&stamps) {
             let k = self.next;
             let (obs, rest) = rec.split_at(n * fo);

@@ -274,6 +274,10 @@ fn replay_survives_a_save_and_restore_and_refuses_bad_files() {
         .restore_padded(&path, 1)
         .unwrap_err();
     assert!(e.contains("before its 1-wide channel"), "{e}");
+    let e = Replay::new(100, 3, 2, 1, 1)
+        .restore_padded(&path, 2)
+        .unwrap_err();
+    assert!(e.contains("leaves none"), "{e}");
     // Refused, naming the fault, and nothing inserted: another shape, a truncated file,
     // a non-finite value, not a replay file at all.
     let mut other = Replay::new(100, 2, 3, 1, 1);
