@@ -1445,7 +1445,15 @@ fn intruder_case(via_router: bool) {
         state: bus::RoleState::Running,
         detail: detail.into(),
     };
-    let put = |k: String, b: Vec<u8>| x.put(k, b).wait().unwrap();
+    // Every put waits for room on the link rather than being dropped (zenoh's default for a
+    // put): a forgery dropped on the way would pass unseen, and on a loaded machine the
+    // status after the large forged weights was dropped that way once.
+    let put = |k: String, b: Vec<u8>| {
+        x.put(k, b)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap()
+    };
     // The intruder hears actor 0 (so it has a link to it and knows its subscriptions),
     // and the monitor hears the intruder's own status: the links are up.
     let t0 = Instant::now();
@@ -1475,10 +1483,10 @@ fn intruder_case(via_router: bool) {
     };
     own_status("before");
     forge_everything(&put, &keys, &real);
-    put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
+    let after = || put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
     // One link, in order: once "after" is in, everything the intruder sent before it that
     // was let through is in too.
-    let got = none_forged_until_after(&seen, &keys);
+    let got = none_forged_until_after(&seen, &keys, &after);
     assert_eq!(
         got.last().unwrap(),
         "after",
@@ -1543,16 +1551,22 @@ fn forge_everything(put: &dyn Fn(String, Vec<u8>), keys: &Keys, real: &bus::Weig
     put(keys.metrics(Role::Actor, 0), b"FORGED".to_vec());
 }
 
-/// Reads what the monitor hears until actor 1's own status says "after", failing on any
-/// forged message; the details of actor 1's statuses seen.
-fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
+/// Sends actor 1's status "after" (with `after`, again every 2 s until it is heard) and
+/// reads what the monitor hears until it comes, failing on any forged message; the details
+/// of actor 1's statuses seen.
+fn none_forged_until_after(seen: &MetricsSub, keys: &Keys, after: &dyn Fn()) -> Vec<String> {
     let mut got = Vec::new();
     let t0 = Instant::now();
+    let mut sent = 0;
     while got.last().map(String::as_str) != Some("after") {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
             "actor-1's own status never came: {got:?}"
         );
+        if t0.elapsed() >= Duration::from_secs(2 * sent) {
+            after();
+            sent += 1;
+        }
         let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200)) else {
             continue;
         };
@@ -1572,6 +1586,10 @@ fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
             "a forged message on {k} got through the access rules"
         );
     }
+    eprintln!(
+        "\"after\" heard after {sent} send(s), {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
     got
 }
 
