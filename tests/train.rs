@@ -1429,22 +1429,7 @@ fn intruder_case(via_router: bool) {
     );
     // The learner's weights reach the monitor over TLS: a copy of them is what an intruder
     // would forge.
-    let t0 = Instant::now();
-    let real = loop {
-        assert!(t0.elapsed() < Duration::from_secs(60), "no weights seen");
-        if let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200))
-            && s.key_expr().as_str() == keys.weights(Team::Uav)
-        {
-            break bus::decode_weights(&s.payload().to_bytes()).unwrap();
-        }
-    };
-    let own = |detail: &str| bus::Status {
-        schema_version: bus::SCHEMA_VERSION,
-        role: Role::Actor,
-        id: 1,
-        state: bus::RoleState::Running,
-        detail: detail.into(),
-    };
+    let real = first_weights(&seen, &keys);
     // Every put waits for room on the link rather than being dropped (zenoh's default for a
     // put): a forgery dropped on the way would pass unseen, and on a loaded machine the
     // status after the large forged weights was dropped that way once.
@@ -1466,27 +1451,12 @@ fn intruder_case(via_router: bool) {
             "the intruder never heard actor 0"
         );
     }
-    let own_status = |detail: &str| {
-        let t0 = Instant::now();
-        loop {
-            put(keys.status(Role::Actor, 1), bus::encode_json(&own(detail)));
-            while let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(100)) {
-                if s.key_expr().as_str() == keys.status(Role::Actor, 1) {
-                    return;
-                }
-            }
-            assert!(
-                t0.elapsed() < Duration::from_secs(30),
-                "actor-1's own status `{detail}` never reached the monitor"
-            );
-        }
-    };
-    own_status("before");
+    own_status_heard(&put, &seen, &keys);
     forge_everything(&put, &keys, &real);
-    let after = || put(keys.status(Role::Actor, 1), bus::encode_json(&own("after")));
+    put(keys.status(Role::Actor, 1), actor_1_status("after"));
     // One link, in order: once "after" is in, everything the intruder sent before it that
     // was let through is in too.
-    let got = none_forged_until_after(&seen, &keys, &after);
+    let got = none_forged_until_after(&seen, &keys);
     assert_eq!(
         got.last().unwrap(),
         "after",
@@ -1513,6 +1483,48 @@ fn intruder_case(via_router: bool) {
         assert!(st.success(), "router: {err}");
     }
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// The first UAV weights the monitor hears (60 s at most).
+fn first_weights(seen: &MetricsSub, keys: &Keys) -> bus::Weights {
+    let t0 = Instant::now();
+    loop {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no weights seen");
+        if let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200))
+            && s.key_expr().as_str() == keys.weights(Team::Uav)
+        {
+            return bus::decode_weights(&s.payload().to_bytes()).unwrap();
+        }
+    }
+}
+
+/// Actor 1's own `running` status with `detail`, encoded: what its certificate may publish.
+fn actor_1_status(detail: &str) -> Vec<u8> {
+    bus::encode_json(&bus::Status {
+        schema_version: bus::SCHEMA_VERSION,
+        role: Role::Actor,
+        id: 1,
+        state: bus::RoleState::Running,
+        detail: detail.into(),
+    })
+}
+
+/// Puts actor 1's status "before" until the monitor hears it (30 s at most): the links
+/// between them are up.
+fn own_status_heard(put: &dyn Fn(String, Vec<u8>), seen: &MetricsSub, keys: &Keys) {
+    let t0 = Instant::now();
+    loop {
+        put(keys.status(Role::Actor, 1), actor_1_status("before"));
+        while let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(100)) {
+            if s.key_expr().as_str() == keys.status(Role::Actor, 1) {
+                return;
+            }
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "actor-1's own status `before` never reached the monitor"
+        );
+    }
 }
 
 /// What an insider with actor 1's certificate forges: the learner's weights at version
@@ -1551,22 +1563,16 @@ fn forge_everything(put: &dyn Fn(String, Vec<u8>), keys: &Keys, real: &bus::Weig
     put(keys.metrics(Role::Actor, 0), b"FORGED".to_vec());
 }
 
-/// Sends actor 1's status "after" (with `after`, again every 2 s until it is heard) and
-/// reads what the monitor hears until it comes, failing on any forged message; the details
-/// of actor 1's statuses seen.
-fn none_forged_until_after(seen: &MetricsSub, keys: &Keys, after: &dyn Fn()) -> Vec<String> {
+/// Reads what the monitor hears until actor 1's own status says "after", failing on any
+/// forged message; the details of actor 1's statuses seen.
+fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
     let mut got = Vec::new();
     let t0 = Instant::now();
-    let mut sent = 0;
     while got.last().map(String::as_str) != Some("after") {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
             "actor-1's own status never came: {got:?}"
         );
-        if t0.elapsed() >= Duration::from_secs(2 * sent) {
-            after();
-            sent += 1;
-        }
         let Ok(Some(s)) = seen.recv_timeout(Duration::from_millis(200)) else {
             continue;
         };
@@ -1586,10 +1592,6 @@ fn none_forged_until_after(seen: &MetricsSub, keys: &Keys, after: &dyn Fn()) -> 
             "a forged message on {k} got through the access rules"
         );
     }
-    eprintln!(
-        "\"after\" heard after {sent} send(s), {:.1} s",
-        t0.elapsed().as_secs_f64()
-    );
     got
 }
 
