@@ -220,6 +220,56 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     wait_metrics(&sub, Duration::from_secs(60), "updates", |m| {
         v(m, "uav_updates") >= 5.0
     });
+    put_five_refusable_batches(&w, &keys);
+    let before = wait_metrics(&sub, Duration::from_secs(30), "5 rejected", |m| {
+        v(m, "bus_rejected") >= 5.0
+    });
+
+    let s0 = finish(a0, Duration::from_secs(120), "actor 0");
+    let s1 = finish(a1, Duration::from_secs(120), "actor 1");
+    let sent: u64 = [&s0, &s1]
+        .iter()
+        .map(|s| s["sent_uav_steps"].as_u64().unwrap())
+        .sum();
+    // Every step sent is in the pool or counted as dropped.
+    let settled = wait_metrics(&sub, Duration::from_secs(60), "every step", |m| {
+        v(m, "uav_steps") + v(m, "bus_dropped_steps") >= sent as f64
+    });
+    assert!(
+        v(&settled, "uav_updates") > v(&before, "uav_updates"),
+        "training went on"
+    );
+    sigterm(&l);
+    let c = finish(l, Duration::from_secs(60), "learner");
+    let inserted = c["uav_steps"].as_u64().unwrap();
+    let dropped = c["dropped_steps"].as_u64().unwrap();
+    assert_eq!(inserted + dropped, sent, "learner {c}, actors {s0} {s1}");
+    assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
+    assert_eq!(c["rejected"].as_u64().unwrap(), 5, "{c}");
+    assert_eq!(
+        c["episodes"].as_u64().unwrap(),
+        24,
+        "2 actors × 12 episodes: {c}"
+    );
+    assert!(c["uav_updates"].as_u64().unwrap() > 10, "{c}");
+    assert!(c["ugv_updates"].as_u64().unwrap() > 10, "{c}");
+    // The actors moved to newer weights while they played.
+    for s in [&s0, &s1] {
+        assert!(
+            s["last_version"].as_u64() > s["first_version"].as_u64()
+                && s["versions_seen"].as_u64().unwrap() > 1,
+            "{s}"
+        );
+    }
+    check_run_outputs(&d.join("out"));
+    w.close().wait().ok();
+}
+
+/// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
+/// Five messages no learner should accept, on the transitions keys: garbage, a foreign
+/// schema version, a well-formed batch on another actor's key, a batch holding NaN and a
+/// batch of another shape.
+fn put_five_refusable_batches(w: &zenoh::Session, keys: &Keys) {
     let tkey = keys.transitions(Team::Uav, 77);
     w.put(&tkey, b"definitely not a batch".to_vec())
         .wait()
@@ -267,54 +317,20 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     w.put(&tkey, bus::encode_bulk(&bus::Bulk::Transitions(narrow)))
         .wait()
         .unwrap();
-    let before = wait_metrics(&sub, Duration::from_secs(30), "5 rejected", |m| {
-        v(m, "bus_rejected") >= 5.0
-    });
+}
 
-    let s0 = finish(a0, Duration::from_secs(120), "actor 0");
-    let s1 = finish(a1, Duration::from_secs(120), "actor 1");
-    let sent: u64 = [&s0, &s1]
-        .iter()
-        .map(|s| s["sent_uav_steps"].as_u64().unwrap())
-        .sum();
-    // Every step sent is in the pool or counted as dropped.
-    let settled = wait_metrics(&sub, Duration::from_secs(60), "every step", |m| {
-        v(m, "uav_steps") + v(m, "bus_dropped_steps") >= sent as f64
-    });
-    assert!(
-        v(&settled, "uav_updates") > v(&before, "uav_updates"),
-        "training went on"
-    );
-    sigterm(&l);
-    let c = finish(l, Duration::from_secs(60), "learner");
-    let inserted = c["uav_steps"].as_u64().unwrap();
-    let dropped = c["dropped_steps"].as_u64().unwrap();
-    assert_eq!(inserted + dropped, sent, "learner {c}, actors {s0} {s1}");
-    assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
-    assert_eq!(c["rejected"].as_u64().unwrap(), 5, "{c}");
-    assert_eq!(
-        c["episodes"].as_u64().unwrap(),
-        24,
-        "2 actors × 12 episodes: {c}"
-    );
-    assert!(c["uav_updates"].as_u64().unwrap() > 10, "{c}");
-    assert!(c["ugv_updates"].as_u64().unwrap() > 10, "{c}");
-    // The actors moved to newer weights while they played.
-    for s in [&s0, &s1] {
-        assert!(
-            s["last_version"].as_u64() > s["first_version"].as_u64()
-                && s["versions_seen"].as_u64().unwrap() > 1,
-            "{s}"
-        );
-    }
+/// What a finished run leaves in its folder: a TensorBoard log with more than its header,
+/// the validation log and best checkpoint, and an episode log whose team reward terms add
+/// up to the episode's reward.
+fn check_run_outputs(out: &Path) {
     // The TensorBoard log exists and holds more than the file header.
-    let tb: Vec<_> = std::fs::read_dir(d.join("out/tb")).unwrap().collect();
+    let tb: Vec<_> = std::fs::read_dir(out.join("tb")).unwrap().collect();
     assert_eq!(tb.len(), 1);
     let len = tb[0].as_ref().unwrap().metadata().unwrap().len();
     assert!(len > 1000, "event file has {len} bytes");
-    check_validation(&d.join("out"));
+    check_validation(out);
     // The episode log holds the reward split by term, and its team terms add up.
-    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
+    let eps = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
     let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
     let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
     for l in eps.lines().skip(1) {
@@ -335,10 +351,8 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
         let total = c[col("episode_reward")];
         assert!((terms - total).abs() < 1e-3 * total.abs().max(1.0), "{l}");
     }
-    w.close().wait().ok();
 }
 
-/// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
 fn check_validation(out: &Path) {
     // Validation during training: a line per evaluation (every 40 updates and at the
     // end), win rates in [0, 1], and the best one kept as a checkpoint.
@@ -578,24 +592,12 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
         .declare_subscriber(keys.status(Role::Commander, 0))
         .wait()
         .unwrap();
-    let wait_running = |what: &str| {
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_secs(30) {
-            if let Ok(Some(s)) = status.recv_timeout(Duration::from_millis(200))
-                && let Ok(st) = bus::decode_json::<bus::Status>(&s.payload().to_bytes())
-                && st.state == bus::RoleState::Running
-            {
-                return;
-            }
-        }
-        panic!("{what} never said it was running");
-    };
     let reports = w.declare_subscriber(keys.all_reports()).wait().unwrap();
     let answers = w.declare_subscriber(keys.all_intentions()).wait().unwrap();
     let ask = ["--ask-every", "2", "--oracle-truth"];
 
     let c = commander();
-    wait_running("the commander");
+    wait_running(&status, "the commander");
     let s = finish(
         actor_with(&d, run, port, 0, 6, &ask),
         Duration::from_secs(120),
@@ -619,25 +621,9 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
         assert!(known < before, "{s}");
     }
     // A stock subscriber reads both directions as JSON.
-    let r: bus::SituationReport = bus::decode_json(
-        &reports
-            .recv_timeout(Duration::from_secs(5))
-            .unwrap()
-            .expect("a report")
-            .payload()
-            .to_bytes(),
-    )
-    .unwrap();
+    let r: bus::SituationReport = next_json(&reports, "a report");
     assert_eq!(r.uavs.len(), 6);
-    let i: bus::Intention = bus::decode_json(
-        &answers
-            .recv_timeout(Duration::from_secs(5))
-            .unwrap()
-            .expect("an answer")
-            .payload()
-            .to_bytes(),
-    )
-    .unwrap();
+    let i: bus::Intention = next_json(&answers, "an answer");
     assert_eq!(i.source, bus::Source::Oracle);
 
     // Killed: the next actor plays its episodes all the same, every request unanswered.
@@ -658,7 +644,7 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
 
     // Restarted: it picks up with the next requests.
     let c = commander();
-    wait_running("the restarted commander");
+    wait_running(&status, "the restarted commander");
     let s = finish(
         actor_with(&d, run, port, 2, 4, &ask),
         Duration::from_secs(120),
@@ -669,19 +655,7 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
     let cs = finish(c, Duration::from_secs(30), "commander");
     assert!(cs["answered"].as_u64().unwrap() > 0, "{cs}");
     assert_eq!(cs["rejected"], 0, "{cs}");
-    // Every exchange is a line of the log, the report and the answer with it.
-    let lines: Vec<Value> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert!(
-        lines.len() as u64 >= cs["answered"].as_u64().unwrap(),
-        "{}",
-        lines.len()
-    );
-    assert!(lines.iter().all(|l| l["report"]["requesters"].is_array()));
-    assert!(lines.iter().any(|l| l["answer"]["orders"].is_array()));
+    check_interaction_log(&log, cs["answered"].as_u64().unwrap());
 
     wait_metrics(&sub, Duration::from_secs(30), "14 episodes", |m| {
         v(m, "episodes") >= 14.0
@@ -689,16 +663,58 @@ fn a_commander_process_answers_and_its_absence_stalls_nothing() {
     sigterm(&l);
     finish(l, Duration::from_secs(60), "learner");
     // The episode log carries the exchanges.
-    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
-    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
-    let col = head.iter().position(|h| *h == "ci_requests").unwrap();
-    let asked: f64 = eps
+    assert!(episodes_column_sum(&d.join("out"), "ci_requests") > 0.0);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// Waits up to 30 s for a role's status on `status` to say it is running.
+fn wait_running(status: &MetricsSub, what: &str) {
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(30) {
+        if let Ok(Some(s)) = status.recv_timeout(Duration::from_millis(200))
+            && let Ok(st) = bus::decode_json::<bus::Status>(&s.payload().to_bytes())
+            && st.state == bus::RoleState::Running
+        {
+            return;
+        }
+    }
+    panic!("{what} never said it was running");
+}
+
+/// The next message on `sub` (within 5 s), decoded from JSON as a stock client would.
+fn next_json<T: bus::JsonMessage>(sub: &MetricsSub, what: &str) -> T {
+    let s = sub
+        .recv_timeout(Duration::from_secs(5))
+        .unwrap()
+        .unwrap_or_else(|| panic!("{what} never came"));
+    bus::decode_json(&s.payload().to_bytes()).unwrap_or_else(|e| panic!("{what}: {e}"))
+}
+
+/// The commander's interaction log: a line per exchange (at least `answered`), each with
+/// its report, and answers that carry orders.
+fn check_interaction_log(log: &Path, answered: u64) {
+    let lines: Vec<Value> = std::fs::read_to_string(log)
+        .unwrap()
         .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(lines.len() as u64 >= answered, "{}", lines.len());
+    assert!(lines.iter().all(|l| l["report"]["requesters"].is_array()));
+    assert!(lines.iter().any(|l| l["answer"]["orders"].is_array()));
+}
+
+/// The sum of one column of a run's episode log.
+fn episodes_column_sum(out: &Path, column: &str) -> f64 {
+    let eps = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
+    let col = head
+        .iter()
+        .position(|h| *h == column)
+        .unwrap_or_else(|| panic!("no column {column} in {head:?}"));
+    eps.lines()
         .skip(1)
         .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
-        .sum();
-    assert!(asked > 0.0);
-    let _ = std::fs::remove_dir_all(&d);
+        .sum()
 }
 
 /// `usg train --algo pdrm-maddpg-ci --init-from DIR`, as a user starts CI from a trained
@@ -757,41 +773,9 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
         serde_json::from_str(run(&a.iter().map(String::as_str).collect::<Vec<_>>()).trim())
             .unwrap();
     assert!(c["episodes"].as_u64().unwrap() >= 6, "{c}");
-    // The learner took the records into D_CI (its summary's last `ci/interactions`).
-    let err = stderr.borrow().clone();
-    let n: f64 = err
-        .split("ci/interactions ")
-        .nth(1)
-        .and_then(|t| t.split(',').next())
-        .and_then(|t| t.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no ci/interactions in {err}"));
-    assert!(n > 0.0, "{err}");
-    // It started from the trained run's replay pool as well as its networks.
-    let from = base.join("replay-uav.bin").display().to_string();
-    let restored: u64 = err
-        .lines()
-        .find(|l| l.contains("replay: restored") && l.contains(&from))
-        .and_then(|l| l.split("restored ").nth(1)?.split(' ').next()?.parse().ok())
-        .unwrap_or_else(|| panic!("no UAV replay restored from {from}: {err}"));
-    assert!(restored > 0, "{err}");
-    // The oracle answered, every exchange logged.
-    let log = std::fs::read_to_string(ci.join("interactions.jsonl")).unwrap();
-    let answered = log
-        .lines()
-        .map(|l| serde_json::from_str::<Value>(l).unwrap())
-        .filter(|l| l["outcome"] == "answered")
-        .count();
-    assert!(answered > 0, "{log}");
+    check_ci_started_from(&stderr.borrow(), &base, &ci);
     // The episode log counts the exchanges; the checkpoint holds μ_CI.
-    let eps = std::fs::read_to_string(ci.join("episodes.csv")).unwrap();
-    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
-    let col = head.iter().position(|h| *h == "ci_applied").unwrap();
-    let applied: f64 = eps
-        .lines()
-        .skip(1)
-        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
-        .sum();
-    assert!(applied > 0.0, "{eps}");
+    assert!(episodes_column_sum(&ci, "ci_applied") > 0.0);
     let e: Value = serde_json::from_str(
         run(&[
             "eval",
@@ -835,6 +819,34 @@ fn a_ci_run_starts_from_a_trained_run_and_asks_with_its_mu_ci() {
     assert!(!out.status.success());
     acs_acl_follows(&d, &ci);
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// What a CI run started from `base` shows in its log `err` and folder `ci`: the learner
+/// took records into D_CI (its summary's last `ci/interactions`), it started from the
+/// trained run's replay pool as well as its networks, and the oracle answered, every
+/// exchange logged.
+fn check_ci_started_from(err: &str, base: &Path, ci: &Path) {
+    let n: f64 = err
+        .split("ci/interactions ")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no ci/interactions in {err}"));
+    assert!(n > 0.0, "{err}");
+    let from = base.join("replay-uav.bin").display().to_string();
+    let restored: u64 = err
+        .lines()
+        .find(|l| l.contains("replay: restored") && l.contains(&from))
+        .and_then(|l| l.split("restored ").nth(1)?.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no UAV replay restored from {from}: {err}"));
+    assert!(restored > 0, "{err}");
+    let log = std::fs::read_to_string(ci.join("interactions.jsonl")).unwrap();
+    let answered = log
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|l| l["outcome"] == "answered")
+        .count();
+    assert!(answered > 0, "{log}");
 }
 
 /// Then ALE, as the paper's schedule goes: `acs-acl` from the CI run `ci`, its critics
