@@ -6,7 +6,9 @@ from runs/exp/trials.jsonl) and their validation courses (validation.csv).
 Usage: bench/exp/ci_pairs.py SCENARIO SEED... [--prefix S9 --ci CIr --pd PDr]
        [--arms PDr:pdrm,CIx:pdrm,AS:acs,FAs:fale,FCs:fci]
 (`--arms`: every continuation of the source, PREFIX:TAG for runs/exp/PREFIX-sSCENARIO-TAG-SEED;
-by default the --pd and --ci pair.)
+by default the --pd and --ci pair. `--self`: arms trained against learning UGVs, with the
+final checkpoint against its own final UGVs beside the scripted evader, and validation
+against both.)
 """
 import argparse
 import csv
@@ -39,12 +41,12 @@ def locks(t):
     return " / ".join("–" if x is None else f"{x:.1f}" for x in lt)
 
 
-def course(name):
+def course(name, column="win_scripted"):
     try:
         rows = list(csv.DictReader(open(f"runs/exp/{name}/validation.csv")))
     except (FileNotFoundError, ValueError):
         return "–"
-    return ", ".join(f"{100 * float(r['win_scripted']):.0f}" for r in rows)
+    return ", ".join(f"{100 * float(r[column]):.0f}" if r.get(column) else "–" for r in rows)
 
 
 def test_win(name, file):
@@ -86,11 +88,13 @@ def main():
     ap.add_argument("--ci", default="CIr")
     ap.add_argument("--pd", default="PDr")
     ap.add_argument("--arms", default=None)
+    ap.add_argument("--self", action="store_true", dest="own")
     a = ap.parse_args()
     arms = [tuple(x.split(":")) for x in (a.arms or f"{a.pd}:pdrm,{a.ci}:pdrm").split(",")]
     t = trials()
-    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test (μ_CI asks) | with the oracle every 5 s at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    own_head = " final vs own final UGVs | validation vs the current UGVs (%) |" if a.own else ""
+    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test (μ_CI asks) | with the oracle every 5 s at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |" + own_head)
+    print("|---" * (12 + 2 * a.own) + "|")
     for s in a.seeds:
         for p, tag in [(a.prefix, "pdrm")] + arms:
             name = f"{p}-s{a.scenario}-{tag}-{s}"
@@ -98,7 +102,7 @@ def main():
             algo = r["algo"] if r else "–"
             upd = f"{r['uav_updates']:,}" if r else "–"
             secs = str(r["train_s"]) if r else "–"
-            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if algo in CI_ALGOS else '–'} | {oracle5(name)} | {locks(r)} | {course(name)} |")
+            print(f"| {s} | {name} | {algo} | {upd} | {secs} | {dropped(name)} | {win(r, 'final-scripted')} | {win(r, 'best-scripted')} | {ci_test(name) if algo in CI_ALGOS else '–'} | {oracle5(name)} | {locks(r)} | {course(name)} |" + (f" {win(r, 'final-self')} | {course(name, 'win_self')} |" if a.own else ""))
 
 
 if __name__ == "__main__":

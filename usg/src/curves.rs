@@ -122,6 +122,26 @@ fn smooth(v: &[f64], w: usize) -> Vec<f64> {
     out
 }
 
+/// The title and x-axis label a figure gets when the command names none: the paper's
+/// "average episode reward against training episode" for the episode log's reward, and
+/// otherwise the column, the file and the smoothing, with the x axis of validation.csv
+/// (a row per evaluation, every `eval_every` UAV updates) as updates.
+pub fn default_labels(file: &str, column: &str, window: usize) -> (String, String) {
+    let x = match file {
+        "episodes.csv" => "training episode".to_string(),
+        "validation.csv" => "UAV updates".to_string(),
+        _ => format!("row of {file}"),
+    };
+    let title = if file == "episodes.csv" && column == "episode_reward" {
+        "average episode reward".to_string()
+    } else if window > 1 {
+        format!("{column} in {file} ({window}-row mean)")
+    } else {
+        format!("{column} in {file}")
+    };
+    (title, x)
+}
+
 /// What the figure reads and how its x axis is labelled.
 pub struct Source<'a> {
     /// CSV file in each run folder (`episodes.csv`).
@@ -236,4 +256,27 @@ pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Pa
         .map_err(e)?;
     root.present().map_err(e)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::default_labels;
+
+    #[test]
+    fn a_validation_figure_is_not_labelled_as_the_reward_curve() {
+        assert_eq!(
+            default_labels("episodes.csv", "episode_reward", 20),
+            (
+                "average episode reward".to_string(),
+                "training episode".to_string()
+            )
+        );
+        let (title, x) = default_labels("validation.csv", "win_scripted", 1);
+        assert_eq!(title, "win_scripted in validation.csv");
+        assert_eq!(x, "UAV updates");
+        assert_eq!(
+            default_labels("episodes.csv", "r_team_lock", 5).0,
+            "r_team_lock in episodes.csv (5-row mean)"
+        );
+    }
 }

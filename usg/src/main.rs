@@ -228,10 +228,13 @@ enum Cmd {
         /// Row k is drawn at x = (k + 1) × X_STEP.
         #[arg(long, default_value_t = 1.0)]
         x_step: f64,
-        #[arg(long, default_value = "training episode")]
-        x_label: String,
-        #[arg(long, default_value = "average episode reward")]
-        title: String,
+        /// Default: "training episode" for episodes.csv, "UAV updates" for validation.csv.
+        #[arg(long)]
+        x_label: Option<String>,
+        /// Default: "average episode reward" for episodes.csv's reward, otherwise the
+        /// column, the file and the window.
+        #[arg(long)]
+        title: Option<String>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -440,6 +443,9 @@ fn main() -> Result<()> {
             title,
             out,
         } => {
+            let (default_title, default_x) = curves::default_labels(&file, &column, window);
+            let title = title.unwrap_or(default_title);
+            let x_label = x_label.unwrap_or(default_x);
             let src = curves::Source {
                 file: &file,
                 column: &column,
