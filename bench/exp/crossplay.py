@@ -3,7 +3,11 @@ the scripted evader), on the held-out test seeds 0…999, as a markdown table wi
 intervals. Results are cached in each UAV run's folder (crossplay-<ugv run>.json), so a
 rerun only plays what is new; a run trained further since is played again.
 
-Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--usg PATH] [--episodes N]
+`--uavs-only RUN_DIR...` adds rows for runs whose UAVs are played against the same UGVs but
+whose own UGVs are not a column (runs trained against the fixed scripted evader, whose
+UGVs never learned).
+
+Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--uavs-only RUN_DIR...] [--usg PATH] [--episodes N]
 """
 import argparse
 import os
@@ -15,6 +19,7 @@ ap.add_argument("scenario")
 ap.add_argument("runs", nargs="+")
 ap.add_argument("--usg", default=os.environ.get("USG", "target/release/usg"))
 ap.add_argument("--episodes", type=int, default=1000)
+ap.add_argument("--uavs-only", nargs="*", default=[])
 a = ap.parse_args()
 
 
@@ -37,6 +42,16 @@ for r, n in zip(a.runs, names):
         cells.append(pct(e))
         (diag if u == r else off).append(e["win_rate"])
     print(f"| {n} | " + " | ".join(cells) + " |")
+extra = []
+for r in a.uavs_only:
+    cells = [pct(play(r, "scripted"))]
+    for u in a.runs:
+        e = play(r, u)
+        cells.append(pct(e))
+        extra.append(e["win_rate"])
+    print(f"| {os.path.basename(r.rstrip('/'))} (UAVs only) | " + " | ".join(cells) + " |")
 print()
 mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
 print(f"Mean win rate against their own UGVs {mean(diag):.1f}%, against the other runs' UGVs {mean(off):.1f}%.")
+if extra:
+    print(f"Mean win rate of the --uavs-only runs against these UGVs {mean(extra):.1f}%.")
