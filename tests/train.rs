@@ -330,26 +330,26 @@ fn check_run_outputs(out: &Path) {
     assert!(len > 1000, "event file has {len} bytes");
     check_validation(out);
     // The episode log holds the reward split by term, and its team terms add up.
-    let eps = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
-    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
-    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
-    for l in eps.lines().skip(1) {
-        let c: Vec<f64> = l
-            .split(',')
-            .map(|x| x.parse().unwrap_or(f64::NAN))
-            .collect();
-        let terms: f64 = [
-            "r_team_detect",
-            "r_team_lock",
-            "r_team_all_locked",
-            "r_team_lock_event",
-            "r_team_separation",
-        ]
-        .iter()
-        .map(|n| c[col(n)])
-        .sum();
-        let total = c[col("episode_reward")];
-        assert!((terms - total).abs() < 1e-3 * total.abs().max(1.0), "{l}");
+    let value = |c: &str| -> Vec<f64> {
+        episodes_column(out, c)
+            .into_iter()
+            .map(|x| x.unwrap_or(f64::NAN))
+            .collect()
+    };
+    let terms = [
+        "r_team_detect",
+        "r_team_lock",
+        "r_team_all_locked",
+        "r_team_lock_event",
+        "r_team_separation",
+    ]
+    .map(value);
+    for (row, total) in value("episode_reward").into_iter().enumerate() {
+        let sum: f64 = terms.iter().map(|t| t[row]).sum();
+        assert!(
+            (sum - total).abs() < 1e-3 * total.abs().max(1.0),
+            "episode row {row}: terms add to {sum}, the reward is {total}"
+        );
     }
 }
 
@@ -552,13 +552,9 @@ fn actors_draw_past_snapshots_from_the_learners_pool() {
     // Flushes in which every copy played a scripted or frozen opponent carry no UGV
     // batch; that must not read as lost batches.
     assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
-    let eps = std::fs::read_to_string(d.join("out/episodes.csv")).unwrap();
-    let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
-    let col = head.iter().position(|h| *h == "opponent").unwrap();
     let mut seen = [0u64; 4];
-    for l in eps.lines().skip(1) {
-        let o: f64 = l.split(',').nth(col).unwrap().parse().unwrap();
-        seen[o as usize] += 1;
+    for o in episodes_column(&d.join("out"), "opponent") {
+        seen[o.expect("an opponent in every episode row") as usize] += 1;
     }
     assert_eq!(seen.to_vec(), draws, "the log holds the actor's draws");
     w.close().wait().ok();
@@ -703,8 +699,9 @@ fn check_interaction_log(log: &Path, answered: u64) {
     assert!(lines.iter().any(|l| l["answer"]["orders"].is_array()));
 }
 
-/// The sum of one column of a run's episode log.
-fn episodes_column_sum(out: &Path, column: &str) -> f64 {
+/// One column of a run's episode log, a value per episode row (none where the cell is
+/// empty or not a number).
+fn episodes_column(out: &Path, column: &str) -> Vec<Option<f64>> {
     let eps = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
     let head: Vec<&str> = eps.lines().next().unwrap().split(',').collect();
     let col = head
@@ -713,8 +710,13 @@ fn episodes_column_sum(out: &Path, column: &str) -> f64 {
         .unwrap_or_else(|| panic!("no column {column} in {head:?}"));
     eps.lines()
         .skip(1)
-        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
-        .sum()
+        .map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+        .collect()
+}
+
+/// The sum of one column of a run's episode log, over the rows that hold a number.
+fn episodes_column_sum(out: &Path, column: &str) -> f64 {
+    episodes_column(out, column).into_iter().flatten().sum()
 }
 
 /// `usg train --algo pdrm-maddpg-ci --init-from DIR`, as a user starts CI from a trained

@@ -92,9 +92,13 @@ def main():
     a = ap.parse_args()
     arms = [tuple(x.split(":")) for x in (a.arms or f"{a.pd}:pdrm,{a.ci}:pdrm").split(",")]
     t = trials()
-    own_head = " final vs own final UGVs | validation vs the current UGVs (%) |" if a.own else ""
-    print("| seed | run | algo | UAV updates | train (s) | steps dropped | final vs scripted | best.usgc | with the oracle at test (μ_CI asks) | with the oracle every 5 s at test | 1st / 2nd / 3rd lock (s) | validation every 10,000 updates (%) |" + own_head)
-    print("|---" * (12 + 2 * a.own) + "|")
+    head = ["seed", "run", "algo", "UAV updates", "train (s)", "steps dropped", "final vs scripted", "best.usgc",
+            "with the oracle at test (μ_CI asks)", "with the oracle every 5 s at test", "1st / 2nd / 3rd lock (s)",
+            "validation every 10,000 updates (%)"]
+    if a.own:
+        head += ["final vs own final UGVs", "validation vs the current UGVs (%)"]
+    print("| " + " | ".join(head) + " |")
+    print("|---" * len(head) + "|")
     for s in a.seeds:
         for p, tag in [(a.prefix, "pdrm")] + arms:
             name = f"{p}-s{a.scenario}-{tag}-{s}"

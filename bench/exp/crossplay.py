@@ -31,25 +31,28 @@ def play(uav, ugv):
     return eval_cached(a.usg, a.scenario, a.episodes, uav, ugv, cache, newer_than=ckpts)
 
 
-names = [os.path.basename(r.rstrip("/")) for r in a.runs]
-print("| UAVs of ↓ against UGVs of → | scripted | " + " | ".join(names) + " |")
-print("|---" * (len(names) + 2) + "|")
+name = lambda r: os.path.basename(r.rstrip("/"))
+
+
+def row(uav, label):
+    """Prints the row of `uav`'s UAVs (against the scripted evader, then each run's UGVs);
+    returns the (UGV run, win rate) pairs."""
+    cells, wins = [pct(play(uav, "scripted"))], []
+    for u in a.runs:
+        e = play(uav, u)
+        cells.append(pct(e))
+        wins.append((u, e["win_rate"]))
+    print(f"| {label} | " + " | ".join(cells) + " |")
+    return wins
+
+
+print("| UAVs of ↓ against UGVs of → | scripted | " + " | ".join(map(name, a.runs)) + " |")
+print("|---" * (len(a.runs) + 2) + "|")
 diag, off = [], []
-for r, n in zip(a.runs, names):
-    cells = [pct(play(r, "scripted"))]
-    for u in a.runs:
-        e = play(r, u)
-        cells.append(pct(e))
-        (diag if u == r else off).append(e["win_rate"])
-    print(f"| {n} | " + " | ".join(cells) + " |")
-extra = []
-for r in a.uavs_only:
-    cells = [pct(play(r, "scripted"))]
-    for u in a.runs:
-        e = play(r, u)
-        cells.append(pct(e))
-        extra.append(e["win_rate"])
-    print(f"| {os.path.basename(r.rstrip('/'))} (UAVs only) | " + " | ".join(cells) + " |")
+for r in a.runs:
+    for u, w in row(r, name(r)):
+        (diag if u == r else off).append(w)
+extra = [w for r in a.uavs_only for _, w in row(r, f"{name(r)} (UAVs only)")]
 print()
 mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
 print(f"Mean win rate against their own UGVs {mean(diag):.1f}%, against the other runs' UGVs {mean(off):.1f}%.")

@@ -122,6 +122,56 @@ fn smooth(v: &[f64], w: usize) -> Vec<f64> {
     out
 }
 
+/// `usg curves`' arguments.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// `LABEL=DIR[,DIR…]`: one line, averaging these `usg train` output folders.
+    #[arg(long = "group", required = true)]
+    pub groups: Vec<Group>,
+    /// Column of episodes.csv to draw.
+    #[arg(long, default_value = "episode_reward")]
+    pub column: String,
+    /// Only the episodes whose COLUMN is VALUE (e.g. `scripted_ugvs=1`: those played
+    /// against the scripted evader).
+    #[arg(long = "where")]
+    pub only: Option<String>,
+    /// Moving-average window, rows.
+    #[arg(long, default_value_t = 20)]
+    pub window: usize,
+    /// The CSV file of each run folder to read.
+    #[arg(long, default_value = "episodes.csv")]
+    pub file: String,
+    /// Row k is drawn at x = (k + 1) × X_STEP.
+    #[arg(long, default_value_t = 1.0)]
+    pub x_step: f64,
+    /// Default: "training episode" for episodes.csv, "UAV updates" for validation.csv.
+    #[arg(long)]
+    pub x_label: Option<String>,
+    /// Default: "average episode reward" for episodes.csv's reward, otherwise the
+    /// column, the file and the window.
+    #[arg(long)]
+    pub title: Option<String>,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `usg curves`: draws the figure of `a` and says where it went.
+pub fn command(a: &Args) -> Result<()> {
+    let (default_title, default_x) = default_labels(&a.file, &a.column, a.window);
+    let title = a.title.clone().unwrap_or(default_title);
+    let x_label = a.x_label.clone().unwrap_or(default_x);
+    let src = Source {
+        file: &a.file,
+        column: &a.column,
+        only: parse_where(a.only.as_deref())?,
+        x_step: a.x_step,
+        x_label: &x_label,
+    };
+    draw(&a.groups, &src, a.window, &title, &a.out)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
 /// The title and x-axis label a figure gets when the command names none: the paper's
 /// "average episode reward against training episode" for the episode log's reward, and
 /// otherwise the column, the file and the smoothing, with the x axis of validation.csv

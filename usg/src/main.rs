@@ -11,7 +11,7 @@ mod roles;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use usg_sim::Scenario;
 use usg_sim::eval::{EvalSummary, PolicySpec, evaluate};
 use usg_sim::record::record_episode;
@@ -208,36 +208,7 @@ enum Cmd {
     },
     /// Draw training curves (Figs. 10 and 13): per group, the mean over its runs of a
     /// smoothed column of episodes.csv, with the min–max band.
-    Curves {
-        /// `LABEL=DIR[,DIR…]`: one line, averaging these `usg train` output folders.
-        #[arg(long = "group", required = true)]
-        groups: Vec<curves::Group>,
-        /// Column of episodes.csv to draw.
-        #[arg(long, default_value = "episode_reward")]
-        column: String,
-        /// Only the episodes whose COLUMN is VALUE (e.g. `scripted_ugvs=1`: those played
-        /// against the scripted evader).
-        #[arg(long = "where")]
-        only: Option<String>,
-        /// Moving-average window, rows.
-        #[arg(long, default_value_t = 20)]
-        window: usize,
-        /// The CSV file of each run folder to read.
-        #[arg(long, default_value = "episodes.csv")]
-        file: String,
-        /// Row k is drawn at x = (k + 1) × X_STEP.
-        #[arg(long, default_value_t = 1.0)]
-        x_step: f64,
-        /// Default: "training episode" for episodes.csv, "UAV updates" for validation.csv.
-        #[arg(long)]
-        x_label: Option<String>,
-        /// Default: "average episode reward" for episodes.csv's reward, otherwise the
-        /// column, the file and the window.
-        #[arg(long)]
-        title: Option<String>,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Curves(curves::Args),
     /// Print a scenario as TOML (a starting point for your own file).
     Scenario {
         #[arg(default_value = "1")]
@@ -333,14 +304,7 @@ enum BenchCmd {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,zenoh_link_tls::utils=error,usg=info,usg_learner=info,usg_actor=info,usg_commander=info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    init_logging();
     match cli.cmd {
         Cmd::Train {
             t,
@@ -368,18 +332,7 @@ fn main() -> Result<()> {
             days,
             host,
             force,
-        } => {
-            let m = certs::make(&dir, actors, days, &host, force)?;
-            eprintln!(
-                "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
-                 and a process's own NAME.pem and NAME.key to its machine",
-                m.identities.len(),
-                m.dir.display(),
-                m.valid_days,
-                m.identities[..m.identities.len().min(5)].join(", ")
-            );
-            println!("{}", serde_json::to_string(&m)?);
-        }
+        } => run_certs(&dir, actors, days, &host, force)?,
         Cmd::Router { bus } => roles::router(bus)?,
         Cmd::Monitor {
             bus,
@@ -396,28 +349,7 @@ fn main() -> Result<()> {
             ask_every,
             c,
         } => run_eval(&m, episodes, seed, json, commander, ask_every, &c)?,
-        Cmd::Record { m, seed, out } => {
-            let (sc, uav, ugv) = m.resolve()?;
-            let mut u = uav.uav_policy(seed);
-            let mut g = ugv.ugv_policy(seed);
-            let rec = record_episode(
-                &sc,
-                seed,
-                u.as_mut(),
-                g.as_mut(),
-                &uav.to_string(),
-                &ugv.to_string(),
-            );
-            let text = serde_json::to_string(&rec)?;
-            std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
-            println!(
-                "wrote {} ({} steps, {}; simultaneous locks at {:?} s)",
-                out.display(),
-                rec.steps.len(),
-                if rec.win { "UAVs win" } else { "UGVs escape" },
-                rec.lock_events
-            );
-        }
+        Cmd::Record { m, seed, out } => run_record(&m, seed, &out)?,
         Cmd::Plot { input, out } => {
             let rec = plot::load_recording(&input)?;
             plot::draw(&rec, &out)?;
@@ -432,61 +364,97 @@ fn main() -> Result<()> {
             out,
             json,
         } => compare::command(&groups, &scenario, vs, episodes, seed, &out, json)?,
-        Cmd::Curves {
-            groups,
-            column,
-            only,
-            window,
-            file,
-            x_step,
-            x_label,
-            title,
-            out,
-        } => {
-            let (default_title, default_x) = curves::default_labels(&file, &column, window);
-            let title = title.unwrap_or(default_title);
-            let x_label = x_label.unwrap_or(default_x);
-            let src = curves::Source {
-                file: &file,
-                column: &column,
-                only: curves::parse_where(only.as_deref())?,
-                x_step,
-                x_label: &x_label,
-            };
-            curves::draw(&groups, &src, window, &title, &out)?;
-            println!("wrote {}", out.display());
-        }
+        Cmd::Curves(a) => curves::command(&a)?,
         Cmd::Scenario { scenario } => {
             let sc = Scenario::resolve(&scenario)?;
             print!("{}", toml::to_string(&sc)?);
         }
-        Cmd::Bench { what } => match what {
-            BenchCmd::Sim {
-                seconds,
-                reference_seconds,
-                json,
-            } => bench::sim(seconds, reference_seconds, json)?,
-            BenchCmd::Learner {
-                seconds,
-                threads,
-                from,
-                json,
-            } => bench::learner(seconds, threads, from.as_deref(), json)?,
-            BenchCmd::Bus {
-                seconds,
-                steps,
-                json,
-            } => bench::bus(seconds, steps, json)?,
-            BenchCmd::Train {
-                seconds,
-                actors,
-                config,
-                scenario,
-                json,
-            } => bench::train(seconds, &actors, config, &scenario, json)?,
-        },
+        Cmd::Bench { what } => run_bench(what)?,
     }
     Ok(())
+}
+
+/// The log on stderr: `RUST_LOG` where set, otherwise info from this project's crates and
+/// warnings from the rest (zenoh's noisiest start-up lines muted).
+fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error,zenoh_link_tls::utils=error,usg=info,usg_learner=info,usg_actor=info,usg_commander=info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
+/// `usg certs`: the closed bus's certificates, what was made on stderr, the manifest as
+/// JSON on stdout.
+fn run_certs(dir: &Path, actors: u32, days: u32, host: &[String], force: bool) -> Result<()> {
+    let m = certs::make(dir, actors, days, host, force)?;
+    eprintln!(
+        "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
+         and a process's own NAME.pem and NAME.key to its machine",
+        m.identities.len(),
+        m.dir.display(),
+        m.valid_days,
+        m.identities[..m.identities.len().min(5)].join(", ")
+    );
+    println!("{}", serde_json::to_string(&m)?);
+    Ok(())
+}
+
+/// `usg record`: one episode of the matchup, every step written as JSON to `out`.
+fn run_record(m: &Matchup, seed: u64, out: &Path) -> Result<()> {
+    let (sc, uav, ugv) = m.resolve()?;
+    let mut u = uav.uav_policy(seed);
+    let mut g = ugv.ugv_policy(seed);
+    let rec = record_episode(
+        &sc,
+        seed,
+        u.as_mut(),
+        g.as_mut(),
+        &uav.to_string(),
+        &ugv.to_string(),
+    );
+    let text = serde_json::to_string(&rec)?;
+    std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "wrote {} ({} steps, {}; simultaneous locks at {:?} s)",
+        out.display(),
+        rec.steps.len(),
+        if rec.win { "UAVs win" } else { "UGVs escape" },
+        rec.lock_events
+    );
+    Ok(())
+}
+
+/// `usg bench …`: each benchmark against its reference.
+fn run_bench(what: BenchCmd) -> Result<()> {
+    match what {
+        BenchCmd::Sim {
+            seconds,
+            reference_seconds,
+            json,
+        } => bench::sim(seconds, reference_seconds, json),
+        BenchCmd::Learner {
+            seconds,
+            threads,
+            from,
+            json,
+        } => bench::learner(seconds, threads, from.as_deref(), json),
+        BenchCmd::Bus {
+            seconds,
+            steps,
+            json,
+        } => bench::bus(seconds, steps, json),
+        BenchCmd::Train {
+            seconds,
+            actors,
+            config,
+            scenario,
+            json,
+        } => bench::train(seconds, &actors, config, &scenario, json),
+    }
 }
 
 /// `usg eval`: the held-out evaluation, with the commander in the loop where asked for.
