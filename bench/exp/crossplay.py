@@ -7,7 +7,13 @@ rerun only plays what is new; a run trained further since is played again.
 whose own UGVs are not a column (runs trained against the fixed scripted evader, whose
 UGVs never learned).
 
-Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--uavs-only RUN_DIR...] [--usg PATH] [--episodes N]
+`--by-arm`: instead of one row and column per run, one per arm (the run name's first
+dash-separated part, `PDL` of `PDL-s1-pdrm-0`): each cell the mean win rate over the arm's
+runs against the other arm's runs' UGVs, a run's own UGVs left out (they are the diagonal
+cells' own column, `own UGVs`); and each arm's mean against every learned UGV set but its
+own.
+
+Usage: python3 bench/exp/crossplay.py SCENARIO RUN_DIR... [--uavs-only RUN_DIR...] [--usg PATH] [--episodes N] [--by-arm]
 """
 import argparse
 import os
@@ -20,6 +26,7 @@ ap.add_argument("runs", nargs="+")
 ap.add_argument("--usg", default=os.environ.get("USG", "target/release/usg"))
 ap.add_argument("--episodes", type=int, default=1000)
 ap.add_argument("--uavs-only", nargs="*", default=[])
+ap.add_argument("--by-arm", action="store_true")
 a = ap.parse_args()
 
 
@@ -46,6 +53,39 @@ def row(uav, label):
     return wins
 
 
+mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
+
+
+def by_arm():
+    """The arm-by-arm table of `--by-arm`."""
+    arm = lambda r: name(r).split("-")[0]
+    ugv_arms = list(dict.fromkeys(arm(r) for r in a.runs))
+    uav_runs = [(r, False) for r in a.runs] + [(r, True) for r in a.uavs_only]
+    uav_arms = list(dict.fromkeys((arm(r), only) for r, only in uav_runs))
+    print("| UAVs of ↓ against UGVs of → | runs | scripted | own UGVs | "
+          + " | ".join(ugv_arms) + " | all learned UGVs but their own |")
+    print("|---" * (len(ugv_arms) + 5) + "|")
+    for ua, only in uav_arms:
+        runs = [r for r, o in uav_runs if arm(r) == ua and o == only]
+        scripted = [play(r, "scripted")["win_rate"] for r in runs]
+        own = [play(r, r)["win_rate"] for r in runs if not only]
+        cells, others = [], []
+        for ga in ugv_arms:
+            v = [play(r, u)["win_rate"] for r in runs for u in a.runs if arm(u) == ga and u != r]
+            others += v
+            cells.append(f"{mean(v):.1f}%")
+        label = f"{ua} (UAVs only)" if only else ua
+        own_cell = f"{mean(own):.1f}%" if own else "–"
+        print(f"| {label} | {len(runs)} | {mean(scripted):.1f}% | {own_cell} | "
+              + " | ".join(cells) + f" | {mean(others):.1f}% |")
+    print()
+    print(f"Each cell is a mean over runs and UGV sets of {a.episodes} test episodes each (seeds 0…{a.episodes - 1}).")
+
+
+if a.by_arm:
+    by_arm()
+    raise SystemExit(0)
+
 print("| UAVs of ↓ against UGVs of → | scripted | " + " | ".join(map(name, a.runs)) + " |")
 print("|---" * (len(a.runs) + 2) + "|")
 diag, off = [], []
@@ -54,7 +94,6 @@ for r in a.runs:
         (diag if u == r else off).append(w)
 extra = [w for r in a.uavs_only for _, w in row(r, f"{name(r)} (UAVs only)")]
 print()
-mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
 print(f"Mean win rate against their own UGVs {mean(diag):.1f}%, against the other runs' UGVs {mean(off):.1f}%.")
 if extra:
     print(f"Mean win rate of the --uavs-only runs against these UGVs {mean(extra):.1f}%.")
