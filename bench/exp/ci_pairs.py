@@ -8,7 +8,7 @@ Usage: bench/exp/ci_pairs.py SCENARIO SEED... [--prefix S9 --ci CIr --pd PDr]
 (`--arms`: every continuation of the source, PREFIX:TAG for runs/exp/PREFIX-sSCENARIO-TAG-SEED;
 by default the --pd and --ci pair. `--self`: arms trained against learning UGVs, with the
 final checkpoint against its own final UGVs beside the scripted evader, and validation
-against both.)
+against both. `--source-tag maddpg`: the sources are runs/exp/PREFIX-sSCENARIO-maddpg-SEED.)
 """
 import argparse
 import csv
@@ -89,6 +89,7 @@ def main():
     ap.add_argument("--pd", default="PDr")
     ap.add_argument("--arms", default=None)
     ap.add_argument("--self", action="store_true", dest="own")
+    ap.add_argument("--source-tag", default="pdrm")
     a = ap.parse_args()
     arms = [tuple(x.split(":")) for x in (a.arms or f"{a.pd}:pdrm,{a.ci}:pdrm").split(",")]
     t = trials()
@@ -100,7 +101,7 @@ def main():
     print("| " + " | ".join(head) + " |")
     print("|---" * len(head) + "|")
     for s in a.seeds:
-        for p, tag in [(a.prefix, "pdrm")] + arms:
+        for p, tag in [(a.prefix, a.source_tag)] + arms:
             name = f"{p}-s{a.scenario}-{tag}-{s}"
             r = t.get(name)
             algo = r["algo"] if r else "–"
