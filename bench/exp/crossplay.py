@@ -54,6 +54,7 @@ def row(uav, label):
 
 
 mean = lambda v: 100 * sum(v) / len(v) if v else float("nan")
+cell = lambda v: f"{mean(v):.1f}%" if v else "–"
 
 
 def by_arm():
@@ -73,11 +74,10 @@ def by_arm():
         for ga in ugv_arms:
             v = [play(r, u)["win_rate"] for r in runs for u in a.runs if arm(u) == ga and u != r]
             others += v
-            cells.append(f"{mean(v):.1f}%")
+            cells.append(cell(v))
         label = f"{ua} (UAVs only)" if only else ua
-        own_cell = f"{mean(own):.1f}%" if own else "–"
-        print(f"| {label} | {len(runs)} | {mean(scripted):.1f}% | {own_cell} | "
-              + " | ".join(cells) + f" | {mean(others):.1f}% |")
+        print(f"| {label} | {len(runs)} | {cell(scripted)} | {cell(own)} | "
+              + " | ".join(cells) + f" | {cell(others)} |")
     print()
     print(f"Each cell is a mean over runs and UGV sets of {a.episodes} test episodes each (seeds 0…{a.episodes - 1}).")
 
