@@ -270,11 +270,14 @@ pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Pa
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(e)?;
-    const COLOURS: [RGBColor; 4] = [
+    // Six distinct colours (a fifth line used to take the first one's red again).
+    const COLOURS: [RGBColor; 6] = [
         RGBColor(214, 39, 40),
         RGBColor(31, 119, 180),
         RGBColor(44, 160, 44),
         RGBColor(255, 127, 14),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
     ];
     for (i, (g, pts)) in lines.iter().enumerate() {
         let c = COLOURS[i % COLOURS.len()];
