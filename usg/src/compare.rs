@@ -9,7 +9,7 @@
 //! result is kept in the run folder as `compare-<opponent>-<scenario>-<episodes>-<seed>.json`
 //! and reused while the checkpoint is the same.
 
-use crate::curves::Group;
+use crate::curves::{Group, colour};
 use crate::roles;
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
@@ -316,18 +316,6 @@ fn group_axes<'a, DB: DrawingBackend>(
         .draw()
         .map_err(e)?;
     Ok(chart)
-}
-
-fn colour(k: usize) -> RGBColor {
-    const C: [RGBColor; 6] = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-    ];
-    C[k % C.len()]
 }
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;

@@ -270,17 +270,8 @@ pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Pa
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(e)?;
-    // Six distinct colours (a fifth line used to take the first one's red again).
-    const COLOURS: [RGBColor; 6] = [
-        RGBColor(214, 39, 40),
-        RGBColor(31, 119, 180),
-        RGBColor(44, 160, 44),
-        RGBColor(255, 127, 14),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-    ];
     for (i, (g, pts)) in lines.iter().enumerate() {
-        let c = COLOURS[i % COLOURS.len()];
+        let c = colour(i);
         let mut band: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.3)).collect();
         band.extend(pts.iter().rev().map(|p| (p.0, p.2)));
         chart
@@ -309,6 +300,20 @@ pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Pa
         .map_err(e)?;
     root.present().map_err(e)?;
     Ok(())
+}
+
+/// The colour of the k-th group, the same in every group figure (`usg curves`, `usg
+/// compare`), so an algorithm keeps its colour from one figure to the next.
+pub(crate) fn colour(k: usize) -> RGBColor {
+    const C: [RGBColor; 6] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    C[k % C.len()]
 }
 
 #[cfg(test)]
