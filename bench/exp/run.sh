@@ -11,6 +11,7 @@
 # past UAV snapshot against the current UGVs, per episode; the last needs uav_pool_every)
 # INIT_FROM (the 9th argument, or the environment) starts a fresh trial from another run's
 # networks (`usg train --init-from`).
+# `copy:RUN` as INIT_FROM continues a copy of RUN instead (below).
 # A trial of an algorithm with CI (`pdrm-maddpg-ci`, `acs-acl`, `fre-ale`) is also tested with the oracle commander in the loop
 # (test-final-scripted-ci.json), and every trial with the oracle asked every 5 s (test-final-scripted-oracle5.json).
 set -euo pipefail
@@ -24,6 +25,18 @@ extra=(); [ -n "$EXTRA" ] && IFS=, read -r -a extra <<< "$EXTRA"
 D=runs/exp/$NAME
 mkdir -p "$D"
 cfg=(); [ -n "$CONFIG" ] && cfg=(--config "$CONFIG")
+# INIT_FROM as `copy:RUN` forks RUN instead: its folder (checkpoint, replay and opponent pools,
+# counters, logs) is copied to NAME once, and NAME resumes from it (with this line's CONFIG).
+if [ "${INIT_FROM#copy:}" != "$INIT_FROM" ]; then
+  SRC=${INIT_FROM#copy:}; INIT_FROM=
+  if [ ! -f "$D/checkpoint.usgc" ]; then
+    # RUN may still be training in another queue: wait (up to 3 h) for its end.
+    for _ in $(seq 360); do [ -f "$SRC/trained" ] && [ -f "$SRC/test-final-self.json" ] && break; sleep 30; done
+    [ -f "$SRC/trained" ] || { echo "run.sh: $SRC has not finished training; nothing to copy" >&2; exit 1; }
+    cp -a "$SRC/." "$D/"
+    rm -f "$D"/test-*.json "$D"/compare-*.json "$D"/crossplay-*.json
+  fi
+fi
 init=(); [ -n "$INIT_FROM" ] && [ ! -f "$D/checkpoint.usgc" ] && init=(--init-from "$INIT_FROM")
 # Trained already to EPISODES or more: only the tests run again. A larger EPISODES than the
 # last training reached extends the trial from its checkpoint.
@@ -43,7 +56,8 @@ fi
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
 # Every trial is also tested with the oracle asked every 5 s, whatever its training: what the
 # commander's information alone gives a policy at test.
-"$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --ask-every 5 --json > "$D/test-final-scripted-oracle5.json" 2>/dev/null
+# (NO_ORACLE5=1 in the environment skips it, when the CPU is short.)
+[ -n "${NO_ORACLE5:-}" ] || "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --ask-every 5 --json > "$D/test-final-scripted-oracle5.json" 2>/dev/null
 if [ "$ALGO" = pdrm-maddpg-ci ] || [ "$ALGO" = acs-acl ] || [ "$ALGO" = fre-ale ]; then
   "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
 fi
