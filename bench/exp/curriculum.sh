@@ -9,11 +9,5 @@ set -euo pipefail
 N1=$1; N2=$2; ALGO=$3; SC=$4; SEED=$5; E1=$6; E2=$7; MIX=$8; CONFIG=${9:-}; USG=${10:-${USG:-target/release/usg}}
 here=$(dirname "$0")
 "$here/run.sh" "$N1" "$ALGO" "$SC" "$SEED" "$E1" 1 "$CONFIG" "$USG"
-S=runs/exp/$N1; D=runs/exp/$N2
-if [ ! -f "$D/checkpoint.usgc" ]; then
-  mkdir -p "$D"
-  cp -r "$S"/{checkpoint.usgc,best.usgc,episodes.csv,validation.csv,tb,train_seconds} "$D"/
-  cp "$S"/replay-*.bin "$D"/
-  cp "$S/train.log" "$D/train-stage-1.log"
-fi
-"$here/run.sh" "$N2" "$ALGO" "$SC" "$SEED" "$E2" "$MIX" "$CONFIG" "$USG"
+# The second stage continues a copy of the first (run.sh's `copy:RUN`).
+"$here/run.sh" "$N2" "$ALGO" "$SC" "$SEED" "$E2" "$MIX" "$CONFIG" "$USG" "copy:runs/exp/$N1"

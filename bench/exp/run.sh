@@ -31,7 +31,7 @@ if [ "${INIT_FROM#copy:}" != "$INIT_FROM" ]; then
   SRC=${INIT_FROM#copy:}; INIT_FROM=
   if [ ! -f "$D/checkpoint.usgc" ]; then
     # RUN may still be training in another queue: wait (up to 3 h) for its end.
-    for _ in $(seq 360); do [ -f "$SRC/trained" ] && [ -f "$SRC/test-final-self.json" ] && break; sleep 30; done
+    for _ in $(seq 360); do [ -f "$SRC/trained" ] && break; sleep 30; done
     [ -f "$SRC/trained" ] || { echo "run.sh: $SRC has not finished training; nothing to copy" >&2; exit 1; }
     cp -a "$SRC/." "$D/"
     rm -f "$D"/test-*.json "$D"/compare-*.json "$D"/crossplay-*.json
