@@ -34,7 +34,9 @@ if [ "${INIT_FROM#copy:}" != "$INIT_FROM" ]; then
     for _ in $(seq 360); do [ -f "$SRC/trained" ] && break; sleep 30; done
     [ -f "$SRC/trained" ] || { echo "run.sh: $SRC has not finished training; nothing to copy" >&2; exit 1; }
     cp -a "$SRC/." "$D/"
-    rm -f "$D"/test-*.json "$D"/compare-*.json "$D"/crossplay-*.json
+    # The copy is not trained to this line's EPISODES yet: drop RUN's marker, so that a fork
+    # of this fork waits for this line's training, not for RUN's.
+    rm -f "$D"/test-*.json "$D"/compare-*.json "$D"/crossplay-*.json "$D/trained"
   fi
 fi
 init=(); [ -n "$INIT_FROM" ] && [ ! -f "$D/checkpoint.usgc" ] && init=(--init-from "$INIT_FROM")
