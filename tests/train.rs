@@ -386,7 +386,42 @@ fn check_validation(out: &Path) {
             .is_ok_and(|w| (0.0..=1.0).contains(&w)),
         "the UGVs have learned by the end: {val}"
     );
-    assert!(out.join("best.usgc").exists());
+    // `best.usgc` is the first line with the highest win rate against the scripted evader;
+    // `best-both.usgc` the first with the highest lower of the two win rates.
+    let rows: Vec<(u64, f64, Option<f64>)> = lines[1..]
+        .iter()
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (
+                c[0].parse().unwrap(),
+                c[2].parse().unwrap(),
+                c[3].parse().ok(),
+            )
+        })
+        .collect();
+    let first_max = |score: &dyn Fn(&(u64, f64, Option<f64>)) -> Option<f64>| {
+        let mut best: Option<(f64, u64)> = None;
+        for r in &rows {
+            if let Some(x) = score(r)
+                && best.is_none_or(|(b, _)| x > b)
+            {
+                best = Some((x, r.0));
+            }
+        }
+        best.unwrap().1
+    };
+    let updates_of = |f: &str| {
+        usg_learner::checkpoint::Checkpoint::load(&out.join(f))
+            .unwrap()
+            .counters
+            .uav_updates
+    };
+    assert_eq!(updates_of("best.usgc"), first_max(&|r| Some(r.1)), "{val}");
+    assert_eq!(
+        updates_of("best-both.usgc"),
+        first_max(&|r| r.2.map(|own| r.1.min(own))),
+        "{val}"
+    );
 }
 
 #[test]
@@ -1088,7 +1123,9 @@ fn an_actor_of_another_scenario_refuses_the_learners_weights() {
 }
 
 /// `usg monitor` against a `usg train` on loopback: it sees the roles alive, the topics'
-/// rates, the learner's metrics and each actor's weights lag, as JSON lines.
+/// rates, the learner's metrics and each actor's weights lag, as JSON lines. The run is
+/// long enough (48 episodes) for the monitor to join while it trains: with 16 a fast
+/// machine finished the run before the monitor's session saw it.
 #[test]
 fn the_monitor_shows_a_training_run_live() {
     let d = dir("monitor");
@@ -1106,7 +1143,7 @@ fn the_monitor_shows_a_training_run_live() {
             "--out",
             d.join("out").to_str().unwrap(),
             "--episodes",
-            "16",
+            "48",
             "--actors",
             "2",
             "--envs",

@@ -41,7 +41,7 @@ use usg_sim::Scenario;
 use zenoh::Wait;
 
 pub use crate::episode_log::episode_columns;
-pub use crate::validate::{BEST_FILE, VALIDATION_COLUMNS};
+pub use crate::validate::{BEST_BOTH_FILE, BEST_FILE, VALIDATION_COLUMNS};
 
 /// What the learner process is told to do.
 #[derive(Debug, Clone)]
@@ -72,6 +72,9 @@ pub struct LearnerSummary {
     /// The best validation so far (win rate against the scripted evader, and its updates),
     /// kept as `OUT/best.usgc`.
     pub best: Option<(f64, u64)>,
+    /// The best lower of the two validation win rates (against the scripted evader, against
+    /// the current UGVs), and its updates, kept as `OUT/best-both.usgc`.
+    pub best_both: Option<(f64, u64)>,
     /// Writes and chores of the loop that failed and were survived (TensorBoard, the
     /// episode log, checkpoints along the way).
     pub failures: u64,
@@ -1277,7 +1280,8 @@ impl<'a> Service<'a> {
             failures,
             checkpoint: self.ckpt_path,
             diagnostics: self.diagnostics,
-            best: self.evals.best,
+            best: self.evals.best(),
+            best_both: self.evals.best_both(),
         })
     }
 }

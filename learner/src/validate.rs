@@ -216,6 +216,12 @@ pub const VALIDATION_COLUMNS: &[&str] = &[
 /// evader.
 pub const BEST_FILE: &str = "best.usgc";
 
+/// The file of the checkpoint whose validation has the highest lower of its two win rates
+/// (against the scripted evader, against the current UGVs). Kept only once the UGVs learn:
+/// where the UAVs' last checkpoints drift against their opponents, this one holds against
+/// both, while `best.usgc` looks at the scripted evader alone.
+pub const BEST_BOTH_FILE: &str = "best-both.usgc";
+
 /// One evaluation on its own thread, and the checkpoint it would become as `best.usgc`.
 pub struct EvalJob {
     handle: std::thread::JoinHandle<Validation>,
@@ -270,13 +276,35 @@ impl EvalJob {
 /// A finished evaluation and the checkpoint of the weights it played.
 pub type Finished = (Validation, Box<Checkpoint>);
 
+/// The scores a validation's checkpoint is kept by, in the order of [`Evals`]'s files: its
+/// win rate against the scripted evader (`best.usgc`), and the lower of that and its win
+/// rate against the current UGVs (`best-both.usgc`; none while the UGVs do not learn).
+fn scores(win_scripted: f64, win_self: Option<f64>) -> [Option<f64>; 2] {
+    [
+        Some(win_scripted),
+        win_self.map(|own| win_scripted.min(own)),
+    ]
+}
+
+/// A checkpoint file kept by one score, and the best `(score, updates)` so far.
+struct Kept {
+    path: PathBuf,
+    best: Option<(f64, u64)>,
+}
+
+impl Kept {
+    /// `score` where it beats the best so far (ties keep the earlier one).
+    fn beaten_by(&self, score: Option<f64>) -> Option<f64> {
+        score.filter(|&x| self.best.is_none_or(|(b, _)| x > b))
+    }
+}
+
 /// The evaluations of a run: the one in flight, `validation.csv`, and the best so far.
 pub struct Evals {
     job: Option<EvalJob>,
     csv: std::io::BufWriter<std::fs::File>,
-    best_path: PathBuf,
-    /// The best win rate against the scripted evader so far, and its updates.
-    pub best: Option<(f64, u64)>,
+    /// `best.usgc` and `best-both.usgc`, kept by the two [`scores`].
+    kept: [Kept; 2],
     /// The updates of the last validation recorded.
     pub last_updates: Option<u64>,
 }
@@ -284,17 +312,30 @@ pub struct Evals {
 impl Evals {
     pub fn open(out: &std::path::Path) -> anyhow::Result<Evals> {
         let path = out.join("validation.csv");
-        // On resume, the best so far is the best line of the existing file.
-        let mut best: Option<(f64, u64)> = None;
+        let mut kept = [BEST_FILE, BEST_BOTH_FILE].map(|f| Kept {
+            path: out.join(f),
+            best: None,
+        });
+        // On resume, the best so far is the best line of the existing file. A run of a
+        // build before `best-both.usgc` has lines but no file: start that one afresh.
+        let has_both = kept[1].path.exists();
         if let Ok(text) = std::fs::read_to_string(&path) {
             for line in text.lines().skip(1) {
                 let cells: Vec<&str> = line.split(',').collect();
-                if let (Some(Ok(u)), Some(Ok(w))) = (
+                let (Some(Ok(u)), Some(Ok(w))) = (
                     cells.first().map(|c| c.parse::<u64>()),
                     cells.get(2).map(|c| c.parse::<f64>()),
-                ) && best.is_none_or(|(b, _)| w > b)
-                {
-                    best = Some((w, u));
+                ) else {
+                    continue;
+                };
+                let own = cells
+                    .get(3)
+                    .filter(|_| has_both)
+                    .and_then(|c| c.parse().ok());
+                for (k, score) in kept.iter_mut().zip(scores(w, own)) {
+                    if let Some(x) = k.beaten_by(score) {
+                        k.best = Some((x, u));
+                    }
                 }
             }
         }
@@ -313,10 +354,20 @@ impl Evals {
         Ok(Evals {
             job: None,
             csv,
-            best_path: out.join(BEST_FILE),
-            best,
+            kept,
             last_updates: None,
         })
+    }
+
+    /// The best win rate against the scripted evader so far, and its updates (`best.usgc`).
+    pub fn best(&self) -> Option<(f64, u64)> {
+        self.kept[0].best
+    }
+
+    /// The best lower of the two win rates so far (against the scripted evader, against the
+    /// current UGVs), and its updates (`best-both.usgc`).
+    pub fn best_both(&self) -> Option<(f64, u64)> {
+        self.kept[1].best
     }
 
     /// Starts `job`, first waiting for the one in flight; returns that one's result.
@@ -348,17 +399,21 @@ impl Evals {
     }
 
     /// Writes a finished evaluation to TensorBoard and `validation.csv`, and its checkpoint
-    /// to `best.usgc` if it is the best so far.
+    /// to `best.usgc` and `best-both.usgc` where it is the best so far.
     pub fn record(
         &mut self,
         (v, ckpt): Finished,
         tb: &mut EventWriter,
         diag: &mut BTreeMap<String, f64>,
     ) -> anyhow::Result<()> {
-        let is_best = self.best.is_none_or(|(b, _)| v.win_scripted > b);
-        if is_best {
-            ckpt.save(&self.best_path).map_err(anyhow::Error::msg)?;
-            self.best = Some((v.win_scripted, v.updates));
+        let is_best = self.kept[0].beaten_by(Some(v.win_scripted)).is_some();
+        // A checkpoint best on both counts is saved twice: `save` writes atomically (a
+        // temporary file, then a rename), which a copy of the first file would not.
+        for (k, score) in self.kept.iter_mut().zip(scores(v.win_scripted, v.win_self)) {
+            if let Some(x) = k.beaten_by(score) {
+                ckpt.save(&k.path).map_err(anyhow::Error::msg)?;
+                k.best = Some((x, v.updates));
+            }
         }
         self.last_updates = Some(v.updates);
         let u = v.updates;
@@ -400,5 +455,39 @@ impl Evals {
             v.q_bias
         );
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// On resume the best lines come back from `validation.csv`: the first highest win rate
+    /// against the scripted evader, and the first highest lower of the two win rates, the
+    /// latter only where `best-both.usgc` exists (a run of an older build has none).
+    #[test]
+    fn a_resumed_run_finds_its_best_validations_in_the_csv() {
+        let out = std::env::temp_dir().join(format!("usg-evals-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let lines = [
+            VALIDATION_COLUMNS.join(","),
+            "10,3,0.5,,1,0,0,0,1".into(),
+            "20,3,0.4,0.9,1,0,0,0,0".into(),
+            "30,3,0.7,0.5,1,0,0,0,1".into(),
+            "40,3,0.7,0.6,1,0,0,0,0".into(),
+            "50,3,0.2,1,1,0,0,0,0".into(),
+        ];
+        std::fs::write(out.join("validation.csv"), lines.join("\n") + "\n").unwrap();
+        let e = Evals::open(&out).unwrap();
+        assert_eq!(e.best(), Some((0.7, 30)));
+        assert_eq!(e.best_both(), None, "no best-both.usgc yet");
+        drop(e);
+        std::fs::write(out.join(BEST_BOTH_FILE), b"").unwrap();
+        let e = Evals::open(&out).unwrap();
+        assert_eq!(e.best(), Some((0.7, 30)));
+        assert_eq!(e.best_both(), Some((0.6, 40)));
+        drop(e);
+        std::fs::remove_dir_all(&out).unwrap();
     }
 }

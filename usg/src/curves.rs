@@ -283,11 +283,10 @@ pub fn draw(groups: &[Group], src: &Source, window: usize, title: &str, out: &Pa
                 c.stroke_width(2),
             ))
             .map_err(e)?
-            .label(format!(
-                "{} (mean of {} runs; band: min–max)",
-                g.label,
-                g.runs.len()
-            ))
+            .label(match g.runs.len() {
+                1 => format!("{} (one run)", g.label),
+                n => format!("{} (mean of {n} runs; band: min–max)", g.label),
+            })
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
     chart

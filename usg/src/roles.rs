@@ -185,14 +185,27 @@ fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
             .collect();
         eprintln!("diagnostics (last values): {}", line.join(", "));
     }
-    if let Some((w, u)) = s.best {
-        eprintln!(
-            "best validation: {:.1}% against the scripted evader at {u} UAV updates ({})",
-            100.0 * w,
-            s.checkpoint
-                .with_file_name(usg_learner::service::BEST_FILE)
-                .display()
-        );
+    for (best, label, of_what, file) in [
+        (
+            s.best,
+            "best validation",
+            "against the scripted evader",
+            usg_learner::service::BEST_FILE,
+        ),
+        (
+            s.best_both,
+            "best against both",
+            "(the lower of the two validation win rates)",
+            usg_learner::service::BEST_BOTH_FILE,
+        ),
+    ] {
+        if let Some((w, u)) = best {
+            eprintln!(
+                "{label}: {:.1}% {of_what} at {u} UAV updates ({})",
+                100.0 * w,
+                s.checkpoint.with_file_name(file).display()
+            );
+        }
     }
     println!("{}", serde_json::to_string(&c)?);
     Ok(())
