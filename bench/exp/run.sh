@@ -56,6 +56,12 @@ fi
 "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D/best.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-best-scripted.json" 2>/dev/null
 "$USG" eval --uav "$D" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-final-self.json" 2>/dev/null
+# best-both.usgc (the best by the lower of the two validation win rates; runs whose UGVs
+# learn, builds that keep it): against the scripted evader and against the final UGVs.
+if [ -f "$D/best-both.usgc" ]; then
+  "$USG" eval --uav "$D/best-both.usgc" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-bestboth-scripted.json" 2>/dev/null
+  "$USG" eval --uav "$D/best-both.usgc" --ugv "$D" --scenario "$SC" --episodes 1000 --seed 0 --json > "$D/test-bestboth-self.json" 2>/dev/null
+fi
 # Every trial is also tested with the oracle asked every 5 s, whatever its training: what the
 # commander's information alone gives a policy at test.
 # (NO_ORACLE5=1 in the environment skips it, when the CPU is short.)
@@ -64,7 +70,7 @@ if [ "$ALGO" = pdrm-maddpg-ci ] || [ "$ALGO" = acs-acl ] || [ "$ALGO" = fre-ale 
   "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
 fi
 python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" <<'PY' >> runs/exp/trials.jsonl
-import json, sys
+import json, os, sys
 d, name, algo, sc, seed, eps, scripted, config, past, past_uavs = sys.argv[1:]
 j = lambda f: json.load(open(f"{d}/{f}"))
 c = json.load(open(f"{d}/train.json"))
@@ -78,7 +84,9 @@ for l in open(f"{d}/train.log", errors="replace"):
             k, v = kv.rsplit(" ", 1)
             diag[k] = float(v)
 out["diagnostics"] = diag
-for k in ["final-scripted", "best-scripted", "final-self"]:
+for k in ["final-scripted", "best-scripted", "final-self", "bestboth-scripted", "bestboth-self"]:
+    if k.startswith("bestboth") and not os.path.exists(f"{d}/test-{k}.json"):
+        continue
     e = j(f"test-{k}.json")
     out[k] = dict(win=e["win_rate"], ci=e["win_ci"], team_reward=e["mean_team_reward"], lock_times=e["lock_times"],
                   lock_counts=e["lock_counts"], terms=e["mean_reward_terms"])
