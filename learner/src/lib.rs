@@ -21,6 +21,7 @@ pub mod episode_log;
 pub mod failures;
 pub mod inlet;
 pub mod maddpg;
+pub mod pace;
 pub mod pool;
 pub mod replay;
 pub mod service;

@@ -23,6 +23,7 @@ use crate::ci::CiLearner;
 use crate::episode_log::EpisodeLog;
 use crate::inlet::Inlet;
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
+use crate::pace::{Pace, lag_updates};
 use crate::pool::OpponentPool;
 use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
@@ -810,6 +811,7 @@ pub fn run(
             match rx.recv_timeout(Duration::from_millis(20)) {
                 Ok(b) => {
                     svc.inlet.took(b.actor_id);
+                    svc.note_pace(&b);
                     svc.l.insert(&b);
                 }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
@@ -845,6 +847,8 @@ struct Service<'a> {
     evals: Evals,
     /// Update diagnostics since the last write, by [`Team::index`].
     acc: [Acc; 2],
+    /// The policy lag of the batches taken and the queue fill, over the run.
+    pace: Pace,
     /// The last value of every diagnostic written.
     diagnostics: BTreeMap<String, f64>,
     ckpt_path: PathBuf,
@@ -951,6 +955,7 @@ impl<'a> Service<'a> {
             log,
             evals,
             acc: Default::default(),
+            pace: Pace::default(),
             diagnostics: BTreeMap::new(),
             ckpt_path: opts.out.join(FILE_NAME),
             started: Instant::now(),
@@ -993,6 +998,17 @@ impl<'a> Service<'a> {
 
     fn record_eval(&mut self, v: Finished) -> anyhow::Result<()> {
         self.evals.record(v, &mut self.tb, &mut self.diagnostics)
+    }
+
+    /// Notes the policy lag of batch `b`, taken now from the queue ([`crate::pace`]).
+    fn note_pace(&mut self, b: &TransitionBatch) {
+        let lag = lag_updates(
+            self.l.counters.version,
+            b.policy_version,
+            self.opts.config.publish_every,
+        );
+        self.acc[b.team.index()].put("policy_lag_updates", lag as f32);
+        self.pace.batch(b.team, lag, self.inlet.fill());
     }
 
     /// The periodic work that follows an update: pool snapshots of either team, and after
@@ -1058,6 +1074,7 @@ impl<'a> Service<'a> {
         let secs = self.started.elapsed().as_secs_f64().max(1e-9);
         let rate = (self.l.counters.uav_steps - self.steps_at_start) as f64 / secs;
         self.tb.scalar("throughput/env_steps_per_s", u, rate as f32);
+        self.tb.scalar("pace/queue_fill", u, self.inlet.fill() as f32);
         let pools = [
             ("pool/ugv_snapshots", &self.l.pool),
             ("pool/uav_snapshots", &self.l.uav_pool),
@@ -1274,6 +1291,7 @@ impl<'a> Service<'a> {
             );
         }
         let failures = self.failures();
+        self.diagnostics.extend(self.pace.summary());
         Ok(LearnerSummary {
             counters: self.l.counters,
             resumed,
@@ -1353,12 +1371,14 @@ struct Acc {
 }
 
 impl Acc {
+    fn put(&mut self, k: &'static str, v: f32) {
+        let e = self.sums.entry(k).or_insert((0.0, 0));
+        e.0 += v as f64;
+        e.1 += 1;
+    }
+
     fn add(&mut self, s: &UpdateStats, sample_age: f64, pd: bool) {
-        let mut put = |k: &'static str, v: f32| {
-            let e = self.sums.entry(k).or_insert((0.0, 0));
-            e.0 += v as f64;
-            e.1 += 1;
-        };
+        let mut put = |k: &'static str, v: f32| self.put(k, v);
         put("critic_loss", s.critic_loss);
         put("q_mean", s.q_mean);
         put("critic_grad_norm", s.critic_grad_norm);
