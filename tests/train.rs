@@ -207,6 +207,81 @@ fn v(m: &Metrics, k: &str) -> f64 {
     m.values.get(k).copied().unwrap_or(f64::NAN)
 }
 
+/// Lockstep makes a run reproducible bit for bit: `usg train --lockstep` twice, and the
+/// same run as a learner process and two actor processes, end with the same checkpoint,
+/// both teams learning (half the episodes against the current UGVs), and each takes exactly
+/// `episodes × episode steps` UAV steps.
+#[test]
+fn lockstep_runs_are_the_same_bit_for_bit_in_one_process_or_three() {
+    let d = dir("lockstep");
+    let (sc, cfg) = (d.join("short.toml"), d.join("learner.toml"));
+    let common = [
+        "--algo",
+        "pdrm-maddpg",
+        "--scenario",
+        sc.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "5",
+        "--episodes",
+        "8",
+    ];
+    let mix = ["--scripted-ugvs", "0.5"];
+    let train = |out: &Path| {
+        let mut a: Vec<&str> = vec!["train", "--lockstep", "--actors", "2", "--envs", "2"];
+        a.extend(common);
+        a.extend(mix);
+        a.extend(["--out", out.to_str().unwrap()]);
+        usg_json(&a)
+    };
+    let (one, two) = (d.join("one"), d.join("two"));
+    let c1 = train(&one);
+    let c2 = train(&two);
+    // The learner and two actors as processes, on the same schedule.
+    let port = free_port();
+    let mut a: Vec<String> = ["learner", "--lockstep", "2", "--run", "ls"]
+        .map(String::from)
+        .to_vec();
+    a.extend(common.map(String::from));
+    a.extend(
+        [
+            "--out",
+            d.join("three").to_str().unwrap(),
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+        ]
+        .map(String::from),
+    );
+    let learner = spawn(&a);
+    let mut extra = vec!["--lockstep", "2", "--seed", "5"];
+    extra.extend(mix);
+    let actors: Vec<Child> = (0..2)
+        .map(|id| actor_with(&d, "ls", port, id, 1000, &extra))
+        .collect();
+    let c3 = finish(learner, Duration::from_secs(240), "the lockstep learner");
+    for (id, a) in actors.into_iter().enumerate() {
+        finish(a, Duration::from_secs(30), &format!("lockstep actor {id}"));
+    }
+    for c in [&c1, &c2, &c3] {
+        assert_eq!(c["uav_steps"], 8 * 150, "{c}");
+        assert!(c["uav_updates"].as_u64().unwrap() > 0, "{c}");
+        assert!(c["ugv_updates"].as_u64().unwrap() > 0, "{c}");
+        assert_eq!(c["dropped_batches"], 0, "{c}");
+        assert_eq!(c["rejected"], 0, "{c}");
+    }
+    let bytes = |run: &str| std::fs::read(d.join(run).join("checkpoint.usgc")).unwrap();
+    let first = bytes("one");
+    assert!(
+        bytes("two") == first,
+        "two `usg train --lockstep` runs differ"
+    );
+    assert!(
+        bytes("three") == first,
+        "the run as three processes differs from the one in one process"
+    );
+}
+
 #[test]
 fn learner_and_two_actors_train_and_account_for_every_step() {
     let d = dir("two");

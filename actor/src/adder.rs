@@ -86,6 +86,9 @@ pub struct Adder {
     flush_at: usize,
     /// The next sequence number of each team's batches: UAVs, UGVs.
     seq: [u64; 2],
+    /// Send the UGV batch of every flush, even with no steps (lockstep: the learner takes
+    /// each round's pair of batches), so that both teams' numbers stay equal.
+    send_empty: bool,
 }
 
 impl Adder {
@@ -101,7 +104,19 @@ impl Adder {
             ugv: Buffer::new(Team::Ugv, actor_id, ugv.0, ugv.1, ugv.2),
             flush_at: flush_at.max(1),
             seq: [0, 0],
+            send_empty: false,
         }
+    }
+
+    /// Sends the UGV batch of every flush, with no steps where it has none.
+    pub fn sending_empty(mut self, on: bool) -> Adder {
+        self.send_empty = on;
+        self
+    }
+
+    /// The round being filled: the UAV batches taken so far.
+    pub fn round(&self) -> u64 {
+        self.seq[0]
     }
 
     /// Whether a batch is due.
@@ -120,7 +135,7 @@ impl Adder {
         let mut out = Vec::with_capacity(2);
         let bufs = [(&mut self.uav, versions.0), (&mut self.ugv, versions.1)];
         for ((buf, v), seq) in bufs.into_iter().zip(self.seq.iter_mut()) {
-            if buf.steps > 0 {
+            if buf.steps > 0 || self.send_empty {
                 out.push(buf.take(*seq, v));
                 *seq += 1;
             }
@@ -212,5 +227,24 @@ mod tests {
         );
         let b = a.take((11, 11));
         assert_eq!((b[0].seq, b[1].team, b[1].seq), (3, Team::Ugv, 2));
+    }
+
+    #[test]
+    fn in_lockstep_every_round_sends_both_teams_under_one_number() {
+        let mut a = Adder::new(0, (1, 1, 1), (1, 1, 1), 1).sending_empty(true);
+        for round in 0..3u64 {
+            assert_eq!(a.round(), round);
+            a.uav
+                .push(&[0.0], &[0.0], &[1.0], 1.0, &[0.0], Volition::Autonomous);
+            if round == 1 {
+                a.ugv
+                    .push(&[0.0], &[0.0], &[1.0], 1.0, &[0.0], Volition::Autonomous);
+            }
+            let b = a.take((1, 1));
+            assert_eq!(b.len(), 2, "the UGV batch goes out with or without steps");
+            assert_eq!((b[0].seq, b[1].seq), (round, round));
+            assert_eq!(b[1].steps, (round == 1) as u32);
+            b[1].validate().unwrap();
+        }
     }
 }

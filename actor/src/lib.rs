@@ -106,6 +106,11 @@ pub struct ActorOptions {
     /// Simulated seconds per wall-clock second, for a person at the console to keep up
     /// (None: as fast as the machine and the learner allow).
     pub pace: Option<f64>,
+    /// Lockstep ([`bus::Lockstep`]): act round r (batch r) with exactly the weights
+    /// version the schedule names, send the UGV batch of every round (even empty), and
+    /// set the noise from this actor's own episode count times the actors, so that what
+    /// it sends does not depend on timing. None: act with the newest weights.
+    pub lockstep: Option<bus::Lockstep>,
 }
 
 impl ActorOptions {
@@ -124,6 +129,7 @@ impl ActorOptions {
             join_timeout: Duration::from_secs(120),
             interaction: InteractionOptions::default(),
             pace: None,
+            lockstep: None,
         }
     }
 }
@@ -440,11 +446,28 @@ pub fn run(
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
     // Bus in: weights, the learner's metrics, status and pool.
-    let client = Arc::new(WeightsClient::new(
-        uav_shape,
-        ugv_shape,
-        bus::scenario_fingerprint(&sc.name, &sc),
-    ));
+    if let Some(ls) = opts.lockstep {
+        ls.validate().map_err(anyhow::Error::msg)?;
+        anyhow::ensure!(
+            opts.id < ls.actors,
+            "actor {}: lockstep with {} actors takes ids 0 to {}",
+            opts.id,
+            ls.actors,
+            ls.actors - 1
+        );
+    }
+    // In lockstep the versions of the rounds in flight are kept, and a few more.
+    let keep = opts
+        .lockstep
+        .map_or(0, |ls| ((ls.window + 2) * ls.actors) as usize + 4);
+    let client = Arc::new(
+        WeightsClient::new(
+            uav_shape,
+            ugv_shape,
+            bus::scenario_fingerprint(&sc.name, &sc),
+        )
+        .keeping(keep),
+    );
     let learner = Arc::new(LearnerState::new());
     let subs = subscribe(session, &link.keys, opts.id, &client, &learner)?;
     let _token = session
@@ -475,11 +498,17 @@ pub fn run(
         (n, o + uav_pol.channel(), a),
         ugv_shape,
         opts.flush_steps.max(1) * rollout.copies(),
-    );
+    )
+    .sending_empty(opts.lockstep.is_some());
     let mut credit = Credit::new();
     let mut turning = Turning(Instant::now());
     'episodes: loop {
-        let sigma = opts.noise.at(learner.episodes.load(Ordering::Relaxed)) as f32;
+        let episodes = noise_episodes(
+            opts.lockstep,
+            summary.episodes,
+            learner.episodes.load(Ordering::Relaxed),
+        );
+        let sigma = opts.noise.at(episodes) as f32;
         // Each copy draws whom it plays this episode.
         let pools = Team::ALL.map(|t| {
             learner.pools[t.index()]
@@ -506,7 +535,26 @@ pub fn run(
                 summary: &mut summary,
             };
             hold_back(&link, &learner, &client, &mut loop_state, &stop_now)?;
-            follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary);
+            match opts.lockstep {
+                Some(ls) if adder.is_empty() => {
+                    let (round, before) = (adder.round(), uav_pol.version);
+                    let pols = (&mut uav_pol, &mut ugv_pol);
+                    if !lockstep_weights(
+                        &client,
+                        ls,
+                        opts.id,
+                        round,
+                        pols,
+                        &mut turning,
+                        &stop_now,
+                    )? {
+                        break 'episodes;
+                    }
+                    summary.versions_seen += (uav_pol.version != before) as u64;
+                }
+                Some(_) => {}
+                None => follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary),
+            }
             commander.deliver(&mut rollout);
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
             ask(session, &link.keys, opts.id, asks);
@@ -939,6 +987,62 @@ fn follow(
     }
 }
 
+/// The episode count the noise of an episode starting now follows: without lockstep the
+/// learner's count over every actor (`learner`, as last heard); in lockstep this actor's
+/// own episodes (`own`) times the actors, which is what the run has played if they keep
+/// pace, with no timing in it.
+fn noise_episodes(lockstep: Option<bus::Lockstep>, own: u64, learner: u64) -> u64 {
+    match lockstep {
+        Some(ls) => own * ls.actors as u64,
+        None => learner,
+    }
+}
+
+/// Lockstep: waits until the weights version that actor `id`'s round `round` is acted
+/// with has arrived for both teams, and takes it. False if told to stop meanwhile; an
+/// error if the version can no longer come (the learner's newest is past every version
+/// kept, or of another incarnation: lockstep does not follow a replaced learner).
+fn lockstep_weights(
+    client: &WeightsClient,
+    ls: bus::Lockstep,
+    id: u32,
+    round: u64,
+    (uav, ugv): (&mut Arc<TeamPolicy>, &mut Arc<TeamPolicy>),
+    turning: &mut Turning,
+    stop_now: &dyn Fn() -> bool,
+) -> anyhow::Result<bool> {
+    let v = ls.version(id, round);
+    let incarnation = uav.incarnation;
+    loop {
+        if let (Some(u), Some(g)) = (client.exact(Team::Uav, v), client.exact(Team::Ugv, v))
+            && u.incarnation == incarnation
+        {
+            *uav = u;
+            *ugv = g;
+            return Ok(true);
+        }
+        if stop_now() {
+            return Ok(false);
+        }
+        if let (Some(newest), _) = client.latest() {
+            anyhow::ensure!(
+                newest.incarnation == incarnation,
+                "actor {id}: lockstep: the learner was replaced (incarnation {} after {incarnation}); \
+                 a run in lockstep is not resumed under running actors",
+                newest.incarnation
+            );
+            anyhow::ensure!(
+                newest.version < v + 2 * (ls.window as u64 + 2) * ls.actors as u64,
+                "actor {id}: lockstep: round {round} needs weights v{v}, the learner is at v{} \
+                 and v{v} is no longer held (is every actor of the run on the same schedule?)",
+                newest.version
+            );
+        }
+        turning.turn()?;
+        std::thread::sleep(Duration::from_micros(200));
+    }
+}
+
 /// Sends the adder's batches (both teams', acted with weights `versions`) and counts them.
 fn publish(
     session: &zenoh::Session,
@@ -1158,6 +1262,24 @@ fn join(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn in_lockstep_the_noise_follows_the_actors_own_episodes() {
+        let ls = bus::Lockstep {
+            actors: 3,
+            window: 4,
+        };
+        assert_eq!(
+            noise_episodes(None, 10, 17),
+            17,
+            "free: the learner's count"
+        );
+        assert_eq!(
+            noise_episodes(Some(ls), 10, 17),
+            30,
+            "lockstep: whatever the learner has counted"
+        );
+    }
 
     #[test]
     fn noise_follows_the_run_not_the_actor() {

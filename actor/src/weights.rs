@@ -1,6 +1,7 @@
 //! The actor's weights client (Acme's variable client): the newest policy of each team that
 //! has arrived, from the learner's publications or from a query on joining.
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use usg_bus_schema::{self as bus, Team};
@@ -19,6 +20,11 @@ pub struct WeightsClient {
     /// The actor's scenario ([`bus::scenario_fingerprint`]): weights of another are refused.
     scenario: String,
     latest: Mutex<(Option<Arc<TeamPolicy>>, Option<Arc<TeamPolicy>>)>,
+    /// The last `keep` versions accepted of each team (by [`Team::index`]), oldest first,
+    /// for an actor in lockstep that must act with one given version
+    /// ([`WeightsClient::exact`]). Empty when `keep` is 0.
+    recent: Mutex<[VecDeque<Arc<TeamPolicy>>; 2]>,
+    keep: usize,
     rejected: AtomicU64,
     /// The scenario of the last weights refused for being of another, if any.
     other_scenario: Mutex<Option<String>>,
@@ -31,9 +37,34 @@ impl WeightsClient {
             ugv_shape,
             scenario,
             latest: Mutex::new((None, None)),
+            recent: Mutex::new(Default::default()),
+            keep: 0,
             rejected: AtomicU64::new(0),
             other_scenario: Mutex::new(None),
         }
+    }
+
+    /// Also keeps the last `n` versions of each team, for [`WeightsClient::exact`].
+    pub fn keeping(mut self, n: usize) -> WeightsClient {
+        self.keep = n;
+        self
+    }
+
+    /// Version `version` of `team`'s weights of the newest incarnation held, if it is
+    /// among the last versions kept.
+    pub fn exact(&self, team: Team, version: u64) -> Option<Arc<TeamPolicy>> {
+        let newest = {
+            let l = self.latest.lock().unwrap_or_else(|p| p.into_inner());
+            match team {
+                Team::Uav => l.0.as_ref().map(|p| p.incarnation),
+                Team::Ugv => l.1.as_ref().map(|p| p.incarnation),
+            }
+        }?;
+        let r = self.recent.lock().unwrap_or_else(|p| p.into_inner());
+        r[team.index()]
+            .iter()
+            .find(|p| p.incarnation == newest && p.version == version)
+            .cloned()
     }
 
     /// The scenario of the last weights refused because the learner plays another one.
@@ -105,11 +136,26 @@ impl WeightsClient {
             Team::Uav => &mut l.0,
             Team::Ugv => &mut l.1,
         };
+        let p = Arc::new(p);
         if slot
             .as_ref()
             .is_none_or(|old| (old.incarnation, old.version) < (incarnation, version))
         {
-            *slot = Some(Arc::new(p));
+            *slot = Some(p.clone());
+        }
+        drop(l);
+        if self.keep > 0 {
+            let mut r = self.recent.lock().unwrap_or_else(|p| p.into_inner());
+            let q = &mut r[team.index()];
+            if !q
+                .iter()
+                .any(|o| (o.incarnation, o.version) == (incarnation, version))
+            {
+                q.push_back(p);
+                while q.len() > self.keep {
+                    q.pop_front();
+                }
+            }
         }
         Ok((team, version))
     }
@@ -170,6 +216,30 @@ mod tests {
         c.accept(&message(10, 51, "s#1")).unwrap();
         assert_eq!(held(&c), (11, 30));
         assert_eq!(c.rejected(), 0);
+    }
+
+    #[test]
+    fn kept_versions_are_found_exactly_and_the_oldest_are_let_go() {
+        let c = WeightsClient::new(SHAPE, SHAPE, "s#1".into()).keeping(3);
+        for v in [1, 2, 4, 3, 5] {
+            c.accept(&message(7, v, "s#1")).unwrap();
+        }
+        assert_eq!(held(&c), (7, 5));
+        // Kept: 4, 3, 5 (the last three accepted); 3 arrived late and is still found.
+        for v in [3, 4, 5] {
+            let p = c.exact(Team::Uav, v).expect("a kept version");
+            assert_eq!((p.incarnation, p.version), (7, v));
+        }
+        assert!(c.exact(Team::Uav, 2).is_none(), "version 2 was let go");
+        assert!(c.exact(Team::Ugv, 5).is_none(), "no UGV weights arrived");
+        // A new incarnation: the old one's versions are no longer what `exact` answers.
+        c.accept(&message(8, 1, "s#1")).unwrap();
+        assert!(c.exact(Team::Uav, 5).is_none());
+        assert_eq!(c.exact(Team::Uav, 1).unwrap().incarnation, 8);
+        // Without `keeping`, nothing is kept.
+        let plain = WeightsClient::new(SHAPE, SHAPE, "s#1".into());
+        plain.accept(&message(7, 1, "s#1")).unwrap();
+        assert!(plain.exact(Team::Uav, 1).is_none());
     }
 
     #[test]

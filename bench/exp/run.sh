@@ -69,14 +69,16 @@ fi
 if [ "$ALGO" = pdrm-maddpg-ci ] || [ "$ALGO" = acs-acl ] || [ "$ALGO" = fre-ale ]; then
   "$USG" eval --uav "$D" --ugv scripted --scenario "$SC" --episodes 1000 --seed 0 --commander oracle --json > "$D/test-final-scripted-ci.json" 2>/dev/null
 fi
-python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" <<'PY' >> runs/exp/trials.jsonl
+python3 - "$D" "$NAME" "$ALGO" "$SC" "$SEED" "$EPISODES" "$SCRIPTED" "$CONFIG" "$PAST" "$PAST_UAVS" "$EXTRA" <<'PY' >> runs/exp/trials.jsonl
 import json, os, sys
-d, name, algo, sc, seed, eps, scripted, config, past, past_uavs = sys.argv[1:]
+d, name, algo, sc, seed, eps, scripted, config, past, past_uavs, extra = sys.argv[1:]
 j = lambda f: json.load(open(f"{d}/{f}"))
 c = json.load(open(f"{d}/train.json"))
 secs = sum(int(x) for x in open(f"{d}/train_seconds").read().split())
 out = dict(name=name, algo=algo, scenario=sc, seed=int(seed), episodes=int(eps), scripted_ugvs=float(scripted), past_ugvs=float(past), past_uavs=float(past_uavs),
            config=config, train_s=secs, uav_updates=c["uav_updates"])
+if extra:
+    out["extra"] = extra
 diag = {}
 for l in open(f"{d}/train.log", errors="replace"):
     if l.startswith("diagnostics (last values): "):

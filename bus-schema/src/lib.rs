@@ -647,6 +647,53 @@ pub struct Status {
     pub detail: String,
 }
 
+/// Lockstep: the schedule that makes a run with `actors` actors reproducible, bit for bit,
+/// whatever the machine's pace. The learner takes the batches in a fixed order of
+/// *positions* — round r (the actors' batch sequence number) of actor 0, then of actor 1, …,
+/// then round r + 1 — each position being one actor's UAV batch and its UGV batch of that
+/// round (sent even when empty); it does every update those steps are owed before taking the
+/// next position, then publishes weights version `position + 2` (version 1 is the initial
+/// weights). Actor `id` acts its round r with exactly version [`Lockstep::version`]: the
+/// learner's state once it had taken the position of its own round `r − window`. So
+/// `window` rounds of each actor are in flight at most: the actors step while the learner
+/// trains, and what each acts with does not depend on who was faster.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Lockstep {
+    /// Actors in the run, ids 0 … actors − 1; every one must take part.
+    pub actors: u32,
+    /// Rounds each actor may run ahead of the weights it acts with (≥ 1). The policy lag
+    /// is `window × actors` positions, each `envs × flush_steps × updates_per_step` updates.
+    pub window: u32,
+}
+
+impl Lockstep {
+    /// The default window: 4 rounds.
+    pub const WINDOW: u32 = 4;
+
+    /// The position of round `round` of actor `id`.
+    pub fn position(&self, id: u32, round: u64) -> u64 {
+        round * self.actors as u64 + id as u64
+    }
+
+    /// The weights version actor `id` acts its round `round` with.
+    pub fn version(&self, id: u32, round: u64) -> u64 {
+        match round.checked_sub(self.window as u64) {
+            None => 1,
+            Some(r) => self.position(id, r) + 2,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.actors == 0 || self.window == 0 {
+            return Err(format!(
+                "lockstep needs at least one actor and a window of at least 1 (got {} actors, window {})",
+                self.actors, self.window
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The learner's flow control, for every actor, a few times a second: how full its
 /// inbound queue is, so that actors hold transitions back instead of having them dropped.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -20,6 +20,7 @@ pub mod ci;
 pub mod episode_log;
 pub mod failures;
 pub mod inlet;
+pub mod lockstep;
 pub mod maddpg;
 pub mod pace;
 pub mod pool;

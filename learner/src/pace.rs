@@ -3,7 +3,9 @@
 //! Each transition batch carries the weights version its actions were taken with
 //! ([`TransitionBatch::policy_version`](usg_bus_schema::TransitionBatch)); when the
 //! learner inserts it, the versions it has published since then, times `publish_every`,
-//! are the batch's **policy lag** in UAV updates. The lag is the steps in flight (the
+//! are the batch's **policy lag** in UAV updates (in lockstep, where versions are published
+//! per position rather than every `publish_every` updates, the updates at each version's
+//! publication are kept and the lag is exact: [`Pace::published`]). The lag is the steps in flight (the
 //! actors' window, the queue, the adder's batch) times `updates_per_step`, plus however
 //! long the newest weights took to reach the actor; a weights message that never arrived
 //! shows up here as a lag that grows. [`Pace`] keeps the run's mean and largest lag per
@@ -42,9 +44,36 @@ pub struct Pace {
     pub lag: [LagStats; 2],
     fill_sum: f64,
     fills: u64,
+    /// `(version, UAV updates)` of the last publications noted, oldest first.
+    versions: std::collections::VecDeque<(u64, u64)>,
 }
 
 impl Pace {
+    /// The publications remembered for [`Pace::lag_of`].
+    const REMEMBERED: usize = 4096;
+
+    /// Notes that weights `version` went out after `updates` UAV updates.
+    pub fn published(&mut self, version: u64, updates: u64) {
+        self.versions.push_back((version, updates));
+        if self.versions.len() > Self::REMEMBERED {
+            self.versions.pop_front();
+        }
+    }
+
+    /// The lag of a batch of weights `batch_version`, `updates` UAV updates in: from the
+    /// publications noted where it is among them, else [`lag_updates`].
+    pub fn lag_of(&self, updates: u64, current: u64, batch_version: u64, every: u64) -> u64 {
+        match self
+            .versions
+            .iter()
+            .rev()
+            .find(|(v, _)| *v == batch_version)
+        {
+            Some((_, at)) => updates.saturating_sub(*at),
+            None => lag_updates(current, batch_version, every),
+        }
+    }
+
     /// Notes a batch of `team` inserted with lag `lag` (UAV updates) while the queue was
     /// `fill` full.
     pub fn batch(&mut self, team: Team, lag: u64, fill: f64) {
@@ -94,6 +123,25 @@ mod tests {
         assert_eq!(lag_updates(7, 7, 20), 0);
         // A batch from a resumed learner's earlier incarnation may carry a higher version.
         assert_eq!(lag_updates(3, 9, 20), 0);
+    }
+
+    #[test]
+    fn noted_publications_give_the_exact_lag() {
+        let mut p = Pace::default();
+        p.published(1, 0);
+        p.published(2, 25);
+        p.published(3, 50);
+        assert_eq!(p.lag_of(60, 3, 2, 20), 35, "v2 went out at 25 updates");
+        assert_eq!(
+            p.lag_of(60, 3, 9, 20),
+            0,
+            "a newer version than the current one"
+        );
+        assert_eq!(
+            p.lag_of(60, 10, 7, 20),
+            60,
+            "not noted: published versions times publish_every"
+        );
     }
 
     #[test]

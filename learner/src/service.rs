@@ -22,8 +22,9 @@ use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
 use crate::ci::CiLearner;
 use crate::episode_log::EpisodeLog;
 use crate::inlet::Inlet;
+use crate::lockstep::Reorder;
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
-use crate::pace::{Pace, lag_updates};
+use crate::pace::Pace;
 use crate::pool::OpponentPool;
 use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
@@ -59,6 +60,12 @@ pub struct LearnerOptions {
     /// both teams' networks and optimiser moments and the opponent pools, not the counters
     /// or the replay. Ignored when `out` holds a checkpoint to resume.
     pub init_from: Option<PathBuf>,
+    /// Take the batches in the schedule's order and publish weights after each position,
+    /// so that the run is reproducible ([`bus::Lockstep`]; the actors must follow the same
+    /// schedule). With it, `episodes` is counted in steps: the run stops once it has taken
+    /// `episodes × episode.steps` UAV steps and done their updates. None: batches are taken
+    /// as they come, weights published every `publish_every` updates.
+    pub lockstep: Option<bus::Lockstep>,
 }
 
 /// What a finished run comes to.
@@ -533,6 +540,9 @@ pub struct Outlet<'a> {
     /// fingerprint, stamped on every weights message it sends.
     pub incarnation: u64,
     pub scenario: String,
+    /// Weights go out with congestion control Block rather than Drop: in lockstep an
+    /// actor waits for one exact version, so none may be lost.
+    pub reliable_weights: bool,
     weights: Served,
     /// Each team's pool snapshots, by [`Team::index`].
     snapshots: [Served; 2],
@@ -589,6 +599,7 @@ impl<'a> Outlet<'a> {
             keys: keys.clone(),
             incarnation,
             scenario,
+            reliable_weights: false,
             weights,
             snapshots,
             _queryables: q,
@@ -625,13 +636,18 @@ impl<'a> Outlet<'a> {
         if let Some(ci) = &l.ci {
             all.push((self.keys.ci_weights(), ci.weights(version)));
         }
+        let cc = if self.reliable_weights {
+            zenoh::qos::CongestionControl::Block
+        } else {
+            zenoh::qos::CongestionControl::Drop
+        };
         for (key, w) in all {
             let bytes = bus::encode_bulk(&bus::Bulk::Weights(self.stamp(w)));
             self.weights
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .insert(key.clone(), bytes.clone());
-            self.put(key, bytes);
+            self.put_with(key, bytes, cc);
         }
     }
 
@@ -787,11 +803,14 @@ pub fn run(
         .map_err(|e| anyhow::anyhow!("declaring the learner's liveliness token: {e}"))?;
     let mut svc = Service::start(session, &keys, &opts, l, inlet)?;
     let mut finished = false;
+    let mut reorder = opts.lockstep.map(Reorder::new);
+    // Lockstep: a position was taken and its weights are published once its updates are done.
+    let mut take_due = false;
     loop {
         if shutdown.is_set() {
             break;
         }
-        if opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
+        if opts.lockstep.is_none() && opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
             finished = true;
             break;
         }
@@ -806,7 +825,48 @@ pub fn run(
             svc.survive("recording a validation", r);
         }
         svc.turns.note(Chore::Eval, t);
-        if s.uav.is_none() && s.ugv.is_none() {
+        if s.uav.is_none()
+            && s.ugv.is_none()
+            && let Some(order) = &mut reorder
+        {
+            // Nothing owed: the position taken last is trained on; publish its weights,
+            // then take the next position once both its batches are here.
+            if take_due {
+                take_due = false;
+                let c = &mut svc.l.counters;
+                c.version += 1;
+                svc.pace.published(c.version, c.uav_updates);
+                svc.out.weights(&svc.l, svc.l.counters.version);
+            }
+            let target = opts
+                .episodes
+                .map(|n| n.saturating_mul(opts.scenario.episode.steps as u64));
+            if target.is_some_and(|t| svc.l.counters.uav_steps >= t) {
+                finished = true;
+                break;
+            }
+            match order.pop() {
+                Some(pair) => {
+                    for b in &pair {
+                        svc.note_pace(b);
+                        svc.l.insert(b);
+                    }
+                    take_due = true;
+                }
+                None => match rx.recv_timeout(Duration::from_millis(20)) {
+                    Ok(b) => {
+                        svc.inlet.took(b.actor_id);
+                        let (actor, seq) = (b.actor_id, b.seq);
+                        if let Err(e) = order.push(b) {
+                            svc.l.counters.rejected += 1;
+                            tracing::warn!("rejected a batch from actor {actor} (seq {seq}): {e}");
+                        }
+                    }
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                },
+            }
+        } else if s.uav.is_none() && s.ugv.is_none() {
             // Nothing owed: take the next batch (waiting a little if there is none).
             match rx.recv_timeout(Duration::from_millis(20)) {
                 Ok(b) => {
@@ -921,19 +981,25 @@ impl<'a> Service<'a> {
         session: &'a zenoh::Session,
         keys: &Keys,
         opts: &'a LearnerOptions,
-        l: Learners,
+        mut l: Learners,
         inlet: Arc<Inlet>,
     ) -> anyhow::Result<Service<'a>> {
         let tb =
             EventWriter::create(&opts.out.join("tb")).context("creating the TensorBoard log")?;
         let log = EpisodeLog::open(&opts.out.join("episodes.csv"))?;
         let evals = Evals::open(&opts.out)?;
-        let out = Outlet::declare(
+        let mut out = Outlet::declare(
             session,
             keys,
             incarnation_now(),
             bus::scenario_fingerprint(&opts.scenario.name, &opts.scenario),
         )?;
+        if let Some(ls) = opts.lockstep {
+            ls.validate().map_err(anyhow::Error::msg)?;
+            // The schedule's versions count positions of this incarnation from 1.
+            l.counters.version = 1;
+            out.reliable_weights = true;
+        }
         out.weights(&l, l.counters.version);
         out.pools(&l);
         out.flow(&inlet, l.counters.episodes);
@@ -945,6 +1011,8 @@ impl<'a> Service<'a> {
             ),
         );
         let long_ago = Instant::now() - Duration::from_secs(1);
+        let mut pace = Pace::default();
+        pace.published(l.counters.version, l.counters.uav_updates);
         Ok(Service {
             opts,
             steps_at_start: l.counters.uav_steps,
@@ -955,7 +1023,7 @@ impl<'a> Service<'a> {
             log,
             evals,
             acc: Default::default(),
-            pace: Pace::default(),
+            pace,
             diagnostics: BTreeMap::new(),
             ckpt_path: opts.out.join(FILE_NAME),
             started: Instant::now(),
@@ -1002,11 +1070,11 @@ impl<'a> Service<'a> {
 
     /// Notes the policy lag of batch `b`, taken now from the queue ([`crate::pace`]).
     fn note_pace(&mut self, b: &TransitionBatch) {
-        let lag = lag_updates(
-            self.l.counters.version,
-            b.policy_version,
-            self.opts.config.publish_every,
-        );
+        let c = &self.l.counters;
+        let every = self.opts.config.publish_every;
+        let lag = self
+            .pace
+            .lag_of(c.uav_updates, c.version, b.policy_version, every);
         self.acc[b.team.index()].put("policy_lag_updates", lag as f32);
         self.pace.batch(b.team, lag, self.inlet.fill());
     }
@@ -1035,8 +1103,9 @@ impl<'a> Service<'a> {
             l.uav_pool.add(u, w);
             self.out.pool(&l.uav_pool);
         }
-        if u % cfg.publish_every == 0 {
+        if self.opts.lockstep.is_none() && u % cfg.publish_every == 0 {
             l.counters.version += 1;
+            self.pace.published(l.counters.version, u);
             self.out.weights(l, l.counters.version);
         }
         if u % cfg.metrics_every == 0 {
@@ -1074,7 +1143,8 @@ impl<'a> Service<'a> {
         let secs = self.started.elapsed().as_secs_f64().max(1e-9);
         let rate = (self.l.counters.uav_steps - self.steps_at_start) as f64 / secs;
         self.tb.scalar("throughput/env_steps_per_s", u, rate as f32);
-        self.tb.scalar("pace/queue_fill", u, self.inlet.fill() as f32);
+        self.tb
+            .scalar("pace/queue_fill", u, self.inlet.fill() as f32);
         let pools = [
             ("pool/ugv_snapshots", &self.l.pool),
             ("pool/uav_snapshots", &self.l.uav_pool),
@@ -1235,6 +1305,13 @@ impl<'a> Service<'a> {
         finished: bool,
     ) -> anyhow::Result<LearnerSummary> {
         self.log.flush();
+        if self.opts.lockstep.is_some() {
+            // In lockstep the run is counted in steps, and the reports of its last episodes
+            // may still be on the way: the checkpoint counts the episodes its steps make,
+            // so that it is the same whichever reports had arrived.
+            let steps = self.opts.scenario.episode.steps.max(1) as u64;
+            self.l.counters.episodes = self.l.counters.uav_steps / steps;
+        }
         let path = self.ckpt_path.clone();
         let saved = self.save(&path);
         if self.opts.config.save_replay {

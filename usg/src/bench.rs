@@ -750,6 +750,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
         episodes: None,
         config,
         init_from: None,
+        lockstep: None,
     };
     let shutdown = Shutdown::new();
     let counters: Arc<Mutex<(u64, u64)>> = Arc::default();
@@ -886,6 +887,8 @@ pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
 #[derive(Serialize)]
 struct TrainPoint {
     actors: u32,
+    /// On the lockstep schedule (`usg train --lockstep`).
+    lockstep: bool,
     env_steps_per_s: f64,
     updates_per_s: f64,
     /// env_steps_per_s ÷ the target.
@@ -906,12 +909,14 @@ struct TrainBench {
 
 /// End-to-end `usg train` throughput: learner and K actors in one process, PDRM-MADDPG with
 /// the learner settings of `config` (default: the defaults) on `scenario`, for `seconds`
-/// each (after the first weights are out).
+/// each (after the first weights are out); with `lockstep`, each actor count also on the
+/// lockstep schedule, right after the free run it is compared with.
 pub fn train(
     seconds: f64,
     actors: &[u32],
     config: Option<std::path::PathBuf>,
     scenario: &str,
+    lockstep: bool,
     json: bool,
 ) -> Result<()> {
     if seconds.is_nan() || seconds <= 0.0 || actors.is_empty() || actors.contains(&0) {
@@ -921,10 +926,15 @@ pub fn train(
     let target = 6000.0 * 1800.0 / 7200.0;
     let episode_steps = Scenario::resolve(scenario)?.episode.steps as f64;
     let mut points = Vec::new();
-    for &k in actors {
-        let (sps, ups, dropped) = time_train(k, seconds, scenario, &config)?;
+    let modes: &[bool] = if lockstep { &[false, true] } else { &[false] };
+    for (&k, &ls) in actors
+        .iter()
+        .flat_map(|k| modes.iter().map(move |m| (k, m)))
+    {
+        let (sps, ups, dropped) = time_train(k, seconds, scenario, ls, &config)?;
         points.push(TrainPoint {
             actors: k,
+            lockstep: ls,
             env_steps_per_s: sps,
             updates_per_s: ups,
             ratio: sps / target,
@@ -953,8 +963,9 @@ pub fn train(
         );
         for p in &b.points {
             println!(
-                "  {} actor(s)  {:>8.0} steps/s  {:>6.1} UAV updates/s  {:.2}× target  6,000 episodes in {:.1} h  ({} steps dropped)",
+                "  {} actor(s){}  {:>8.0} steps/s  {:>6.1} UAV updates/s  {:.2}× target  6,000 episodes in {:.1} h  ({} steps dropped)",
                 p.actors,
+                if p.lockstep { " lockstep" } else { "" },
                 p.env_steps_per_s,
                 p.updates_per_s,
                 p.ratio,
@@ -972,6 +983,7 @@ fn time_train(
     k: u32,
     seconds: f64,
     scenario: &str,
+    lockstep: bool,
     config: &Option<std::path::PathBuf>,
 ) -> Result<(f64, f64, u64)> {
     use std::sync::{Arc, Mutex};
@@ -985,8 +997,9 @@ fn time_train(
         out: out.clone(),
         config: config.clone(),
         init_from: None,
+        lockstep: lockstep.then_some(0),
     };
-    let opts = t.learner_options("bench-train", None)?;
+    let opts = t.learner_options("bench-train", None, Some(k))?;
     let shutdown = Shutdown::new();
     // (when, steps in, updates, steps dropped), at every progress report.
     type Seen = Vec<(Instant, u64, u64, u64)>;

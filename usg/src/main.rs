@@ -82,6 +82,10 @@ enum Cmd {
         /// Stop after this many episodes (default: until the learner stops).
         #[arg(long)]
         episodes: Option<u64>,
+        /// Lockstep with the learner's `--lockstep N` (the run's N actors): act each round
+        /// with the weights the schedule names.
+        #[arg(long, value_name = "N")]
+        lockstep: Option<u32>,
         #[command(flatten)]
         a: roles::ActorArgs,
         #[command(flatten)]
@@ -297,6 +301,10 @@ enum BenchCmd {
         /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
         #[arg(long, default_value = "1")]
         scenario: String,
+        /// Also time each actor count on the lockstep schedule (`usg train --lockstep`),
+        /// right after the free run.
+        #[arg(long)]
+        lockstep: bool,
         #[arg(long)]
         json: bool,
     },
@@ -322,9 +330,10 @@ fn main() -> Result<()> {
             scenario,
             seed,
             episodes,
+            lockstep,
             a,
             bus,
-        } => roles::actor(id, &scenario, seed, episodes, a, bus)?,
+        } => roles::actor(id, &scenario, seed, episodes, lockstep, a, bus)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
         Cmd::Certs {
             dir,
@@ -452,8 +461,9 @@ fn run_bench(what: BenchCmd) -> Result<()> {
             actors,
             config,
             scenario,
+            lockstep,
             json,
-        } => bench::train(seconds, &actors, config, &scenario, json),
+        } => bench::train(seconds, &actors, config, &scenario, lockstep, json),
     }
 }
 

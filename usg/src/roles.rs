@@ -140,10 +140,40 @@ pub struct TrainArgs {
     /// follows Algorithm 1. Ignored when OUT already holds a checkpoint (that resumes).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
+    /// Lockstep with N actors (ids 0 … N−1, every one taking part): batches taken in a fixed
+    /// order and each actor acting with weights fixed by the schedule, so that the run is
+    /// the same on any machine, bit for bit (`usg train --lockstep` takes N from
+    /// --actors). `--episodes` then counts steps (episodes × episode steps). Costs some
+    /// speed: an actor waits for the weights of its round 4 rounds back.
+    #[arg(long, num_args = 0..=1, default_missing_value = "0", value_name = "N")]
+    pub lockstep: Option<u32>,
 }
 
 impl TrainArgs {
-    pub fn learner_options(&self, run: &str, episodes: Option<u64>) -> Result<LearnerOptions> {
+    /// The lockstep schedule the flag gives; `actors` is the run's actor count where this
+    /// process knows it (`usg train`).
+    fn schedule(&self, actors: Option<u32>) -> Result<Option<usg_bus_schema::Lockstep>> {
+        let n = match (self.lockstep, actors) {
+            (None, _) => return Ok(None),
+            (Some(0), Some(a)) => a,
+            (Some(0), None) => bail!("--lockstep needs the run's number of actors: --lockstep N"),
+            (Some(n), Some(a)) if n != a => {
+                bail!("--lockstep {n} with --actors {a}: lockstep takes every actor of the run")
+            }
+            (Some(n), _) => n,
+        };
+        Ok(Some(usg_bus_schema::Lockstep {
+            actors: n,
+            window: usg_bus_schema::Lockstep::WINDOW,
+        }))
+    }
+
+    pub fn learner_options(
+        &self,
+        run: &str,
+        episodes: Option<u64>,
+        actors: Option<u32>,
+    ) -> Result<LearnerOptions> {
         let scenario = Scenario::resolve(&self.scenario)?;
         let config = match &self.config {
             Some(p) => LearnerConfig::from_file(p).map_err(anyhow::Error::msg)?,
@@ -158,6 +188,7 @@ impl TrainArgs {
             episodes,
             config,
             init_from: self.init_from.clone(),
+            lockstep: self.schedule(actors)?,
         })
     }
 }
@@ -213,7 +244,7 @@ fn print_learner_summary(s: &LearnerSummary) -> Result<()> {
 
 /// `usg learner`.
 pub fn learner(t: TrainArgs, bus: BusArgs, episodes: Option<u64>) -> Result<()> {
-    let opts = t.learner_options(&bus.run, episodes)?;
+    let opts = t.learner_options(&bus.run, episodes, None)?;
     let session = bus
         .options(secure::LEARNER)
         .open()
@@ -337,6 +368,7 @@ pub fn actor(
     scenario: &str,
     seed: u64,
     episodes: Option<u64>,
+    lockstep: Option<u32>,
     a: ActorArgs,
     bus: BusArgs,
 ) -> Result<()> {
@@ -346,6 +378,10 @@ pub fn actor(
     a.check()?;
     let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
+    o.lockstep = lockstep.map(|actors| usg_bus_schema::Lockstep {
+        actors,
+        window: usg_bus_schema::Lockstep::WINDOW,
+    });
     // An actor that was suspended (SIGSTOP) rejoins on a fresh session: its old one may be
     // half closed by peers whose lease on it expired.
     let mut rejoins = 0u32;
@@ -574,7 +610,7 @@ pub fn train(
         None => None,
     };
     a.check()?;
-    let opts = t.learner_options(&run, Some(episodes))?;
+    let opts = t.learner_options(&run, Some(episodes), Some(actors))?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     let bar = episode_bar(episodes, format!("{} on {}", opts.algo, opts.scenario.name));
@@ -634,6 +670,7 @@ pub fn run_local(
     };
     let session = learner_bus.open().map_err(anyhow::Error::msg)?;
     let (sc, run, seed) = (opts.scenario.clone(), opts.run.clone(), opts.seed);
+    let lockstep = opts.lockstep;
     let learner_shutdown = shutdown.clone();
     let learner = std::thread::spawn(move || {
         let s = usg_learner::service::run(&session, opts, learner_shutdown, progress);
@@ -667,7 +704,8 @@ pub fn run_local(
             connect: vec![ep.clone()],
             ..Default::default()
         };
-        let o = a.options(&run, id, sc.clone(), seed);
+        let mut o = a.options(&run, id, sc.clone(), seed);
+        o.lockstep = lockstep;
         let sd = shutdown.clone();
         handles.push(std::thread::spawn(move || -> Result<ActorSummary> {
             let session = bus.open().map_err(anyhow::Error::msg)?;
