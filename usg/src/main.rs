@@ -56,6 +56,12 @@ enum Cmd {
         /// loopback port, logged at the start).
         #[arg(long)]
         listen: Option<String>,
+        /// Not in lockstep: batches taken as they come and the newest weights acted with,
+        /// so the outcome follows the machine's pace (and `--episodes` counts the episode
+        /// reports). By default `usg train` runs in lockstep with its actors: the same seed
+        /// gives the same run, byte for byte, on any machine.
+        #[arg(long, conflicts_with = "lockstep")]
+        free: bool,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -323,7 +329,8 @@ fn main() -> Result<()> {
             commander,
             c,
             listen,
-        } => roles::train(t, episodes, actors, a, run, commander, c, listen)?,
+            free,
+        } => roles::train(t, episodes, actors, a, run, commander, c, listen, free)?,
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
         Cmd::Actor {
             id,

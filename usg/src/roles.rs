@@ -142,9 +142,11 @@ pub struct TrainArgs {
     pub init_from: Option<PathBuf>,
     /// Lockstep with N actors (ids 0 … N−1, every one taking part): batches taken in a fixed
     /// order and each actor acting with weights fixed by the schedule, so that the run is
-    /// the same on any machine, bit for bit (`usg train --lockstep` takes N from
-    /// --actors). `--episodes` then counts steps (episodes × episode steps). Costs some
-    /// speed: an actor waits for the weights of its round 4 rounds back.
+    /// the same on any machine, bit for bit. `usg train` runs so by default (N from
+    /// --actors; `--free` turns it off); `usg learner --lockstep N` needs its actors started
+    /// with `usg actor --lockstep N`. `--episodes` then counts steps (episodes × episode
+    /// steps). Costs a little speed: an actor waits for the weights of its round 4 rounds
+    /// back.
     #[arg(long, num_args = 0..=1, default_missing_value = "0", value_name = "N")]
     pub lockstep: Option<u32>,
 }
@@ -584,9 +586,14 @@ pub fn train(
     commander: Option<CommanderMode>,
     c: CommanderArgs,
     listen: Option<String>,
+    free: bool,
 ) -> Result<()> {
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
+    }
+    let mut t = t;
+    if !free && t.lockstep.is_none() {
+        t.lockstep = Some(0);
     }
     // CI runs ask as μ_CI says, and answer with the oracle unless told otherwise.
     let commander = match commander {
