@@ -15,23 +15,7 @@ pub struct Buffer {
 impl Buffer {
     pub fn new(team: Team, actor_id: u32, n: usize, obs_dim: usize, act_dim: usize) -> Buffer {
         Buffer {
-            batch: TransitionBatch {
-                team,
-                actor_id,
-                policy_version: 0,
-                seq: 0,
-                steps: 0,
-                n_agents: n as u16,
-                obs_dim: obs_dim as u16,
-                act_dim: act_dim as u16,
-                obs: Vec::new(),
-                act: Vec::new(),
-                reward: Vec::new(),
-                team_reward: Vec::new(),
-                next_obs: Vec::new(),
-                terminal: Vec::new(),
-                volition: Vec::new(),
-            },
+            batch: TransitionBatch::empty(team, actor_id, n, obs_dim, act_dim),
             steps: 0,
         }
     }

@@ -334,6 +334,28 @@ pub enum Volition {
 }
 
 impl TransitionBatch {
+    /// A batch of no steps from actor `actor_id` of `team`, of `n` agents with
+    /// observations of `obs_dim` and actions of `act_dim` (version and number 0).
+    pub fn empty(team: Team, actor_id: u32, n: usize, obs_dim: usize, act_dim: usize) -> Self {
+        TransitionBatch {
+            team,
+            actor_id,
+            policy_version: 0,
+            seq: 0,
+            steps: 0,
+            n_agents: n as u16,
+            obs_dim: obs_dim as u16,
+            act_dim: act_dim as u16,
+            obs: Vec::new(),
+            act: Vec::new(),
+            reward: Vec::new(),
+            team_reward: Vec::new(),
+            next_obs: Vec::new(),
+            terminal: Vec::new(),
+            volition: Vec::new(),
+        }
+    }
+
     /// Steps taken under a commander's intention.
     pub fn commanded_steps(&self) -> usize {
         self.volition

@@ -110,21 +110,8 @@ mod tests {
 
     fn batch(team: Team, actor: u32, seq: u64) -> TransitionBatch {
         TransitionBatch {
-            team,
-            actor_id: actor,
-            policy_version: 1,
             seq,
-            steps: 0,
-            n_agents: 1,
-            obs_dim: 1,
-            act_dim: 1,
-            obs: vec![],
-            act: vec![],
-            reward: vec![],
-            team_reward: vec![],
-            next_obs: vec![],
-            terminal: vec![],
-            volition: vec![],
+            ..TransitionBatch::empty(team, actor, 1, 1, 1)
         }
     }
 

@@ -11,21 +11,8 @@ use usg_sim::rng::Rng;
 fn one_step_batch(n: usize, targets: &[f32], rng: &mut Rng, steps: usize) -> TransitionBatch {
     let o = 3;
     let mut b = TransitionBatch {
-        team: Team::Uav,
-        actor_id: 0,
-        policy_version: 0,
-        seq: 0,
         steps: steps as u32,
-        n_agents: n as u16,
-        obs_dim: o as u16,
-        act_dim: 1,
-        obs: vec![],
-        act: vec![],
-        reward: vec![],
-        team_reward: vec![],
-        next_obs: vec![],
-        terminal: vec![],
-        volition: vec![],
+        ..TransitionBatch::empty(Team::Uav, 0, n, o, 1)
     };
     for _ in 0..steps {
         let mut team = 0.0;
