@@ -82,6 +82,22 @@ impl Reorder {
         Ok(())
     }
 
+    /// The round being taken, and the actors whose batches of it are not all here yet.
+    pub fn waiting_for(&self) -> (u64, Vec<u32>) {
+        let a = self.schedule.actors as u64;
+        let round = self.next / a;
+        let missing = (self.next..(round + 1) * a)
+            .filter(|p| {
+                !self
+                    .held
+                    .get(p)
+                    .is_some_and(|e| e.iter().all(Option::is_some))
+            })
+            .map(|p| (p % a) as u32)
+            .collect();
+        (round, missing)
+    }
+
     /// The next position's UAV and UGV batches, once every batch of its round that is
     /// still to be taken is held. Whole rounds: no weights after round r's first position
     /// go out before every actor has sent its round r, so an actor that joined late still
@@ -154,6 +170,7 @@ mod tests {
             r.push(batch(t, a, q)).unwrap();
         }
         assert!(r.pop().is_none(), "position 0 lacks its UGV batch");
+        assert_eq!(r.waiting_for(), (0, vec![0]));
         r.push(batch(Team::Ugv, 0, 0)).unwrap();
         r.push(batch(Team::Ugv, 0, 1)).unwrap();
         r.push(batch(Team::Uav, 0, 1)).unwrap();

@@ -45,6 +45,10 @@ use zenoh::Wait;
 pub use crate::episode_log::episode_columns;
 pub use crate::validate::{BEST_BOTH_FILE, BEST_FILE, VALIDATION_COLUMNS};
 
+/// How long a learner in lockstep waits for a round before it says whom it waits for (and
+/// again after as long).
+const LOCKSTEP_PATIENCE: Duration = Duration::from_secs(10);
+
 /// What the learner process is told to do.
 #[derive(Debug, Clone)]
 pub struct LearnerOptions {
@@ -806,6 +810,7 @@ pub fn run(
     let mut reorder = opts.lockstep.map(Reorder::new);
     // Lockstep: a position was taken and its weights are published once its updates are done.
     let mut take_due = false;
+    let mut last_taken = Instant::now();
     loop {
         if shutdown.is_set() {
             break;
@@ -852,6 +857,17 @@ pub fn run(
                         svc.l.insert(b);
                     }
                     take_due = true;
+                    last_taken = Instant::now();
+                }
+                None if last_taken.elapsed() > LOCKSTEP_PATIENCE => {
+                    // Every actor of the schedule takes part: one that is gone holds the run.
+                    let (round, missing) = order.waiting_for();
+                    tracing::warn!(
+                        "lockstep: waiting {:.0} s for round {round} of actor(s) {missing:?} \
+                         (every actor of the schedule must take part)",
+                        last_taken.elapsed().as_secs_f64()
+                    );
+                    last_taken = Instant::now();
                 }
                 None => match rx.recv_timeout(Duration::from_millis(20)) {
                     Ok(b) => {
