@@ -59,7 +59,7 @@ enum Cmd {
         /// Not in lockstep: batches taken as they come and the newest weights acted with,
         /// so the outcome follows the machine's pace (and `--episodes` counts the episode
         /// reports). By default `usg train` runs in lockstep with its actors: the same seed
-        /// gives the same run, byte for byte, on any machine.
+        /// gives the same run, byte for byte, however loaded the machine.
         #[arg(long, conflicts_with = "lockstep")]
         free: bool,
     },

@@ -142,7 +142,7 @@ pub struct TrainArgs {
     pub init_from: Option<PathBuf>,
     /// Lockstep with N actors (ids 0 … N−1, every one taking part): batches taken in a fixed
     /// order and each actor acting with weights fixed by the schedule, so that the run is
-    /// the same on any machine, bit for bit. `usg train` runs so by default (N from
+    /// the same whatever the machine's load, bit for bit. `usg train` runs so by default (N from
     /// --actors; `--free` turns it off); `usg learner --lockstep N` needs its actors started
     /// with `usg actor --lockstep N`. `--episodes` then counts steps (episodes × episode
     /// steps). Costs a little speed: an actor waits for the weights of its round 4 rounds
