@@ -446,28 +446,7 @@ pub fn run(
     let ugv_shape = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
 
     // Bus in: weights, the learner's metrics, status and pool.
-    if let Some(ls) = opts.lockstep {
-        ls.validate().map_err(anyhow::Error::msg)?;
-        anyhow::ensure!(
-            opts.id < ls.actors,
-            "actor {}: lockstep with {} actors takes ids 0 to {}",
-            opts.id,
-            ls.actors,
-            ls.actors - 1
-        );
-    }
-    // In lockstep the versions of the rounds in flight are kept, and a few more.
-    let keep = opts
-        .lockstep
-        .map_or(0, |ls| ((ls.window + 2) * ls.actors) as usize + 4);
-    let client = Arc::new(
-        WeightsClient::new(
-            uav_shape,
-            ugv_shape,
-            bus::scenario_fingerprint(&sc.name, &sc),
-        )
-        .keeping(keep),
-    );
+    let client = Arc::new(weights_client(&opts, uav_shape, ugv_shape)?);
     let learner = Arc::new(LearnerState::new());
     let subs = subscribe(session, &link.keys, opts.id, &client, &learner)?;
     let _token = session
@@ -535,25 +514,18 @@ pub fn run(
                 summary: &mut summary,
             };
             hold_back(&link, &learner, &client, &mut loop_state, &stop_now)?;
+            let pols = (&mut uav_pol, &mut ugv_pol);
             match opts.lockstep {
+                // A round acts with one version throughout: chosen at its start.
                 Some(ls) if adder.is_empty() => {
-                    let (round, before) = (adder.round(), uav_pol.version);
-                    let pols = (&mut uav_pol, &mut ugv_pol);
-                    if !lockstep_weights(
-                        &client,
-                        ls,
-                        opts.id,
-                        round,
-                        pols,
-                        &mut turning,
-                        &stop_now,
-                    )? {
+                    let at = (opts.id, adder.round());
+                    let w = (&*client, &mut turning, &mut summary);
+                    if !lockstep_weights(ls, at, pols, w, &stop_now)? {
                         break 'episodes;
                     }
-                    summary.versions_seen += (uav_pol.version != before) as u64;
                 }
                 Some(_) => {}
-                None => follow(&client, (&mut uav_pol, &mut ugv_pol), &mut summary),
+                None => follow(&client, pols, &mut summary),
             }
             commander.deliver(&mut rollout);
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
@@ -998,17 +970,43 @@ fn noise_episodes(lockstep: Option<bus::Lockstep>, own: u64, learner: u64) -> u6
     }
 }
 
+/// The actor's weights client; in lockstep (whose schedule must hold this actor's id) it
+/// keeps the versions the schedule may still ask for.
+fn weights_client(
+    opts: &ActorOptions,
+    uav_shape: weights::Shape,
+    ugv_shape: weights::Shape,
+) -> anyhow::Result<WeightsClient> {
+    let sc = &opts.scenario;
+    let client = WeightsClient::new(
+        uav_shape,
+        ugv_shape,
+        bus::scenario_fingerprint(&sc.name, sc),
+    );
+    let Some(ls) = opts.lockstep else {
+        return Ok(client);
+    };
+    ls.validate().map_err(anyhow::Error::msg)?;
+    anyhow::ensure!(
+        opts.id < ls.actors,
+        "actor {}: lockstep with {} actors takes ids 0 to {}",
+        opts.id,
+        ls.actors,
+        ls.actors - 1
+    );
+    Ok(client.keeping(ls.kept_versions() as usize))
+}
+
 /// Lockstep: waits until the weights version that actor `id`'s round `round` is acted
-/// with has arrived for both teams, and takes it. False if told to stop meanwhile; an
-/// error if the version can no longer come (the learner's newest is past every version
-/// kept, or of another incarnation: lockstep does not follow a replaced learner).
+/// with has arrived for both teams, and takes it (counting it in `summary` where it is a
+/// new one). False if told to stop meanwhile; an error if the version can no longer come
+/// (the learner's newest is past every version kept, or of another incarnation: lockstep
+/// does not follow a replaced learner).
 fn lockstep_weights(
-    client: &WeightsClient,
     ls: bus::Lockstep,
-    id: u32,
-    round: u64,
+    (id, round): (u32, u64),
     (uav, ugv): (&mut Arc<TeamPolicy>, &mut Arc<TeamPolicy>),
-    turning: &mut Turning,
+    (client, turning, summary): (&WeightsClient, &mut Turning, &mut ActorSummary),
     stop_now: &dyn Fn() -> bool,
 ) -> anyhow::Result<bool> {
     let v = ls.version(id, round);
@@ -1017,6 +1015,7 @@ fn lockstep_weights(
         if let (Some(u), Some(g)) = (client.exact(Team::Uav, v), client.exact(Team::Ugv, v))
             && u.incarnation == incarnation
         {
+            summary.versions_seen += (u.version != uav.version) as u64;
             *uav = u;
             *ugv = g;
             return Ok(true);
@@ -1032,7 +1031,7 @@ fn lockstep_weights(
                 newest.incarnation
             );
             anyhow::ensure!(
-                newest.version < v + 2 * (ls.window as u64 + 2) * ls.actors as u64,
+                newest.version < v + ls.kept_versions(),
                 "actor {id}: lockstep: round {round} needs weights v{v}, the learner is at v{} \
                  and v{v} is no longer held (is every actor of the run on the same schedule?)",
                 newest.version

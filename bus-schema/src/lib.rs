@@ -692,6 +692,21 @@ impl Lockstep {
     /// The default window: 4 rounds.
     pub const WINDOW: u32 = 4;
 
+    /// The schedule of `actors` actors with the default window.
+    pub fn new(actors: u32) -> Lockstep {
+        Lockstep {
+            actors,
+            window: Self::WINDOW,
+        }
+    }
+
+    /// How many of the newest versions an actor keeps: those of the rounds in flight and
+    /// as many again, and a few more. A version older than that is no longer held, and an
+    /// actor that still needs it is not on the schedule.
+    pub fn kept_versions(&self) -> u64 {
+        (self.window as u64 + 2) * self.actors as u64 + 4
+    }
+
     /// The position of round `round` of actor `id`.
     pub fn position(&self, id: u32, round: u64) -> u64 {
         round * self.actors as u64 + id as u64

@@ -33,6 +33,7 @@ use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use usg_bus_schema::session::Shutdown;
@@ -807,10 +808,7 @@ pub fn run(
         .map_err(|e| anyhow::anyhow!("declaring the learner's liveliness token: {e}"))?;
     let mut svc = Service::start(session, &keys, &opts, l, inlet)?;
     let mut finished = false;
-    let mut reorder = opts.lockstep.map(Reorder::new);
-    // Lockstep: a position was taken and its weights are published once its updates are done.
-    let mut take_due = false;
-    let mut last_taken = Instant::now();
+    let mut in_order = opts.lockstep.map(|ls| InOrder::new(ls, &opts));
     loop {
         if shutdown.is_set() {
             break;
@@ -830,68 +828,19 @@ pub fn run(
             svc.survive("recording a validation", r);
         }
         svc.turns.note(Chore::Eval, t);
-        if s.uav.is_none()
-            && s.ugv.is_none()
-            && let Some(order) = &mut reorder
-        {
-            // Nothing owed: the position taken last is trained on; publish its weights,
-            // then take the next position once both its batches are here.
-            if take_due {
-                take_due = false;
-                let c = &mut svc.l.counters;
-                c.version += 1;
-                svc.pace.published(c.version, c.uav_updates);
-                svc.out.weights(&svc.l, svc.l.counters.version);
-            }
-            let target = opts
-                .episodes
-                .map(|n| n.saturating_mul(opts.scenario.episode.steps as u64));
-            if target.is_some_and(|t| svc.l.counters.uav_steps >= t) {
-                finished = true;
-                break;
-            }
-            match order.pop() {
-                Some(pair) => {
-                    for b in &pair {
-                        svc.note_pace(b);
-                        svc.l.insert(b);
-                    }
-                    take_due = true;
-                    last_taken = Instant::now();
+        if s.uav.is_none() && s.ugv.is_none() {
+            // Nothing owed: take what comes next.
+            let took = match &mut in_order {
+                Some(o) => svc.take_in_order(o, &rx),
+                None => svc.take_next(&rx),
+            };
+            match took {
+                Took::Went => {}
+                Took::Finished => {
+                    finished = true;
+                    break;
                 }
-                None if last_taken.elapsed() > LOCKSTEP_PATIENCE => {
-                    // Every actor of the schedule takes part: one that is gone holds the run.
-                    let (round, missing) = order.waiting_for();
-                    tracing::warn!(
-                        "lockstep: waiting {:.0} s for round {round} of actor(s) {missing:?} \
-                         (every actor of the schedule must take part)",
-                        last_taken.elapsed().as_secs_f64()
-                    );
-                    last_taken = Instant::now();
-                }
-                None => match rx.recv_timeout(Duration::from_millis(20)) {
-                    Ok(b) => {
-                        svc.inlet.took(b.actor_id);
-                        let (actor, seq) = (b.actor_id, b.seq);
-                        if let Err(e) = order.push(b) {
-                            svc.l.counters.rejected += 1;
-                            tracing::warn!("rejected a batch from actor {actor} (seq {seq}): {e}");
-                        }
-                    }
-                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
-                },
-            }
-        } else if s.uav.is_none() && s.ugv.is_none() {
-            // Nothing owed: take the next batch (waiting a little if there is none).
-            match rx.recv_timeout(Duration::from_millis(20)) {
-                Ok(b) => {
-                    svc.inlet.took(b.actor_id);
-                    svc.note_pace(&b);
-                    svc.l.insert(&b);
-                }
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                Took::Disconnected => break,
             }
         }
         let t = Instant::now();
@@ -909,6 +858,38 @@ pub fn run(
     let summary = svc.finish(resumed, progress.as_ref(), finished)?;
     drop(subs);
     Ok(summary)
+}
+
+/// What a turn's taking of batches came to.
+enum Took {
+    Went,
+    /// Lockstep: the run's steps are all taken and trained on.
+    Finished,
+    /// Every sender of the queue is gone.
+    Disconnected,
+}
+
+/// The learner's side of lockstep between turns: the batches held for their position,
+/// whether the position taken last still has its weights to publish (once its updates
+/// are done), when a position was last taken, and the UAV steps the run ends at.
+struct InOrder {
+    order: Reorder,
+    publish_due: bool,
+    last_taken: Instant,
+    target_steps: Option<u64>,
+}
+
+impl InOrder {
+    fn new(ls: bus::Lockstep, opts: &LearnerOptions) -> InOrder {
+        InOrder {
+            order: Reorder::new(ls),
+            publish_due: false,
+            last_taken: Instant::now(),
+            target_steps: opts
+                .episodes
+                .map(|n| n.saturating_mul(opts.scenario.episode.steps as u64)),
+        }
+    }
 }
 
 /// One learner run between its loop's turns: the learners, what it sends and records, and
@@ -1082,6 +1063,80 @@ impl<'a> Service<'a> {
 
     fn record_eval(&mut self, v: Finished) -> anyhow::Result<()> {
         self.evals.record(v, &mut self.tb, &mut self.diagnostics)
+    }
+
+    /// The next batch off the queue, waiting up to 20 ms; Err where every sender is gone.
+    fn receive(&self, rx: &Receiver<TransitionBatch>) -> Result<Option<TransitionBatch>, ()> {
+        match rx.recv_timeout(Duration::from_millis(20)) {
+            Ok(b) => {
+                self.inlet.took(b.actor_id);
+                Ok(Some(b))
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Ok(None),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Err(()),
+        }
+    }
+
+    /// Takes the next batch as it comes.
+    fn take_next(&mut self, rx: &Receiver<TransitionBatch>) -> Took {
+        match self.receive(rx) {
+            Ok(Some(b)) => {
+                self.note_pace(&b);
+                self.l.insert(&b);
+                Took::Went
+            }
+            Ok(None) => Took::Went,
+            Err(()) => Took::Disconnected,
+        }
+    }
+
+    /// Lockstep, with nothing owed: the position taken last is trained on, so its weights
+    /// go out; then the next position is taken once all of its round is here, or what
+    /// arrived is held for its position.
+    fn take_in_order(&mut self, o: &mut InOrder, rx: &Receiver<TransitionBatch>) -> Took {
+        if std::mem::take(&mut o.publish_due) {
+            let c = &mut self.l.counters;
+            c.version += 1;
+            self.pace.published(c.version, c.uav_updates);
+            self.out.weights(&self.l, self.l.counters.version);
+        }
+        if o.target_steps
+            .is_some_and(|t| self.l.counters.uav_steps >= t)
+        {
+            return Took::Finished;
+        }
+        if let Some(pair) = o.order.pop() {
+            for b in &pair {
+                self.note_pace(b);
+                self.l.insert(b);
+            }
+            o.publish_due = true;
+            o.last_taken = Instant::now();
+            return Took::Went;
+        }
+        if o.last_taken.elapsed() > LOCKSTEP_PATIENCE {
+            // Every actor of the schedule takes part: one that is gone holds the run.
+            let (round, missing) = o.order.waiting_for();
+            tracing::warn!(
+                "lockstep: waiting {:.0} s for round {round} of actor(s) {missing:?} \
+                 (every actor of the schedule must take part)",
+                o.last_taken.elapsed().as_secs_f64()
+            );
+            o.last_taken = Instant::now();
+            return Took::Went;
+        }
+        match self.receive(rx) {
+            Ok(Some(b)) => {
+                let (actor, seq) = (b.actor_id, b.seq);
+                if let Err(e) = o.order.push(b) {
+                    self.l.counters.rejected += 1;
+                    tracing::warn!("rejected a batch from actor {actor} (seq {seq}): {e}");
+                }
+                Took::Went
+            }
+            Ok(None) => Took::Went,
+            Err(()) => Took::Disconnected,
+        }
     }
 
     /// Notes the policy lag of batch `b`, taken now from the queue ([`crate::pace`]).

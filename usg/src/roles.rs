@@ -164,10 +164,7 @@ impl TrainArgs {
             }
             (Some(n), _) => n,
         };
-        Ok(Some(usg_bus_schema::Lockstep {
-            actors: n,
-            window: usg_bus_schema::Lockstep::WINDOW,
-        }))
+        Ok(Some(usg_bus_schema::Lockstep::new(n)))
     }
 
     pub fn learner_options(
@@ -380,10 +377,7 @@ pub fn actor(
     a.check()?;
     let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
-    o.lockstep = lockstep.map(|actors| usg_bus_schema::Lockstep {
-        actors,
-        window: usg_bus_schema::Lockstep::WINDOW,
-    });
+    o.lockstep = lockstep.map(usg_bus_schema::Lockstep::new);
     // An actor that was suspended (SIGSTOP) rejoins on a fresh session: its old one may be
     // half closed by peers whose lease on it expired.
     let mut rejoins = 0u32;
