@@ -64,6 +64,9 @@ fn eval_json_has_the_documented_keys_and_is_reproducible() {
     }
     assert_eq!(counts[0].as_u64().unwrap(), v["wins"].as_u64().unwrap());
     assert!(v["mean_team_reward"].is_number());
+    // The scripted searcher holds one UGV some of the time, both rarely.
+    let one = v["one_lock_fraction"].as_f64().unwrap();
+    assert!(one > 0.0 && one < 0.5, "{one}");
     assert_eq!(ok(&args), text, "same seeds, same numbers");
 }
 

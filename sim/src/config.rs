@@ -194,6 +194,11 @@ pub struct RewardConfig {
     /// The discount γ of the potential-based terms; the learner's γ (0.99 by default)
     /// keeps them exactly policy-invariant.
     pub shaping_gamma: f64,
+    /// What `member_approach` measures to for a UAV without an order. false (the default):
+    /// the nearest known UGV. true: the nearest known UGV that no other UAV locks (the
+    /// nearest known where another UAV locks every one), so that while one UAV holds a
+    /// UGV the rest are paid for closing on the other, not for crowding the one held.
+    pub approach_free: bool,
 }
 
 impl Default for Scenario {
@@ -287,6 +292,7 @@ impl Default for RewardConfig {
             ugv_separation: 0.05,
             lock_potential: 0.0,
             shaping_gamma: 0.99,
+            approach_free: false,
         }
     }
 }

@@ -7,7 +7,7 @@ use crate::policy::{
 };
 use crate::world::{STREAM_UAV_POLICY, STREAM_UGV_POLICY, World};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// A policy named on the command line.
@@ -102,6 +102,9 @@ pub struct EpisodeOutcome {
     pub terms: crate::world::RewardTerms,
     pub uav_separation_pair_steps: u64,
     pub ugv_separation_pair_steps: u64,
+    /// Steps played, and those with some UGVs locked but not all (exactly one of two).
+    pub steps: u64,
+    pub partial_lock_steps: u64,
 }
 
 /// Plays one full episode of `scenario` on `seed`. `observe` sees the world before every
@@ -129,6 +132,11 @@ pub fn run_episode_with(
 }
 
 impl EpisodeOutcome {
+    /// The fraction of this episode's steps with some UGVs locked but not all.
+    pub fn one_lock_fraction(&self) -> f64 {
+        self.partial_lock_steps as f64 / self.steps.max(1) as f64
+    }
+
     /// What a finished episode of `world` came to.
     pub fn of(world: &World) -> EpisodeOutcome {
         let c = world.counters();
@@ -140,6 +148,8 @@ impl EpisodeOutcome {
             terms: c.terms,
             uav_separation_pair_steps: c.uav_separation_pair_steps,
             ugv_separation_pair_steps: c.ugv_separation_pair_steps,
+            steps: c.steps,
+            partial_lock_steps: c.partial_lock_steps,
         }
     }
 }
@@ -188,11 +198,13 @@ pub fn wilson_interval(wins: u64, n: u64) -> (f64, f64) {
     let denom = 1.0 + z2 / n_f;
     let centre = (p + z2 / (2.0 * n_f)) / denom;
     let half = z / denom * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
-    ((centre - half).max(0.0), (centre + half).min(1.0))
+    // The interval holds p (at 0 or n wins an end is p itself, where rounding would leave
+    // it a few ulps off).
+    ((centre - half).clamp(0.0, p), (centre + half).clamp(p, 1.0))
 }
 
 /// The summary `usg eval` prints; `--json` prints exactly this object.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
     pub scenario: String,
     pub uav_policy: String,
@@ -217,6 +229,10 @@ pub struct EvalSummary {
     pub mean_uav_separation_violations: f64,
     /// The same for the UGVs.
     pub mean_ugv_separation_violations: f64,
+    /// Mean over episodes of the fraction of steps with exactly one UGV locked (some but
+    /// not all, with more than two): the one-lock trap's signature, a group that holds one
+    /// UGV for long stretches and never both.
+    pub one_lock_fraction: f64,
 }
 
 impl EvalSummary {
@@ -272,6 +288,11 @@ impl EvalSummary {
             mean_ugv_separation_violations: outcomes
                 .iter()
                 .map(|o| o.ugv_separation_pair_steps as f64)
+                .sum::<f64>()
+                / nf,
+            one_lock_fraction: outcomes
+                .iter()
+                .map(EpisodeOutcome::one_lock_fraction)
                 .sum::<f64>()
                 / nf,
         }

@@ -7,8 +7,11 @@
 //! * [`BatchEnv`] — many copies stepped on all cores;
 //! * [`policy`] — the random and scripted policies for both sides;
 //! * [`eval`] — episodes, win rate with Wilson interval, lock times;
+//! * [`aggregate`] — worst, median and interquartile mean over training seeds, with a
+//!   stratified bootstrap interval;
 //! * [`record`] — one episode as the JSON that `usg plot` draws.
 
+pub mod aggregate;
 pub mod batch;
 pub mod config;
 pub mod eval;

@@ -145,6 +145,11 @@ pub struct EpisodeCounters {
     pub uav_separation_pair_steps: u64,
     /// The same for UGV pairs.
     pub ugv_separation_pair_steps: u64,
+    /// Steps played so far.
+    pub steps: u64,
+    /// Steps that ended with some UGVs locked but not all (exactly one, with two UGVs): a
+    /// group that holds one UGV and never closes on the other spends most of its steps so.
+    pub partial_lock_steps: u64,
 }
 
 #[derive(Clone, Debug)]
@@ -597,8 +602,26 @@ impl World {
             Some(Order::Search(r)) => {
                 Some((Target::Rect(r), self.target_distance(i, Target::Rect(r))))
             }
+            _ if self.sc.reward.approach_free => self
+                .nearest_free_known_ugv(i)
+                .or_else(|| self.nearest_known_ugv(i))
+                .map(|(j, d)| (Target::Ugv(j), d)),
             _ => self.nearest_known_ugv(i).map(|(j, d)| (Target::Ugv(j), d)),
         }
+    }
+
+    /// The known UGV nearest to UAV i among those no other UAV locks, with that distance.
+    fn nearest_free_known_ugv(&self, i: usize) -> Option<(usize, f64)> {
+        let (nu, ng) = (self.uavs.len(), self.ugvs.len());
+        let held_by_other =
+            |j: usize| (0..nu).any(|k| k != i && self.dist[k * ng + j] <= self.sc.lock.radius);
+        let p = self.uavs[i].pos;
+        self.intel
+            .iter()
+            .enumerate()
+            .filter(|(j, it)| it.last_seen_step.is_some() && !held_by_other(*j))
+            .map(|(j, it)| (j, (it.last_pos - p).norm()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
     }
 
     fn target_distance(&self, i: usize, t: Target) -> f64 {
@@ -629,6 +652,10 @@ impl World {
         let dt = self.sc.episode.dt;
         let all_locked = self.locked.iter().all(|&l| l);
         let locked_fraction = self.locked_fraction();
+        self.counters.steps += 1;
+        if !all_locked && self.locked.iter().any(|&l| l) {
+            self.counters.partial_lock_steps += 1;
+        }
         let n_det = self.intel.iter().filter(|it| it.detected).count();
         let mut lock_event = false;
         if all_locked && !self.all_locked_prev {

@@ -18,6 +18,11 @@ fn wilson_interval_matches_known_values() {
         "{lo} {hi}"
     );
     assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+    // No wins or every one: the interval starts or ends exactly at the rate.
+    for n in [1, 12, 37, 1000] {
+        assert_eq!(wilson_interval(0, n).0, 0.0);
+        assert_eq!(wilson_interval(n, n).1, 1.0);
+    }
 }
 
 fn outcome(seed: u64, locks: &[f64], reward: f64) -> EpisodeOutcome {
@@ -32,6 +37,8 @@ fn outcome(seed: u64, locks: &[f64], reward: f64) -> EpisodeOutcome {
         },
         uav_separation_pair_steps: 10 * seed,
         ugv_separation_pair_steps: seed,
+        steps: 100,
+        partial_lock_steps: 10 * seed,
     }
 }
 
@@ -54,6 +61,12 @@ fn the_summary_averages_lock_times_over_the_episodes_that_reach_them() {
     assert_eq!(s.mean_reward_terms["team_detect"], 3.0);
     assert_eq!(s.mean_reward_terms["member_lock"], 0.0);
     assert_eq!(s.mean_uav_separation_violations, 15.0);
+    // 0, 10, 20 and 30 of 100 steps with one UGV locked.
+    assert!(
+        (s.one_lock_fraction - 0.15).abs() < 1e-12,
+        "{}",
+        s.one_lock_fraction
+    );
     let (lo, hi) = wilson_interval(2, 4);
     assert_eq!(s.win_ci, [lo, hi]);
     let v: serde_json::Value = serde_json::to_value(&s).unwrap();

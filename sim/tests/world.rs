@@ -280,6 +280,9 @@ fn simultaneous_lock_events_rearm_and_win() {
     assert_eq!(w.lock_events().len(), 2);
     assert!(w.uav_win());
     assert!((w.lock_events()[0] - 0.2).abs() < 1e-9);
+    // 16 steps, 12 of them with UGV 0 locked and UGV 1 not.
+    assert_eq!(w.counters().steps, 16);
+    assert_eq!(w.counters().partial_lock_steps, 12);
 }
 
 #[test]
@@ -472,4 +475,29 @@ fn the_scripted_searcher_beats_random_uavs() {
     let random = wins(PolicySpec::Random);
     assert!(random <= 3, "random UAVs won {random} of 120");
     assert!(scripted >= 10, "scripted UAVs won only {scripted} of 120");
+}
+
+/// With `reward.approach_free`, a UAV whose nearest UGV another UAV already holds is paid
+/// for closing on the UGV nobody holds; by default, for closing on the one held.
+#[test]
+fn approach_free_pays_the_spare_uavs_for_the_ugv_nobody_holds() {
+    let uav3_reward = |free: bool| {
+        let mut sc = formation_scenario();
+        sc.reward.approach_free = free;
+        sc.validate().unwrap();
+        let mut w = World::new(&sc, 0);
+        let (mut u, g) = formation(60.0, false);
+        // 50 m from UGV 0 (held by UAV 0) and 98 m from UGV 1, heading north: away from
+        // UGV 0 and towards UGV 1 as the UGVs drive east.
+        u[3] = veh(20.0, 10.0, std::f64::consts::FRAC_PI_2, 8.6);
+        w.set_state(&u, &g);
+        w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+        assert_eq!(w.locked(), &[true, false]);
+        w.member_reward()[3]
+    };
+    let (crowd, free) = (uav3_reward(false), uav3_reward(true));
+    assert!(
+        crowd < 0.0 && free > 0.0,
+        "default {crowd}, approach_free {free}"
+    );
 }

@@ -8,6 +8,7 @@ mod curves;
 mod monitor;
 mod plot;
 mod roles;
+mod study;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -216,6 +217,13 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// One recipe over many training seeds: trains each seed in lockstep (`usg train`, one
+    /// run folder per seed; seeds already trained are never trained again), tests every
+    /// final checkpoint and best.usgc on the test seeds, and reports each seed's win rate,
+    /// lock times and one-lock fraction, then the worst, median and interquartile mean
+    /// with its bootstrap interval and the seeds in the one-lock trap (OUT/study.json,
+    /// OUT/study.png). `usg study compare A B`: two studies' IQM difference.
+    Study(study::Args),
     /// Draw training curves (Figs. 10 and 13): per group, the mean over its runs of a
     /// smoothed column of episodes.csv, with the min–max band.
     Curves(curves::Args),
@@ -381,6 +389,7 @@ fn main() -> Result<()> {
             json,
         } => compare::command(&groups, &scenario, vs, episodes, seed, &out, json)?,
         Cmd::Curves(a) => curves::command(&a)?,
+        Cmd::Study(a) => study::command(a)?,
         Cmd::Scenario { scenario } => {
             let sc = Scenario::resolve(&scenario)?;
             print!("{}", toml::to_string(&sc)?);
@@ -572,6 +581,10 @@ fn print_summary(s: &EvalSummary, sc: &Scenario) {
             None => println!("  {label} simultaneous lock  never reached"),
         }
     }
+    println!(
+        "  one UGV locked      {:.1}% of steps (the one-lock trap's signature)",
+        100.0 * s.one_lock_fraction
+    );
     println!("  mean team reward    {:.1}", s.mean_team_reward);
     let terms: Vec<String> = s
         .mean_reward_terms

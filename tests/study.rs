@@ -1,0 +1,156 @@
+//! `usg study`, run as a user runs it: a short recipe over two training seeds, the same
+//! command again (nothing retrained), one more seed, and a comparison.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::SystemTime;
+
+const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
+const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\neval_every = 20\neval_episodes = 3\n";
+
+fn dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usg-study-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join("short.toml"), SCENARIO).unwrap();
+    std::fs::write(d.join("learner.toml"), CONFIG).unwrap();
+    d
+}
+
+fn usg(args: &[String]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(args)
+        .output()
+        .expect("running usg")
+}
+
+fn ok(args: &[String]) -> (Value, String) {
+    let out = usg(args);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "usg {args:?} failed: {err}");
+    let v = serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+    (v, err)
+}
+
+fn study(d: &Path, out: &str, seeds: &str, episodes: &str) -> Vec<String> {
+    let p = |f: &str| d.join(f).to_string_lossy().to_string();
+    [
+        "study",
+        "--seeds",
+        seeds,
+        "--out",
+        &p(out),
+        "--eval-episodes",
+        "12",
+        "--eval-seed",
+        "3",
+        "--json",
+        "--",
+        "--scenario",
+        &p("short.toml"),
+        "--config",
+        &p("learner.toml"),
+        "--episodes",
+        episodes,
+        "--actors",
+        "1",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("a number: {v}"))
+}
+
+/// The seeds' rows without `train_seconds`, which only the invocation that trained a seed
+/// knows.
+fn untimed(per_seed: &Value) -> Value {
+    let mut p = per_seed.clone();
+    for s in p.as_array_mut().unwrap() {
+        s["train_seconds"] = Value::Null;
+    }
+    p
+}
+
+fn modified(p: &Path) -> SystemTime {
+    std::fs::metadata(p).unwrap().modified().unwrap()
+}
+
+#[test]
+fn a_study_trains_each_seed_once_and_reports_the_spread() {
+    let d = dir();
+    let (v, err) = ok(&study(&d, "a", "5,4", "3"));
+    let per = v["per_seed"].as_array().unwrap();
+    let seeds: Vec<u64> = per.iter().map(|p| p["seed"].as_u64().unwrap()).collect();
+    assert_eq!(seeds, [4, 5], "{err}");
+    let wins: Vec<f64> = per.iter().map(|p| f(&p["win_rate"])).collect();
+    for p in per {
+        let (w, ci) = (f(&p["win_rate"]), p["win_ci"].as_array().unwrap());
+        assert!(f(&ci[0]) <= w && w <= f(&ci[1]), "{p}");
+        let one = f(&p["one_lock_fraction"]);
+        assert!((0.0..=1.0).contains(&one));
+        assert_eq!(p["trap"].as_bool().unwrap(), one >= 0.5 && w < 0.2);
+    }
+    // Two seeds: nothing is trimmed, the IQM is their mean and the median too.
+    let mean = (wins[0] + wins[1]) / 2.0;
+    assert!((f(&v["iqm"]) - mean).abs() < 1e-12 && (f(&v["median"]) - mean).abs() < 1e-12);
+    assert_eq!(f(&v["worst"]), wins[0].min(wins[1]));
+    let ci = v["iqm_ci"].as_array().unwrap();
+    assert!(
+        f(&ci[0]) <= f(&v["iqm"]) && f(&v["iqm"]) <= f(&ci[1]),
+        "{v}"
+    );
+    assert!(f(&ci[0]) >= wins[0].min(wins[1]) - 1e-12 && f(&ci[1]) <= wins[0].max(wins[1]) + 1e-12);
+    assert!(f(&v["scripted"]["win_rate"]) >= 0.0);
+    let a = d.join("a");
+    for s in [4, 5] {
+        let run = a.join(format!("seed-{s}"));
+        assert!(run.join("checkpoint.usgc").exists() && run.join("train.log").exists());
+        assert!(
+            !std::fs::read_dir(&run)
+                .unwrap()
+                .flatten()
+                .any(|e| e.file_name().to_string_lossy().starts_with("replay-"))
+        );
+    }
+    assert!(a.join("study.json").exists() && a.join("study.png").exists());
+    // The two seeds trained differently.
+    assert_ne!(
+        std::fs::read(a.join("seed-4/checkpoint.usgc")).unwrap(),
+        std::fs::read(a.join("seed-5/checkpoint.usgc")).unwrap()
+    );
+
+    // The same command again: nothing retrained, the same figures from the cached tests.
+    let t4 = modified(&a.join("seed-4/checkpoint.usgc"));
+    let (again, err) = ok(&study(&d, "a", "4,5", "3"));
+    assert!(err.contains("2 of 2 seeds already trained"), "{err}");
+    assert_eq!(modified(&a.join("seed-4/checkpoint.usgc")), t4);
+    assert_eq!(untimed(&again["per_seed"]), untimed(&v["per_seed"]));
+    assert!(again["per_seed"][0]["train_seconds"].is_null());
+    assert_eq!(again["iqm_ci"], v["iqm_ci"]);
+
+    // Another recipe in the same folder is refused; --seed in the recipe too.
+    let out = usg(&study(&d, "a", "4,5", "4"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("another recipe"),
+        "{err}"
+    );
+    let mut bad = study(&d, "b", "1", "3");
+    bad.extend(["--seed", "9"].map(String::from));
+    let out = usg(&bad);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--seed"), "{err}");
+
+    // One more seed extends the study; a study compared with itself differs by nothing.
+    let (three, err) = ok(&study(&d, "a", "4,5,6", "3"));
+    assert!(err.contains("2 of 3 seeds already trained"), "{err}");
+    assert_eq!(three["per_seed"].as_array().unwrap().len(), 3);
+    let a_s = a.to_string_lossy().to_string();
+    let (c, _) = ok(&["study", "compare", &a_s, &a_s, "--json"].map(String::from));
+    assert_eq!(f(&c["iqm_diff"]), 0.0);
+    assert_eq!(f(&c["probability_of_improvement"]), 0.5);
+    let _ = std::fs::remove_dir_all(&d);
+}
