@@ -625,7 +625,7 @@ fn pct_ci(c: [f64; 2]) -> String {
 pub fn table(r: &StudyResult) -> String {
     let mut s = format!(
         "{}: `usg train {}`, {} test episodes from seed {} per run, against the scripted evader\n\n",
-        r.scenario,
+        Scenario::resolve(&r.scenario).map_or(r.scenario.clone(), |s| s.name),
         r.train.join(" "),
         r.eval_episodes,
         r.eval_seed
@@ -699,10 +699,8 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
     type Err = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
     let e = |e: Err| anyhow::anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(e)?;
-    let title = format!(
-        "{}: win rate per training seed against the scripted evader",
-        r.scenario
-    );
+    let name = Scenario::resolve(&r.scenario).map_or(r.scenario.clone(), |s| s.name);
+    let title = format!("{name}: win rate per training seed against the scripted evader");
     let labels: Vec<String> = r
         .per_seed
         .iter()
@@ -713,7 +711,7 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
         .margin(20)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(-0.5..n as f64 - 0.5, 0.0..100.0)
+        .build_cartesian_2d(-0.5..n as f64 - 0.5, 0.0..135.0)
         .map_err(e)?;
     chart
         .configure_mesh()
@@ -723,6 +721,14 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
             let i = x.round();
             if (x - i).abs() < 1e-6 && i >= 0.0 {
                 labels.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_labels(14)
+        .y_label_formatter(&|y| {
+            if *y <= 100.0 + 1e-9 {
+                format!("{y:.0}")
             } else {
                 String::new()
             }
@@ -803,21 +809,13 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
         }
     }
     chart
-        .draw_series(std::iter::once(Circle::new(
-            (-10.0, -10.0),
-            6,
-            dot.filled(),
-        )))
+        .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
         .map_err(e)?
         .label("final checkpoint, 95% Wilson interval (black: in the one-lock trap)")
         .legend(move |(x, y)| Circle::new((x + 9, y), 5, dot.filled()));
     if r.per_seed.iter().any(|p| p.best.is_some()) {
         chart
-            .draw_series(std::iter::once(Circle::new(
-                (-10.0, -10.0),
-                6,
-                dot.stroke_width(2),
-            )))
+            .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
             .map_err(e)?
             .label("best.usgc")
             .legend(move |(x, y)| Circle::new((x + 9, y), 5, dot.stroke_width(2)));
