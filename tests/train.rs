@@ -6,6 +6,7 @@ use serde_json::Value;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use usg_bus_schema::{self as bus, Keys, Metrics, Role, Team, TransitionBatch};
 use zenoh::Wait;
@@ -100,23 +101,37 @@ fn wait_exit(
     limit: Duration,
     what: &str,
 ) -> (std::process::ExitStatus, String, String) {
+    // Read both pipes while the process runs: one that writes more than a pipe holds
+    // (64 KiB) would otherwise block on its write and never exit.
+    let (out, err) = drain(&mut c);
     let t0 = Instant::now();
     loop {
         if let Some(st) = c.try_wait().unwrap() {
-            let mut out = String::new();
-            let mut err = String::new();
-            c.stdout.take().unwrap().read_to_string(&mut out).unwrap();
-            c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            return (st, out, err);
+            return (st, out.join().unwrap(), err.join().unwrap());
         }
         if t0.elapsed() > limit {
             c.kill().ok();
-            let mut err = String::new();
-            c.stderr.take().unwrap().read_to_string(&mut err).ok();
+            c.wait().ok();
+            let err = err.join().unwrap_or_default();
             panic!("{what} did not finish within {limit:?}: {err}");
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Threads that read a child's stdout and stderr to their ends.
+fn drain(c: &mut Child) -> (JoinHandle<String>, JoinHandle<String>) {
+    fn reader(mut r: impl Read + Send + 'static) -> JoinHandle<String> {
+        std::thread::spawn(move || {
+            let mut s = String::new();
+            r.read_to_string(&mut s).ok();
+            s
+        })
+    }
+    (
+        reader(c.stdout.take().unwrap()),
+        reader(c.stderr.take().unwrap()),
+    )
 }
 
 /// Waits for a process to exit (killing it at the deadline); it must succeed. Its last
@@ -1243,17 +1258,14 @@ fn the_monitor_shows_a_training_run_live() {
         ]
         .map(String::from),
     );
+    // The monitor prints ~3 KB a line: its stdout is read as it goes, or a slow run would
+    // fill the pipe and leave its last line stale.
+    let mut monitor = monitor;
+    let (out, _err) = drain(&mut monitor);
     finish(train, Duration::from_secs(150), "usg train");
     sigterm(&monitor);
-    let mut monitor = monitor;
-    let mut out = String::new();
-    monitor
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
     assert!(monitor.wait().unwrap().success());
+    let out = out.join().unwrap();
     let lines: Vec<Value> = out
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
