@@ -59,6 +59,9 @@ pub struct Noise {
     pub decay: f64,
     /// Floor. Default 0.05.
     pub min_std: f64,
+    /// The UAVs' noise as a fraction of the UGVs' σ_e. Default 1; 0 plays the UAVs without
+    /// noise, as fixed UAVs that the UGVs learn to exploit (`usg exploit`).
+    pub uav_scale: f64,
 }
 
 impl Default for Noise {
@@ -67,6 +70,7 @@ impl Default for Noise {
             std: 0.3,
             decay: 0.9987,
             min_std: 0.05,
+            uav_scale: 1.0,
         }
     }
 }
@@ -468,6 +472,7 @@ pub fn run(
     let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
     let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
         .with_interaction(interaction, opts.id);
+    rollout.uav_noise_scale = opts.noise.uav_scale as f32;
     let commander = CommanderLink::open(&link, &rollout, sc.uav.count)?;
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
     // The UAVs' steps carry the channel their policy reads (ALE and its ablations).

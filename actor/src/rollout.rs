@@ -77,6 +77,9 @@ pub struct Rollout {
     /// Scratch: the channel each copy's UAVs read this step, and observations with it.
     g_in: Vec<f32>,
     with_g: (Vec<f32>, Vec<f32>),
+    /// The learning UAVs' noise as a fraction of `sigma` (1; 0: they play without noise,
+    /// as the fixed UAVs of `usg exploit` do).
+    pub uav_noise_scale: f32,
 }
 
 impl Rollout {
@@ -101,6 +104,7 @@ impl Rollout {
             seeded: vec![0; n_env],
             g_in: Vec::new(),
             with_g: (Vec::new(), Vec::new()),
+            uav_noise_scale: 1.0,
         }
     }
 
@@ -215,12 +219,13 @@ impl Rollout {
             }
         }
         // Exploration noise on the learning UAVs (a frozen snapshot plays as it is).
+        let uav_sigma = sigma * self.uav_noise_scale;
         for (k, opp) in self.opponents.iter().enumerate() {
-            if !opp.live(Team::Uav) {
+            if !opp.live(Team::Uav) || self.uav_noise_scale == 0.0 {
                 continue;
             }
             for a in self.uav_act[k * ua_n..(k + 1) * ua_n].iter_mut() {
-                *a = (*a + sigma * self.noise_rng.normal() as f32).clamp(-1.0, 1.0);
+                *a = (*a + uav_sigma * self.noise_rng.normal() as f32).clamp(-1.0, 1.0);
             }
         }
         self.env.step(&self.uav_act, &self.ugv_act);

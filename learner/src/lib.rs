@@ -282,6 +282,13 @@ pub struct LearnerConfig {
     /// Without it the UGVs only ever meet the current UAVs and may learn to counter exactly
     /// them. Default 0.
     pub uav_pool_every: u64,
+    /// Freeze the UAVs: they are never updated, their transitions are counted and not
+    /// trained on, and the schedule that follows UAV updates (validation, checkpoints,
+    /// snapshots, diagnostics, weights in a free run) follows the UGVs' updates instead.
+    /// With `--init-from RUN` and fixed, noiseless UAVs (`usg train --uav-noise 0`) the
+    /// UGVs learn a best response to RUN's UAVs: what `usg exploit` runs. Default false.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub freeze_uavs: bool,
     /// Hyper-parameters of the UAV learner.
     pub uav: Hyper,
     /// Hyper-parameters of the UGV learner.
@@ -349,6 +356,7 @@ impl Default for LearnerConfig {
             pool_every: 5_000,
             pool_size: 20,
             uav_pool_every: 0,
+            freeze_uavs: false,
             uav: Hyper::default(),
             ugv: Hyper::default(),
             ci: ci::CiConfig::default(),

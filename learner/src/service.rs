@@ -65,12 +65,26 @@ pub struct LearnerOptions {
     /// both teams' networks and optimiser moments and the opponent pools, not the counters
     /// or the replay. Ignored when `out` holds a checkpoint to resume.
     pub init_from: Option<PathBuf>,
+    /// With `init_from`: where the UGVs start instead of that run's UGVs: fresh networks
+    /// of this run's seed, or another run's UGVs (its networks and optimiser moments). The
+    /// UGVs' opponent pool then starts empty. How `usg exploit` trains a best response to
+    /// a run's UAVs from scratch or from a chosen start.
+    pub init_ugvs: Option<InitUgvs>,
     /// Take the batches in the schedule's order and publish weights after each position,
     /// so that the run is reproducible ([`bus::Lockstep`]; the actors must follow the same
     /// schedule). With it, `episodes` is counted in steps: the run stops once it has taken
     /// `episodes × episode.steps` UAV steps and done their updates. None: batches are taken
     /// as they come, weights published every `publish_every` updates.
     pub lockstep: Option<bus::Lockstep>,
+}
+
+/// Where the UGVs of a run started `--init-from` another run begin (`--init-ugvs`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum InitUgvs {
+    /// Fresh networks, as a new run's.
+    Fresh,
+    /// The UGVs of this run folder or checkpoint.
+    From(PathBuf),
 }
 
 /// What a finished run comes to.
@@ -251,15 +265,40 @@ impl Nets {
                 .load_state(&c.uav.tensors, &c.uav.opt_steps)
                 .context("--init-from: the UAV networks")?;
         }
-        self.ugv
-            .load_state(&c.ugv.tensors, &c.ugv.opt_steps)
-            .context("--init-from: the UGV networks")?;
+        match &opts.init_ugvs {
+            None => {
+                self.ugv
+                    .load_state(&c.ugv.tensors, &c.ugv.opt_steps)
+                    .context("--init-from: the UGV networks")?;
+                self.pool.adopt(c.ugv_pool.clone());
+            }
+            Some(InitUgvs::Fresh) => tracing::info!("the UGVs start fresh (--init-ugvs fresh)"),
+            Some(InitUgvs::From(p)) => {
+                let g = Checkpoint::load(p).map_err(anyhow::Error::msg)?;
+                if !same(&g.ugv.spec, &self.ugv.spec) {
+                    bail!(
+                        "--init-ugvs {}: its UGV networks (`{}` on `{}`) do not fit this run's on `{}`",
+                        p.display(),
+                        g.algo,
+                        g.scenario,
+                        opts.scenario.name
+                    );
+                }
+                self.ugv
+                    .load_state(&g.ugv.tensors, &g.ugv.opt_steps)
+                    .with_context(|| format!("--init-ugvs {}: the UGV networks", p.display()))?;
+                tracing::info!(
+                    "the UGVs start from {} ({} UGV updates)",
+                    p.display(),
+                    g.counters.ugv_updates
+                );
+            }
+        }
         // μ_CI too, from a run with CI (Algorithm 2 starts from Algorithm 1's).
         if let (Some(l), Some((t, k))) = (&mut self.ci, &c.ci) {
             l.load_state(t, k)
                 .context("--init-from: the interaction strategy μ_CI")?;
         }
-        self.pool.adopt(c.ugv_pool);
         self.uav_pool.adopt(c.uav_pool);
         tracing::info!(
             "initialised from {} (`{}`, {} UAV updates, {} episodes){}",
@@ -406,6 +445,9 @@ impl Learners {
 
     /// Whether `team` is owed an update by the rate limiter.
     fn owed(&self, cfg: &LearnerConfig, team: Team) -> bool {
+        if team == Team::Uav && cfg.freeze_uavs {
+            return false;
+        }
         let c = &self.counters;
         let (steps, updates, replay) = match team {
             Team::Uav => (c.uav_steps, c.uav_updates, &self.uav_replay),
@@ -1043,6 +1085,16 @@ impl<'a> Service<'a> {
             .map_err(anyhow::Error::msg)
     }
 
+    /// The updates the run's schedule (validation, checkpoints, diagnostics) counts: the
+    /// UAVs', or the UGVs' where the UAVs are frozen (`freeze_uavs`).
+    fn lead_updates(&self) -> u64 {
+        if self.opts.config.freeze_uavs {
+            self.l.counters.ugv_updates
+        } else {
+            self.l.counters.uav_updates
+        }
+    }
+
     /// Starts a validation of the current policies in the background; records the one it
     /// replaces if that had not been recorded yet.
     fn start_eval(&mut self) -> anyhow::Result<()> {
@@ -1050,6 +1102,7 @@ impl<'a> Service<'a> {
         let job = EvalJob::start(
             &self.opts.scenario,
             (self.opts.config.eval_episodes, self.opts.config.eval_seed),
+            self.lead_updates(),
             &self.l.counters,
             &self.l.uav,
             &self.l.ugv,
@@ -1164,15 +1217,23 @@ impl<'a> Service<'a> {
                 self.out.pool(&l.pool);
             }
         }
-        let Some(s) = &s.uav else {
-            return Ok(());
+        if let Some(s) = &s.uav {
+            self.acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
+            let u = l.counters.uav_updates;
+            if l.uav_pool.due(u) {
+                let w = l.uav.weights(Team::Uav, 0);
+                l.uav_pool.add(u, w);
+                self.out.pool(&l.uav_pool);
+            }
+        }
+        // The rest follows the team that trains: the UAVs, or the UGVs where they are frozen.
+        let (stepped, u) = if cfg.freeze_uavs {
+            (s.ugv.is_some(), l.counters.ugv_updates)
+        } else {
+            (s.uav.is_some(), l.counters.uav_updates)
         };
-        self.acc[0].add(s, l.uav_replay.last_sample_age(), l.uav.spec.pd_critic);
-        let u = l.counters.uav_updates;
-        if l.uav_pool.due(u) {
-            let w = l.uav.weights(Team::Uav, 0);
-            l.uav_pool.add(u, w);
-            self.out.pool(&l.uav_pool);
+        if !stepped {
+            return Ok(());
         }
         if self.opts.lockstep.is_none() && u % cfg.publish_every == 0 {
             l.counters.version += 1;
@@ -1392,7 +1453,7 @@ impl<'a> Service<'a> {
             let r = self.record_eval(v);
             self.survive("recording the last validation", r);
         }
-        let u = self.l.counters.uav_updates;
+        let u = self.lead_updates();
         if self.opts.config.eval_every > 0 && u > 0 && self.evals.last_updates != Some(u) {
             let r = self.start_eval();
             self.survive("starting the last validation", r);

@@ -200,6 +200,7 @@ fn play(sc: &Scenario, c: &Candidate, seed: u64, scripted: bool) -> Episode {
 // Validation during training: a job on its own thread, `validation.csv`, `best.usgc`.
 
 /// The columns of `OUT/validation.csv`, one line per evaluation during training.
+/// (`uav_updates` holds the UGVs' updates in a run whose UAVs are frozen, `freeze_uavs`.)
 pub const VALIDATION_COLUMNS: &[&str] = &[
     "uav_updates",
     "episodes",
@@ -230,11 +231,13 @@ pub struct EvalJob {
 
 impl EvalJob {
     /// Starts validating the current actors of `uav` and `ugv` on `episodes` episodes per
-    /// opponent from `seed`; `checkpoint` is the learner's state at this point, kept in
-    /// case it becomes the best.
+    /// opponent from `seed`, labelled with `updates` (the UAVs', or the UGVs' where the
+    /// UAVs are frozen); `checkpoint` is the learner's state at this point, kept in case it
+    /// becomes the best.
     pub fn start(
         sc: &Scenario,
         (episodes, seed): (u64, u64),
+        updates: u64,
         counters: &Counters,
         uav: &TeamLearner,
         ugv: &TeamLearner,
@@ -253,7 +256,7 @@ impl EvalJob {
             usg_policy::InferenceMlp::from_bus(&uav.critic_config(), &uav.critic_tensors(), "pb")
                 .map_err(|e| anyhow::anyhow!("copying the critic to validate: {e}"))?;
         let cand = Candidate {
-            updates: counters.uav_updates,
+            updates,
             uav: policy(uav, Team::Uav)?,
             ugv: policy(ugv, Team::Ugv)?,
             play_self: counters.ugv_updates > 0,

@@ -750,6 +750,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
         episodes: None,
         config,
         init_from: None,
+        init_ugvs: None,
         lockstep: None,
     };
     let shutdown = Shutdown::new();
@@ -997,6 +998,7 @@ fn time_train(
         out: out.clone(),
         config: config.clone(),
         init_from: None,
+        init_ugvs: None,
         lockstep: lockstep.then_some(0),
     };
     let opts = t.learner_options("bench-train", None, Some(k))?;
@@ -1018,6 +1020,7 @@ fn time_train(
         envs: 4,
         noise: 0.3,
         noise_decay: 0.9987,
+        uav_noise_scale: 1.0,
         scripted_ugvs: 0.0,
         past_ugvs: 0.0,
         past_uavs: 0.0,

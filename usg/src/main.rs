@@ -5,6 +5,7 @@ mod certs;
 mod ci_eval;
 mod compare;
 mod curves;
+mod exploit;
 mod monitor;
 mod plot;
 mod roles;
@@ -224,6 +225,12 @@ enum Cmd {
     /// with its bootstrap interval and the seeds in the one-lock trap (OUT/study.json,
     /// OUT/study.png). `usg study compare A B`: two studies' IQM difference.
     Study(study::Args),
+    /// Exploitability: the UAVs of a run fixed (never updated, no noise), UGVs trained
+    /// against them alone in lockstep from fresh networks, from the run's own UGVs and from
+    /// any --from-ugv start; the UAVs' win rate on the test seeds against the strongest of
+    /// these exploiters, beside their rate against the scripted evader and their own UGVs
+    /// (OUT/exploit.json; each exploiter's checkpoint and validation curve kept).
+    Exploit(exploit::Args),
     /// Draw training curves (Figs. 10 and 13): per group, the mean over its runs of a
     /// smoothed column of episodes.csv, with the min–max band.
     Curves(curves::Args),
@@ -390,6 +397,7 @@ fn main() -> Result<()> {
         } => compare::command(&groups, &scenario, vs, episodes, seed, &out, json)?,
         Cmd::Curves(a) => curves::command(&a)?,
         Cmd::Study(a) => study::command(a)?,
+        Cmd::Exploit(a) => exploit::command(a)?,
         Cmd::Scenario { scenario } => {
             let sc = Scenario::resolve(&scenario)?;
             print!("{}", toml::to_string(&sc)?);

@@ -10,7 +10,7 @@ use usg_bus_schema::secure;
 use usg_bus_schema::session::{BusOptions, Shutdown};
 use usg_commander::{CommanderOptions, OracleConfig};
 use usg_learner::checkpoint::CheckpointPolicy;
-use usg_learner::service::{LearnerOptions, LearnerSummary};
+use usg_learner::service::{InitUgvs, LearnerOptions, LearnerSummary};
 use usg_learner::{LearnerConfig, UavAlgo};
 use usg_sim::Scenario;
 use usg_sim::eval::{Loaded, PolicySpec};
@@ -140,6 +140,12 @@ pub struct TrainArgs {
     /// follows Algorithm 1. Ignored when OUT already holds a checkpoint (that resumes).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
+    /// With --init-from: where the UGVs start instead of that run's UGVs: `fresh` (new
+    /// networks of this run's seed) or another run's folder or checkpoint (its UGVs). The
+    /// UGVs' opponent pool starts empty. With `freeze_uavs` in the config this trains a
+    /// best response to the --init-from run's UAVs (what `usg exploit` does).
+    #[arg(long, requires = "init_from")]
+    pub init_ugvs: Option<String>,
     /// Lockstep with N actors (ids 0 … N−1, every one taking part): batches taken in a fixed
     /// order and each actor acting with weights fixed by the schedule, so that the run is
     /// the same whatever the machine's load, bit for bit. `usg train` runs so by default (N from
@@ -187,6 +193,10 @@ impl TrainArgs {
             episodes,
             config,
             init_from: self.init_from.clone(),
+            init_ugvs: self.init_ugvs.as_deref().map(|u| match u {
+                "fresh" => InitUgvs::Fresh,
+                p => InitUgvs::From(usg_learner::checkpoint::resolve(Path::new(p))),
+            }),
             lockstep: self.schedule(actors)?,
         })
     }
@@ -276,6 +286,10 @@ pub struct ActorArgs {
     /// over all actors).
     #[arg(long, default_value_t = 0.9987)]
     pub noise_decay: f64,
+    /// The UAVs' exploration noise as a fraction of the UGVs' (0: the UAVs play without
+    /// noise, as the fixed UAVs of `usg exploit`).
+    #[arg(long, default_value_t = 1.0)]
+    pub uav_noise_scale: f64,
     /// Opponent mix: probability that a simulator copy plays the scripted evader in an
     /// episode rather than the learning UGVs.
     #[arg(long, default_value_t = 0.0)]
@@ -354,6 +368,7 @@ impl ActorArgs {
         o.envs = self.envs;
         o.noise.std = self.noise;
         o.noise.decay = self.noise_decay;
+        o.noise.uav_scale = self.uav_noise_scale;
         o.opponents = self.mix();
         o.interaction = self.interaction();
         o.pace = self.pace;

@@ -348,7 +348,7 @@ fn run_dir(out: &Path, seed: u64) -> PathBuf {
 }
 
 /// The episodes a run's checkpoint holds, if it has one.
-fn trained_episodes(run: &Path) -> Option<u64> {
+pub(crate) fn trained_episodes(run: &Path) -> Option<u64> {
     let f = run.join(usg_learner::checkpoint::FILE_NAME);
     if !f.exists() {
         return None;
@@ -429,7 +429,7 @@ fn train_all(
     Ok(times)
 }
 
-fn remove_replays(run: &Path) {
+pub(crate) fn remove_replays(run: &Path) {
     let Ok(entries) = std::fs::read_dir(run) else {
         return;
     };
@@ -446,28 +446,46 @@ fn remove_replays(run: &Path) {
 
 /// One seed's `usg train`, its output appended to `seed-<S>/train.log`.
 fn train_one(exe: &Path, out: &Path, seed: u64, train: &[String], episodes: u64) -> Result<f64> {
-    let run = run_dir(out, seed);
-    std::fs::create_dir_all(&run).with_context(|| format!("creating {}", run.display()))?;
+    let mut args = train.to_vec();
+    args.extend(["--seed".to_string(), seed.to_string()]);
+    train_in(
+        exe,
+        &run_dir(out, seed),
+        &args,
+        episodes,
+        &format!("study: seed {seed}"),
+    )
+}
+
+/// `usg train ARGS --out RUN` as a child process of this executable, its output appended
+/// to `RUN/train.log`, to the end of `episodes` (resumed where RUN holds a checkpoint).
+/// Returns the seconds it took.
+pub(crate) fn train_in(
+    exe: &Path,
+    run: &Path,
+    args: &[String],
+    episodes: u64,
+    what: &str,
+) -> Result<f64> {
+    std::fs::create_dir_all(run).with_context(|| format!("creating {}", run.display()))?;
     let log_path = run.join("train.log");
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
-    let resumed = trained_episodes(&run).is_some();
+    let resumed = trained_episodes(run).is_some();
     eprintln!(
-        "study: seed {seed} {} (log {})",
+        "{what} {} (log {})",
         if resumed { "resumes" } else { "trains" },
         log_path.display()
     );
     let t0 = Instant::now();
     let status = Command::new(exe)
         .arg("train")
-        .args(train)
-        .arg("--seed")
-        .arg(seed.to_string())
+        .args(args)
         .arg("--out")
-        .arg(&run)
+        .arg(run)
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
@@ -480,7 +498,7 @@ fn train_one(exe: &Path, out: &Path, seed: u64, train: &[String], episodes: u64)
             log_path.display()
         );
     }
-    match trained_episodes(&run) {
+    match trained_episodes(run) {
         Some(e) if e >= episodes => Ok(secs),
         e => bail!(
             "usg train stopped at {} of {episodes} episodes (interrupted?); its log: {}",
@@ -492,7 +510,7 @@ fn train_one(exe: &Path, out: &Path, seed: u64, train: &[String], episodes: u64)
 
 /// An evaluation of `uav` against `ugv`, or its cached copy in `cache` (kept while both
 /// policies' labels, which name the checkpoint's version, are the same).
-fn scored(
+pub(crate) fn scored(
     sc: &Scenario,
     uav: &str,
     ugv: &str,
@@ -521,7 +539,7 @@ fn scored(
     Ok(s)
 }
 
-fn safe(s: &str) -> String {
+pub(crate) fn safe(s: &str) -> String {
     s.chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
         .collect()
@@ -613,11 +631,11 @@ fn scripted_baseline(
     )?))
 }
 
-fn pct(x: f64) -> String {
+pub(crate) fn pct(x: f64) -> String {
     format!("{:.1}%", 100.0 * x)
 }
 
-fn pct_ci(c: [f64; 2]) -> String {
+pub(crate) fn pct_ci(c: [f64; 2]) -> String {
     format!("[{:.1}–{:.1}]", 100.0 * c[0], 100.0 * c[1])
 }
 
