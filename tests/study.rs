@@ -148,6 +148,42 @@ fn a_study_trains_each_seed_once_and_reports_the_spread() {
     let (three, err) = ok(&study(&d, "a", "4,5,6", "3"));
     assert!(err.contains("2 of 3 seeds already trained"), "{err}");
     assert_eq!(three["per_seed"].as_array().unwrap().len(), 3);
+    // With --exploit each seed's UAVs also meet a UGV best response of their own, from
+    // fresh networks and from the run's own UGVs, its figures those of `usg exploit`.
+    let mut ex = study(&d, "a", "4,5,6", "3");
+    ex.splice(1..1, ["--exploit", "2"].map(String::from));
+    let (exploited, _) = ok(&ex);
+    for p in exploited["per_seed"].as_array().unwrap() {
+        let run = PathBuf::from(p["run"].as_str().unwrap());
+        let e: Value =
+            serde_json::from_slice(&std::fs::read(run.join("exploit/exploit.json")).unwrap())
+                .unwrap();
+        assert_eq!(p["exploit"]["win_rate"], e["win_rate"], "{p}");
+        assert_eq!(p["exploit"]["episodes"], 2);
+        let starts: Vec<&str> = e["exploiters"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["start"].as_str().unwrap())
+            .collect();
+        assert_eq!(starts, ["scratch", "own"]);
+        assert_eq!(e["win_rate_scripted"], p["win_rate"]);
+        assert_eq!(e["win_rate_own"], p["own"]["win_rate"]);
+    }
+    let xs: Vec<f64> = exploited["per_seed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| f(&p["exploit"]["win_rate"]))
+        .collect();
+    assert_eq!(
+        f(&exploited["exploit"]["worst"]),
+        xs.iter().copied().fold(f64::INFINITY, f64::min)
+    );
+    assert_eq!(
+        untimed(&three["per_seed"])[0]["win_rate"],
+        exploited["per_seed"][0]["win_rate"]
+    );
     let a_s = a.to_string_lossy().to_string();
     let (c, _) = ok(&["study", "compare", &a_s, &a_s, "--json"].map(String::from));
     assert_eq!(f(&c["iqm_diff"]), 0.0);

@@ -58,6 +58,12 @@ pub struct Args {
     /// default they are removed once the run holds its episodes.
     #[arg(long)]
     pub keep_replay: bool,
+    /// Also train a UGV best response of this many episodes to each seed's final UAVs
+    /// (`usg exploit` from fresh networks and, where the run's UGVs learned, from them; in
+    /// `seed-S/exploit/`, with the recipe's actors and learner config) and report the UAVs'
+    /// win rate against the strongest.
+    #[arg(long, value_name = "EPISODES")]
+    pub exploit: Option<u64>,
     /// Print the study as one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -89,6 +95,8 @@ struct Recipe {
 struct Parsed {
     scenario: String,
     episodes: u64,
+    actors: u32,
+    config: Option<PathBuf>,
 }
 
 /// Checks that `train` is a `usg train` command line without --seed and --out, in
@@ -117,11 +125,18 @@ fn parse_recipe(train: &[String]) -> Result<Parsed> {
         )
     })?;
     match cli.cmd {
-        crate::Cmd::Train { t, episodes, .. } => {
+        crate::Cmd::Train {
+            t,
+            episodes,
+            actors,
+            ..
+        } => {
             Scenario::resolve(&t.scenario)?;
             Ok(Parsed {
                 scenario: t.scenario,
                 episodes,
+                actors,
+                config: t.config,
             })
         }
         _ => unreachable!("parsed as `usg train`"),
@@ -170,11 +185,25 @@ pub struct SeedResult {
     pub best: Option<Scored>,
     /// The final UAVs against the run's own final UGVs, where the UGVs learned.
     pub own: Option<Scored>,
+    /// The final UAVs against the strongest UGV best response (`--exploit`), and its
+    /// checkpoint.
+    #[serde(default)]
+    pub exploit: Option<Exploited>,
     pub uav_updates: u64,
     pub ugv_updates: u64,
     /// Seconds the run trained in this study's last `usg train` of it (none where it was
     /// trained before).
     pub train_seconds: Option<f64>,
+}
+
+/// A seed's UAVs against the strongest of their exploiters (`usg exploit`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Exploited {
+    /// The exploiters' training episodes.
+    pub episodes: u64,
+    pub win_rate: f64,
+    pub win_ci: [f64; 2],
+    pub exploiter: PathBuf,
 }
 
 /// Worst, median and IQM of one score over the seeds.
@@ -219,6 +248,9 @@ pub struct StudyResult {
     pub best: Option<Spread>,
     /// The same against each run's own final UGVs (where every seed's UGVs learned).
     pub own: Option<Spread>,
+    /// The same against each seed's strongest exploiter (with `--exploit`).
+    #[serde(default)]
+    pub exploit: Option<Spread>,
     /// The scripted searcher against the scripted evader on the same test seeds.
     pub scripted: Scored,
 }
@@ -279,6 +311,29 @@ pub fn command(a: Args) -> Result<()> {
     for &s in &seeds {
         let mut r = score_seed(&out, s, &sc, &parsed.scenario, a.eval_episodes, a.eval_seed)?;
         r.train_seconds = times.iter().find(|(k, _)| *k == s).map(|(_, t)| *t);
+        if let Some(n) = a.exploit {
+            let e = crate::exploit::run(&crate::exploit::Args {
+                uav: r.run.clone(),
+                episodes: n,
+                out: r.run.join("exploit"),
+                scenario: parsed.scenario.clone(),
+                seed: s,
+                actors: parsed.actors,
+                config: parsed.config.clone(),
+                from_ugv: Vec::new(),
+                no_scratch: false,
+                eval_seed: a.eval_seed,
+                eval_episodes: a.eval_episodes,
+                json: false,
+            })
+            .with_context(|| format!("exploiting seed {s}"))?;
+            r.exploit = Some(Exploited {
+                episodes: n,
+                win_rate: e.win_rate,
+                win_ci: e.win_ci,
+                exploiter: e.exploiter,
+            });
+        }
         per_seed.push(r);
     }
     let scripted = scripted_baseline(&out, &sc, &parsed.scenario, a.eval_episodes, a.eval_seed)?;
@@ -325,6 +380,10 @@ fn summarise(
         .iter()
         .map(|r| r.own.as_ref().map(|b| b.win_rate))
         .collect();
+    let exploit: Option<Vec<f64>> = per_seed
+        .iter()
+        .map(|r| r.exploit.as_ref().map(|b| b.win_rate))
+        .collect();
     StudyResult {
         train: train.to_vec(),
         scenario: scenario.to_string(),
@@ -339,6 +398,7 @@ fn summarise(
         mean: all.mean,
         best: best.map(|b| Spread::of(&b)),
         own: own.map(|o| Spread::of(&o)),
+        exploit: exploit.map(|x| Spread::of(&x)),
         scripted,
     }
 }
@@ -609,6 +669,7 @@ fn score_seed(
         trap: fin.one_lock_fraction >= TRAP_ONE_LOCK && fin.win_rate < TRAP_WIN,
         best,
         own,
+        exploit: None,
         uav_updates: c.counters.uav_updates,
         ugv_updates: c.counters.ugv_updates,
         train_seconds: None,
@@ -648,7 +709,7 @@ pub fn table(r: &StudyResult) -> String {
         r.eval_episodes,
         r.eval_seed
     );
-    s += "| seed | win rate [95% CI] | one UGV locked | 1st / 2nd / 3rd lock (s) | best.usgc | vs own UGVs | trap |\n|---|---|---|---|---|---|---|\n";
+    s += "| seed | win rate [95% CI] | one UGV locked | 1st / 2nd / 3rd lock (s) | best.usgc | vs own UGVs | vs exploiter | trap |\n|---|---|---|---|---|---|---|---|\n";
     for p in &r.per_seed {
         let locks: Vec<String> = p
             .lock_times
@@ -656,7 +717,7 @@ pub fn table(r: &StudyResult) -> String {
             .map(|t| t.map_or("–".into(), |t| format!("{t:.1}")))
             .collect();
         s += &format!(
-            "| {} | {} {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} {} | {} | {} | {} | {} | {} | {} |\n",
             p.seed,
             pct(p.win_rate),
             pct_ci(p.win_ci),
@@ -664,6 +725,7 @@ pub fn table(r: &StudyResult) -> String {
             locks.join(" / "),
             p.best.as_ref().map_or("–".into(), |b| pct(b.win_rate)),
             p.own.as_ref().map_or("–".into(), |b| pct(b.win_rate)),
+            p.exploit.as_ref().map_or("–".into(), |b| pct(b.win_rate)),
             if p.trap { "yes" } else { "" }
         );
     }
@@ -693,6 +755,15 @@ pub fn table(r: &StudyResult) -> String {
     }
     if let Some(o) = &r.own {
         s += &row("final vs own UGVs", o);
+    }
+    if let (Some(x), Some(n)) = (
+        &r.exploit,
+        r.per_seed.first().and_then(|p| p.exploit.as_ref()),
+    ) {
+        s += &row(
+            &format!("final vs its strongest exploiter ({} episodes)", n.episodes),
+            x,
+        );
     }
     s += &format!(
         "\n{} of {} seeds in the one-lock trap (one UGV locked ≥ {:.0}% of steps, winning < {:.0}%); the scripted searcher wins {} {} of the same test seeds\n",
