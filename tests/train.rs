@@ -432,6 +432,7 @@ fn check_run_outputs(out: &Path) {
         "r_team_all_locked",
         "r_team_lock_event",
         "r_team_separation",
+        "r_team_worse_progress",
     ]
     .map(value);
     for (row, total) in value("episode_reward").into_iter().enumerate() {

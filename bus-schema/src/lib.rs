@@ -635,6 +635,7 @@ pub const EPISODE_VALUES: &[&str] = &[
     "r_team_all_locked",
     "r_team_lock_event",
     "r_team_separation",
+    "r_team_worse_progress",
     "r_member_approach",
     "r_member_lock",
     "r_member_separation",

@@ -199,6 +199,20 @@ pub struct RewardConfig {
     /// nearest known where another UAV locks every one), so that while one UAV holds a
     /// UGV the rest are paid for closing on the other, not for crowding the one held.
     pub approach_free: bool,
+    /// Team shaping on the UGV held *least* (0, the default: off). A potential
+    /// Φ = `team_worse_progress` × min over UGVs of p_j, where p_j is 1 while UGV j is
+    /// locked and otherwise ½ · exp(−d_j / `team_worse_scale`), d_j the distance from UGV j
+    /// to its nearest UAV; a step pays `shaping_gamma`·Φ(now) − Φ(before).
+    /// Holding one UGV while the other is far pays nothing: only closing on, and locking,
+    /// the UGV held least raises Φ, and Φ is at its height only while every UGV is locked.
+    /// Meant with the per-step holding terms off (`team_lock = 0`, `member_lock = 0`).
+    /// Reward units (the potential's height).
+    pub team_worse_progress: f64,
+    /// The distance scale of `team_worse_progress`, m. Default 50: closing at the UAVs'
+    /// top speed (0.86 m a step) raises Φ by 1.7% a step against the 1% that γ = 0.99 takes
+    /// off a held potential, so closing pays; larger reaches further but pays less per
+    /// metre than the discount costs.
+    pub team_worse_scale: f64,
 }
 
 impl Default for Scenario {
@@ -293,6 +307,8 @@ impl Default for RewardConfig {
             lock_potential: 0.0,
             shaping_gamma: 0.99,
             approach_free: false,
+            team_worse_progress: 0.0,
+            team_worse_scale: 50.0,
         }
     }
 }
@@ -436,10 +452,12 @@ impl Scenario {
             ("reward.ugv_flee", r.ugv_flee),
             ("reward.ugv_separation", r.ugv_separation),
             ("reward.lock_potential", r.lock_potential),
+            ("reward.team_worse_progress", r.team_worse_progress),
         ] {
             c.range(field, v, 0.0, 10_000.0, "");
         }
         c.range("reward.shaping_gamma", r.shaping_gamma, 0.0, 1.0, "");
+        c.range("reward.team_worse_scale", r.team_worse_scale, 1e-3, 1e6, "");
         match c.err {
             Some(e) => Err(e),
             None => Ok(()),

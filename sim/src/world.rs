@@ -107,6 +107,8 @@ pub struct RewardTerms {
     pub team_lock_event: f64,
     /// Team: −`team_separation` per UAV pair inside the separation.
     pub team_separation: f64,
+    /// Team: the potential on the UGV held least (`team_worse_progress`).
+    pub team_worse_progress: f64,
     /// Member (mean over UAVs): approach shaping.
     pub member_approach: f64,
     /// Member: `member_lock` while locking some UGV.
@@ -119,13 +121,14 @@ pub struct RewardTerms {
 
 impl RewardTerms {
     /// `(name, value)` of every term, team terms first.
-    pub fn named(&self) -> [(&'static str, f64); 9] {
+    pub fn named(&self) -> [(&'static str, f64); 10] {
         [
             ("team_detect", self.team_detect),
             ("team_lock", self.team_lock),
             ("team_all_locked", self.team_all_locked),
             ("team_lock_event", self.team_lock_event),
             ("team_separation", self.team_separation),
+            ("team_worse_progress", self.team_worse_progress),
             ("member_approach", self.member_approach),
             ("member_lock", self.member_lock),
             ("member_separation", self.member_separation),
@@ -190,6 +193,8 @@ pub struct World {
     /// of UGVs locked, and whether each UAV locked some UGV.
     locked_fraction_prev: f64,
     member_locking_prev: Vec<bool>,
+    /// min_j p_j at the last step (`reward.team_worse_progress`; 0 while it is off).
+    worse_progress_prev: f64,
     last_event_step: Option<u32>,
     lock_events: Vec<f64>,
     counters: EpisodeCounters,
@@ -347,6 +352,7 @@ impl World {
             ugv_track: vec![None; ng],
             all_locked_prev: false,
             locked_fraction_prev: 0.0,
+            worse_progress_prev: 0.0,
             member_locking_prev: vec![false; nu],
             last_event_step: None,
             lock_events: Vec::new(),
@@ -416,6 +422,7 @@ impl World {
         self.sense();
         self.all_locked_prev = self.locked.iter().all(|&l| l);
         self.locked_fraction_prev = self.locked_fraction();
+        self.worse_progress_prev = self.worse_progress();
         for i in 0..self.uavs.len() {
             self.member_locking_prev[i] = self.member_locking(i);
         }
@@ -564,6 +571,29 @@ impl World {
         self.locked.iter().filter(|&&l| l).count() as f64 / self.ugvs.len().max(1) as f64
     }
 
+    /// min over UGVs of p_j (`reward.team_worse_progress`): 1 while UGV j is locked, else
+    /// ½ · exp(−d_j / `team_worse_scale`) with d_j its distance to the nearest UAV. 0 while
+    /// the term is off (nothing to compute).
+    fn worse_progress(&self) -> f64 {
+        if self.sc.reward.team_worse_progress <= 0.0 {
+            return 0.0;
+        }
+        let (nu, ng) = (self.uavs.len(), self.ugvs.len());
+        let scale = self.sc.reward.team_worse_scale;
+        (0..ng)
+            .map(|j| {
+                if self.locked[j] {
+                    1.0
+                } else {
+                    let d = (0..nu)
+                        .map(|i| self.dist[i * ng + j])
+                        .fold(f64::INFINITY, f64::min);
+                    0.5 * (-d / scale).exp()
+                }
+            })
+            .fold(1.0, f64::min)
+    }
+
     /// Whether UAV i is within the lock radius of some UGV (from this step's distances).
     fn member_locking(&self, i: usize) -> bool {
         let ng = self.ugvs.len();
@@ -676,13 +706,26 @@ impl World {
         let t_all = if all_locked { r.team_all_locked } else { 0.0 };
         let t_event = if lock_event { r.team_lock_event } else { 0.0 };
         let t_sep = -r.team_separation * violating_pairs as f64;
-        let team = t_detect + t_lock + t_all + t_event + t_sep;
+        let worse = self.worse_progress();
+        let t_worse = if r.team_worse_progress > 0.0 {
+            r.team_worse_progress * (r.shaping_gamma * worse - self.worse_progress_prev)
+        } else {
+            0.0
+        };
+        self.worse_progress_prev = worse;
+        let team = if r.team_worse_progress > 0.0 {
+            t_detect + t_lock + t_all + t_event + t_sep + t_worse
+        } else {
+            // Off: the sum as it always was (bit for bit).
+            t_detect + t_lock + t_all + t_event + t_sep
+        };
         let terms = &mut self.counters.terms;
         terms.team_detect += t_detect;
         terms.team_lock += t_lock;
         terms.team_all_locked += t_all;
         terms.team_lock_event += t_event;
         terms.team_separation += t_sep;
+        terms.team_worse_progress += t_worse;
         let per_uav = 1.0 / nu.max(1) as f64;
 
         let uav_step = self.sc.uav.speed * dt;

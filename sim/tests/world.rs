@@ -501,3 +501,79 @@ fn approach_free_pays_the_spare_uavs_for_the_ugv_nobody_holds() {
         "default {crowd}, approach_free {free}"
     );
 }
+
+/// `reward.team_worse_progress`: a potential on the UGV held least pays for closing on it
+/// and for the second lock, nothing for holding the first; off, the term is zero.
+#[test]
+fn the_worse_held_ugvs_potential_pays_for_closing_on_it_not_for_holding_the_other() {
+    let c = 40.0;
+    let mut sc = formation_scenario();
+    sc.reward.team_worse_progress = c;
+    sc.validate().unwrap();
+    let g = sc.reward.shaping_gamma;
+    let scale = sc.reward.team_worse_scale;
+    let phi = |d: f64| c * 0.5 * (-d / scale).exp();
+    // UGV 0 held by UAV 0; UAV 1 at `off` m from UGV 1 (locked at 1 m).
+    let at = |w: &mut World, off: f64| {
+        let (mut u, gv) = formation(60.0, false);
+        u[1] = veh(60.0, 100.0 + off, 0.0, 8.6);
+        w.set_state(&u, &gv);
+        w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+        w.counters().terms.team_worse_progress
+    };
+    let mut w = World::new(&sc, 0);
+    let t0 = at(&mut w, 3.0);
+    assert_eq!(w.locked(), &[true, false]);
+    // Holding UGV 0 while UAV 1 stays 3 m from UGV 1: (γ − 1)·Φ, a little below nothing.
+    let t1 = at(&mut w, 3.0);
+    let held = t1 - t0;
+    assert!(
+        (held - (g - 1.0) * phi(3.0)).abs() < 1e-6 * c,
+        "{held} against {}",
+        (g - 1.0) * phi(3.0)
+    );
+    // Closing on UGV 1 (3 m → 2 m) pays γ·Φ(2) − Φ(3) > 0.
+    let t2 = at(&mut w, 2.0);
+    let closed = t2 - t1;
+    assert!(closed > 0.0);
+    assert!(
+        (closed - (g * phi(2.0) - phi(3.0))).abs() < 1e-6 * c,
+        "{closed}"
+    );
+    // Locking it too: Φ at its height, c.
+    let t3 = at(&mut w, 1.0);
+    assert_eq!(w.locked(), &[true, true]);
+    assert!(
+        ((t3 - t2) - (g * c - phi(2.0))).abs() < 1e-6 * c,
+        "{}",
+        t3 - t2
+    );
+    // Releasing UGV 0 (UAV 0 1.9 m off it) while UGV 1 is 2 m off: the worse-held UGV is
+    // still UGV 1, so what UAV 0 does with UGV 0 changes nothing until UGV 1 is closed.
+    let mut v = World::new(&sc, 0);
+    at(&mut v, 2.0);
+    let before = v.counters().terms.team_worse_progress;
+    let (mut u, gv) = formation(60.0, false);
+    u[0] = veh(60.0, 40.0 + 1.9, 0.0, 8.6);
+    u[1] = veh(60.0, 100.0 + 2.0, 0.0, 8.6);
+    v.set_state(&u, &gv);
+    v.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+    assert_eq!(v.locked(), &[false, false]);
+    let released = v.counters().terms.team_worse_progress - before;
+    assert!(
+        (released - (g - 1.0) * phi(2.0)).abs() < 1e-6 * c,
+        "{released}"
+    );
+    // The team reward holds the term; off, it is zero.
+    let t = w.counters().terms;
+    let sum = t.team_detect
+        + t.team_lock
+        + t.team_all_locked
+        + t.team_lock_event
+        + t.team_separation
+        + t.team_worse_progress;
+    assert!((sum - w.counters().team_reward).abs() < 1e-6 * c);
+    let mut off = World::new(&formation_scenario(), 0);
+    at(&mut off, 2.0);
+    assert_eq!(off.counters().terms.team_worse_progress, 0.0);
+}
