@@ -438,7 +438,7 @@ fn train_all(
     if done > 0 {
         eprintln!("study: {done} of {} seeds already trained", seeds.len());
     }
-    let exe = std::env::current_exe().context("finding the usg executable")?;
+    let exe = this_executable()?;
     let queue = Mutex::new(todo.clone().into_iter());
     let results: Mutex<Vec<(u64, Result<f64>)>> = Mutex::new(Vec::new());
     let started = Instant::now();
@@ -487,6 +487,17 @@ fn train_all(
         );
     }
     Ok(times)
+}
+
+/// The executable a study's runs are started from: the one running now, even where a
+/// rebuild has since replaced its file (Linux's `/proc/self/exe` names the running image),
+/// so that every seed of a study trains with the same build.
+pub(crate) fn this_executable() -> Result<PathBuf> {
+    let own = Path::new("/proc/self/exe");
+    if own.exists() {
+        return Ok(own.to_path_buf());
+    }
+    std::env::current_exe().context("finding the usg executable")
 }
 
 pub(crate) fn remove_replays(run: &Path) {
