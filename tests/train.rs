@@ -2006,3 +2006,42 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     assert!(st.success(), "router: {err}");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `usg alive`, a container healthcheck: it finds the learner of a run by its liveliness
+/// token, and fails naming who is alive where the role asked for is not.
+#[test]
+fn usg_alive_answers_for_the_roles_on_the_bus() {
+    let d = dir("alive");
+    let run = "t-alive";
+    let port = free_port();
+    let l = learner(&d, run, port, &[]);
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let ask = |extra: &[&str]| {
+        let mut a = vec!["alive", "--run", run, "--connect", &ep];
+        a.extend_from_slice(extra);
+        Command::new(env!("CARGO_BIN_EXE_usg"))
+            .args(&a)
+            .output()
+            .unwrap()
+    };
+    let up = ask(&["--role", "learner", "--wait", "60"]);
+    let err = String::from_utf8_lossy(&up.stderr);
+    assert!(up.status.success(), "{err}");
+    let v: Value = serde_json::from_slice(&up.stdout).unwrap();
+    assert_eq!(v, serde_json::json!({"role": "learner", "alive": [0]}));
+    let none = ask(&["--role", "actor", "--id", "3"]);
+    let err = String::from_utf8_lossy(&none.stderr);
+    assert!(
+        !none.status.success() && err.contains("actor 3 not alive"),
+        "{err}"
+    );
+    let two = ask(&["--role", "learner", "--min", "2"]);
+    let err = String::from_utf8_lossy(&two.stderr);
+    assert!(!two.status.success() && err.contains("alive: [0]"), "{err}");
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
+    // With the learner gone, it is no longer alive.
+    let gone = ask(&["--role", "learner"]);
+    assert!(!gone.status.success());
+    let _ = std::fs::remove_dir_all(&d);
+}

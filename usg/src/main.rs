@@ -151,6 +151,25 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Whether a role of a run is alive on the bus (its liveliness token answers): exits 0
+    /// once the --id (or at least --min of the role) answers, else 1 naming who is alive.
+    /// Prints `{"role", "alive": [ids]}`. A container healthcheck.
+    Alive {
+        #[command(flatten)]
+        bus: roles::BusArgs,
+        /// The role asked about.
+        #[arg(long, value_enum)]
+        role: roles::AliveRole,
+        /// This process of the role (default: any).
+        #[arg(long)]
+        id: Option<u32>,
+        /// At least this many of the role (without --id).
+        #[arg(long, default_value_t = 1)]
+        min: u32,
+        /// Keep asking for up to this many seconds before failing.
+        #[arg(long, default_value_t = 0.0)]
+        wait: f64,
+    },
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
         #[command(flatten)]
@@ -371,6 +390,13 @@ fn main() -> Result<()> {
             duration,
             json,
         } => roles::monitor(bus, interval, duration, json)?,
+        Cmd::Alive {
+            bus,
+            role,
+            id,
+            min,
+            wait,
+        } => roles::alive(bus, role, id, min, wait)?,
         Cmd::Eval {
             m,
             episodes,

@@ -14,6 +14,7 @@ use usg_learner::service::{InitUgvs, LearnerOptions, LearnerSummary};
 use usg_learner::{LearnerConfig, UavAlgo};
 use usg_sim::Scenario;
 use usg_sim::eval::{Loaded, PolicySpec};
+use zenoh::Wait;
 
 /// Zenoh options every role takes.
 #[derive(clap::Args, Clone, Debug)]
@@ -574,6 +575,85 @@ pub fn monitor(bus: BusArgs, interval: f64, duration: Option<f64>, json: bool) -
     let r = crate::monitor::run(&session, &keys, &opts, shutdown);
     session.close().wait_or_warn();
     r
+}
+
+/// A role whose liveliness `usg alive` asks about.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AliveRole {
+    Learner,
+    Actor,
+    Commander,
+}
+
+impl AliveRole {
+    fn role(self) -> usg_bus_schema::Role {
+        match self {
+            AliveRole::Learner => usg_bus_schema::Role::Learner,
+            AliveRole::Actor => usg_bus_schema::Role::Actor,
+            AliveRole::Commander => usg_bus_schema::Role::Commander,
+        }
+    }
+}
+
+/// `usg alive`: which processes of `role` hold their liveliness token in the run, asked of
+/// the bus (as the monitor's identity on a closed bus). Succeeds once `id` (or at least
+/// `min` of them) answers, trying again until `wait` seconds have passed; fails naming what
+/// it found otherwise. Prints `{"role", "alive": [ids]}`. What a container healthcheck runs.
+pub fn alive(bus: BusArgs, role: AliveRole, id: Option<u32>, min: u32, wait: f64) -> Result<()> {
+    if !(wait.is_finite() && wait >= 0.0) {
+        bail!("--wait is {wait}: it must be a number of seconds ≥ 0");
+    }
+    let keys = usg_bus_schema::Keys::new(&bus.run).map_err(anyhow::Error::msg)?;
+    let session = bus
+        .options(secure::MONITOR)
+        .open()
+        .map_err(anyhow::Error::msg)?;
+    let r = role.role();
+    let t0 = std::time::Instant::now();
+    let found = loop {
+        let replies = session
+            .liveliness()
+            .get(keys.role_alive(r))
+            .timeout(std::time::Duration::from_secs(2))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("asking the bus who is alive: {e}"))?;
+        let mut ids: Vec<u32> = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result()
+                && let Some(k) = keys.alive_id(r, sample.key_expr().as_str())
+            {
+                ids.push(k);
+            }
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        let ok = match id {
+            Some(k) => ids.contains(&k),
+            None => ids.len() >= min.max(1) as usize,
+        };
+        if ok || t0.elapsed().as_secs_f64() >= wait {
+            break (ok, ids);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(250));
+    };
+    session.close().wait_or_warn();
+    let (ok, ids) = found;
+    println!(
+        "{}",
+        serde_json::json!({ "role": r.as_str(), "alive": ids })
+    );
+    if !ok {
+        let want = match id {
+            Some(k) => format!("{} {k}", r.as_str()),
+            None => format!("{} {}(s)", min.max(1), r.as_str()),
+        };
+        bail!(
+            "run `{}`: {want} not alive (alive: {ids:?}) after {:.1} s",
+            bus.run,
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
 }
 
 /// Which commander `usg train` runs in its process.
