@@ -2037,7 +2037,10 @@ fn usg_alive_answers_for_the_roles_on_the_bus() {
     );
     let two = ask(&["--role", "learner", "--min", "2"]);
     let err = String::from_utf8_lossy(&two.stderr);
-    assert!(!two.status.success() && err.contains("alive: [0]"), "{err}");
+    assert!(
+        !two.status.success() && err.contains("2 learner(s) not alive"),
+        "{err}"
+    );
     sigterm(&l);
     finish(l, Duration::from_secs(60), "learner");
     // With the learner gone, it is no longer alive.
