@@ -278,25 +278,13 @@ pub fn command(a: Args) -> Result<()> {
     let recipe = Recipe {
         train: a.train.clone(),
     };
-    let recipe_path = out.join("recipe.json");
-    match std::fs::read_to_string(&recipe_path) {
-        Ok(text) => {
-            let held: Recipe = serde_json::from_str(&text)
-                .with_context(|| format!("reading {}", recipe_path.display()))?;
-            if held != recipe {
-                bail!(
-                    "{} holds a study of another recipe (train arguments {:?}, not {:?}): use another --out",
-                    out.display(),
-                    held.train,
-                    recipe.train
-                );
-            }
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            std::fs::write(&recipe_path, serde_json::to_vec_pretty(&recipe)?)
-                .with_context(|| format!("writing {}", recipe_path.display()))?;
-        }
-        Err(e) => return Err(e).with_context(|| format!("reading {}", recipe_path.display())),
+    if let Some(held) = fix_file(&out.join("recipe.json"), &recipe)? {
+        bail!(
+            "{} holds a study of another recipe (train arguments {:?}, not {:?}): use another --out",
+            out.display(),
+            held.train,
+            recipe.train
+        );
     }
     let times = train_all(
         &out,
@@ -359,6 +347,27 @@ pub fn command(a: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Fixes what a folder is of: writes `value` to `path` (JSON) where it is not there yet;
+/// returns what the file holds where that differs (the caller refuses it).
+pub(crate) fn fix_file<T>(path: &Path, value: &T) -> Result<Option<T>>
+where
+    T: Serialize + serde::de::DeserializeOwned + PartialEq,
+{
+    match std::fs::read_to_string(path) {
+        Ok(text) => {
+            let held: T = serde_json::from_str(&text)
+                .with_context(|| format!("reading {}", path.display()))?;
+            Ok((held != *value).then_some(held))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::write(path, serde_json::to_vec_pretty(value)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            Ok(None)
+        }
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
 }
 
 /// The study's figures from its seeds' rows.
