@@ -67,6 +67,9 @@ fn eval_json_has_the_documented_keys_and_is_reproducible() {
     // The scripted searcher holds one UGV some of the time, both rarely.
     let one = v["one_lock_fraction"].as_f64().unwrap();
     assert!(one > 0.0 && one < 0.5, "{one}");
+    // The scripted searcher turns at its full rate for part of its steps, not all.
+    let sat = v["uav_saturation"].as_f64().unwrap();
+    assert!(sat > 0.0 && sat < 1.0, "{sat}");
     assert_eq!(ok(&args), text, "same seeds, same numbers");
 }
 

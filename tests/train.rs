@@ -1761,9 +1761,8 @@ fn compose_fill(arg: &str, vars: &[(&str, String)]) -> String {
 /// The docker compose cluster (`deploy/docker-compose.yml`) as processes: every service's
 /// command as the file writes it, with its settings filled (the short scenario, 24
 /// episodes, a temporary run folder), the router's host name replaced by loopback and the
-/// learner given the tests' small settings; all started together, the router last. This
-/// machine has no container engine, so what is tested is the file's commands and wiring,
-/// not the image.
+/// learner given the tests' small settings; the router last, the learner once the actors
+/// are up. What is tested is the file's commands and wiring, not the image.
 #[test]
 fn the_compose_clusters_services_train_together() {
     let d = dir("compose");
@@ -1826,12 +1825,26 @@ fn the_compose_clusters_services_train_together() {
         .map(|(_, a)| a[a.iter().position(|x| x == "--id").unwrap() + 1].clone())
         .collect();
     assert_eq!(ids.len(), 4, "four actors with distinct ids: {ids:?}");
-    // The router last: the others wait for it.
+    // The router after the actors and the commander: they wait for it. The learner once the
+    // bus sees all four actors: 24 short episodes take about a second, less than a
+    // process's start on a loaded machine, and an actor that arrives after the run has
+    // ended finds no learner to join.
+    let learner_at = commands.iter().position(|(n, _)| n == "learner").unwrap();
+    let (_, learner_args) = commands.remove(learner_at);
     commands.sort_by_key(|(n, _)| n == "router");
     let mut procs: Vec<(String, Child)> =
         commands.into_iter().map(|(n, a)| (n, spawn(&a))).collect();
-    let learner_at = procs.iter().position(|(n, _)| n == "learner").unwrap();
-    let (_, l) = procs.remove(learner_at);
+    let up = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(["alive", "--run", "cluster", "--role", "actor", "--min", "4"])
+        .args(["--wait", "90", "--mode", "client", "--connect", &ep])
+        .output()
+        .unwrap();
+    assert!(
+        up.status.success(),
+        "the four actors never came up: {}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    let l = spawn(&learner_args);
     let ls = finish(l, Duration::from_secs(300), "learner");
     assert_eq!(ls["episodes"], 24, "{ls}");
     assert_eq!(ls["rejected"], 0, "{ls}");

@@ -126,6 +126,12 @@ pub struct Hyper {
     /// 0.001 averages over about the last 1,000 updates (4 episodes at 1/8 updates per
     /// step); smaller is smoother and lags more. Default 0.
     pub actor_average: f32,
+    /// Penultimate normalisation (Bjorck et al., ICLR 2022): the last hidden layer of every
+    /// actor and critic of the team divided by its root mean square before the output
+    /// layer ([`usg_policy::MlpConfig::feature_norm`]), so that neither the actors'
+    /// pre-tanh outputs nor the values grow with the features. Not applied to the ALE
+    /// policy's nets. Default false.
+    pub feature_norm: bool,
 }
 
 impl Default for Hyper {
@@ -144,6 +150,7 @@ impl Default for Hyper {
             action_l2: 0.0,
             twin_critics: false,
             actor_average: 0.0,
+            feature_norm: false,
         }
     }
 }
@@ -398,7 +405,17 @@ impl TeamLearner {
                 );
                 ActorNet::Ale(AleNet::init(sh, seed, device))
             }
-            None => ActorNet::Mlp(actor_config(n, o, a).init(seed, device)),
+            None => ActorNet::Mlp(
+                MlpConfig {
+                    feature_norm: hyper.feature_norm,
+                    ..actor_config(n, o, a)
+                }
+                .init(seed, device),
+            ),
+        };
+        let normed = |cfg: MlpConfig| MlpConfig {
+            feature_norm: hyper.feature_norm,
+            ..cfg
         };
         let pb_in = match spec.critic_input {
             CriticInput::Joint => n * (o + a),
@@ -406,7 +423,7 @@ impl TeamLearner {
         };
         let twin = hyper.twin_critics;
         let pb = Critic::new(
-            pb_critic_config(n, pb_in),
+            normed(pb_critic_config(n, pb_in)),
             seed ^ 0x9b,
             hyper.critic_lr,
             device,
@@ -414,7 +431,7 @@ impl TeamLearner {
         );
         let pd = spec.pd_critic.then(|| {
             Critic::new(
-                pd_critic_config(n, o + a),
+                normed(pd_critic_config(n, o + a)),
                 seed ^ 0xd7,
                 hyper.critic_lr,
                 device,

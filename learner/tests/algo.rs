@@ -786,3 +786,62 @@ fn only_the_ale_channel_solves_a_game_that_needs_one() {
         "the plain actor cannot see b, yet acts {up:.3} / {down:.3}"
     );
 }
+
+/// `feature_norm`: every actor and critic of the team is normalised, the published policy
+/// says so, the checkpoint carries it back, and the one-step game is still learned.
+#[test]
+fn feature_normalised_learners_learn_and_carry_the_setting() {
+    let dev = Device::flex();
+    let s = spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true);
+    let hyper = Hyper {
+        feature_norm: true,
+        gamma: 0.0,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        ..Hyper::default()
+    };
+    let targets = [0.5, -0.3, 0.1];
+    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
+    let mut rng = Rng::new(4, 4);
+    let mut pool = Replay::new(4096, 3, 3, 1, 5);
+    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
+        .unwrap();
+    let mut mb = Minibatch::default();
+    for _ in 0..1200 {
+        pool.sample(64, &mut mb);
+        a.update(&mb);
+    }
+    let w = a.weights(Team::Uav, 1);
+    assert!(usg_policy::has_feature_norm(&w.tensors, usg_policy::ACTOR));
+    let (t, steps) = a.state();
+    for net in [
+        "actor",
+        "actor_target",
+        "pb",
+        "pb_target",
+        "pd",
+        "pd_target",
+    ] {
+        assert!(usg_policy::has_feature_norm(&t, net), "{net}");
+    }
+    // Restored into a learner configured without it, the checkpoint's setting holds.
+    let mut b = TeamLearner::new(
+        s,
+        Hyper {
+            feature_norm: false,
+            ..hyper
+        },
+        1,
+        &dev,
+    );
+    b.load_state(&t, &steps).unwrap();
+    b.updates = a.updates;
+    pool.sample(32, &mut mb);
+    let (sa, sb) = (a.update(&mb), b.update(&mb));
+    assert_eq!(sa.critic_loss, sb.critic_loss);
+    assert_eq!(a.weights(Team::Uav, 1), b.weights(Team::Uav, 1));
+    let mean = mean_actions(&a.weights(Team::Uav, 1), 3, &mut rng);
+    for i in 0..3 {
+        assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
+    }
+}

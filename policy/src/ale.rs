@@ -111,6 +111,7 @@ impl AleShape {
             sizes,
             hidden,
             output,
+            feature_norm: false,
         };
         let leak = Act::LeakyRelu(LEAK);
         vec![

@@ -81,6 +81,40 @@ pub struct MlpConfig {
     pub hidden: Act,
     /// Activation of the output layer.
     pub output: Act,
+    /// Divide the last hidden layer's output by its root mean square, `h·√d/‖h‖`, before
+    /// the output layer (penultimate normalisation, Bjorck et al., ICLR 2022: it keeps an
+    /// actor's pre-tanh output, and a critic's value, from growing with its features).
+    /// Weights say it by a marker tensor (`PREFIX.feature_norm`), so a stack read from
+    /// tensors takes it from them. Default false.
+    #[serde(default)]
+    pub feature_norm: bool,
+}
+
+/// Added under the square root of [`MlpConfig::feature_norm`]'s mean square: a layer of
+/// dead ReLUs stays zero.
+pub const FEATURE_NORM_EPS: f32 = 1e-6;
+
+/// The marker tensor's name of a stack with [`MlpConfig::feature_norm`].
+fn feature_norm_marker(prefix: &str) -> String {
+    format!("{prefix}.feature_norm")
+}
+
+/// Whether `tensors` mark the stack `prefix` as feature-normalised.
+pub fn has_feature_norm(tensors: &[bus::Tensor], prefix: &str) -> bool {
+    let name = feature_norm_marker(prefix);
+    tensors.iter().any(|t| t.name == name)
+}
+
+/// `h / √(mean(h²) + ε)` over the features (the last dimension).
+///
+/// # Shapes
+/// * `h`: `[n, batch, d]` → `[n, batch, d]`
+fn normalise_features(h: Tensor<3>) -> Tensor<3> {
+    let rms = (h.clone() * h.clone())
+        .mean_dim(2)
+        .add_scalar(FEATURE_NORM_EPS)
+        .sqrt();
+    h / rms
 }
 
 impl MlpConfig {
@@ -139,6 +173,9 @@ impl StackedMlp {
             h = h.matmul(w.clone()) + b.clone();
             if k != last {
                 h = self.cfg.hidden.apply(h);
+                if self.cfg.feature_norm && k + 1 == last {
+                    h = normalise_features(h);
+                }
             }
         }
         h
@@ -154,7 +191,12 @@ impl StackedMlp {
         for (k, (w, b)) in self.layers.iter().enumerate() {
             h = h.matmul(w.clone().narrow(0, agent, 1)) + b.clone().narrow(0, agent, 1);
             h = if k != last {
-                self.cfg.hidden.apply(h)
+                let h = self.cfg.hidden.apply(h);
+                if self.cfg.feature_norm && k + 1 == last {
+                    normalise_features(h)
+                } else {
+                    h
+                }
             } else {
                 self.cfg.output.apply(h)
             };
@@ -277,11 +319,19 @@ impl StackedMlp {
                 });
             }
         }
+        if self.cfg.feature_norm {
+            out.push(bus::Tensor {
+                name: feature_norm_marker(prefix),
+                shape: vec![1],
+                data: vec![1.0],
+            });
+        }
         out
     }
 
     /// Builds a stack of the configured shape from bus tensors named as [`to_bus`] names
-    /// them. Fails, naming the tensor, if one is missing or has another shape.
+    /// them, feature-normalised where they carry the marker. Fails, naming the tensor, if
+    /// one is missing or has another shape.
     pub fn from_bus(
         cfg: &MlpConfig,
         tensors: &[bus::Tensor],
@@ -299,7 +349,10 @@ impl StackedMlp {
             })
             .collect();
         Ok(StackedMlp {
-            cfg: cfg.clone(),
+            cfg: MlpConfig {
+                feature_norm: has_feature_norm(tensors, prefix),
+                ..cfg.clone()
+            },
             layers,
         })
     }
@@ -543,7 +596,10 @@ impl InferenceMlp {
             .max()
             .unwrap_or(0);
         Ok(InferenceMlp {
-            cfg: cfg.clone(),
+            cfg: MlpConfig {
+                feature_norm: has_feature_norm(tensors, prefix),
+                ..cfg.clone()
+            },
             layers,
             padded,
             widest,
@@ -584,6 +640,13 @@ impl InferenceMlp {
             };
             for v in &mut y[..o] {
                 *v = act.apply_f32(*v);
+            }
+            if self.cfg.feature_norm && k + 1 == last {
+                let ms = y[..o].iter().map(|v| v * v).sum::<f32>() / o as f32;
+                let r = (ms + FEATURE_NORM_EPS).sqrt();
+                for v in &mut y[..o] {
+                    *v /= r;
+                }
             }
             std::mem::swap(&mut h, &mut y);
         }

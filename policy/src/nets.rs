@@ -22,6 +22,7 @@ pub fn actor_config(n: usize, obs_dim: usize, act_dim: usize) -> MlpConfig {
         sizes: vec![obs_dim, 150, 50, act_dim],
         hidden: Act::Relu,
         output: Act::Tanh,
+        feature_norm: false,
     }
 }
 
@@ -32,6 +33,7 @@ pub fn pb_critic_config(n: usize, input: usize) -> MlpConfig {
         sizes: vec![input, 128, 64, 1],
         hidden: Act::Relu,
         output: Act::Linear,
+        feature_norm: false,
     }
 }
 
@@ -42,6 +44,7 @@ pub fn pd_critic_config(n: usize, input: usize) -> MlpConfig {
         sizes: vec![input, 96, 64, 1],
         hidden: Act::Relu,
         output: Act::Linear,
+        feature_norm: false,
     }
 }
 
@@ -59,6 +62,7 @@ pub fn mu_ci_config(n: usize) -> MlpConfig {
         sizes: vec![bus::CI_FEATURES, 64, 32, 1],
         hidden: Act::LeakyRelu(0.01),
         output: Act::Softplus,
+        feature_norm: false,
     }
 }
 

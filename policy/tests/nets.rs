@@ -22,6 +22,7 @@ fn inference_copy_matches_the_learner() {
             sizes: vec![9, 64, 32, 1],
             hidden: Act::LeakyRelu(0.01),
             output: Act::Softplus,
+            feature_norm: false,
         },
     ] {
         let net = cfg.init(7, &dev);
@@ -63,12 +64,14 @@ fn inference_copy_is_the_plain_sum_bit_for_bit() {
             sizes: vec![120, 128, 64, 1],
             hidden: Act::Relu,
             output: Act::Linear,
+            feature_norm: false,
         },
         MlpConfig {
             n: 3,
             sizes: vec![7, 33, 17, 2],
             hidden: Act::LeakyRelu(0.01),
             output: Act::Tanh,
+            feature_norm: false,
         },
     ] {
         let net = cfg.init(9, &dev);
@@ -151,6 +154,7 @@ fn adam_fits_each_stacked_network() {
         sizes: vec![3, 16, 1],
         hidden: Act::Relu,
         output: Act::Linear,
+        feature_norm: false,
     };
     let mut net = cfg.init(5, &dev);
     let mut opt = Adam::new(1e-2, &net.params());
@@ -191,6 +195,7 @@ fn adam_moments_never_go_subnormal() {
         sizes: vec![2, 3],
         hidden: Act::Relu,
         output: Act::Linear,
+        feature_norm: false,
     };
     let mut net = cfg.init(3, &dev);
     let mut opt = Adam::new(1e-3, &net.params());
@@ -256,5 +261,66 @@ fn clipping_is_per_network() {
     assert!(
         (x[1] - 0.3).abs() < 1e-5 && (y[1] - 0.4).abs() < 1e-5,
         "{x:?} {y:?}"
+    );
+}
+
+/// Penultimate normalisation: the marker travels with the tensors, the actors' copy gives
+/// the learner's outputs, and the output no longer depends on the scale of the last hidden
+/// layer (ReLU is positively homogeneous: its features scale with that layer's weights).
+#[test]
+fn feature_norm_travels_with_the_weights_and_cancels_the_features_scale() {
+    let dev = Device::flex();
+    let cfg = MlpConfig {
+        feature_norm: true,
+        ..actor_config(3, 15, 1)
+    };
+    let net = cfg.init(4, &dev);
+    let tensors = net.to_bus(ACTOR);
+    assert!(usg_policy::has_feature_norm(&tensors, ACTOR));
+    // Read with the plain configuration, the stacks take the setting from the tensors.
+    let plain = actor_config(3, 15, 1);
+    let back = StackedMlp::from_bus(&plain, &tensors, ACTOR, &dev).unwrap();
+    assert!(back.cfg.feature_norm);
+    let copy = InferenceMlp::from_bus(&plain, &tensors, ACTOR).unwrap();
+    let (b, d) = (5, 15);
+    let x = input(3, b, d, 3);
+    let xt = Tensor::<3>::from_data(TensorData::new(x.clone(), [3, b, d]), &dev);
+    let y = tensor_vec(&back.forward_pre(xt.clone()));
+    let mut out = [0f32; 1];
+    for a in 0..3 {
+        for j in 0..b {
+            copy.forward(a, &x[(a * b + j) * d..(a * b + j + 1) * d], &mut out);
+            let want = y[a * b + j].tanh();
+            assert!((out[0] - want).abs() < 1e-5, "{} against {want}", out[0]);
+        }
+    }
+    // Scale the last hidden layer by 7: the normalised stack's output stays, the plain
+    // stack's moves.
+    let scaled = |mut t: Vec<bus::Tensor>| {
+        for x in t.iter_mut().filter(|x| x.name.starts_with("actor.1.")) {
+            x.data.iter_mut().for_each(|v| *v *= 7.0);
+        }
+        t
+    };
+    let big = StackedMlp::from_bus(&plain, &scaled(tensors.clone()), ACTOR, &dev).unwrap();
+    let y7 = tensor_vec(&big.forward_pre(xt.clone()));
+    for (p, q) in y.iter().zip(&y7) {
+        assert!((p - q).abs() < 1e-4 * (1.0 + p.abs()), "{p} against {q}");
+    }
+    let off: Vec<bus::Tensor> = tensors
+        .iter()
+        .filter(|t| !t.name.ends_with("feature_norm"))
+        .cloned()
+        .collect();
+    let raw = StackedMlp::from_bus(&plain, &off, ACTOR, &dev).unwrap();
+    let raw7 = StackedMlp::from_bus(&plain, &scaled(off), ACTOR, &dev).unwrap();
+    assert!(!raw.cfg.feature_norm);
+    let (r1, r7) = (
+        tensor_vec(&raw.forward_pre(xt.clone())),
+        tensor_vec(&raw7.forward_pre(xt)),
+    );
+    assert!(
+        r1.iter().zip(&r7).any(|(p, q)| (p - q).abs() > 1e-2),
+        "without the normalisation the scale shows"
     );
 }

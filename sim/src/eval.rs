@@ -105,6 +105,9 @@ pub struct EpisodeOutcome {
     /// Steps played, and those with some UGVs locked but not all (exactly one of two).
     pub steps: u64,
     pub partial_lock_steps: u64,
+    /// UAV action values played, and those with |a| > [`crate::world::SATURATED`].
+    pub uav_actions: u64,
+    pub uav_saturated_actions: u64,
 }
 
 /// Plays one full episode of `scenario` on `seed`. `observe` sees the world before every
@@ -137,6 +140,11 @@ impl EpisodeOutcome {
         self.partial_lock_steps as f64 / self.steps.max(1) as f64
     }
 
+    /// The fraction of this episode's UAV action values that were saturated.
+    pub fn saturation(&self) -> f64 {
+        self.uav_saturated_actions as f64 / self.uav_actions.max(1) as f64
+    }
+
     /// What a finished episode of `world` came to.
     pub fn of(world: &World) -> EpisodeOutcome {
         let c = world.counters();
@@ -150,6 +158,8 @@ impl EpisodeOutcome {
             ugv_separation_pair_steps: c.ugv_separation_pair_steps,
             steps: c.steps,
             partial_lock_steps: c.partial_lock_steps,
+            uav_actions: c.uav_actions,
+            uav_saturated_actions: c.uav_saturated_actions,
         }
     }
 }
@@ -233,6 +243,11 @@ pub struct EvalSummary {
     /// not all, with more than two): the one-lock trap's signature, a group that holds one
     /// UGV for long stretches and never both.
     pub one_lock_fraction: f64,
+    /// Mean over episodes of the fraction of UAV action values with |a| > 0.99: an actor
+    /// whose tanh saturates (Bjorck et al., ICLR 2022, trace DDPG's bad seeds to it).
+    /// None in summaries written before it was measured.
+    #[serde(default)]
+    pub uav_saturation: Option<f64>,
 }
 
 impl EvalSummary {
@@ -295,6 +310,7 @@ impl EvalSummary {
                 .map(EpisodeOutcome::one_lock_fraction)
                 .sum::<f64>()
                 / nf,
+            uav_saturation: Some(outcomes.iter().map(EpisodeOutcome::saturation).sum::<f64>() / nf),
         }
     }
 }

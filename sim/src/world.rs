@@ -153,7 +153,15 @@ pub struct EpisodeCounters {
     /// Steps that ended with some UGVs locked but not all (exactly one, with two UGVs): a
     /// group that holds one UGV and never closes on the other spends most of its steps so.
     pub partial_lock_steps: u64,
+    /// UAV action values played so far with |a| > [`SATURATED`]: a tanh actor that
+    /// saturates turns at the full rate whatever it sees.
+    pub uav_saturated_actions: u64,
+    /// UAV action values played so far.
+    pub uav_actions: u64,
 }
+
+/// The magnitude above which a UAV action counts as saturated (tanh(2.65) ≈ 0.99).
+pub const SATURATED: f32 = 0.99;
 
 #[derive(Clone, Debug)]
 pub struct World {
@@ -463,6 +471,9 @@ impl World {
         );
         let dt = self.sc.episode.dt;
         let (w, h) = (self.sc.arena.width, self.sc.arena.height);
+        self.counters.uav_actions += uav_act.len() as u64;
+        self.counters.uav_saturated_actions +=
+            uav_act.iter().filter(|a| a.abs() > SATURATED).count() as u64;
         for ((v, &a), wall) in self.uavs.iter_mut().zip(uav_act).zip(&mut self.uav_wall) {
             v.turn_rate = uav_command(&self.sc, a);
             integrate_unicycle(v, dt);

@@ -39,6 +39,8 @@ fn outcome(seed: u64, locks: &[f64], reward: f64) -> EpisodeOutcome {
         ugv_separation_pair_steps: seed,
         steps: 100,
         partial_lock_steps: 10 * seed,
+        uav_actions: 600,
+        uav_saturated_actions: 60 * seed,
     }
 }
 
@@ -67,6 +69,9 @@ fn the_summary_averages_lock_times_over_the_episodes_that_reach_them() {
         "{}",
         s.one_lock_fraction
     );
+    // 0, 10, 20 and 30% of the UAV actions saturated.
+    let sat = s.uav_saturation.unwrap();
+    assert!((sat - 0.15).abs() < 1e-12, "{sat}");
     let (lo, hi) = wilson_interval(2, 4);
     assert_eq!(s.win_ci, [lo, hi]);
     let v: serde_json::Value = serde_json::to_value(&s).unwrap();

@@ -577,3 +577,15 @@ fn the_worse_held_ugvs_potential_pays_for_closing_on_it_not_for_holding_the_othe
     at(&mut off, 2.0);
     assert_eq!(off.counters().terms.team_worse_progress, 0.0);
 }
+
+#[test]
+fn saturated_uav_actions_are_counted_per_value() {
+    let sc = Scenario::resolve("1").unwrap();
+    let mut w = World::new(&sc, 3);
+    let ugv = vec![0.0f32; sc.ugv.count * 2];
+    // Six UAVs, one turn command each: three beyond ±0.99.
+    w.step(&[1.0, 0.995, 0.5, -0.999, 0.0, -0.99], &ugv);
+    w.step(&[0.0; 6], &ugv);
+    assert_eq!(w.counters().uav_actions, 12);
+    assert_eq!(w.counters().uav_saturated_actions, 3);
+}

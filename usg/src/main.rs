@@ -619,6 +619,12 @@ fn print_summary(s: &EvalSummary, sc: &Scenario) {
         "  one UGV locked      {:.1}% of steps (the one-lock trap's signature)",
         100.0 * s.one_lock_fraction
     );
+    if let Some(x) = s.uav_saturation {
+        println!(
+            "  UAV actions saturated {:.1}% of values (|a| > 0.99)",
+            100.0 * x
+        );
+    }
     println!("  mean team reward    {:.1}", s.mean_team_reward);
     let terms: Vec<String> = s
         .mean_reward_terms

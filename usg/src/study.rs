@@ -154,6 +154,9 @@ pub struct Scored {
     pub lock_counts: [u64; 3],
     /// Mean fraction of steps with exactly one UGV locked.
     pub one_lock_fraction: f64,
+    /// Mean fraction of the UAVs' action values with |a| > 0.99 (none where not measured).
+    #[serde(default)]
+    pub uav_saturation: Option<f64>,
 }
 
 impl From<&EvalSummary> for Scored {
@@ -164,6 +167,7 @@ impl From<&EvalSummary> for Scored {
             lock_times: s.lock_times,
             lock_counts: s.lock_counts,
             one_lock_fraction: s.one_lock_fraction,
+            uav_saturation: s.uav_saturation,
         }
     }
 }
@@ -179,6 +183,10 @@ pub struct SeedResult {
     pub lock_times: [Option<f64>; 3],
     pub lock_counts: [u64; 3],
     pub one_lock_fraction: f64,
+    /// Mean fraction of the final UAVs' action values with |a| > 0.99 against the scripted
+    /// evader: a saturated tanh actor (none where not measured).
+    #[serde(default)]
+    pub uav_saturation: Option<f64>,
     /// In the one-lock trap: one UGV locked on ≥ 50% of steps while winning < 20%.
     pub trap: bool,
     /// `best.usgc` (kept by validation on the validation seeds) against the scripted evader.
@@ -686,6 +694,7 @@ fn score_seed(
         lock_times: fin.lock_times,
         lock_counts: fin.lock_counts,
         one_lock_fraction: fin.one_lock_fraction,
+        uav_saturation: fin.uav_saturation,
         trap: fin.one_lock_fraction >= TRAP_ONE_LOCK && fin.win_rate < TRAP_WIN,
         best,
         own,
@@ -729,7 +738,7 @@ pub fn table(r: &StudyResult) -> String {
         r.eval_episodes,
         r.eval_seed
     );
-    s += "| seed | win rate [95% CI] | one UGV locked | 1st / 2nd / 3rd lock (s) | best.usgc | vs own UGVs | vs exploiter | trap |\n|---|---|---|---|---|---|---|---|\n";
+    s += "| seed | win rate [95% CI] | one UGV locked | UAV actions saturated | 1st / 2nd / 3rd lock (s) | best.usgc | vs own UGVs | vs exploiter | trap |\n|---|---|---|---|---|---|---|---|---|\n";
     for p in &r.per_seed {
         let locks: Vec<String> = p
             .lock_times
@@ -737,11 +746,12 @@ pub fn table(r: &StudyResult) -> String {
             .map(|t| t.map_or("–".into(), |t| format!("{t:.1}")))
             .collect();
         s += &format!(
-            "| {} | {} {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} {} | {} | {} | {} | {} | {} | {} | {} |\n",
             p.seed,
             pct(p.win_rate),
             pct_ci(p.win_ci),
             pct(p.one_lock_fraction),
+            p.uav_saturation.map_or("–".into(), pct),
             locks.join(" / "),
             p.best.as_ref().map_or("–".into(), |b| pct(b.win_rate)),
             p.own.as_ref().map_or("–".into(), |b| pct(b.win_rate)),
