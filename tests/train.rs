@@ -2061,3 +2061,48 @@ fn usg_alive_answers_for_the_roles_on_the_bus() {
     assert!(!gone.status.success());
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `usg certs --split`: one folder per role with the CA certificate, roles.json and that
+/// role's own keys only; `--if-missing` leaves a set as it is, a plain second run refuses.
+#[test]
+fn split_certificates_give_each_role_only_its_own_keys() {
+    let d = dir("certs-split");
+    let c = d.join("certs");
+    let m = usg_json(&["certs", c.to_str().unwrap(), "--actors", "3", "--split"]);
+    assert_eq!(m["made"], true, "{m}");
+    let keys = |f: &str| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(c.join(f))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|n| n.ends_with(".key"))
+            .collect();
+        v.sort();
+        v
+    };
+    for f in ["router", "learner", "commander", "monitor"] {
+        assert_eq!(keys(f), vec![format!("{f}.key")], "{f}");
+    }
+    assert_eq!(
+        keys("actors"),
+        ["actor-0.key", "actor-1.key", "actor-2.key"]
+    );
+    let ca = std::fs::read(c.join("learner/ca.pem")).unwrap();
+    for f in ["router", "commander", "monitor", "actors"] {
+        assert_eq!(std::fs::read(c.join(f).join("ca.pem")).unwrap(), ca, "{f}");
+        assert!(c.join(f).join("roles.json").exists(), "{f}");
+    }
+    let again = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(["certs", c.to_str().unwrap(), "--split"])
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("holds a CA already"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    let kept = usg_json(&["certs", c.to_str().unwrap(), "--split", "--if-missing"]);
+    assert_eq!(kept["made"], false, "{kept}");
+    assert_eq!(std::fs::read(c.join("learner/ca.pem")).unwrap(), ca);
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -8,6 +8,7 @@ mod curves;
 mod exploit;
 mod monitor;
 mod plot;
+mod replica;
 mod roles;
 mod study;
 
@@ -78,9 +79,10 @@ enum Cmd {
     },
     /// One rollout actor as its own process: joins a learner's run and plays.
     Actor {
-        /// This actor's id (distinct per actor of a run).
+        /// This actor's id (distinct per actor of a run), or `auto`: from the name of the
+        /// container it runs in (replica K of a docker compose service is id K − 1).
         #[arg(long)]
-        id: u32,
+        id: replica::ActorId,
         /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file (the learner's).
         #[arg(long, default_value = "1")]
         scenario: String,
@@ -125,8 +127,17 @@ enum Cmd {
         #[arg(long)]
         host: Vec<String>,
         /// Replace the certificates already in DIR.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "if_missing")]
         force: bool,
+        /// Where DIR holds a set already, leave it and succeed (a cluster's one-shot
+        /// certificate service runs on every `up`).
+        #[arg(long)]
+        if_missing: bool,
+        /// One folder per role (DIR/router, learner, commander, monitor, actors), each
+        /// with ca.pem, roles.json and only that role's certificates and keys: what one
+        /// container of the role mounts.
+        #[arg(long)]
+        split: bool,
     },
     /// A Zenoh router for the roles to reach in client mode (`--mode client --connect …`):
     /// listens on `tcp/127.0.0.1:7447` (`tls/…` with --secure) until Ctrl-C, and with
@@ -374,7 +385,7 @@ fn main() -> Result<()> {
             lockstep,
             a,
             bus,
-        } => roles::actor(id, &scenario, seed, episodes, lockstep, a, bus)?,
+        } => roles::actor(id.resolve()?, &scenario, seed, episodes, lockstep, a, bus)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
         Cmd::Certs {
             dir,
@@ -382,7 +393,21 @@ fn main() -> Result<()> {
             days,
             host,
             force,
-        } => run_certs(&dir, actors, days, &host, force)?,
+            if_missing,
+            split,
+        } => {
+            let layout = if split {
+                certs::Layout::Split
+            } else {
+                certs::Layout::Flat
+            };
+            let existing = match (force, if_missing) {
+                (true, _) => certs::Existing::Replace,
+                (_, true) => certs::Existing::Keep,
+                _ => certs::Existing::Refuse,
+            };
+            run_certs(&dir, actors, days, &host, layout, existing)?
+        }
         Cmd::Router { bus } => roles::router(bus)?,
         Cmd::Monitor {
             bus,
@@ -448,16 +473,39 @@ fn init_logging() {
 
 /// `usg certs`: the closed bus's certificates, what was made on stderr, the manifest as
 /// JSON on stdout.
-fn run_certs(dir: &Path, actors: u32, days: u32, host: &[String], force: bool) -> Result<()> {
-    let m = certs::make(dir, actors, days, host, force)?;
-    eprintln!(
-        "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
+fn run_certs(
+    dir: &Path,
+    actors: u32,
+    days: u32,
+    host: &[String],
+    layout: certs::Layout,
+    existing: certs::Existing,
+) -> Result<()> {
+    let m = certs::make(dir, actors, days, host, layout, existing)?;
+    if !m.made {
+        eprintln!(
+            "certs: {} holds them already; nothing changed",
+            m.dir.display()
+        );
+    } else if layout == certs::Layout::Split {
+        eprintln!(
+            "certs: {} identities in {}/{{{}}} (valid {} days): mount each folder into its \
+             role's containers only",
+            m.identities.len(),
+            m.dir.display(),
+            certs::FOLDERS.join(","),
+            m.valid_days
+        );
+    } else {
+        eprintln!(
+            "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
          and a process's own NAME.pem and NAME.key to its machine",
-        m.identities.len(),
-        m.dir.display(),
-        m.valid_days,
-        m.identities[..m.identities.len().min(5)].join(", ")
-    );
+            m.identities.len(),
+            m.dir.display(),
+            m.valid_days,
+            m.identities[..m.identities.len().min(5)].join(", ")
+        );
+    }
     println!("{}", serde_json::to_string(&m)?);
     Ok(())
 }
