@@ -25,7 +25,7 @@ while [ $# -gt 0 ]; do
 done
 
 if [ "$multi" = 1 ]; then
-  exec docker build -f deploy/Dockerfile -t "$tag" .
+  DOCKER_BUILDKIT=1 exec docker build -f deploy/Dockerfile -t "$tag" .
 fi
 
 if [ -z "$binary" ]; then
@@ -41,6 +41,11 @@ ctx=$(mktemp -d)
 trap 'rm -rf "$ctx"' EXIT
 root="$ctx/rootfs"
 mkdir -p "$root/usr/local/bin" "$root/etc" "$root/runs" "$root/tmp"
+# The mount points of the cluster's certificate volumes (deploy/compose.yaml): a named
+# volume starts as a copy of its mount point, so these make them writable by whichever
+# user the roles run as (USG_UID), sticky as /tmp is; the keys themselves are 0600.
+for f in router learner commander monitor actors; do mkdir -p "$root/certs/$f"; done
+chmod 1777 "$root/certs"/*
 cp "$binary" "$root/usr/local/bin/usg"
 strip "$root/usr/local/bin/usg" 2>/dev/null || true
 # The dynamic loader and every library the binary links, at the paths the binary names.

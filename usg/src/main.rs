@@ -171,15 +171,21 @@ enum Cmd {
         /// The role asked about.
         #[arg(long, value_enum)]
         role: roles::AliveRole,
-        /// This process of the role (default: any).
+        /// This process of the role (default: any); `auto` for an actor: the one of the
+        /// container this runs in (its healthcheck).
         #[arg(long)]
-        id: Option<u32>,
+        id: Option<replica::ActorId>,
         /// At least this many of the role (without --id).
         #[arg(long, default_value_t = 1)]
         min: u32,
         /// Keep asking for up to this many seconds before failing.
         #[arg(long, default_value_t = 0.0)]
         wait: f64,
+        /// On a closed bus, ask as `monitor`, as `self` (the identity of the process asked
+        /// about: a container's healthcheck holds only its own role's keys) or as a named
+        /// identity.
+        #[arg(long = "as", default_value = "monitor")]
+        who: roles::AskAs,
     },
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
@@ -421,7 +427,11 @@ fn main() -> Result<()> {
             id,
             min,
             wait,
-        } => roles::alive(bus, role, id, min, wait)?,
+            who,
+        } => {
+            let id = id.map(replica::ActorId::resolve).transpose()?;
+            roles::alive(bus, role, id, min, wait, who)?
+        }
         Cmd::Eval {
             m,
             episodes,

@@ -583,32 +583,89 @@ pub enum AliveRole {
     Learner,
     Actor,
     Commander,
+    /// A router answers at `--connect` (a client session opens only through one).
+    Router,
 }
 
 impl AliveRole {
-    fn role(self) -> usg_bus_schema::Role {
+    fn role(self) -> Option<usg_bus_schema::Role> {
         match self {
-            AliveRole::Learner => usg_bus_schema::Role::Learner,
-            AliveRole::Actor => usg_bus_schema::Role::Actor,
-            AliveRole::Commander => usg_bus_schema::Role::Commander,
+            AliveRole::Learner => Some(usg_bus_schema::Role::Learner),
+            AliveRole::Actor => Some(usg_bus_schema::Role::Actor),
+            AliveRole::Commander => Some(usg_bus_schema::Role::Commander),
+            AliveRole::Router => None,
         }
+    }
+
+    /// The identity of process `id` of this role on a closed bus.
+    fn identity(self, id: Option<u32>) -> Result<String> {
+        Ok(match self {
+            AliveRole::Learner => secure::LEARNER.into(),
+            AliveRole::Commander => secure::COMMANDER.into(),
+            AliveRole::Router => secure::ROUTER.into(),
+            AliveRole::Actor => secure::actor_name(id.context(
+                "--as self for an actor needs its --id (a number, or auto in a container)",
+            )?),
+        })
+    }
+}
+
+/// Who `usg alive` asks as on a closed bus (`--as`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum AskAs {
+    /// The monitor's identity (the default: an operator's tool).
+    Monitor,
+    /// The identity of the process asked about: a container's healthcheck, which holds
+    /// only its own role's keys.
+    Own,
+    /// Any identity of the bus (`learner`, `actor-3`, …).
+    Name(String),
+}
+
+impl std::str::FromStr for AskAs {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "monitor" => AskAs::Monitor,
+            "self" => AskAs::Own,
+            "" => return Err("--as needs `monitor`, `self` or an identity's name".into()),
+            name => AskAs::Name(name.into()),
+        })
     }
 }
 
 /// `usg alive`: which processes of `role` hold their liveliness token in the run, asked of
-/// the bus (as the monitor's identity on a closed bus). Succeeds once `id` (or at least
-/// `min` of them) answers, trying again until `wait` seconds have passed; fails naming what
-/// it found otherwise. Prints `{"role", "alive": [ids]}`. What a container healthcheck runs.
-pub fn alive(bus: BusArgs, role: AliveRole, id: Option<u32>, min: u32, wait: f64) -> Result<()> {
+/// the bus (as `who` on a closed bus). Succeeds once `id` (or at least `min` of them)
+/// answers, trying again until `wait` seconds have passed; fails naming what it found
+/// otherwise. Prints `{"role", "alive": [ids]}`. What a container healthcheck runs. The
+/// router holds no token: it is alive when a client session opens through it.
+pub fn alive(
+    bus: BusArgs,
+    role: AliveRole,
+    id: Option<u32>,
+    min: u32,
+    wait: f64,
+    who: AskAs,
+) -> Result<()> {
     if !(wait.is_finite() && wait >= 0.0) {
         bail!("--wait is {wait}: it must be a number of seconds ≥ 0");
     }
     let keys = usg_bus_schema::Keys::new(&bus.run).map_err(anyhow::Error::msg)?;
-    let session = bus
-        .options(secure::MONITOR)
-        .open()
-        .map_err(anyhow::Error::msg)?;
-    let r = role.role();
+    let name = match who {
+        AskAs::Monitor => secure::MONITOR.to_string(),
+        AskAs::Own => role.identity(id)?,
+        AskAs::Name(n) => n,
+    };
+    let Some(r) = role.role() else {
+        if bus.mode != "client" {
+            bail!("--role router: ask with --mode client (a session opens only through a router)");
+        }
+        let session = bus.options(&name).open().map_err(anyhow::Error::msg)?;
+        session.close().wait_or_warn();
+        println!("{}", serde_json::json!({ "role": "router", "alive": [0] }));
+        return Ok(());
+    };
+    let session = bus.options(&name).open().map_err(anyhow::Error::msg)?;
     let t0 = std::time::Instant::now();
     let found = loop {
         let replies = session
