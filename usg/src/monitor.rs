@@ -316,17 +316,19 @@ pub fn render(s: &Snapshot) -> String {
         ids(Role::Actor.as_str()),
         ids(Role::Commander.as_str())
     );
-    let l = |k: &str| s.learner.get(k).copied().unwrap_or(f64::NAN);
+    // A figure not heard yet reads `-`, not NaN.
+    let l = |k: &str| s.learner.get(k).map_or("-".into(), |v| format!("{v:.0}"));
     let _ = writeln!(
         o,
-        "learner: {:.0} UAV updates · {:.0} episodes · weights v{} · queue {:.0}% · {:.0} env steps/s · \
-         dropped {:.0} steps · rejected {:.0} · lost {:.0} batches · failures {:.0}",
+        "learner: {} UAV updates · {} episodes · weights v{} · queue {}% · {} env steps/s · \
+         dropped {} steps · rejected {} · lost {} batches · failures {}",
         l("uav_updates"),
         l("episodes"),
         s.weights
             .get("uav")
             .map_or("-".into(), |w| w.version.to_string()),
-        100.0 * s.queue_fill.unwrap_or(f64::NAN),
+        s.queue_fill
+            .map_or("-".into(), |q| format!("{:.0}", 100.0 * q)),
         l("env_steps_per_s"),
         l("bus_dropped_steps"),
         l("bus_rejected"),
@@ -549,6 +551,17 @@ mod tests {
             .unwrap();
         assert_eq!((t.msgs, t.msgs_per_s), (2, 0.0));
         assert!(render(&s2).contains("transitions/uav/1"));
+    }
+
+    #[test]
+    fn figures_not_heard_yet_read_as_dashes() {
+        let k = Keys::new("r").unwrap();
+        let text = render(&Monitor::new(&k).snapshot());
+        assert!(
+            text.contains("learner: - UAV updates · - episodes · weights v- · queue -%"),
+            "{text}"
+        );
+        assert!(!text.contains("NaN"), "{text}");
     }
 
     #[test]
