@@ -45,7 +45,7 @@ mkdir -p "$root/usr/local/bin" "$root/etc" "$root/runs" "$root/tmp"
 # volume starts as a copy of its mount point, so these make them writable by whichever
 # user the roles run as (USG_UID), sticky as /tmp is; the keys themselves are 0600.
 for f in router learner commander monitor actors; do mkdir -p "$root/certs/$f"; done
-chmod 1777 "$root/certs"/*
+chmod 1777 "$root/runs" "$root/tmp" "$root/certs"/*
 cp "$binary" "$root/usr/local/bin/usg"
 strip "$root/usr/local/bin/usg" 2>/dev/null || true
 # The dynamic loader and every library the binary links, at the paths the binary names.
@@ -57,8 +57,8 @@ done
 printf 'root:x:0:0:root:/:/sbin/nologin\nusg:x:10001:10001:usg:/runs:/sbin/nologin\n' >"$root/etc/passwd"
 printf 'root:x:0:\nusg:x:10001:\n' >"$root/etc/group"
 cp deploy/Dockerfile.scratch "$ctx/Dockerfile"
-# The image's files, owned by root but /runs and /tmp, which are the user's.
-docker build -t "$tag" \
+# The image's files, owned by root; /runs, /tmp and /certs/* writable by the roles' user.
+docker build --no-cache --force-rm -t "$tag" \
   --label "org.opencontainers.image.revision=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)" \
   "$ctx"
 docker run --rm "$tag" --version
