@@ -123,19 +123,27 @@ fn last_json(stdout: &str) -> Value {
     serde_json::from_str(line).unwrap()
 }
 
-#[test]
-fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
+/// The user and group this test runs as, `UID:GID`.
+fn own_ids() -> (String, String) {
+    let id = |flag: &str| ok(Command::new("id").arg(flag)).trim().to_string();
+    (id("-u"), id("-g"))
+}
+
+/// The image built from this build's binary, a run folder with the short scenario and
+/// small learner settings, and the cluster's settings: `None`, saying why, where no
+/// Docker engine or Compose answers.
+fn start() -> Option<(Cluster, PathBuf, String)> {
     if !Command::new("docker")
         .args(["info", "--format", "{{.ServerVersion}}"])
         .output()
         .is_ok_and(|o| o.status.success())
     {
         println!("skipped: no Docker engine answers `docker info` on this machine");
-        return;
+        return None;
     }
     let Some(compose) = compose_program() else {
         println!("skipped: neither `docker compose` nor `docker-compose` is installed");
-        return;
+        return None;
     };
     let pid = std::process::id();
     let tag = format!("usg:test-{pid}");
@@ -150,7 +158,7 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
     std::fs::create_dir_all(d.join("runs/ct")).unwrap();
     std::fs::write(d.join("runs/short.toml"), SCENARIO).unwrap();
     std::fs::write(d.join("runs/small.toml"), CONFIG).unwrap();
-    let id = |flag: &str| ok(Command::new("id").arg(flag)).trim().to_string();
+    let (uid, gid) = own_ids();
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -165,8 +173,8 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         ("USG_EPISODES", "240".into()),
         ("USG_ALGO", "pdrm-maddpg".into()),
         ("USG_MAX_ACTORS", "6".into()),
-        ("USG_UID", id("-u")),
-        ("USG_GID", id("-g")),
+        ("USG_UID", uid),
+        ("USG_GID", gid),
         ("USG_PORT", port.to_string()),
     ]
     .into_iter()
@@ -177,12 +185,14 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         compose,
         env,
     };
-    ok(&mut cluster.cmd(&["up", "-d", "--scale", "actor=4"]));
-    let learner = cluster.container("learner", 1);
+    Some((cluster, d, tag))
+}
+
+/// Replica 2 is actor 1; once it plays, its process is killed (SIGKILL from the host, as
+/// a crash would: `docker kill` counts as a manual stop, which no restart policy undoes):
+/// the policy brings it back as actor 1 again, and it joins the same learner.
+fn crash_and_rejoin(cluster: &Cluster) {
     let victim = cluster.container("actor", 2);
-    // Replica 2 is actor 1; once it plays, kill its process (SIGKILL from the host, as a
-    // crash would: `docker kill` counts as a manual stop, which no restart policy undoes):
-    // the policy brings it back as actor 1 again, and it joins the same learner.
     wait_for(
         Duration::from_secs(120),
         "actor replica 2 joined",
@@ -219,12 +229,11 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         2,
         "the restarted replica keeps its id"
     );
-    // A stranger on the cluster's network: plain TCP to the TLS port, and a certificate of
-    // another CA, get no session; the monitor's own certificates do (the control).
-    let net = inspect(
-        &learner,
-        "{{range $k, $v := .NetworkSettings.Networks}}{{$k}}{{end}}",
-    );
+}
+
+/// A stranger on the cluster's network: plain TCP to the TLS port, and a certificate of
+/// another CA, get no session; the monitor's own certificates do (the control).
+fn strangers_are_refused(cluster: &Cluster, d: &Path, tag: &str, net: &str) {
     let other = d.join("other-ca");
     ok(Command::new(env!("CARGO_BIN_EXE_usg")).args([
         "certs",
@@ -237,19 +246,20 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         std::os::unix::fs::PermissionsExt::from_mode(0o644),
     )
     .unwrap();
-    let user = format!("{}:{}", id("-u"), id("-g"));
+    let (uid, gid) = own_ids();
+    let user = format!("{uid}:{gid}");
     let ask = |extra: &[&str], mount: &str| -> Output {
         let mut c = Command::new("docker");
         c.args([
             "run",
             "--rm",
             "--network",
-            &net,
+            net,
             "--user",
             &user,
             "-v",
             mount,
-            &tag,
+            tag,
         ])
         .args([
             "alive",
@@ -290,15 +300,19 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         "the monitor's certificate got no session: {}",
         String::from_utf8_lossy(&own.stderr)
     );
-    // The learner ends the run at its episode budget; every actor then stops.
+}
+
+/// The learner ends the run at its episode budget with nothing rejected; every actor then
+/// stops, each having played under its own id; the run folder is on the host.
+fn the_run_ends_with_every_actor(cluster: &Cluster, learner: &str, d: &Path) {
     wait_for(
         Duration::from_secs(300),
         "the learner finished",
-        || inspect(&learner, "{{.State.Status}}") == "exited",
-        || logs(&learner).1,
+        || inspect(learner, "{{.State.Status}}") == "exited",
+        || logs(learner).1,
     );
-    assert_eq!(inspect(&learner, "{{.State.ExitCode}}"), "0");
-    let ls = last_json(&logs(&learner).0);
+    assert_eq!(inspect(learner, "{{.State.ExitCode}}"), "0");
+    let ls = last_json(&logs(learner).0);
     assert_eq!(ls["episodes"], 240, "{ls}");
     assert_eq!(ls["rejected"], 0, "{ls}");
     assert!(ls["uav_updates"].as_u64().unwrap() > 0, "{ls}");
@@ -322,29 +336,47 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
     assert_eq!(ids, [0, 1, 2, 3], "one id per replica");
     assert!(d.join("runs/ct/checkpoint.usgc").exists());
     assert!(d.join("runs/ct/episodes.csv").exists());
-    // `down -v` leaves no container, network or volume of the project.
+}
+
+/// `down -v` leaves no container, network or volume of the project.
+fn down_leaves_nothing(cluster: &Cluster) {
     cluster.down();
-    let left = |what: &str| -> String {
-        ok(Command::new("docker").args([
-            what,
-            "ls",
-            "-q",
-            "--filter",
-            &format!("label=com.docker.compose.project={}", cluster.project),
-        ]))
+    let filter = format!("label=com.docker.compose.project={}", cluster.project);
+    let left = |args: &[&str]| {
+        ok(Command::new("docker")
+            .args(args)
+            .args(["--filter", &filter]))
     };
-    let containers = ok(Command::new("docker").args([
-        "ps",
-        "-aq",
-        "--filter",
-        &format!("label=com.docker.compose.project={}", cluster.project),
-    ]));
+    let containers = left(&["ps", "-aq"]);
     assert!(
         containers.trim().is_empty(),
         "containers left: {containers}"
     );
-    assert!(left("network").trim().is_empty(), "networks left");
-    assert!(left("volume").trim().is_empty(), "volumes left");
+    assert!(
+        left(&["network", "ls", "-q"]).trim().is_empty(),
+        "networks left"
+    );
+    assert!(
+        left(&["volume", "ls", "-q"]).trim().is_empty(),
+        "volumes left"
+    );
+}
+
+#[test]
+fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
+    let Some((cluster, d, tag)) = start() else {
+        return;
+    };
+    ok(&mut cluster.cmd(&["up", "-d", "--scale", "actor=4"]));
+    let learner = cluster.container("learner", 1);
+    crash_and_rejoin(&cluster);
+    let net = inspect(
+        &learner,
+        "{{range $k, $v := .NetworkSettings.Networks}}{{$k}}{{end}}",
+    );
+    strangers_are_refused(&cluster, &d, &tag, &net);
+    the_run_ends_with_every_actor(&cluster, &learner, &d);
+    down_leaves_nothing(&cluster);
     let _ = run(Command::new("docker").args(["rmi", "-f", &tag]));
     let _ = std::fs::remove_dir_all(&d);
 }

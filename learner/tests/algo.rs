@@ -57,6 +57,19 @@ fn learned_actions(spec: TeamSpec, targets: &[f32]) -> Vec<f32> {
     mean_actions(&l.weights(Team::Uav, 1), n, &mut rng)
 }
 
+/// The one-step game's targets: each of three agents is paid for acting at its own value.
+const ONE_STEP_TARGETS: [f32; 3] = [0.5, -0.3, 0.1];
+
+/// A learner of `spec` with `hyper`, and a pool of 4,096 steps of the one-step game.
+fn one_step_game(spec: &TeamSpec, hyper: Hyper, dev: &Device) -> (TeamLearner, Rng, Replay) {
+    let a = TeamLearner::new(spec.clone(), hyper, 1, dev);
+    let mut rng = Rng::new(4, 4);
+    let mut pool = Replay::new(4096, 3, 3, 1, 5);
+    pool.insert(&one_step_batch(3, &ONE_STEP_TARGETS, &mut rng, 4096))
+        .unwrap();
+    (a, rng, pool)
+}
+
 /// Each agent's mean action over 200 random observations of the one-step game, for the
 /// policy in `w`.
 fn mean_actions(w: &usg_bus_schema::Weights, n: usize, rng: &mut Rng) -> Vec<f32> {
@@ -527,12 +540,8 @@ fn td3_levers_round_trip_and_learn_the_one_step_game() {
         actor_lr: 1e-3,
         ..Hyper::default()
     };
-    let targets = [0.5, -0.3, 0.1];
-    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
-    let mut rng = Rng::new(4, 4);
-    let mut pool = Replay::new(4096, 3, 3, 1, 5);
-    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
-        .unwrap();
+    let targets = ONE_STEP_TARGETS;
+    let (mut a, mut rng, mut pool) = one_step_game(&s, hyper, &dev);
     let mut mb = Minibatch::default();
     let mut stepped = 0.0;
     for _ in 0..1200 {
@@ -570,12 +579,8 @@ fn averaged_actors_are_the_deployed_policy_and_survive_a_checkpoint() {
         actor_lr: 1e-3,
         ..Hyper::default()
     };
-    let targets = [0.5, -0.3, 0.1];
-    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
-    let mut rng = Rng::new(4, 4);
-    let mut pool = Replay::new(4096, 3, 3, 1, 5);
-    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
-        .unwrap();
+    let targets = ONE_STEP_TARGETS;
+    let (mut a, mut rng, mut pool) = one_step_game(&s, hyper, &dev);
     let mut mb = Minibatch::default();
     let online = |l: &TeamLearner| -> Vec<Vec<f32>> {
         let (t, _) = l.state();
@@ -800,12 +805,8 @@ fn feature_normalised_learners_learn_and_carry_the_setting() {
         actor_lr: 1e-3,
         ..Hyper::default()
     };
-    let targets = [0.5, -0.3, 0.1];
-    let mut a = TeamLearner::new(s.clone(), hyper, 1, &dev);
-    let mut rng = Rng::new(4, 4);
-    let mut pool = Replay::new(4096, 3, 3, 1, 5);
-    pool.insert(&one_step_batch(3, &targets, &mut rng, 4096))
-        .unwrap();
+    let targets = ONE_STEP_TARGETS;
+    let (mut a, mut rng, mut pool) = one_step_game(&s, hyper, &dev);
     let mut mb = Minibatch::default();
     for _ in 0..1200 {
         pool.sample(64, &mut mb);

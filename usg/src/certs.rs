@@ -39,10 +39,13 @@ pub enum Layout {
     Split,
 }
 
-/// The folder of an identity in the split layout: its role, `actors` for every actor.
+/// The split layout's folder of every actor identity.
+const ACTORS: &str = "actors";
+
+/// The folder of an identity in the split layout: its role, [`ACTORS`] for every actor.
 pub fn folder(name: &str) -> &str {
     if name.starts_with("actor-") {
-        "actors"
+        ACTORS
     } else {
         name
     }
@@ -54,7 +57,7 @@ pub const FOLDERS: [&str; 5] = [
     secure::LEARNER,
     secure::COMMANDER,
     secure::MONITOR,
-    "actors",
+    ACTORS,
 ];
 
 fn validity(p: &mut CertificateParams, days: u32) {

@@ -656,16 +656,16 @@ pub fn alive(
         AskAs::Own => role.identity(id)?,
         AskAs::Name(n) => n,
     };
+    if role == AliveRole::Router && bus.mode != "client" {
+        bail!("--role router: ask with --mode client (a session opens only through a router)");
+    }
+    let session = bus.options(&name).open().map_err(anyhow::Error::msg)?;
     let Some(r) = role.role() else {
-        if bus.mode != "client" {
-            bail!("--role router: ask with --mode client (a session opens only through a router)");
-        }
-        let session = bus.options(&name).open().map_err(anyhow::Error::msg)?;
+        // The session opened in client mode: a router answered.
         session.close().wait_or_warn();
         println!("{}", serde_json::json!({ "role": "router", "alive": [0] }));
         return Ok(());
     };
-    let session = bus.options(&name).open().map_err(anyhow::Error::msg)?;
     let t0 = std::time::Instant::now();
     let found = loop {
         let replies = session
