@@ -115,6 +115,11 @@ pub struct ActorOptions {
     /// set the noise from this actor's own episode count times the actors, so that what
     /// it sends does not depend on timing. None: act with the newest weights.
     pub lockstep: Option<bus::Lockstep>,
+    /// Episodes the run had played before this start (a resumed run's checkpoint): this
+    /// actor's episode seeds go on from `seed_base + resumed_episodes` and, in lockstep,
+    /// its noise schedule from `resumed_episodes`, instead of replaying the first
+    /// episodes' seeds at the first episodes' noise. Default 0.
+    pub resumed_episodes: u64,
 }
 
 impl ActorOptions {
@@ -134,6 +139,7 @@ impl ActorOptions {
             interaction: InteractionOptions::default(),
             pace: None,
             lockstep: None,
+            resumed_episodes: 0,
         }
     }
 }
@@ -470,8 +476,9 @@ pub fn run(
     };
 
     let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
-    let mut rollout = Rollout::new(&sc, opts.envs, seed_base(opts.seed, opts.id))
-        .with_interaction(interaction, opts.id);
+    let first_seed = seed_base(opts.seed, opts.id) + opts.resumed_episodes;
+    let mut rollout =
+        Rollout::new(&sc, opts.envs, first_seed).with_interaction(interaction, opts.id);
     rollout.uav_noise_scale = opts.noise.uav_scale as f32;
     let commander = CommanderLink::open(&link, &rollout, sc.uav.count)?;
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
@@ -489,7 +496,7 @@ pub fn run(
     'episodes: loop {
         let episodes = noise_episodes(
             opts.lockstep,
-            summary.episodes,
+            (opts.resumed_episodes, summary.episodes),
             learner.episodes.load(Ordering::Relaxed),
         );
         let sigma = opts.noise.at(episodes) as f32;
@@ -965,12 +972,16 @@ fn follow(
 }
 
 /// The episode count the noise of an episode starting now follows: without lockstep the
-/// learner's count over every actor (`learner`, as last heard); in lockstep this actor's
-/// own episodes (`own`) times the actors, which is what the run has played if they keep
-/// pace, with no timing in it.
-fn noise_episodes(lockstep: Option<bus::Lockstep>, own: u64, learner: u64) -> u64 {
+/// learner's count over every actor (`learner`, as last heard); in lockstep the episodes
+/// the run had before this start (`resumed`) and this actor's own since (`own`) times the
+/// actors, which is what the run has played if they keep pace, with no timing in it.
+fn noise_episodes(
+    lockstep: Option<bus::Lockstep>,
+    (resumed, own): (u64, u64),
+    learner: u64,
+) -> u64 {
     match lockstep {
-        Some(ls) => own * ls.actors as u64,
+        Some(ls) => resumed + own * ls.actors as u64,
         None => learner,
     }
 }
@@ -1274,14 +1285,19 @@ mod tests {
             window: 4,
         };
         assert_eq!(
-            noise_episodes(None, 10, 17),
+            noise_episodes(None, (0, 10), 17),
             17,
             "free: the learner's count"
         );
         assert_eq!(
-            noise_episodes(Some(ls), 10, 17),
+            noise_episodes(Some(ls), (0, 10), 17),
             30,
             "lockstep: whatever the learner has counted"
+        );
+        assert_eq!(
+            noise_episodes(Some(ls), (400, 10), 17),
+            430,
+            "lockstep, resumed after 400 episodes: from there"
         );
     }
 

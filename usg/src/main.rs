@@ -8,6 +8,7 @@ mod curves;
 mod exploit;
 mod monitor;
 mod plot;
+mod population;
 mod replica;
 mod roles;
 mod study;
@@ -65,6 +66,16 @@ enum Cmd {
         /// gives the same run, byte for byte, however loaded the machine.
         #[arg(long, conflicts_with = "lockstep")]
         free: bool,
+        /// Population-based training: K members of this recipe, member k with seed
+        /// --seed + 1000·k, trained --exchange-every episodes at a time; after each segment
+        /// the worst quarter takes a copy of the best (by validation) with perturbed UAV
+        /// learning rates, and OUT ends with the best member's run (OUT/members/ holds
+        /// theirs, OUT/population.csv the exchanges). Costs K runs' time. Default 1: one run.
+        #[arg(long, default_value_t = 1, value_name = "K")]
+        population: u32,
+        /// With --population: episodes between exchanges.
+        #[arg(long, default_value_t = 100, value_name = "EPISODES")]
+        exchange_every: u64,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -381,7 +392,35 @@ fn main() -> Result<()> {
             c,
             listen,
             free,
+            population: 1,
+            ..
         } => roles::train(t, episodes, actors, a, run, commander, c, listen, free)?,
+        Cmd::Train {
+            t,
+            episodes,
+            free,
+            population,
+            exchange_every,
+            ..
+        } => {
+            // The members' command line is this one's, less what the population sets.
+            let raw: Vec<String> = std::env::args()
+                .skip_while(|a| a != "train")
+                .skip(1)
+                .collect();
+            population::train(
+                &raw,
+                population::Population {
+                    members: population,
+                    exchange_every,
+                },
+                t.seed,
+                &t.out,
+                t.config.as_deref(),
+                episodes,
+                free,
+            )?
+        }
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
         Cmd::Actor {
             id,

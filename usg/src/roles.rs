@@ -824,6 +824,9 @@ pub fn run_local(
     let session = learner_bus.open().map_err(anyhow::Error::msg)?;
     let (sc, run, seed) = (opts.scenario.clone(), opts.run.clone(), opts.seed);
     let lockstep = opts.lockstep;
+    // A resumed run's actors go on from its episodes: new episode seeds, and in lockstep
+    // the noise where the run left it.
+    let resumed_episodes = crate::study::trained_episodes(&opts.out).unwrap_or(0);
     let learner_shutdown = shutdown.clone();
     let learner = std::thread::spawn(move || {
         let s = usg_learner::service::run(&session, opts, learner_shutdown, progress);
@@ -859,6 +862,7 @@ pub fn run_local(
         };
         let mut o = a.options(&run, id, sc.clone(), seed);
         o.lockstep = lockstep;
+        o.resumed_episodes = resumed_episodes;
         let sd = shutdown.clone();
         handles.push(std::thread::spawn(move || -> Result<ActorSummary> {
             let session = bus.open().map_err(anyhow::Error::msg)?;
