@@ -345,6 +345,62 @@ fn read_config(path: &Path) -> Result<LearnerConfig> {
     LearnerConfig::from_file(path).map_err(anyhow::Error::msg)
 }
 
+/// Scores every member on the segment just trained (its validation after `start[k]` UAV
+/// updates) and, after a segment but the last, makes the exchanges; after the last, marks
+/// the best member chosen. Returns the segment's rows of `population.csv`.
+fn judge(
+    out: &Path,
+    seed: u64,
+    seeds: &[u64],
+    (segment, end, last): (u32, u64, bool),
+    start: &[u64],
+) -> Result<Vec<Row>> {
+    let scores = (0..seeds.len() as u32)
+        .map(|k| score(&member_dir(out, k), start[k as usize]))
+        .collect::<Result<Vec<_>>>()?;
+    let configs = (0..seeds.len() as u32)
+        .map(|k| read_config(&member_dir(out, k).join("config.toml")))
+        .collect::<Result<Vec<_>>>()?;
+    let updates = (0..seeds.len() as u32)
+        .map(|k| uav_updates(&member_dir(out, k)))
+        .collect::<Result<Vec<_>>>()?;
+    let mut action: Vec<String> = vec!["kept".into(); seeds.len()];
+    if last {
+        action[ranking(&scores)[0]] = "chosen".into();
+    } else {
+        for (l, w) in exchanges(&scores) {
+            let (from, to) = (member_dir(out, w as u32), member_dir(out, l as u32));
+            copy_run(&from, &to)?;
+            let (fa, fc) = perturbation(seed, segment, l as u32);
+            let mut c = configs[w].clone();
+            c.uav.actor_lr *= fa;
+            c.uav.critic_lr *= fc;
+            write_config(&to.join("config.toml"), &c)?;
+            action[l] = format!("copied from {w}");
+            eprintln!(
+                "population: after segment {segment}, member {l} ({:.1}%) takes a copy of member {w} ({:.1}%), its UAV learning rates × {fa} and × {fc}",
+                100.0 * scores[l].0,
+                100.0 * scores[w].0
+            );
+        }
+    }
+    let rows: Vec<Row> = (0..seeds.len())
+        .map(|k| Row {
+            segment,
+            episodes: end,
+            uav_updates: updates[k],
+            member: k as u32,
+            seed: seeds[k],
+            actor_lr: configs[k].uav.actor_lr,
+            critic_lr: configs[k].uav.critic_lr,
+            score: scores[k].0,
+            reward: scores[k].1,
+            action: action[k].clone(),
+        })
+        .collect();
+    Ok(rows)
+}
+
 /// `usg train --population K`: `raw` is the command line after `train`.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
@@ -425,68 +481,21 @@ pub fn train(
             }
             continue;
         }
-        let scores = (0..p.members)
-            .map(|k| score(&member_dir(out, k), start[k as usize]))
-            .collect::<Result<Vec<_>>>()?;
-        let configs = (0..p.members)
-            .map(|k| read_config(&member_dir(out, k).join("config.toml")))
-            .collect::<Result<Vec<_>>>()?;
-        let updates = (0..p.members)
-            .map(|k| uav_updates(&member_dir(out, k)))
-            .collect::<Result<Vec<_>>>()?;
-        let mut action: Vec<String> = vec!["kept".into(); p.members as usize];
-        if last {
-            action[ranking(&scores)[0]] = "chosen".into();
-        } else {
-            for (l, w) in exchanges(&scores) {
-                let (from, to) = (member_dir(out, w as u32), member_dir(out, l as u32));
-                copy_run(&from, &to)?;
-                let (fa, fc) = perturbation(seed, segment, l as u32);
-                let mut c = configs[w].clone();
-                c.uav.actor_lr *= fa;
-                c.uav.critic_lr *= fc;
-                write_config(&to.join("config.toml"), &c)?;
-                action[l] = format!("copied from {w}");
-                eprintln!(
-                    "population: after segment {segment}, member {l} ({:.1}%) takes a copy of member {w} ({:.1}%), its UAV learning rates × {fa} and × {fc}",
-                    100.0 * scores[l].0,
-                    100.0 * scores[w].0
-                );
-            }
-        }
-        let rows: Vec<Row> = (0..p.members as usize)
-            .map(|k| Row {
-                segment,
-                episodes: end,
-                uav_updates: updates[k],
-                member: k as u32,
-                seed: seeds[k],
-                actor_lr: configs[k].uav.actor_lr,
-                critic_lr: configs[k].uav.critic_lr,
-                score: scores[k].0,
-                reward: scores[k].1,
-                action: action[k].clone(),
-            })
-            .collect();
+        let rows = judge(out, seed, &seeds, (segment, end, last), &start)?;
         append_log(out, &rows)?;
-        start = updates;
+        start = rows.iter().map(|r| r.uav_updates).collect();
         log.extend(rows);
-    }
-    let chosen = log
-        .iter()
-        .rev()
-        .find(|r| r.action == "chosen")
-        .map(|r| r.member)
-        .context("population.csv names no chosen member")?;
-    copy_run(&member_dir(out, chosen), out)?;
-    for k in 0..p.members {
-        crate::study::remove_replays(&member_dir(out, k));
     }
     let r = log
         .iter()
         .rev()
         .find(|r| r.action == "chosen")
-        .expect("found above");
+        .context("population.csv names no chosen member")?;
+    let chosen = r.member;
+    copy_run(&member_dir(out, chosen), out)?;
+    for k in 0..p.members {
+        crate::study::remove_replays(&member_dir(out, k));
+    }
     eprintln!(
         "population: member {chosen} (seed {}) is the output, {:.1}% in its last segment's validation; {} holds its checkpoint, {} the history",
         r.seed,
