@@ -242,3 +242,27 @@ fn eval_with_an_oracle_commander_reports_its_exchanges() {
     let e = fails(&["eval", "--episodes", "2", "--commander", "oracle"]);
     assert!(e.contains("μ_CI") && e.contains("--ask-every"), "{e}");
 }
+
+/// `usg bench bus` runs its whole path briefly: raw Zenoh, and batches of scenario 1's
+/// shapes into a real learner's replay pool (none refused, some taken), with the ratio
+/// between them. Its speed is BENCHMARKS.md's business, not this test's.
+#[test]
+fn bench_bus_times_the_learners_path_against_raw_zenoh() {
+    let out = ok(&[
+        "bench",
+        "bus",
+        "--seconds",
+        "0.5",
+        "--steps",
+        "50",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let raw = v["reference_transitions_per_s"].as_f64().unwrap();
+    let ours = v["learner_transitions_per_s"].as_f64().unwrap();
+    assert!(raw > 0.0, "raw Zenoh moved nothing: {v}");
+    assert!(ours > 0.0, "nothing reached the replay pool: {v}");
+    let ratio = v["ratio"].as_f64().unwrap();
+    assert!((ratio - ours / raw).abs() < 1e-9 * ratio.max(1.0), "{v}");
+    assert_eq!(v["steps_per_batch"], 50, "{v}");
+}

@@ -1,7 +1,9 @@
 //! The docker compose cluster (`deploy/compose.yaml`) in real containers: the image built
 //! by `deploy/build.sh` from this build's binary, the closed bus, four scaled actors, one
-//! of them killed and brought back by its restart policy, a stranger refused, and `down -v`
-//! leaving nothing. Skipped, saying why, where no Docker engine answers.
+//! of them killed and brought back by its restart policy, a stranger refused, one actor
+//! cut from the network for 20 s and joined again, the learner killed and resumed from
+//! its checkpoint, the router up throughout, and `down -v` leaving nothing. Skipped,
+//! saying why, where no Docker engine answers.
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -9,6 +11,8 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
+/// The run's episode budget: long enough for every fault to fall within the run.
+const EPISODES: u64 = 500;
 const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\neval_every = 400\neval_episodes = 3\n";
 
 fn repo() -> PathBuf {
@@ -170,7 +174,7 @@ fn start() -> Option<(Cluster, PathBuf, String)> {
         ("USG_RUN", "ct".into()),
         ("USG_SCENARIO", "/runs/short.toml".into()),
         ("USG_CONFIG", "/runs/small.toml".into()),
-        ("USG_EPISODES", "240".into()),
+        ("USG_EPISODES", EPISODES.to_string()),
         ("USG_ALGO", "pdrm-maddpg".into()),
         ("USG_MAX_ACTORS", "6".into()),
         ("USG_UID", uid),
@@ -302,20 +306,108 @@ fn strangers_are_refused(cluster: &Cluster, d: &Path, tag: &str, net: &str) {
     );
 }
 
+/// Fails, saying so, where the run ended before a fault could be made during it.
+fn still_training(learner: &str, before: &str) {
+    assert_eq!(
+        inspect(learner, "{{.State.Status}}"),
+        "running",
+        "the run ended before {before}: raise USG_EPISODES so that the faults fall within it"
+    );
+}
+
+/// Replica 3 (actor 2) is cut from the cluster's network for longer than Zenoh's lease
+/// (10 s), then joined again: it notices that its session lost the router, waits for the
+/// link on a fresh session, and plays again under its own id; the router stays up.
+fn partition_and_rejoin(cluster: &Cluster, learner: &str, net: &str) {
+    let victim = cluster.container("actor", 3);
+    wait_for(
+        Duration::from_secs(120),
+        "actor replica 3 joined",
+        || logs(&victim).1.contains("joined with weights"),
+        || logs(&victim).1,
+    );
+    still_training(learner, "the partition");
+    let cut = Instant::now();
+    ok(Command::new("docker").args(["network", "disconnect", net, &victim]));
+    wait_for(
+        Duration::from_secs(60),
+        "the cut actor saw that its session lost the router",
+        || logs(&victim).1.contains("lost its router"),
+        || logs(&victim).1,
+    );
+    // The fault lasts 20 s in all, whatever the lease took of it.
+    if let Some(rest) = Duration::from_secs(20).checked_sub(cut.elapsed()) {
+        std::thread::sleep(rest);
+    }
+    ok(Command::new("docker").args(["network", "connect", net, &victim]));
+    wait_for(
+        Duration::from_secs(90),
+        "the cut actor joined again after the link came back",
+        || logs(&victim).1.matches("joined with weights").count() >= 2,
+        || logs(&victim).1,
+    );
+    assert!(
+        logs(&victim)
+            .1
+            .contains("actor id 2 from the container name"),
+        "the rejoined replica keeps its id"
+    );
+}
+
+/// The learner's process is killed once it has saved a checkpoint: its restart policy
+/// brings it back, it resumes from that checkpoint with its counters, and the actors
+/// follow the new incarnation. Returns the UAV updates it resumed at.
+fn learner_crash_and_resume(learner: &str, d: &Path) -> u64 {
+    wait_for(
+        Duration::from_secs(120),
+        "the learner saved a checkpoint",
+        || d.join("runs/ct/checkpoint.usgc").exists(),
+        || logs(learner).1,
+    );
+    still_training(learner, "the learner's crash");
+    let pid = inspect(learner, "{{.State.Pid}}");
+    if !run(Command::new("kill").args(["-9", &pid]))
+        .status
+        .success()
+    {
+        println!("note: this user cannot signal the container's process; `docker restart` instead");
+        ok(Command::new("docker").args(["restart", "-t", "0", learner]));
+    }
+    wait_for(
+        Duration::from_secs(90),
+        "the killed learner restarted from its checkpoint",
+        || logs(learner).1.contains("resumed from"),
+        || logs(learner).1,
+    );
+    let err = logs(learner).1;
+    let line = err.lines().find(|l| l.contains("resumed from")).unwrap();
+    let updates: u64 = line
+        .split(" at ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no update count in `{line}`"));
+    assert!(updates > 0, "resumed at 0 updates: {line}");
+    updates
+}
+
 /// The learner ends the run at its episode budget with nothing rejected; every actor then
 /// stops, each having played under its own id; the run folder is on the host.
-fn the_run_ends_with_every_actor(cluster: &Cluster, learner: &str, d: &Path) {
+fn the_run_ends_with_every_actor(cluster: &Cluster, learner: &str, d: &Path, resumed_at: u64) {
     wait_for(
-        Duration::from_secs(300),
+        Duration::from_secs(600),
         "the learner finished",
         || inspect(learner, "{{.State.Status}}") == "exited",
         || logs(learner).1,
     );
     assert_eq!(inspect(learner, "{{.State.ExitCode}}"), "0");
     let ls = last_json(&logs(learner).0);
-    assert_eq!(ls["episodes"], 240, "{ls}");
+    assert_eq!(ls["episodes"], EPISODES, "{ls}");
     assert_eq!(ls["rejected"], 0, "{ls}");
-    assert!(ls["uav_updates"].as_u64().unwrap() > 0, "{ls}");
+    assert!(
+        ls["uav_updates"].as_u64().unwrap() > resumed_at,
+        "the resumed learner's updates carry on from {resumed_at}: {ls}"
+    );
     let mut ids = Vec::new();
     for k in 1..=4 {
         let c = cluster.container("actor", k);
@@ -326,9 +418,20 @@ fn the_run_ends_with_every_actor(cluster: &Cluster, learner: &str, d: &Path) {
             || logs(&c).1,
         );
         let s = last_json(&logs(&c).0);
+        let warned = || -> String {
+            let err = logs(&c).1;
+            let w: Vec<&str> = err.lines().filter(|l| l.contains("usg")).collect();
+            w.join("\n")
+        };
         assert!(
             s["episodes"].as_u64().unwrap() > 0,
-            "{c} played nothing: {s}"
+            "{c} played nothing: {s}\n{}",
+            warned()
+        );
+        assert!(
+            s["incarnations_seen"].as_u64().unwrap() >= 2,
+            "{c} did not follow the restarted learner: {s}\n{}",
+            warned()
         );
         ids.push(s["id"].as_u64().unwrap());
     }
@@ -375,7 +478,16 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         "{{range $k, $v := .NetworkSettings.Networks}}{{$k}}{{end}}",
     );
     strangers_are_refused(&cluster, &d, &tag, &net);
-    the_run_ends_with_every_actor(&cluster, &learner, &d);
+    partition_and_rejoin(&cluster, &learner, &net);
+    let resumed_at = learner_crash_and_resume(&learner, &d);
+    the_run_ends_with_every_actor(&cluster, &learner, &d, resumed_at);
+    let router = cluster.container("router", 1);
+    assert_eq!(
+        inspect(&router, "{{.RestartCount}}"),
+        "0",
+        "the router went down: {}",
+        logs(&router).1
+    );
     down_leaves_nothing(&cluster);
     let _ = run(Command::new("docker").args(["rmi", "-f", &tag]));
     let _ = std::fs::remove_dir_all(&d);

@@ -181,6 +181,72 @@ pub struct ActorSummary {
     pub learner_losses: u64,
     /// Learner incarnations whose weights it acted with (1 unless a learner was replaced).
     pub incarnations_seen: u64,
+    /// The incarnations of the first and the last weights it acted with (0 before any):
+    /// what joins the summaries of two sessions.
+    #[serde(skip)]
+    pub first_incarnation: u64,
+    #[serde(skip)]
+    pub last_incarnation: u64,
+    /// Times it left its bus session for a fresh one ([`Suspended`], [`RouterLost`]); the
+    /// figures above cover every session.
+    #[serde(default)]
+    pub rejoins: u64,
+}
+
+impl ActorSummary {
+    /// `self` followed by `later`, a later session of the same actor: counts add up, the
+    /// first version is the earlier one's and the last the later one's, and a learner
+    /// incarnation that both sessions acted with counts once.
+    pub fn then(&mut self, later: &ActorSummary) {
+        let same_learner =
+            self.last_incarnation != 0 && self.last_incarnation == later.first_incarnation;
+        self.episodes += later.episodes;
+        self.env_steps += later.env_steps;
+        self.sent_batches += later.sent_batches;
+        self.sent_uav_steps += later.sent_uav_steps;
+        self.sent_ugv_steps += later.sent_ugv_steps;
+        if self.versions_seen == 0 {
+            self.first_version = later.first_version;
+            self.first_incarnation = later.first_incarnation;
+        }
+        if later.versions_seen > 0 {
+            self.last_version = later.last_version;
+            self.last_incarnation = later.last_incarnation;
+        }
+        self.versions_seen += later.versions_seen;
+        self.rejected_weights += later.rejected_weights;
+        self.paused_s += later.paused_s;
+        for (a, b) in self.opponent_draws.iter_mut().zip(later.opponent_draws) {
+            *a += b;
+        }
+        self.snapshots_fetched += later.snapshots_fetched;
+        self.snapshot_failures += later.snapshot_failures;
+        self.interaction.add(&later.interaction);
+        self.rejected_intentions += later.rejected_intentions;
+        self.learner_losses += later.learner_losses;
+        self.incarnations_seen += later.incarnations_seen.saturating_sub(same_learner as u64);
+        self.rejoins += later.rejoins;
+    }
+}
+
+/// An actor's session ended to be replaced by a fresh one ([`Suspended`], [`RouterLost`]),
+/// with what the actor did on it: the context of the error [`run`] returns.
+#[derive(Debug, Clone)]
+pub struct Interrupted(pub ActorSummary);
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "after {} episodes on this session", self.0.episodes)
+    }
+}
+
+/// `e` with the summary so far where it asks for a fresh session; other errors as they are.
+fn interrupted(e: anyhow::Error, summary: &ActorSummary) -> anyhow::Error {
+    if e.downcast_ref::<Suspended>().is_some() || e.downcast_ref::<RouterLost>().is_some() {
+        e.context(Interrupted(summary.clone()))
+    } else {
+        e
+    }
 }
 
 /// An actor pauses when it has not heard the learner's flow control for this long: a learner
@@ -210,6 +276,36 @@ impl std::fmt::Display for Suspended {
 }
 
 impl std::error::Error for Suspended {}
+
+/// The actor's session lost every router it had while the learner was gone: the link was
+/// cut (a network partition, a router that died). Zenoh's client would reconnect the same
+/// session when the link returns, and a router that still held the old session with it was
+/// seen to misroute messages and then abort on the closed bus. [`run`] returns this at
+/// once, before the link can return, and `usg actor` rejoins on a fresh session, which
+/// waits for a router as a start does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RouterLost(pub Duration);
+
+impl std::fmt::Display for RouterLost {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the bus session lost its router {:.1} s after the learner went silent",
+            self.0.as_secs_f64()
+        )
+    }
+}
+
+impl std::error::Error for RouterLost {}
+
+/// How often an actor that waits for a lost learner asks its session whether it still has
+/// a router.
+const ROUTER_POLL: Duration = Duration::from_millis(50);
+
+/// Whether `session` is connected to at least one router now.
+fn has_router(session: &zenoh::Session) -> bool {
+    session.info().routers_zid().wait().next().is_some()
+}
 
 /// When the actor's loop last turned, to tell a suspension from a wait.
 struct Turning(Instant);
@@ -446,6 +542,7 @@ pub fn run(
         session,
         keys: Keys::new(&opts.run).map_err(anyhow::Error::msg)?,
         id: opts.id,
+        routed: has_router(session),
     };
     let sc = opts.scenario.clone();
     sc.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -525,14 +622,16 @@ pub fn run(
                 pols: (&mut uav_pol, &mut ugv_pol),
                 summary: &mut summary,
             };
-            hold_back(&link, &learner, &client, &mut loop_state, &stop_now)?;
+            hold_back(&link, &learner, &client, &mut loop_state, &stop_now)
+                .map_err(|e| interrupted(e, &summary))?;
             let pols = (&mut uav_pol, &mut ugv_pol);
             match opts.lockstep {
                 // A round acts with one version throughout: chosen at its start.
                 Some(ls) if adder.is_empty() => {
                     let at = (opts.id, adder.round());
                     let w = (&*client, &mut turning, &mut summary);
-                    if !lockstep_weights(ls, at, pols, w, &stop_now)? {
+                    let went = lockstep_weights(ls, at, pols, w, &stop_now);
+                    if !went.map_err(|e| interrupted(e, &summary))? {
                         break 'episodes;
                     }
                 }
@@ -586,6 +685,9 @@ struct Link<'a> {
     session: &'a zenoh::Session,
     keys: Keys,
     id: u32,
+    /// The session reached the bus through a router when the actor started (a client);
+    /// losing every router then means the link was cut ([`RouterLost`]).
+    routed: bool,
 }
 
 impl Link<'_> {
@@ -699,7 +801,8 @@ struct Held<'a> {
 /// Flow control: holds the loop while the learner's queue is over half full, this actor's
 /// credit is spent, or the learner is silent or gone. A learner that is gone is waited for,
 /// and its successor (a new incarnation) followed: its first weights are asked for, as on
-/// joining. Fails with [`Suspended`] when the loop itself stopped turning for too long.
+/// joining. Fails with [`Suspended`] when the loop itself stopped turning for too long,
+/// and with [`RouterLost`] when the session lost its router meanwhile.
 fn hold_back(
     link: &Link,
     learner: &LearnerState,
@@ -710,6 +813,7 @@ fn hold_back(
     h.turning.turn()?;
     let pause = Instant::now();
     let mut waiting = false;
+    let mut asked_router = Instant::now();
     while learner.should_pause(h.credit, h.summary.sent_batches) && !stop_now() {
         h.turning.turn()?;
         if !waiting && learner.lost() {
@@ -717,6 +821,12 @@ fn hold_back(
             h.summary.learner_losses += 1;
             tracing::warn!("actor {}: lost the learner; waiting for one", link.id);
             link.status(RoleState::Joining, "waiting for a learner".into());
+        }
+        if waiting && link.routed && asked_router.elapsed() >= ROUTER_POLL {
+            asked_router = Instant::now();
+            if !has_router(link.session) {
+                return Err(RouterLost(pause.elapsed()).into());
+            }
         }
         std::thread::sleep(Duration::from_millis(2));
     }
@@ -962,6 +1072,7 @@ fn follow(
     {
         if u.incarnation != uav.incarnation {
             summary.incarnations_seen += 1;
+            summary.last_incarnation = u.incarnation;
         }
         *uav = u;
         summary.versions_seen += 1;
@@ -1239,6 +1350,7 @@ fn join(
             summary.first_version = u.version;
             summary.versions_seen = 1;
             summary.incarnations_seen = 1;
+            (summary.first_incarnation, summary.last_incarnation) = (u.incarnation, u.incarnation);
             link.status(RoleState::Running, format!("weights v{}", u.version));
             tracing::info!(
                 "actor {} joined with weights v{} after {:.2} s",
@@ -1307,6 +1419,41 @@ mod tests {
         assert_eq!(n.at(0), 0.3);
         assert!((n.at(533) - 0.15).abs() < 0.01, "{}", n.at(533));
         assert_eq!(n.at(100_000), 0.05);
+    }
+
+    #[test]
+    fn the_summaries_of_two_sessions_add_up_and_count_a_shared_learner_once() {
+        let session = |eps: u64, versions: (u64, u64), inc: (u64, u64), seen: u64| ActorSummary {
+            id: 3,
+            episodes: eps,
+            sent_batches: 2 * eps,
+            first_version: versions.0,
+            last_version: versions.1,
+            versions_seen: versions.1.saturating_sub(versions.0) + 1,
+            first_incarnation: inc.0,
+            last_incarnation: inc.1,
+            incarnations_seen: seen,
+            opponent_draws: [eps, 0, 0, 0],
+            ..Default::default()
+        };
+        let mut all = ActorSummary {
+            id: 3,
+            ..Default::default()
+        };
+        all.then(&session(5, (1, 40), (7, 7), 1));
+        // The same learner on the next session: still one incarnation.
+        all.then(&session(4, (52, 60), (7, 7), 1));
+        assert_eq!((all.episodes, all.sent_batches), (9, 18));
+        assert_eq!((all.first_version, all.last_version), (1, 60));
+        assert_eq!(all.incarnations_seen, 1);
+        assert_eq!(all.opponent_draws, [9, 0, 0, 0]);
+        // A session that saw the old learner replaced by a new one adds one.
+        all.then(&session(3, (61, 8), (7, 9), 2));
+        assert_eq!(all.incarnations_seen, 2);
+        assert_eq!((all.last_version, all.last_incarnation), (8, 9));
+        // A session that joined the new learner only: nothing new.
+        all.then(&session(1, (9, 12), (9, 9), 1));
+        assert_eq!((all.episodes, all.incarnations_seen), (13, 2));
     }
 
     #[test]

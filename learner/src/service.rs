@@ -1288,10 +1288,20 @@ impl<'a> Service<'a> {
         Ok(())
     }
 
-    /// Counts and logs the episodes the actors reported since the last call.
+    /// Counts and logs the episodes the actors reported since the last call. A free-running
+    /// run ends at its episode budget: reports that arrive in the same turn beyond it (from
+    /// the other actors, still playing when the budget was met) are not counted, so that the
+    /// log and the checkpoint hold the budget's episodes, not however many were in flight.
     fn log_episodes(&mut self) -> anyhow::Result<()> {
         let steps = self.opts.scenario.episode.steps.max(1) as f64;
+        let budget = match self.opts.lockstep {
+            None => self.opts.episodes.unwrap_or(u64::MAX),
+            Some(_) => u64::MAX,
+        };
         for m in self.inlet.take_episodes() {
+            if self.l.counters.episodes >= budget {
+                break;
+            }
             self.l.counters.episodes += 1;
             self.log.record(&mut self.tb, self.l.counters.episodes, &m);
             if let (Some(ci), Some(r)) = (&mut self.l.ci, m.episode_reward()) {

@@ -615,25 +615,27 @@ struct BusBench {
     batch_bytes: usize,
 }
 
-/// A UAV transition batch of `steps` steps, finite values, as an actor would send it.
-fn sample_batch(steps: u32, seq: u64) -> usg_bus_schema::TransitionBatch {
+/// A UAV transition batch of `steps` steps of scenario `sc`'s shapes, finite values, as an
+/// actor would send it.
+fn sample_batch(sc: &Scenario, steps: u32, seq: u64) -> usg_bus_schema::TransitionBatch {
     let mut rng = Rng::new(seq, 3);
     let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
     let s = steps as usize;
+    let (n, obs, act) = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
     usg_bus_schema::TransitionBatch {
         team: usg_bus_schema::Team::Uav,
         actor_id: 0,
         policy_version: 1,
         seq,
         steps,
-        n_agents: 6,
-        obs_dim: 15,
-        act_dim: 1,
-        obs: v(s * 90),
-        act: v(s * 6),
-        reward: v(s * 6),
+        n_agents: n as u16,
+        obs_dim: obs as u16,
+        act_dim: act as u16,
+        obs: v(s * n * obs),
+        act: v(s * n * act),
+        reward: v(s * n),
         team_reward: v(s),
-        next_obs: v(s * 90),
+        next_obs: v(s * n * obs),
         terminal: vec![false; s],
         volition: vec![usg_bus_schema::Volition::Autonomous; s],
     }
@@ -729,7 +731,12 @@ fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64, work: RawWork)
 /// The learner's real path: subscriber callback (decode, validate), bounded queue, replay
 /// insert, with the learner's flow control honoured by the publisher (as actors do), and
 /// no training (`updates_per_step` at its floor), so the bus path alone is timed.
-fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(f64, u64)> {
+fn learner_path_rate(
+    sc: &Scenario,
+    payloads: &[Vec<u8>],
+    steps: u32,
+    seconds: f64,
+) -> Result<(f64, u64)> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::{Arc, Mutex};
     use usg_bus_schema::session::Shutdown;
@@ -744,7 +751,7 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
     let opts = usg_learner::service::LearnerOptions {
         run: "bench".into(),
         algo: usg_learner::UavAlgo::PdrmMaddpg,
-        scenario: Scenario::resolve("1")?,
+        scenario: sc.clone(),
         seed: 0,
         out: out.clone(),
         episodes: None,
@@ -755,9 +762,11 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
     };
     let shutdown = Shutdown::new();
     let counters: Arc<Mutex<(u64, u64)>> = Arc::default();
-    let c2 = counters.clone();
+    let rejected = Arc::new(AtomicU64::new(0));
+    let (c2, r2) = (counters.clone(), rejected.clone());
     let progress: usg_learner::service::Progress = Box::new(move |c| {
         *c2.lock().unwrap_or_else(|p| p.into_inner()) = (c.uav_steps, c.dropped_steps);
+        r2.store(c.rejected, Ordering::Relaxed);
     });
     let sd = shutdown.clone();
     let learner =
@@ -789,7 +798,13 @@ fn learner_path_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64) -> Result<(
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         std::thread::sleep(std::time::Duration::from_millis(20));
         if t0.elapsed().as_secs() > 20 {
-            bail!("learner: no batch arrived within 20 s");
+            shutdown.trigger();
+            let _ = learner.join();
+            let _ = std::fs::remove_dir_all(&out);
+            bail!(
+                "learner: no batch arrived within 20 s ({} rejected)",
+                rejected.load(Ordering::Relaxed)
+            );
         }
     }
     let (s0, d0) = *counters.lock().unwrap_or_else(|p| p.into_inner());
@@ -828,9 +843,12 @@ pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
     if seconds.is_nan() || seconds <= 0.0 || steps == 0 {
         bail!("--seconds must be positive and --steps at least 1");
     }
+    // Scenario 1's shapes: the learner refuses batches of any other.
+    let sc = Scenario::resolve("1")?;
     let payloads: Vec<Vec<u8>> = (0..8)
         .map(|k| {
-            usg_bus_schema::encode_bulk(&usg_bus_schema::Bulk::Transitions(sample_batch(steps, k)))
+            let b = sample_batch(&sc, steps, k);
+            usg_bus_schema::encode_bulk(&usg_bus_schema::Bulk::Transitions(b))
         })
         .collect();
     eprintln!("timing raw Zenoh pub/sub ({seconds} s) …");
@@ -841,7 +859,7 @@ pub fn bus(seconds: f64, steps: u32, json: bool) -> Result<()> {
     let copy = raw_zenoh_rate(&payloads, steps, seconds, RawWork::Copy)?;
     let decode = raw_zenoh_rate(&payloads, steps, seconds, RawWork::Decode)?;
     eprintln!("timing actors → learner replay pool ({seconds} s) …");
-    let (ours, dropped) = learner_path_rate(&payloads, steps, seconds)?;
+    let (ours, dropped) = learner_path_rate(&sc, &payloads, steps, seconds)?;
     let b = BusBench {
         ratio: ours / raw,
         reference: "raw Zenoh 1.10 pub/sub, peer to peer over loopback TCP, same payloads".into(),

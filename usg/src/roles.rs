@@ -394,9 +394,15 @@ pub fn actor(
     let mut o = a.options(&bus.run, id, sc, seed);
     o.max_episodes = episodes;
     o.lockstep = lockstep.map(usg_bus_schema::Lockstep::new);
-    // An actor that was suspended (SIGSTOP) rejoins on a fresh session: its old one may be
-    // half closed by peers whose lease on it expired.
-    let mut rejoins = 0u32;
+    // An actor that was suspended (SIGSTOP), or whose session lost its router (a cut link),
+    // rejoins on a fresh session: the old one may be half closed by peers whose lease on it
+    // expired.
+    // The summary printed at the end covers every session; a free-running actor's episode
+    // seeds go on from where the last session left them, not from the first again.
+    let mut done = usg_actor::ActorSummary {
+        id,
+        ..Default::default()
+    };
     loop {
         let session = bus
             .options(&secure::actor_name(id))
@@ -406,12 +412,27 @@ pub fn actor(
         session.close().wait_or_warn();
         match r {
             Ok(s) => {
-                println!("{}", serde_json::to_string(&s)?);
+                done.then(&s);
+                println!("{}", serde_json::to_string(&done)?);
                 return Ok(());
             }
-            Err(e) if rejoins < 1000 && e.downcast_ref::<usg_actor::Suspended>().is_some() => {
-                rejoins += 1;
-                tracing::warn!("actor {id}: {e:#}; rejoining on a fresh session ({rejoins})");
+            Err(e)
+                if done.rejoins < 1000
+                    && (e.downcast_ref::<usg_actor::Suspended>().is_some()
+                        || e.downcast_ref::<usg_actor::RouterLost>().is_some()) =>
+            {
+                if let Some(usg_actor::Interrupted(s)) = e.downcast_ref::<usg_actor::Interrupted>()
+                {
+                    done.then(s);
+                    if o.lockstep.is_none() {
+                        o.resumed_episodes += s.episodes;
+                    }
+                }
+                done.rejoins += 1;
+                tracing::warn!(
+                    "actor {id}: {e:#}; rejoining on a fresh session ({})",
+                    done.rejoins
+                );
             }
             Err(e) => return Err(e),
         }
