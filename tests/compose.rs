@@ -192,6 +192,21 @@ fn start() -> Option<(Cluster, PathBuf, String)> {
     Some((cluster, d, tag))
 }
 
+/// Kills container `c`'s process with SIGKILL from the host, as a crash would (`docker
+/// kill` counts as a manual stop, which no restart policy undoes); where this user cannot
+/// signal it, `docker restart` stands in. Whether the process was killed.
+fn crash(c: &str) -> bool {
+    let pid = inspect(c, "{{.State.Pid}}");
+    let killed = run(Command::new("kill").args(["-9", &pid]))
+        .status
+        .success();
+    if !killed {
+        println!("note: this user cannot signal the container's process; `docker restart` instead");
+        ok(Command::new("docker").args(["restart", "-t", "0", c]));
+    }
+    killed
+}
+
 /// Replica 2 is actor 1; once it plays, its process is killed (SIGKILL from the host, as
 /// a crash would: `docker kill` counts as a manual stop, which no restart policy undoes):
 /// the policy brings it back as actor 1 again, and it joins the same learner.
@@ -208,14 +223,7 @@ fn crash_and_rejoin(cluster: &Cluster) {
             .1
             .contains("actor id 1 from the container name")
     );
-    let pid = inspect(&victim, "{{.State.Pid}}");
-    let crashed = run(Command::new("kill").args(["-9", &pid]))
-        .status
-        .success();
-    if !crashed {
-        println!("note: this user cannot signal the container's process; `docker restart` instead");
-        ok(Command::new("docker").args(["restart", "-t", "0", &victim]));
-    }
+    let crashed = crash(&victim);
     wait_for(
         Duration::from_secs(60),
         "the killed actor restarted and joined again",
@@ -365,14 +373,7 @@ fn learner_crash_and_resume(learner: &str, d: &Path) -> u64 {
         || logs(learner).1,
     );
     still_training(learner, "the learner's crash");
-    let pid = inspect(learner, "{{.State.Pid}}");
-    if !run(Command::new("kill").args(["-9", &pid]))
-        .status
-        .success()
-    {
-        println!("note: this user cannot signal the container's process; `docker restart` instead");
-        ok(Command::new("docker").args(["restart", "-t", "0", learner]));
-    }
+    crash(learner);
     wait_for(
         Duration::from_secs(90),
         "the killed learner restarted from its checkpoint",

@@ -240,9 +240,15 @@ impl std::fmt::Display for Interrupted {
     }
 }
 
+/// Whether `e`, an error of [`run`], asks for a fresh session ([`Suspended`],
+/// [`RouterLost`]) rather than ending the actor.
+pub fn asks_for_a_fresh_session(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<Suspended>().is_some() || e.downcast_ref::<RouterLost>().is_some()
+}
+
 /// `e` with the summary so far where it asks for a fresh session; other errors as they are.
 fn interrupted(e: anyhow::Error, summary: &ActorSummary) -> anyhow::Error {
-    if e.downcast_ref::<Suspended>().is_some() || e.downcast_ref::<RouterLost>().is_some() {
+    if asks_for_a_fresh_session(&e) {
         e.context(Interrupted(summary.clone()))
     } else {
         e

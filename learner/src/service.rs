@@ -78,6 +78,14 @@ pub struct LearnerOptions {
     pub lockstep: Option<bus::Lockstep>,
 }
 
+impl LearnerOptions {
+    /// The episode budget that ends a free-running run (None: in lockstep, which counts
+    /// its budget in steps, or without a budget).
+    fn free_budget(&self) -> Option<u64> {
+        self.episodes.filter(|_| self.lockstep.is_none())
+    }
+}
+
 /// Where the UGVs of a run started `--init-from` another run begin (`--init-ugvs`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum InitUgvs {
@@ -855,7 +863,10 @@ pub fn run(
         if shutdown.is_set() {
             break;
         }
-        if opts.lockstep.is_none() && opts.episodes.is_some_and(|n| svc.l.counters.episodes >= n) {
+        if opts
+            .free_budget()
+            .is_some_and(|n| svc.l.counters.episodes >= n)
+        {
             finished = true;
             break;
         }
@@ -1294,10 +1305,7 @@ impl<'a> Service<'a> {
     /// log and the checkpoint hold the budget's episodes, not however many were in flight.
     fn log_episodes(&mut self) -> anyhow::Result<()> {
         let steps = self.opts.scenario.episode.steps.max(1) as f64;
-        let budget = match self.opts.lockstep {
-            None => self.opts.episodes.unwrap_or(u64::MAX),
-            Some(_) => u64::MAX,
-        };
+        let budget = self.opts.free_budget().unwrap_or(u64::MAX);
         for m in self.inlet.take_episodes() {
             if self.l.counters.episodes >= budget {
                 break;

@@ -416,11 +416,7 @@ pub fn actor(
                 println!("{}", serde_json::to_string(&done)?);
                 return Ok(());
             }
-            Err(e)
-                if done.rejoins < 1000
-                    && (e.downcast_ref::<usg_actor::Suspended>().is_some()
-                        || e.downcast_ref::<usg_actor::RouterLost>().is_some()) =>
-            {
+            Err(e) if done.rejoins < 1000 && usg_actor::asks_for_a_fresh_session(&e) => {
                 if let Some(usg_actor::Interrupted(s)) = e.downcast_ref::<usg_actor::Interrupted>()
                 {
                     done.then(s);
