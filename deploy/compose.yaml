@@ -14,7 +14,8 @@
 # bus and its folder under runs/), USG_CONFIG (a learner TOML under runs/, as /runs/FILE),
 # USG_MAX_ACTORS (actor certificates made: the most actors --scale may start),
 # USG_RUNS (the host folder mounted as /runs, default the repository's runs/), USG_PORT
-# (the router's port on the host's 127.0.0.1), USG_IMAGE,
+# (the router's port on the host), USG_BIND (the host address it is published on, default
+# 127.0.0.1: this machine only), USG_IMAGE,
 # USG_UID / USG_GID (who the roles run as: your own ids make runs/ yours).
 #
 # Certificates: the one-shot `certs` service makes a CA and every identity into five
@@ -60,7 +61,8 @@ services:
     volumes: ["certs-router:/certs:ro"]
     # From the host: `usg monitor --mode client --connect tls/127.0.0.1:7447 --secure DIR`
     # with the monitor's certificates copied out (docs/operations.md).
-    ports: ["127.0.0.1:${USG_PORT:-7447}:7447"]
+    # USG_BIND=0.0.0.0 (or one of the host's addresses) lets actors on other machines in.
+    ports: ["${USG_BIND:-127.0.0.1}:${USG_PORT:-7447}:7447"]
     healthcheck:
       test: ["CMD", "/usr/local/bin/usg", "alive", "--role", "router", "--as", "self",
              "--mode", "client", "--connect", "tls/127.0.0.1:7447", "--secure", "/certs",
