@@ -4,13 +4,13 @@
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::time::SystemTime;
+use std::time::{Duration, Instant, SystemTime};
 
 const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
 const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\neval_every = 20\neval_episodes = 3\n";
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("usg-study-test-{}", std::process::id()));
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usg-study-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     std::fs::write(d.join("short.toml"), SCENARIO).unwrap();
@@ -80,7 +80,7 @@ fn modified(p: &Path) -> SystemTime {
 
 #[test]
 fn a_study_trains_each_seed_once_and_reports_the_spread() {
-    let d = dir();
+    let d = dir("spread");
     let (v, err) = ok(&study(&d, "a", "5,4", "3"));
     let per = v["per_seed"].as_array().unwrap();
     let seeds: Vec<u64> = per.iter().map(|p| p["seed"].as_u64().unwrap()).collect();
@@ -188,5 +188,92 @@ fn a_study_trains_each_seed_once_and_reports_the_spread() {
     let (c, _) = ok(&["study", "compare", &a_s, &a_s, "--json"].map(String::from));
     assert_eq!(f(&c["iqm_diff"]), 0.0);
     assert_eq!(f(&c["probability_of_improvement"]), 0.5);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// The processes whose parent is `pid`, from /proc.
+fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(child) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else {
+            continue;
+        };
+        // pid (comm) state ppid …: the name may hold spaces, so read after its last ')'.
+        let after = &stat[stat.rfind(')').unwrap() + 1..];
+        if after.split_whitespace().nth(1) == Some(&pid.to_string()) {
+            out.push(child);
+        }
+    }
+    out
+}
+
+/// Whether `pid` still runs (a zombie nobody reaped has ended).
+fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        let after = &s[s.rfind(')').unwrap() + 1..];
+        after.split_whitespace().next() != Some("Z")
+    })
+}
+
+fn lines(p: &Path) -> usize {
+    std::fs::read_to_string(p).map_or(0, |s| s.lines().count())
+}
+
+/// A study killed outright (SIGKILL: it can pass nothing on) takes its training run with
+/// it: the `usg train` it started is told to stop, saves its checkpoint and ends, rather
+/// than training on unseen into a folder that the next study would resume.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_killed_study_ends_the_run_it_started() {
+    let d = dir("killed");
+    let mut args = study(&d, "k", "7", "100000");
+    args.retain(|a| a != "--json");
+    let mut s = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("starting usg study");
+    let episodes = d.join("k/seed-7/episodes.csv");
+    let t0 = Instant::now();
+    let train = loop {
+        let c = children(s.id());
+        // Training under way: a header and two episodes in its log.
+        if let [pid] = c[..]
+            && lines(&episodes) >= 3
+        {
+            break pid;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the study started no training run that played episodes within 120 s (children {c:?}, {} lines in {})",
+            lines(&episodes),
+            episodes.display()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    s.kill().unwrap();
+    s.wait().unwrap();
+    let t1 = Instant::now();
+    while running(train) {
+        if t1.elapsed() > Duration::from_secs(60) {
+            let _ = Command::new("kill")
+                .args(["-9", &train.to_string()])
+                .status();
+            panic!(
+                "the study's training run {train} went on for 60 s after the study was killed ({} lines in {})",
+                lines(&episodes),
+                episodes.display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(
+        d.join("k/seed-7/checkpoint.usgc").exists(),
+        "the stopped run left no checkpoint to resume from"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }

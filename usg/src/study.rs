@@ -569,14 +569,16 @@ pub(crate) fn train_in(
         log_path.display()
     );
     let t0 = Instant::now();
-    let status = Command::new(exe)
-        .arg("train")
+    let mut cmd = Command::new(exe);
+    cmd.arg("train")
         .args(args)
         .arg("--out")
         .arg(run)
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
-        .stderr(log)
+        .stderr(log);
+    end_with_this_thread(&mut cmd);
+    let status = cmd
         .status()
         .with_context(|| format!("starting {}", exe.display()))?;
     let secs = t0.elapsed().as_secs_f64();
@@ -594,6 +596,36 @@ pub(crate) fn train_in(
             log_path.display()
         ),
     }
+}
+
+/// Has the child `cmd` starts receive SIGTERM when the thread that starts it ends, so that
+/// a study (or population, or exploit) killed in any way takes its training runs with it:
+/// each saves its checkpoint and replay pools as on Ctrl-C and stops, where it would
+/// otherwise train on unseen, into a folder the next command resumes. The thread waits
+/// for the child, so it lives exactly as long as the child is wanted (Linux ties the
+/// signal to the thread, not the process). Elsewhere than Linux, nothing is set.
+fn end_with_this_thread(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        let parent = std::process::id() as libc::pid_t;
+        // SAFETY: between fork and exec the closure calls only prctl and getppid, both
+        // async-signal-safe, and allocates nothing.
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The parent may have died before the signal was asked for.
+                if libc::getppid() != parent {
+                    return Err(std::io::Error::other("the process that started it ended"));
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
 }
 
 /// An evaluation of `uav` against `ugv`, or its cached copy in `cache` (kept while both
