@@ -392,7 +392,7 @@ impl TransitionBatch {
             ("reward", &self.reward),
             ("team_reward", &self.team_reward),
         ] {
-            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+            if let Some(k) = first_non_finite(v) {
                 return Err(DecodeError::Invalid(format!(
                     "`{name}[{k}]` is {}, not a finite number",
                     v[k]
@@ -400,6 +400,21 @@ impl TransitionBatch {
             }
         }
         Ok(())
+    }
+}
+
+/// The index of the first value of `v` that is NaN or infinite. The common case, none, is
+/// one pass without an early exit, which the compiler vectorises; the position is looked
+/// for only when there is one.
+fn first_non_finite(v: &[f32]) -> Option<usize> {
+    // Exponent bits all set: an infinity or a NaN.
+    let bad = v.iter().fold(0u32, |acc, x| {
+        acc | u32::from(x.to_bits() & 0x7f80_0000 == 0x7f80_0000)
+    });
+    if bad == 0 {
+        None
+    } else {
+        v.iter().position(|x| !x.is_finite())
     }
 }
 
@@ -480,11 +495,40 @@ mod f32_le {
     use serde::{Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
-        let mut b = Vec::with_capacity(v.len() * 4);
-        for x in v {
-            b.extend_from_slice(&x.to_le_bytes());
+        if cfg!(target_endian = "little") {
+            // SAFETY: an f32 is 4 bytes with no padding and every byte may be read as a u8;
+            // the slice borrows `v` for as long as it is used. On a little-endian machine
+            // these are the values' little-endian bytes.
+            let b = unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), v.len() * 4) };
+            s.serialize_bytes(b)
+        } else {
+            let mut b = Vec::with_capacity(v.len() * 4);
+            for x in v {
+                b.extend_from_slice(&x.to_le_bytes());
+            }
+            s.serialize_bytes(&b)
         }
-        s.serialize_bytes(&b)
+    }
+
+    /// The little-endian f32 values of `b` (a multiple of 4 bytes long): one copy where the
+    /// machine is little-endian, one conversion per value elsewhere.
+    pub(super) fn floats(b: &[u8]) -> Vec<f32> {
+        let n = b.len() / 4;
+        let mut v: Vec<f32> = Vec::with_capacity(n);
+        if cfg!(target_endian = "little") {
+            // SAFETY: `v` has room for n values, 4n bytes, which `b` holds; the two do not
+            // overlap; every bit pattern is a valid f32, so all n values are initialised.
+            unsafe {
+                std::ptr::copy_nonoverlapping(b.as_ptr(), v.as_mut_ptr().cast::<u8>(), n * 4);
+                v.set_len(n);
+            }
+        } else {
+            v.extend(
+                b.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
+        }
+        v
     }
 
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
@@ -501,9 +545,7 @@ mod f32_le {
                         b.len()
                     )));
                 }
-                Ok(b.chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect())
+                Ok(floats(b))
             }
             fn visit_byte_buf<E: Error>(self, b: Vec<u8>) -> Result<Vec<f32>, E> {
                 self.visit_bytes(&b)

@@ -457,3 +457,54 @@ fn liveliness_keys_name_their_process() {
     assert_eq!(k.alive_id(Role::Actor, "usg/r1/alive/actor/x"), None);
     assert_eq!(k.flow(), "usg/r1/flow");
 }
+
+#[test]
+fn float_arrays_travel_as_their_little_endian_bytes() {
+    // The wire form is fixed whatever the machine: each value's four little-endian bytes,
+    // in order, inside the body.
+    let mut b = batch(1);
+    b.obs[0] = 1.5;
+    b.obs[1] = -0.0;
+    b.obs[2] = f32::MIN_POSITIVE / 8.0; // subnormal
+    let bytes = encode_bulk(&Bulk::Transitions(b.clone()));
+    let want: Vec<u8> = [1.5f32, -0.0, f32::MIN_POSITIVE / 8.0]
+        .iter()
+        .flat_map(|x| x.to_le_bytes())
+        .collect();
+    assert!(
+        bytes.windows(want.len()).any(|w| w == want),
+        "the first three observations' little-endian bytes are not in the encoding"
+    );
+    let back = decode_transitions(&bytes).unwrap();
+    assert_eq!(back, b);
+    assert_eq!(
+        back.obs[1].to_bits(),
+        (-0.0f32).to_bits(),
+        "the sign of zero was lost"
+    );
+}
+
+#[test]
+fn every_non_finite_value_is_found_where_it_is_and_extremes_pass() {
+    for bad in [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::from_bits(0x7fc0_0001),
+    ] {
+        for k in [0, 1, 63, 64, 65, 6 * 15 * 3 - 1] {
+            let mut b = batch(3);
+            b.obs[k] = bad;
+            let e = decode_transitions(&encode_bulk(&Bulk::Transitions(b))).unwrap_err();
+            assert!(
+                e.to_string().contains(&format!("`obs[{k}]`")),
+                "{bad} at obs[{k}]: {e}"
+            );
+        }
+    }
+    let mut b = batch(3);
+    b.obs[5] = f32::MAX;
+    b.next_obs[7] = f32::MIN;
+    b.act[2] = f32::MIN_POSITIVE;
+    decode_transitions(&encode_bulk(&Bulk::Transitions(b))).expect("finite extremes pass");
+}
