@@ -52,6 +52,8 @@ struct Cluster {
     project: String,
     compose: Vec<String>,
     env: Vec<(String, String)>,
+    /// The image built for this test, removed with the cluster (a failed run too).
+    image: String,
 }
 
 impl Cluster {
@@ -90,6 +92,7 @@ impl Cluster {
 impl Drop for Cluster {
     fn drop(&mut self) {
         self.down();
+        let _ = run(Command::new("docker").args(["rmi", "-f", &self.image]));
     }
 }
 
@@ -188,6 +191,7 @@ fn start() -> Option<(Cluster, PathBuf, String)> {
         project: format!("usgtest{pid}"),
         compose,
         env,
+        image: tag.clone(),
     };
     Some((cluster, d, tag))
 }
@@ -490,6 +494,5 @@ fn the_closed_cluster_trains_with_scaled_actors_and_survives_a_killed_one() {
         logs(&router).1
     );
     down_leaves_nothing(&cluster);
-    let _ = run(Command::new("docker").args(["rmi", "-f", &tag]));
     let _ = std::fs::remove_dir_all(&d);
 }
