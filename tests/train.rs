@@ -1957,3 +1957,61 @@ fn split_certificates_give_each_role_only_its_own_keys() {
     assert_eq!(std::fs::read(c.join("learner/ca.pem")).unwrap(), ca);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `reward.dense_anneal_episodes`: each actor pays the dense terms' share of the run's
+/// episode count at an episode's start, and `episodes.csv` reports it: in lockstep, with
+/// one actor of two copies and the terms gone by episode 8, the share falls by a quarter
+/// every two episodes and then stays at nothing.
+#[test]
+fn annealed_dense_terms_fade_over_the_run() {
+    let d = dir("anneal");
+    let sc = d.join("anneal.toml");
+    std::fs::write(
+        &sc,
+        format!("{SCENARIO}[reward]\ndense_anneal_episodes = 8\n"),
+    )
+    .unwrap();
+    let (cfg, out) = (d.join("learner.toml"), d.join("run"));
+    let c = usg_json(&[
+        "train",
+        "--algo",
+        "pdrm-maddpg",
+        "--scenario",
+        sc.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "3",
+        "--episodes",
+        "12",
+        "--actors",
+        "1",
+        "--envs",
+        "2",
+        "--scripted-ugvs",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c["episodes"], 12, "{c}");
+    let shares: Vec<f64> = episodes_column(&out, "dense_scale")
+        .into_iter()
+        .map(|v| v.expect("every episode reports its share"))
+        .collect();
+    // The log may hold an actor's round beyond the budget (it plays ahead of the learner).
+    assert!(shares.len() >= 12, "{shares:?}");
+    assert_eq!(
+        shares[..12],
+        [
+            1.0, 1.0, 0.75, 0.75, 0.5, 0.5, 0.25, 0.25, 0.0, 0.0, 0.0, 0.0
+        ],
+        "the dense share by episode"
+    );
+    assert!(shares[8..].iter().all(|&s| s == 0.0), "{shares:?}");
+    // With nothing of the dense terms paid, a held lock pays nothing per step.
+    let held = episodes_column(&out, "r_member_lock");
+    assert!(
+        held[8..].iter().all(|v| v.is_some_and(|x| x == 0.0)),
+        "member lock pay after the anneal: {held:?}"
+    );
+}

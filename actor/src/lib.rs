@@ -507,6 +507,9 @@ pub fn episode_metrics(
         v.insert("opponent_id".into(), id as f64);
     }
     v.insert("weights_version".into(), uav_version as f64);
+    if w.scenario().reward.dense_anneal_episodes > 0 {
+        v.insert("dense_scale".into(), w.dense_scale());
+    }
     for (name, x) in w.counters().terms.named() {
         v.insert(format!("r_{name}"), x);
     }
@@ -603,6 +606,7 @@ pub fn run(
             learner.episodes.load(Ordering::Relaxed),
         );
         let sigma = opts.noise.at(episodes) as f32;
+        rollout.anneal(episodes);
         // Each copy draws whom it plays this episode.
         let pools = Team::ALL.map(|t| {
             learner.pools[t.index()]

@@ -128,6 +128,22 @@ impl Rollout {
         self.opponents.len()
     }
 
+    /// Pays the scenario's share of the UAVs' dense reward terms for an episode that starts
+    /// after `episodes` of the run (`reward.dense_anneal_episodes`; 1 where it is off).
+    pub fn anneal(&mut self, episodes: u64) {
+        let Some(scale) = self
+            .env
+            .worlds()
+            .first()
+            .map(|w| w.scenario().reward.dense_scale(episodes))
+        else {
+            return;
+        };
+        for w in self.env.worlds_mut() {
+            w.set_dense_scale(scale);
+        }
+    }
+
     /// Each copy draws whom it plays this episode from `mix`, given the pools' snapshot
     /// ids `[uav_pool, ugv_pool]`; `snapshot(team, id)` supplies a pool member's policy
     /// (a copy whose snapshot cannot be had plays the current teams). Returns the draws.

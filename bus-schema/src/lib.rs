@@ -670,6 +670,7 @@ pub const EPISODE_VALUES: &[&str] = &[
     "first_lock_s",
     "scripted_ugvs",
     "noise_std",
+    "dense_scale",
     "opponent",
     "opponent_id",
     "r_team_detect",

@@ -213,6 +213,27 @@ pub struct RewardConfig {
     /// off a held potential, so closing pays; larger reaches further but pays less per
     /// metre than the discount costs.
     pub team_worse_scale: f64,
+    /// Anneals the UAVs' dense terms away over training (0, the default: off). From a run's
+    /// episode e on, `team_detect`, `team_lock`, `team_worse_progress`, `member_approach`
+    /// and `member_lock` pay max(0, 1 − e / `dense_anneal_episodes`) of what they would;
+    /// the simultaneous-lock terms (`team_all_locked`, `team_lock_event`) and the penalties
+    /// (separation, wall) are never scaled, so by the end only winning pays. As the
+    /// hide-and-seek team reward pays only when every hider is hidden: the per-step lock
+    /// terms that let a policy settle for holding one UGV fade. The episode count is the
+    /// one the exploration noise follows ([`crate::World::set_dense_scale`]). Episodes.
+    pub dense_anneal_episodes: u64,
+}
+
+impl RewardConfig {
+    /// The share of the dense terms paid in an episode that starts after `episodes` of the
+    /// run (`dense_anneal_episodes`): 1 while annealing is off.
+    pub fn dense_scale(&self, episodes: u64) -> f64 {
+        if self.dense_anneal_episodes == 0 {
+            1.0
+        } else {
+            (1.0 - episodes as f64 / self.dense_anneal_episodes as f64).max(0.0)
+        }
+    }
 }
 
 impl Default for Scenario {
@@ -309,6 +330,7 @@ impl Default for RewardConfig {
             approach_free: false,
             team_worse_progress: 0.0,
             team_worse_scale: 50.0,
+            dense_anneal_episodes: 0,
         }
     }
 }

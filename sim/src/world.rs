@@ -203,6 +203,8 @@ pub struct World {
     member_locking_prev: Vec<bool>,
     /// min_j p_j at the last step (`reward.team_worse_progress`; 0 while it is off).
     worse_progress_prev: f64,
+    /// The share of the UAVs' dense reward terms paid ([`World::set_dense_scale`]; 1).
+    dense_scale: f64,
     last_event_step: Option<u32>,
     lock_events: Vec<f64>,
     counters: EpisodeCounters,
@@ -361,6 +363,7 @@ impl World {
             all_locked_prev: false,
             locked_fraction_prev: 0.0,
             worse_progress_prev: 0.0,
+            dense_scale: 1.0,
             member_locking_prev: vec![false; nu],
             last_event_step: None,
             lock_events: Vec::new(),
@@ -711,15 +714,18 @@ impl World {
         }
         self.all_locked_prev = all_locked;
         let violating_pairs = self.uav_pairs_now;
-        let t_detect = r.team_detect * n_det as f64 / ng as f64;
-        let t_lock = lock_pay(r, r.team_lock, locked_fraction, self.locked_fraction_prev);
+        // The dense terms' share this episode (1 unless `dense_anneal_episodes` is set; a
+        // product with 1 is exact, so the rewards are bit for bit what they were).
+        let dense = self.dense_scale;
+        let t_detect = dense * (r.team_detect * n_det as f64 / ng as f64);
+        let t_lock = dense * lock_pay(r, r.team_lock, locked_fraction, self.locked_fraction_prev);
         self.locked_fraction_prev = locked_fraction;
         let t_all = if all_locked { r.team_all_locked } else { 0.0 };
         let t_event = if lock_event { r.team_lock_event } else { 0.0 };
         let t_sep = -r.team_separation * violating_pairs as f64;
         let worse = self.worse_progress();
         let t_worse = if r.team_worse_progress > 0.0 {
-            r.team_worse_progress * (r.shaping_gamma * worse - self.worse_progress_prev)
+            dense * (r.team_worse_progress * (r.shaping_gamma * worse - self.worse_progress_prev))
         } else {
             0.0
         };
@@ -747,17 +753,19 @@ impl World {
                 self.member_track[i].map(|(t, d_prev)| (d_prev, self.target_distance(i, t)));
             let terms = &mut self.counters.terms;
             if let Some((d_prev, d_now)) = track {
-                let x = r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0);
+                let x =
+                    dense * (r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0));
                 m += x;
                 terms.member_approach += x * per_uav;
             }
             let indicator = |on: bool| if on { 1.0 } else { 0.0 };
-            let x = lock_pay(
-                r,
-                r.member_lock,
-                indicator(locking),
-                indicator(self.member_locking_prev[i]),
-            );
+            let x = dense
+                * lock_pay(
+                    r,
+                    r.member_lock,
+                    indicator(locking),
+                    indicator(self.member_locking_prev[i]),
+                );
             self.member_locking_prev[i] = locking;
             m += x;
             terms.member_lock += x * per_uav;
@@ -931,6 +939,23 @@ impl World {
                 b += 2;
             }
         }
+    }
+
+    /// Pays `scale` of the UAVs' dense reward terms from now on (the scenario's
+    /// `reward.dense_anneal_episodes`: an actor sets [`crate::config::RewardConfig::dense_scale`] of
+    /// the run's episode count at each episode's start). Kept across [`World::reset`]; 1
+    /// (everything paid) until set. Clamped to [0, 1].
+    pub fn set_dense_scale(&mut self, scale: f64) {
+        self.dense_scale = if scale.is_finite() {
+            scale.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+    }
+
+    /// The share of the UAVs' dense reward terms this world pays ([`World::set_dense_scale`]).
+    pub fn dense_scale(&self) -> f64 {
+        self.dense_scale
     }
 
     pub fn scenario(&self) -> &Scenario {

@@ -589,3 +589,64 @@ fn saturated_uav_actions_are_counted_per_value() {
     assert_eq!(w.counters().uav_actions, 12);
     assert_eq!(w.counters().uav_saturated_actions, 3);
 }
+
+/// `reward.dense_anneal_episodes`: the dense share falls linearly to 0 over the run's
+/// episodes, and a world told a share pays that share of the holding and approach terms,
+/// while the simultaneous-lock terms and the penalties pay in full.
+#[test]
+fn annealed_dense_terms_fade_and_leave_the_joint_lock_paying() {
+    let mut sc = formation_scenario();
+    assert_eq!(sc.reward.dense_scale(10_000), 1.0, "off by default");
+    sc.reward.dense_anneal_episodes = 200;
+    for (e, want) in [(0, 1.0), (50, 0.75), (100, 0.5), (200, 0.0), (5_000, 0.0)] {
+        assert_eq!(sc.reward.dense_scale(e), want, "episode {e}");
+    }
+    // One world per share, the same two steps: one UGV held, then both (a lock event).
+    let run = |share: f64| {
+        let mut w = World::new(&sc, 0);
+        w.set_dense_scale(share);
+        let (u, g) = formation(60.0, false);
+        w.set_state(&u, &g);
+        let one = w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+        let member_one = w.member_reward()[0];
+        let (u, g) = formation(w.uavs()[0].pos.x, true);
+        w.set_state(&u, &g);
+        let both = w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+        (
+            one.team_reward as f64,
+            member_one as f64,
+            both.team_reward as f64,
+            w.counters().terms,
+        )
+    };
+    let (one_full, member_full, both_full, terms_full) = run(1.0);
+    let (one_half, member_half, both_half, _) = run(0.5);
+    let (one_none, member_none, both_none, terms_none) = run(0.0);
+    let r = &sc.reward;
+    // The formation breaks no separation and touches no wall, so holding one UGV pays
+    // dense terms only.
+    assert_eq!(terms_full.team_separation, 0.0);
+    assert_eq!(terms_full.member_separation + terms_full.member_wall, 0.0);
+    assert!(one_full > 0.0 && member_full > 0.0);
+    assert!(
+        (one_half - 0.5 * one_full).abs() < 1e-4,
+        "half the share, half the team's pay for one held UGV: {one_half} against {one_full}"
+    );
+    assert!(
+        (member_half - 0.5 * member_full).abs() < 1e-4,
+        "half the share, half the holder's pay: {member_half} against {member_full}"
+    );
+    assert!(
+        one_none.abs() < 1e-6 && member_none.abs() < 1e-6,
+        "no share, no pay for holding one UGV: team {one_none}, member {member_none}"
+    );
+    // Both held: the joint terms pay whatever the share.
+    assert_eq!(terms_none.team_all_locked, r.team_all_locked);
+    assert_eq!(terms_none.team_lock_event, r.team_lock_event);
+    assert!(
+        (both_none - (r.team_all_locked + r.team_lock_event)).abs() < 1e-3,
+        "both held with no share pays the joint terms only: {both_none}"
+    );
+    assert!(both_full > both_half && both_half > both_none);
+    assert_eq!((terms_none.team_lock, terms_none.team_detect), (0.0, 0.0));
+}
