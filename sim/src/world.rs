@@ -689,9 +689,50 @@ impl World {
         }
     }
 
-    fn reward_and_events(&mut self) -> StepInfo {
+    /// Each UAV's member reward this step ([`World::member_reward`]), its dense terms paid
+    /// at `dense` of their value, and the members' share of the episode's reward terms.
+    fn member_rewards(&mut self, dense: f64) {
         let r = &self.sc.reward;
         let nu = self.uavs.len();
+        let per_uav = 1.0 / nu.max(1) as f64;
+        let uav_step = self.sc.uav.speed * self.sc.episode.dt;
+        for i in 0..nu {
+            let mut m = 0.0;
+            let locking = self.member_locking(i);
+            let track =
+                self.member_track[i].map(|(t, d_prev)| (d_prev, self.target_distance(i, t)));
+            let terms = &mut self.counters.terms;
+            if let Some((d_prev, d_now)) = track {
+                let x =
+                    dense * (r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0));
+                m += x;
+                terms.member_approach += x * per_uav;
+            }
+            let indicator = |on: bool| if on { 1.0 } else { 0.0 };
+            let x = dense
+                * lock_pay(
+                    r,
+                    r.member_lock,
+                    indicator(locking),
+                    indicator(self.member_locking_prev[i]),
+                );
+            self.member_locking_prev[i] = locking;
+            m += x;
+            terms.member_lock += x * per_uav;
+            if self.uav_sep_violation[i] {
+                m -= r.member_separation;
+                terms.member_separation -= r.member_separation * per_uav;
+            }
+            if self.uav_wall[i] {
+                m -= r.wall;
+                terms.member_wall -= r.wall * per_uav;
+            }
+            self.member_reward[i] = m as f32;
+        }
+    }
+
+    fn reward_and_events(&mut self) -> StepInfo {
+        let r = &self.sc.reward;
         let ng = self.ugvs.len();
         let dt = self.sc.episode.dt;
         let all_locked = self.locked.iter().all(|&l| l);
@@ -743,42 +784,8 @@ impl World {
         terms.team_lock_event += t_event;
         terms.team_separation += t_sep;
         terms.team_worse_progress += t_worse;
-        let per_uav = 1.0 / nu.max(1) as f64;
-
-        let uav_step = self.sc.uav.speed * dt;
-        for i in 0..nu {
-            let mut m = 0.0;
-            let locking = self.member_locking(i);
-            let track =
-                self.member_track[i].map(|(t, d_prev)| (d_prev, self.target_distance(i, t)));
-            let terms = &mut self.counters.terms;
-            if let Some((d_prev, d_now)) = track {
-                let x =
-                    dense * (r.member_approach * ((d_prev - d_now) / uav_step).clamp(-2.0, 2.0));
-                m += x;
-                terms.member_approach += x * per_uav;
-            }
-            let indicator = |on: bool| if on { 1.0 } else { 0.0 };
-            let x = dense
-                * lock_pay(
-                    r,
-                    r.member_lock,
-                    indicator(locking),
-                    indicator(self.member_locking_prev[i]),
-                );
-            self.member_locking_prev[i] = locking;
-            m += x;
-            terms.member_lock += x * per_uav;
-            if self.uav_sep_violation[i] {
-                m -= r.member_separation;
-                terms.member_separation -= r.member_separation * per_uav;
-            }
-            if self.uav_wall[i] {
-                m -= r.wall;
-                terms.member_wall -= r.wall * per_uav;
-            }
-            self.member_reward[i] = m as f32;
-        }
+        self.member_rewards(dense);
+        let r = &self.sc.reward;
         let ugv_step = self.sc.ugv.max_speed * dt;
         for j in 0..ng {
             let mut g = 0.0;
