@@ -134,6 +134,18 @@ services:
               "--mode", "client", "--connect", "tls/router:7447", "--secure", "/certs"]
     volumes: ["certs-monitor:/certs:ro"]
 
+  # TensorBoard over every run under runs/ (its image: deploy/build-tensorboard.sh):
+  #   docker-compose -f deploy/compose.yaml --profile tensorboard up -d tensorboard
+  # then http://127.0.0.1:6006 (USG_TENSORBOARD_PORT). It reads the run folders only.
+  tensorboard:
+    image: ${USG_TENSORBOARD_IMAGE:-usg-tensorboard:latest}
+    profiles: ["tensorboard"]
+    user: "${USG_UID:-10001}:${USG_GID:-10001}"
+    restart: on-failure
+    command: ["--logdir", "/runs", "--host", "0.0.0.0", "--port", "6006", "--reload_interval", "15"]
+    volumes: ["${USG_RUNS:-../runs}:/runs:ro"]
+    ports: ["127.0.0.1:${USG_TENSORBOARD_PORT:-6006}:6006"]
+
 volumes:
   certs-router:
   certs-learner:
