@@ -221,6 +221,10 @@ pub struct UpdateStats {
     pub saturated: f32,
     /// 1 when this update stepped the actors, else 0.
     pub actor_stepped: f32,
+    /// Optimiser steps of this update left out because their loss or gradient was not
+    /// finite (critic, twin, PD-Critic, actor): the networks keep their last finite
+    /// parameters, and nothing non-finite reaches the weights or a checkpoint.
+    pub nonfinite_skipped: u32,
 }
 
 /// A critic stack, its target and its optimiser.
@@ -546,6 +550,7 @@ impl TeamLearner {
             q_mean: pb_fit.q_mean,
             critic_grad_norm: pb_fit.grad_norm,
             pd_grad_norm: pd_fit.grad_norm,
+            nonfinite_skipped: pb_fit.skipped + pd_fit.skipped,
             ..Default::default()
         };
         if self.updates % h.policy_delay.max(1) as u64 != 0 {
@@ -588,12 +593,19 @@ impl TeamLearner {
         }
         let grads = loss.mul_scalar(n as f32).backward();
         let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
+        let actor_q_value = scalar(actor_q.inner());
+        if !(actor_norm.is_finite() && actor_q_value.is_finite()) {
+            stats.nonfinite_skipped += 1;
+            stats.actor_grad_norm = actor_norm;
+            stats.actor_q = actor_q_value;
+            return stats;
+        }
         self.actor.step(&mut self.actor_opt, g);
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
         stats.actor_grad_norm = actor_norm;
-        stats.actor_q = scalar(actor_q.inner());
+        stats.actor_q = actor_q_value;
         stats.actor_stepped = 1.0;
 
         // 4. Soft updates.
@@ -844,15 +856,20 @@ struct Fit {
     q_mean: f32,
     /// Gradient norm before clipping, mean over agents.
     grad_norm: f32,
+    /// Steps left out (this critic's, and its twin's) for a non-finite loss or gradient.
+    skipped: u32,
 }
 
 /// One regression step of a critic stack (and of its twin) onto `target` (a constant).
 /// The loss is the sum over agents of each agent's batch-mean squared error; what is
 /// reported is the first critic's.
+/// One regression step of critic `c` (and its twin) onto `target`; a step whose loss or
+/// gradient is not finite is left out and counted in [`Fit::skipped`].
 fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
-    if let Some(t) = &mut c.twin {
-        fit(t, x.clone(), target.clone(), clip);
-    }
+    let twin_skipped = match &mut c.twin {
+        Some(t) => fit(t, x.clone(), target.clone(), clip).skipped,
+        None => 0,
+    };
     let n = c.q.cfg.n as f32;
     let tracked = c.q.tracked();
     let q = tracked.forward(x.autodiff());
@@ -861,11 +878,16 @@ fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
     let mse = (err.clone() * err).mean();
     let grads = mse.clone().mul_scalar(n).backward();
     let (g, grad_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
-    c.opt.step(&mut c.q, g);
+    let loss = scalar(mse.inner());
+    let finite = loss.is_finite() && grad_norm.is_finite();
+    if finite {
+        c.opt.step(&mut c.q, g);
+    }
     Fit {
-        loss: scalar(mse.inner()),
+        loss,
         q_mean,
         grad_norm,
+        skipped: twin_skipped + u32::from(!finite),
     }
 }
 
@@ -1000,5 +1022,69 @@ mod tests {
         let mut other = TeamLearner::new(spec(o + g + 1), hyper, 2, &dev);
         let e = other.load_widened(&t, &steps, g).unwrap_err();
         assert!(e.to_string().contains("`actor.0.w` has shape"), "{e}");
+    }
+
+    /// A minibatch with non-finite rewards (an overflow upstream, a poisoned pool): the
+    /// update leaves the critics as they were and says how many steps it left out (the
+    /// actor's objective, from the unchanged critics, is finite, so the actor steps); the
+    /// next finite minibatch trains the critics as usual.
+    #[test]
+    fn a_non_finite_loss_leaves_the_networks_as_they_were() {
+        let dev = Device::flex();
+        let (n, o, a, b) = (3, 5, 2, 8);
+        let hyper = Hyper {
+            twin_critics: true,
+            policy_delay: 1,
+            ..Hyper::default()
+        };
+        let mut l = TeamLearner::new(spec(o), hyper, 4, &dev);
+        let mut rng = Rng::new(9, 1);
+        let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
+        let mut mb = Minibatch {
+            batch: b,
+            obs: v(n * b * o),
+            act: v(n * b * a),
+            reward: v(n * b),
+            team_reward: v(b),
+            next_obs: v(n * b * o),
+            not_done: vec![1.0; b],
+        };
+        let params = |l: &TeamLearner| {
+            let mut all: Vec<Vec<f32>> = Vec::new();
+            for t in l.pb.q.params() {
+                all.push(values(t));
+            }
+            for t in pd(l).q.params() {
+                all.push(values(t));
+            }
+            all
+        };
+        let before = params(&l);
+        mb.team_reward[3] = f32::NAN;
+        mb.reward[5] = f32::INFINITY;
+        let s = l.update(&mb);
+        // The PB-Critic, the PD-Critic and their twins: four steps left out.
+        assert_eq!(s.nonfinite_skipped, 4, "{s:?}");
+        assert_eq!(s.actor_stepped, 1.0);
+        assert_eq!(
+            params(&l),
+            before,
+            "a non-finite update changed the critics"
+        );
+        let twin = |l: &TeamLearner| values(l.pb.twin.as_ref().unwrap().q.params()[0].clone());
+        let twin_before = twin(&l);
+        assert!(twin_before.iter().all(|x| x.is_finite()));
+        mb.team_reward[3] = 0.5;
+        mb.reward[5] = -0.5;
+        let s = l.update(&mb);
+        assert_eq!(s.nonfinite_skipped, 0, "{s:?}");
+        assert_eq!(s.actor_stepped, 1.0);
+        let after = params(&l);
+        assert_ne!(
+            after, before,
+            "a finite update left the critics as they were"
+        );
+        assert_ne!(twin(&l), twin_before);
+        assert!(after.iter().flatten().all(|x| x.is_finite()));
     }
 }

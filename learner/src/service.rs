@@ -969,6 +969,8 @@ struct Service<'a> {
     last_metrics: Instant,
     last_tb_bus: Instant,
     published_fill: f64,
+    /// Batches taken from the queue since the last flow message.
+    taken_since_flow: u64,
     /// UAV steps taken under a commander's intention, since this process started.
     commanded_steps: u64,
     /// The longest turn of the loop, and of each of its chores, since the last second's
@@ -978,6 +980,9 @@ struct Service<'a> {
     /// Chores of the loop that failed (a write to a full disk, a checkpoint that could
     /// not be saved): counted and logged, and the loop goes on.
     chore_failures: crate::failures::Failures,
+    /// Optimiser steps left out for a non-finite loss or gradient
+    /// ([`UpdateStats::nonfinite_skipped`]).
+    nonfinite: crate::failures::Failures,
 }
 
 /// The loop's chores, timed for [`Turns`].
@@ -1080,8 +1085,10 @@ impl<'a> Service<'a> {
             last_bus_metrics: long_ago,
             last_metrics: long_ago,
             chore_failures: Default::default(),
+            nonfinite: Default::default(),
             last_tb_bus: long_ago,
             published_fill: 0.0,
+            taken_since_flow: 0,
             commanded_steps: 0,
             turns: Turns::default(),
         })
@@ -1130,10 +1137,11 @@ impl<'a> Service<'a> {
     }
 
     /// The next batch off the queue, waiting up to 20 ms; Err where every sender is gone.
-    fn receive(&self, rx: &Receiver<TransitionBatch>) -> Result<Option<TransitionBatch>, ()> {
+    fn receive(&mut self, rx: &Receiver<TransitionBatch>) -> Result<Option<TransitionBatch>, ()> {
         match rx.recv_timeout(Duration::from_millis(20)) {
             Ok(b) => {
                 self.inlet.took(b.actor_id);
+                self.taken_since_flow += 1;
                 Ok(Some(b))
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Ok(None),
@@ -1141,12 +1149,24 @@ impl<'a> Service<'a> {
         }
     }
 
-    /// Takes the next batch as it comes.
+    /// Takes the next batch as it comes, and then what else is queued until an update is
+    /// owed (at most a queue's worth): a turn's chores are paid once for all of them.
     fn take_next(&mut self, rx: &Receiver<TransitionBatch>) -> Took {
         match self.receive(rx) {
             Ok(Some(b)) => {
                 self.note_pace(&b);
                 self.l.insert(&b);
+                let cfg = &self.opts.config;
+                for _ in 1..cfg.queue_batches {
+                    if self.l.owed(cfg, Team::Uav) || self.l.owed(cfg, Team::Ugv) {
+                        break;
+                    }
+                    let Ok(b) = rx.try_recv() else { break };
+                    self.inlet.took(b.actor_id);
+                    self.taken_since_flow += 1;
+                    self.note_pace(&b);
+                    self.l.insert(&b);
+                }
                 Took::Went
             }
             Ok(None) => Took::Went,
@@ -1203,6 +1223,26 @@ impl<'a> Service<'a> {
         }
     }
 
+    /// Counts the optimiser steps an update left out for a non-finite loss or gradient,
+    /// and says so (log and status) at the 1st, 2nd, 4th, … of them.
+    fn note_nonfinite(&mut self, s: &Stepped) {
+        for (team, st) in [("UAV", &s.uav), ("UGV", &s.ugv)] {
+            let Some(st) = st else { continue };
+            for _ in 0..st.nonfinite_skipped {
+                if let Some(n) = self.nonfinite.count() {
+                    let why = format!(
+                        "{n} optimiser steps left out so far: a non-finite loss or gradient \
+                         ({team} team, the last at {} UAV updates); the networks keep their \
+                         last finite parameters",
+                        self.l.counters.uav_updates
+                    );
+                    tracing::error!("{why}");
+                    self.out.status(RoleState::Running, why);
+                }
+            }
+        }
+    }
+
     /// Notes the policy lag of batch `b`, taken now from the queue ([`crate::pace`]).
     fn note_pace(&mut self, b: &TransitionBatch) {
         let c = &self.l.counters;
@@ -1218,6 +1258,7 @@ impl<'a> Service<'a> {
     /// a UAV update the weights (`publish_every`), diagnostics (`metrics_every`),
     /// snapshots, the checkpoint and validation.
     fn after_step(&mut self, s: &Stepped) -> anyhow::Result<()> {
+        self.note_nonfinite(s);
         let cfg = &self.opts.config;
         let l = &mut self.l;
         if let Some(s) = &s.ugv {
@@ -1380,10 +1421,14 @@ impl<'a> Service<'a> {
         } else {
             100
         };
-        if self.last_bus_metrics.elapsed() < Duration::from_millis(every) {
+        // Credit goes back as soon as a quarter of an actor's window is settled, not on the
+        // clock alone: a fast actor would otherwise wait out the period with its window spent.
+        let credit_due = self.taken_since_flow >= (self.inlet.window() as u64 / 4).max(1);
+        if !credit_due && self.last_bus_metrics.elapsed() < Duration::from_millis(every) {
             return Ok(());
         }
         self.last_bus_metrics = Instant::now();
+        self.taken_since_flow = 0;
         self.inlet.sync(&mut self.l.counters);
         self.out.flow(&self.inlet, self.l.counters.episodes);
         self.published_fill = fill;
@@ -1439,7 +1484,11 @@ impl<'a> Service<'a> {
             fill,
             self.started,
             self.steps_at_start,
-            (self.inlet.actors_alive(), self.failures()),
+            (
+                self.inlet.actors_alive(),
+                self.failures(),
+                self.nonfinite.get(),
+            ),
         )
     }
 
@@ -1552,13 +1601,14 @@ fn incarnation_now() -> u64 {
         .max(1)
 }
 
-/// The learner's metrics; `(actors_alive, failures)` from the inlet and the loop.
+/// The learner's metrics; `(actors_alive, failures, nonfinite)` from the inlet and the
+/// loop.
 fn learner_metrics(
     c: &Counters,
     fill: f64,
     started: Instant,
     steps0: u64,
-    (actors_alive, failures): (usize, u64),
+    (actors_alive, failures, nonfinite): (usize, u64, u64),
 ) -> Metrics {
     let secs = started.elapsed().as_secs_f64().max(1e-9);
     let mut v = BTreeMap::new();
@@ -1579,6 +1629,7 @@ fn learner_metrics(
         ("bus_rejected_metrics", c.rejected_metrics as f64),
         ("bus_actors_alive", actors_alive as f64),
         ("learner_failures", failures as f64),
+        ("learner_nonfinite_skips", nonfinite as f64),
     ] {
         v.insert(k.to_string(), x);
     }

@@ -213,6 +213,70 @@ pub fn wilson_interval(wins: u64, n: u64) -> (f64, f64) {
     ((centre - half).clamp(0.0, p), (centre + half).clamp(p, 1.0))
 }
 
+/// The time to an event (the k-th simultaneous lock) over every episode, with the
+/// episodes that never reach it right-censored at their end (Kaplan–Meier).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LockSurvival {
+    /// The fraction of episodes that reach it.
+    pub reached: f64,
+    /// The restricted mean time to it up to the episode's length, seconds: the area under
+    /// the Kaplan–Meier survival curve from 0 to the horizon. With every episode played to
+    /// the horizon, the mean of min(time, horizon), an episode that never reaches it
+    /// counting the whole episode.
+    pub restricted_mean: f64,
+    /// The Kaplan–Meier median time to it, seconds; None where the curve never falls to
+    /// one half (fewer than half the episodes reach it).
+    pub median: Option<f64>,
+}
+
+impl LockSurvival {
+    /// From `(time, reached)` per episode (`reached` false: censored at `time`) and the
+    /// horizon of the restricted mean, seconds.
+    pub fn of(obs: &[(f64, bool)], horizon: f64) -> LockSurvival {
+        let n = obs.len();
+        let reached = obs.iter().filter(|o| o.1).count();
+        let mut sorted: Vec<(f64, bool)> = obs.to_vec();
+        // Events before censorings at the same time (the usual convention).
+        sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+        let (mut s, mut at_risk) = (1.0f64, n as f64);
+        let (mut area, mut last) = (0.0f64, 0.0f64);
+        let mut median = None;
+        let mut i = 0;
+        while i < sorted.len() {
+            let t = sorted[i].0;
+            let (mut d, mut c) = (0.0, 0.0);
+            while i < sorted.len() && sorted[i].0 == t {
+                if sorted[i].1 {
+                    d += 1.0
+                } else {
+                    c += 1.0
+                }
+                i += 1;
+            }
+            if d > 0.0 && at_risk > 0.0 {
+                let tc = t.clamp(0.0, horizon);
+                area += s * (tc - last);
+                last = tc;
+                s *= 1.0 - d / at_risk;
+                if median.is_none() && s <= 0.5 {
+                    median = Some(t);
+                }
+            }
+            at_risk -= d + c;
+        }
+        area += s * (horizon - last).max(0.0);
+        LockSurvival {
+            reached: if n == 0 {
+                0.0
+            } else {
+                reached as f64 / n as f64
+            },
+            restricted_mean: area,
+            median,
+        }
+    }
+}
+
 /// The summary `usg eval` prints; `--json` prints exactly this object.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
@@ -230,6 +294,12 @@ pub struct EvalSummary {
     pub lock_times: [Option<f64>; 3],
     /// How many episodes reach the 1st, 2nd and 3rd simultaneous lock.
     pub lock_counts: [u64; 3],
+    /// The time to the 1st, 2nd and 3rd simultaneous lock over *every* episode, an
+    /// episode that never reaches it censored at its end: comparable between policies
+    /// whose episodes reach the locks in different numbers, where `lock_times` is not.
+    /// None in summaries written before it was measured.
+    #[serde(default)]
+    pub lock_survival: Option<[LockSurvival; 3]>,
     /// Mean over episodes of the summed team reward.
     pub mean_team_reward: f64,
     /// Mean over episodes of each reward term (team terms, which add up to the team
@@ -285,6 +355,17 @@ impl EvalSummary {
             win_ci: [lo, hi],
             lock_times,
             lock_counts,
+            lock_survival: Some(std::array::from_fn(|k| {
+                let dt = scenario.episode.dt;
+                let obs: Vec<(f64, bool)> = outcomes
+                    .iter()
+                    .map(|o| match o.lock_times.get(k) {
+                        Some(&t) => (t, true),
+                        None => (o.steps as f64 * dt, false),
+                    })
+                    .collect();
+                LockSurvival::of(&obs, scenario.episode_seconds())
+            })),
             mean_team_reward: outcomes.iter().map(|o| o.team_reward).sum::<f64>() / nf,
             mean_reward_terms: {
                 let mut m = std::collections::BTreeMap::new();

@@ -772,8 +772,12 @@ fn learner_path_rate(
     let learner =
         std::thread::spawn(move || usg_learner::service::run(&ls, opts, sd, Some(progress)));
     let keys = Keys::new("bench").map_err(anyhow::Error::msg)?;
+    // The actor's flow control: the queue fill, this sender's credit (window) and its
+    // batches the learner has settled.
     let fill = Arc::new(AtomicU64::new(0f64.to_bits()));
-    let f2 = fill.clone();
+    let window = Arc::new(AtomicU64::new(1));
+    let settled = Arc::new(AtomicU64::new(0));
+    let (f2, w2, s2) = (fill.clone(), window.clone(), settled.clone());
     let _sub = ps
         .declare_subscriber(keys.flow())
         .callback(move |s| {
@@ -781,6 +785,8 @@ fn learner_path_rate(
                 usg_bus_schema::decode_json::<usg_bus_schema::Flow>(&s.payload().to_bytes())
             {
                 f2.store(f.queue_fill.to_bits(), Ordering::Relaxed);
+                w2.store(f.window as u64, Ordering::Relaxed);
+                s2.store(f.settled.get(&0).copied().unwrap_or(0), Ordering::Relaxed);
             }
         })
         .wait()
@@ -791,11 +797,13 @@ fn learner_path_rate(
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let inserted = || counters.lock().unwrap_or_else(|p| p.into_inner()).0;
+    let mut sent = 0u64;
     let t0 = Instant::now();
     while inserted() == 0 {
         publ.put(payloads[0].clone())
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
+        sent += 1;
         std::thread::sleep(std::time::Duration::from_millis(20));
         if t0.elapsed().as_secs() > 20 {
             shutdown.trigger();
@@ -810,14 +818,30 @@ fn learner_path_rate(
     let (s0, d0) = *counters.lock().unwrap_or_else(|p| p.into_inner());
     let t0 = Instant::now();
     let mut k = 0;
-    while t0.elapsed().as_secs_f64() < seconds {
-        while f64::from_bits(fill.load(Ordering::Relaxed)) > 0.25 {
+    let mut stalled = false;
+    'send: while t0.elapsed().as_secs_f64() < seconds {
+        // As an actor does: hold back while its window is spent or the queue is half full.
+        while sent.saturating_sub(settled.load(Ordering::Relaxed))
+            >= window.load(Ordering::Relaxed).max(1)
+            || f64::from_bits(fill.load(Ordering::Relaxed)) > 0.5
+        {
+            if t0.elapsed().as_secs_f64() > seconds + 10.0 {
+                stalled = true;
+                break 'send;
+            }
             std::thread::yield_now();
         }
         publ.put(payloads[k % payloads.len()].clone())
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         k += 1;
+        sent += 1;
+    }
+    if stalled {
+        shutdown.trigger();
+        let _ = learner.join();
+        let _ = std::fs::remove_dir_all(&out);
+        bail!("learner: the sender's credit did not come back within 10 s");
     }
     // Let the learner drain what was sent, then read its counters (published every 200 ms).
     let sent_steps = k as u64 * steps as u64;

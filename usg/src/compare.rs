@@ -16,7 +16,7 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use usg_sim::Scenario;
-use usg_sim::eval::{evaluate, wilson_interval};
+use usg_sim::eval::{LockSurvival, evaluate, wilson_interval};
 
 /// Whom each run's UAVs play.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -112,6 +112,10 @@ pub struct GroupResult {
     /// reach it, and how many do.
     pub lock_times: [Option<f64>; 3],
     pub lock_counts: [u64; 3],
+    /// The time to the 1st, 2nd, 3rd simultaneous lock over every pooled episode, those
+    /// that never reach it censored at the episode's end (the same episodes in every
+    /// group, where `lock_times` averages different subsets).
+    pub lock_survival: [LockSurvival; 3],
     /// Team reward per episode, pooled: mean, standard deviation, and the five numbers of
     /// the box (5th, 25th, 50th, 75th, 95th percentile).
     pub reward_mean: f64,
@@ -128,7 +132,8 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[lo] + (sorted[hi] - sorted[lo]) * (at - lo as f64)
 }
 
-fn summarise(g: &Group, runs: &[RunResult]) -> GroupResult {
+/// `horizon`: the episodes' length, seconds (every evaluated episode is played to it).
+fn summarise(g: &Group, runs: &[RunResult], horizon: f64) -> GroupResult {
     let wins: u64 = runs.iter().map(|r| r.wins).sum();
     let episodes: u64 = runs.iter().map(|r| r.episodes).sum();
     let (lo, hi) = wilson_interval(wins, episodes);
@@ -144,6 +149,14 @@ fn summarise(g: &Group, runs: &[RunResult]) -> GroupResult {
             lock_times[k] = Some(t.iter().sum::<f64>() / t.len() as f64);
         }
     }
+    let lock_survival = std::array::from_fn(|k| {
+        let obs: Vec<(f64, bool)> = runs
+            .iter()
+            .flat_map(|r| r.lock_times.iter())
+            .map(|l| l.get(k).map_or((horizon, false), |&t| (t, true)))
+            .collect();
+        LockSurvival::of(&obs, horizon)
+    });
     let mut rewards: Vec<f64> = runs.iter().flat_map(|r| r.team_rewards.clone()).collect();
     rewards.retain(|x| x.is_finite());
     rewards.sort_by(|a, b| a.total_cmp(b));
@@ -159,6 +172,7 @@ fn summarise(g: &Group, runs: &[RunResult]) -> GroupResult {
         win_ci: [lo, hi],
         lock_times,
         lock_counts,
+        lock_survival,
         reward_mean: mean,
         reward_sd: sd,
         reward_box: [0.05, 0.25, 0.5, 0.75, 0.95].map(|q| percentile(&rewards, q)),
@@ -186,7 +200,7 @@ pub fn compare(
             .iter()
             .map(|d| run_result(d, &sc, scenario_arg, vs, episodes, seed))
             .collect::<Result<Vec<_>>>()?;
-        results.push(summarise(g, &runs));
+        results.push(summarise(g, &runs, sc.episode_seconds()));
     }
     let vs_text = match vs {
         Opponent::Scripted => "the scripted evader",
@@ -240,7 +254,7 @@ pub fn suffixed(out: &Path, what: &str) -> PathBuf {
 /// The markdown table of the groups.
 pub fn table(results: &[GroupResult]) -> String {
     let mut s = String::from(
-        "| group | runs | win rate per run | pooled win rate [95% CI] | 1st / 2nd / 3rd lock (s) | episodes reaching them | team reward mean ± sd |\n|---|---|---|---|---|---|---|\n",
+        "| group | runs | win rate per run | pooled win rate [95% CI] | 1st / 2nd / 3rd lock (s) | episodes reaching them | reaching them, every episode | restricted mean / median time to them (s), every episode | team reward mean ± sd |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for g in results {
         let per_run: Vec<String> = g
@@ -253,8 +267,21 @@ pub fn table(results: &[GroupResult]) -> String {
             .iter()
             .map(|t| t.map_or("–".into(), |t| format!("{t:.1}")))
             .collect();
+        let reached: Vec<String> = g
+            .lock_survival
+            .iter()
+            .map(|l| format!("{:.1}%", 100.0 * l.reached))
+            .collect();
+        let times: Vec<String> = g
+            .lock_survival
+            .iter()
+            .map(|l| {
+                let m = l.median.map_or("–".into(), |m| format!("{m:.1}"));
+                format!("{:.1} / {m}", l.restricted_mean)
+            })
+            .collect();
         s += &format!(
-            "| {} | {} | {} | {:.1}% [{:.1}–{:.1}] | {} | {} | {:.1} ± {:.1} |\n",
+            "| {} | {} | {} | {:.1}% [{:.1}–{:.1}] | {} | {} | {} | {} | {:.1} ± {:.1} |\n",
             g.label,
             g.runs.len(),
             per_run.join(", "),
@@ -263,6 +290,8 @@ pub fn table(results: &[GroupResult]) -> String {
             100.0 * g.win_ci[1],
             locks.join(" / "),
             g.lock_counts.map(|c| c.to_string()).join(" / "),
+            reached.join(" / "),
+            times.join(" · "),
             g.reward_mean,
             g.reward_sd
         );
@@ -507,6 +536,7 @@ mod tests {
                 r(1, vec![1.0, 2.0], vec![vec![10.0, 20.0], vec![]]),
                 r(2, vec![3.0, 4.0], vec![vec![30.0], vec![50.0]]),
             ],
+            100.0,
         );
         assert_eq!((s.wins, s.episodes), (3, 4));
         assert_eq!(s.win_rates, vec![0.5, 1.0]);
@@ -514,6 +544,12 @@ mod tests {
         assert_eq!(s.lock_times[0], Some(30.0));
         assert_eq!(s.lock_times[1], Some(20.0));
         assert_eq!(s.lock_times[2], None);
+        // Over all four episodes: the 1st lock at 10, 30, 50 s and one never (100 s).
+        assert_eq!(s.lock_survival[0].reached, 0.75);
+        assert_eq!(s.lock_survival[0].median, Some(30.0));
+        assert!((s.lock_survival[0].restricted_mean - 47.5).abs() < 1e-12);
+        assert_eq!(s.lock_survival[1].median, None);
+        assert!((s.lock_survival[1].restricted_mean - 80.0).abs() < 1e-12);
         assert!((s.reward_mean - 2.5).abs() < 1e-12);
         assert_eq!(s.reward_box[2], 2.5);
         assert!(s.win_ci[0] < 0.75 && s.win_ci[1] > 0.75);

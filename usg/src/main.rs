@@ -711,6 +711,15 @@ fn print_summary(s: &EvalSummary, sc: &Scenario) {
             ),
             None => println!("  {label} simultaneous lock  never reached"),
         }
+        if let Some(l) = s.lock_survival.map(|l| l[k]) {
+            println!(
+                "      over every episode  {:.1}% reach it; restricted mean {:.1} s, median {} (censored at the episode's end)",
+                100.0 * l.reached,
+                l.restricted_mean,
+                l.median
+                    .map_or("not reached by half".into(), |m| format!("{m:.1} s"))
+            );
+        }
     }
     println!(
         "  one UGV locked      {:.1}% of steps (the one-lock trap's signature)",

@@ -646,6 +646,7 @@ pub(crate) fn scored(
         && s.ugv_policy == g.to_string()
         && s.episodes == episodes
         && s.seed0 == seed0
+        && s.lock_survival.is_some()
     {
         return Ok(s);
     }
