@@ -202,6 +202,24 @@ pub struct Minibatch {
     pub not_done: Vec<f32>,
 }
 
+impl Minibatch {
+    /// A minibatch of `batch` transitions of `spec`'s shapes with values uniform in
+    /// [−1, 1) drawn from `rng`, none terminal: for benchmarks and tests.
+    pub fn random(spec: &TeamSpec, batch: usize, rng: &mut Rng) -> Minibatch {
+        let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
+        let (n, o, a) = (spec.n, spec.obs_dim, spec.act_dim);
+        Minibatch {
+            batch,
+            obs: v(n * batch * o),
+            act: v(n * batch * a),
+            reward: v(n * batch),
+            team_reward: v(batch),
+            next_obs: v(n * batch * o),
+            not_done: vec![1.0; batch],
+        }
+    }
+}
+
 /// Losses and diagnostics of one update, for metrics. Losses are per agent (the mean over
 /// agents of each agent's batch-mean loss).
 #[derive(Debug, Clone, Copy, Default)]
@@ -558,6 +576,19 @@ impl TeamLearner {
         }
 
         // 3. Actor: maximise α1·Q_PB(…, π_i(o_i), …) + α2·Q_PD(o_i, π_i(o_i)).
+        if self.step_actor(obs, x, &mut stats) {
+            // 4. Soft updates.
+            self.soft_updates();
+        }
+        stats
+    }
+
+    /// Step 3 of [`update`](Self::update): one actor step against the (PB-)critic at the
+    /// joint input `x` (and the PD-Critic), with `stats` filled in; false where the step
+    /// was left out for a non-finite objective or gradient.
+    fn step_actor(&mut self, obs: Tensor<3>, x: Tensor<3>, stats: &mut UpdateStats) -> bool {
+        let (n, o, a) = (self.spec.n, self.spec.obs_dim, self.spec.act_dim);
+        let h = self.hyper;
         let tracked = self.actor.tracked();
         let obs_ad = obs.clone().autodiff();
         let pre = tracked.forward_pre(obs_ad.clone());
@@ -592,25 +623,20 @@ impl TeamLearner {
             loss = loss + (pre.clone() * pre).mean().mul_scalar(h.action_l2);
         }
         let grads = loss.mul_scalar(n as f32).backward();
-        let (g, actor_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
-        let actor_q_value = scalar(actor_q.inner());
-        if !(actor_norm.is_finite() && actor_q_value.is_finite()) {
+        let (g, actor_norm) =
+            StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), h.max_grad_norm);
+        stats.actor_grad_norm = actor_norm;
+        stats.actor_q = scalar(actor_q.inner());
+        if !(actor_norm.is_finite() && stats.actor_q.is_finite()) {
             stats.nonfinite_skipped += 1;
-            stats.actor_grad_norm = actor_norm;
-            stats.actor_q = actor_q_value;
-            return stats;
+            return false;
         }
         self.actor.step(&mut self.actor_opt, g);
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
-        stats.actor_grad_norm = actor_norm;
-        stats.actor_q = actor_q_value;
         stats.actor_stepped = 1.0;
-
-        // 4. Soft updates.
-        self.soft_updates();
-        stats
+        true
     }
 
     /// The Polyak averages that follow an actor step: every target network with τ, and
@@ -862,9 +888,8 @@ struct Fit {
 
 /// One regression step of a critic stack (and of its twin) onto `target` (a constant).
 /// The loss is the sum over agents of each agent's batch-mean squared error; what is
-/// reported is the first critic's.
-/// One regression step of critic `c` (and its twin) onto `target`; a step whose loss or
-/// gradient is not finite is left out and counted in [`Fit::skipped`].
+/// reported is the first critic's. A step whose loss or gradient is not finite is left
+/// out and counted in [`Fit::skipped`].
 fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
     let twin_skipped = match &mut c.twin {
         Some(t) => fit(t, x.clone(), target.clone(), clip).skipped,
@@ -1031,24 +1056,13 @@ mod tests {
     #[test]
     fn a_non_finite_loss_leaves_the_networks_as_they_were() {
         let dev = Device::flex();
-        let (n, o, a, b) = (3, 5, 2, 8);
         let hyper = Hyper {
             twin_critics: true,
             policy_delay: 1,
             ..Hyper::default()
         };
-        let mut l = TeamLearner::new(spec(o), hyper, 4, &dev);
-        let mut rng = Rng::new(9, 1);
-        let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
-        let mut mb = Minibatch {
-            batch: b,
-            obs: v(n * b * o),
-            act: v(n * b * a),
-            reward: v(n * b),
-            team_reward: v(b),
-            next_obs: v(n * b * o),
-            not_done: vec![1.0; b],
-        };
+        let mut l = TeamLearner::new(spec(5), hyper, 4, &dev);
+        let mut mb = Minibatch::random(&spec(5), 8, &mut Rng::new(9, 1));
         let params = |l: &TeamLearner| {
             let mut all: Vec<Vec<f32>> = Vec::new();
             for t in l.pb.q.params() {

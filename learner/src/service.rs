@@ -1140,8 +1140,7 @@ impl<'a> Service<'a> {
     fn receive(&mut self, rx: &Receiver<TransitionBatch>) -> Result<Option<TransitionBatch>, ()> {
         match rx.recv_timeout(Duration::from_millis(20)) {
             Ok(b) => {
-                self.inlet.took(b.actor_id);
-                self.taken_since_flow += 1;
+                self.took(&b);
                 Ok(Some(b))
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Ok(None),
@@ -1149,29 +1148,37 @@ impl<'a> Service<'a> {
         }
     }
 
+    /// Batch `b` is off the queue: its actor's credit is settled.
+    fn took(&mut self, b: &TransitionBatch) {
+        self.inlet.took(b.actor_id);
+        self.taken_since_flow += 1;
+    }
+
     /// Takes the next batch as it comes, and then what else is queued until an update is
     /// owed (at most a queue's worth): a turn's chores are paid once for all of them.
     fn take_next(&mut self, rx: &Receiver<TransitionBatch>) -> Took {
-        match self.receive(rx) {
-            Ok(Some(b)) => {
-                self.note_pace(&b);
-                self.l.insert(&b);
-                let cfg = &self.opts.config;
-                for _ in 1..cfg.queue_batches {
-                    if self.l.owed(cfg, Team::Uav) || self.l.owed(cfg, Team::Ugv) {
-                        break;
-                    }
-                    let Ok(b) = rx.try_recv() else { break };
-                    self.inlet.took(b.actor_id);
-                    self.taken_since_flow += 1;
-                    self.note_pace(&b);
-                    self.l.insert(&b);
-                }
-                Took::Went
+        let b = match self.receive(rx) {
+            Ok(Some(b)) => b,
+            Ok(None) => return Took::Went,
+            Err(()) => return Took::Disconnected,
+        };
+        self.insert(&b);
+        let cfg = &self.opts.config;
+        for _ in 1..cfg.queue_batches {
+            if self.l.owed(cfg, Team::Uav) || self.l.owed(cfg, Team::Ugv) {
+                break;
             }
-            Ok(None) => Took::Went,
-            Err(()) => Took::Disconnected,
+            let Ok(b) = rx.try_recv() else { break };
+            self.took(&b);
+            self.insert(&b);
         }
+        Took::Went
+    }
+
+    /// Inserts batch `b`, taken now, into its replay pool, its policy lag noted.
+    fn insert(&mut self, b: &TransitionBatch) {
+        self.note_pace(b);
+        self.l.insert(b);
     }
 
     /// Lockstep, with nothing owed: the position taken last is trained on, so its weights
@@ -1191,8 +1198,7 @@ impl<'a> Service<'a> {
         }
         if let Some(pair) = o.order.pop() {
             for b in &pair {
-                self.note_pace(b);
-                self.l.insert(b);
+                self.insert(b);
             }
             o.publish_due = true;
             o.last_taken = Instant::now();

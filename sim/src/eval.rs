@@ -230,6 +230,21 @@ pub struct LockSurvival {
 }
 
 impl LockSurvival {
+    /// The 1st, 2nd and 3rd lock's, from each episode's lock start times and its length
+    /// (seconds: where an episode that never reaches a lock is censored).
+    pub fn per_lock<'a>(
+        episodes: impl Iterator<Item = (&'a [f64], f64)> + Clone,
+        horizon: f64,
+    ) -> [LockSurvival; 3] {
+        std::array::from_fn(|k| {
+            let obs: Vec<(f64, bool)> = episodes
+                .clone()
+                .map(|(locks, end)| locks.get(k).map_or((end, false), |&t| (t, true)))
+                .collect();
+            LockSurvival::of(&obs, horizon)
+        })
+    }
+
     /// From `(time, reached)` per episode (`reached` false: censored at `time`) and the
     /// horizon of the restricted mean, seconds.
     pub fn of(obs: &[(f64, bool)], horizon: f64) -> LockSurvival {
@@ -355,17 +370,12 @@ impl EvalSummary {
             win_ci: [lo, hi],
             lock_times,
             lock_counts,
-            lock_survival: Some(std::array::from_fn(|k| {
-                let dt = scenario.episode.dt;
-                let obs: Vec<(f64, bool)> = outcomes
+            lock_survival: Some(LockSurvival::per_lock(
+                outcomes
                     .iter()
-                    .map(|o| match o.lock_times.get(k) {
-                        Some(&t) => (t, true),
-                        None => (o.steps as f64 * dt, false),
-                    })
-                    .collect();
-                LockSurvival::of(&obs, scenario.episode_seconds())
-            })),
+                    .map(|o| (&o.lock_times[..], o.steps as f64 * scenario.episode.dt)),
+                scenario.episode_seconds(),
+            )),
             mean_team_reward: outcomes.iter().map(|o| o.team_reward).sum::<f64>() / nf,
             mean_reward_terms: {
                 let mut m = std::collections::BTreeMap::new();

@@ -306,18 +306,7 @@ fn random_minibatch(
     spec: &usg_learner::maddpg::TeamSpec,
     batch: usize,
 ) -> usg_learner::maddpg::Minibatch {
-    let mut rng = Rng::new(5, 5);
-    let mut v = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.symmetric_f32()).collect() };
-    let (n, o, a) = (spec.n, spec.obs_dim, spec.act_dim);
-    usg_learner::maddpg::Minibatch {
-        batch,
-        obs: v(n * batch * o),
-        act: v(n * batch * a),
-        reward: v(n * batch),
-        team_reward: v(batch),
-        next_obs: v(n * batch * o),
-        not_done: vec![1.0; batch],
-    }
+    usg_learner::maddpg::Minibatch::random(spec, batch, &mut Rng::new(5, 5))
 }
 
 /// The step the PyTorch reference times: no clipping, no TD3 levers.
@@ -797,6 +786,13 @@ fn learner_path_rate(
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let inserted = || counters.lock().unwrap_or_else(|p| p.into_inner()).0;
+    // A failure once the learner runs: it is stopped and its folder removed first.
+    let abort = |learner: std::thread::JoinHandle<_>, why: String| {
+        shutdown.trigger();
+        let _ = learner.join();
+        let _ = std::fs::remove_dir_all(&out);
+        anyhow::anyhow!(why)
+    };
     let mut sent = 0u64;
     let t0 = Instant::now();
     while inserted() == 0 {
@@ -806,28 +802,25 @@ fn learner_path_rate(
         sent += 1;
         std::thread::sleep(std::time::Duration::from_millis(20));
         if t0.elapsed().as_secs() > 20 {
-            shutdown.trigger();
-            let _ = learner.join();
-            let _ = std::fs::remove_dir_all(&out);
-            bail!(
+            let why = format!(
                 "learner: no batch arrived within 20 s ({} rejected)",
                 rejected.load(Ordering::Relaxed)
             );
+            return Err(abort(learner, why));
         }
     }
     let (s0, d0) = *counters.lock().unwrap_or_else(|p| p.into_inner());
     let t0 = Instant::now();
     let mut k = 0;
-    let mut stalled = false;
-    'send: while t0.elapsed().as_secs_f64() < seconds {
+    while t0.elapsed().as_secs_f64() < seconds {
         // As an actor does: hold back while its window is spent or the queue is half full.
         while sent.saturating_sub(settled.load(Ordering::Relaxed))
             >= window.load(Ordering::Relaxed).max(1)
             || f64::from_bits(fill.load(Ordering::Relaxed)) > 0.5
         {
             if t0.elapsed().as_secs_f64() > seconds + 10.0 {
-                stalled = true;
-                break 'send;
+                let why = "learner: the sender's credit did not come back within 10 s";
+                return Err(abort(learner, why.into()));
             }
             std::thread::yield_now();
         }
@@ -836,12 +829,6 @@ fn learner_path_rate(
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         k += 1;
         sent += 1;
-    }
-    if stalled {
-        shutdown.trigger();
-        let _ = learner.join();
-        let _ = std::fs::remove_dir_all(&out);
-        bail!("learner: the sender's credit did not come back within 10 s");
     }
     // Let the learner drain what was sent, then read its counters (published every 200 ms).
     let sent_steps = k as u64 * steps as u64;

@@ -149,14 +149,12 @@ fn summarise(g: &Group, runs: &[RunResult], horizon: f64) -> GroupResult {
             lock_times[k] = Some(t.iter().sum::<f64>() / t.len() as f64);
         }
     }
-    let lock_survival = std::array::from_fn(|k| {
-        let obs: Vec<(f64, bool)> = runs
-            .iter()
+    let lock_survival = LockSurvival::per_lock(
+        runs.iter()
             .flat_map(|r| r.lock_times.iter())
-            .map(|l| l.get(k).map_or((horizon, false), |&t| (t, true)))
-            .collect();
-        LockSurvival::of(&obs, horizon)
-    });
+            .map(|l| (&l[..], horizon)),
+        horizon,
+    );
     let mut rewards: Vec<f64> = runs.iter().flat_map(|r| r.team_rewards.clone()).collect();
     rewards.retain(|x| x.is_finite());
     rewards.sort_by(|a, b| a.total_cmp(b));
