@@ -306,14 +306,17 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     let a1 = actor(&d, run, port, 1, 12);
 
     // Training starts; then messages no learner should accept arrive on the transitions
-    // key: garbage, a foreign schema version, a batch holding NaN, a batch of another shape.
+    // key: garbage, a foreign schema version, a batch holding NaN, a batch of another
+    // shape, a well-formed batch with an action no actor can take.
     wait_metrics(&sub, Duration::from_secs(60), "updates", |m| {
         v(m, "uav_updates") >= 5.0
     });
-    put_five_refusable_batches(&w, &keys);
-    let before = wait_metrics(&sub, Duration::from_secs(30), "5 rejected", |m| {
-        v(m, "bus_rejected") >= 5.0
+    put_six_refusable_batches(&w, &keys);
+    let before = wait_metrics(&sub, Duration::from_secs(30), "6 rejected", |m| {
+        v(m, "bus_rejected") >= 6.0
     });
+    assert_eq!(v(&before, "bus_implausible_action"), 1.0, "{before:?}");
+    assert_eq!(v(&before, "bus_implausible_reward"), 0.0, "{before:?}");
 
     let s0 = finish(a0, Duration::from_secs(120), "actor 0");
     let s1 = finish(a1, Duration::from_secs(120), "actor 1");
@@ -335,7 +338,7 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     let dropped = c["dropped_steps"].as_u64().unwrap();
     assert_eq!(inserted + dropped, sent, "learner {c}, actors {s0} {s1}");
     assert_eq!(c["lost_batches"].as_u64().unwrap(), 0, "{c}");
-    assert_eq!(c["rejected"].as_u64().unwrap(), 5, "{c}");
+    assert_eq!(c["rejected"].as_u64().unwrap(), 6, "{c}");
     assert_eq!(
         c["episodes"].as_u64().unwrap(),
         24,
@@ -356,10 +359,10 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
 }
 
 /// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
-/// Five messages no learner should accept, on the transitions keys: garbage, a foreign
-/// schema version, a well-formed batch on another actor's key, a batch holding NaN and a
-/// batch of another shape.
-fn put_five_refusable_batches(w: &zenoh::Session, keys: &Keys) {
+/// Six messages no learner should accept, on the transitions keys: garbage, a foreign
+/// schema version, a well-formed batch on another actor's key, a batch holding NaN, a
+/// batch of another shape, and a well-formed batch whose action (5) no actor can take.
+fn put_six_refusable_batches(w: &zenoh::Session, keys: &Keys) {
     let tkey = keys.transitions(Team::Uav, 77);
     w.put(&tkey, b"definitely not a batch".to_vec())
         .wait()
@@ -392,6 +395,12 @@ fn put_five_refusable_batches(w: &zenoh::Session, keys: &Keys) {
     )
     .wait()
     .unwrap();
+    // On its own key, finite and of the right shape, but with an action beyond [−1, 1].
+    let mut wild = nan.clone();
+    wild.act[2] = 5.0;
+    w.put(&tkey, bus::encode_bulk(&bus::Bulk::Transitions(wild)))
+        .wait()
+        .unwrap();
     nan.obs[3] = f32::NAN;
     // encode_bulk does not validate; decode_bulk on the learner side must refuse it.
     w.put(
@@ -1120,6 +1129,34 @@ fn fre_ci_never_publishes_a_report_and_its_steps_carry_the_channel() {
         before
     );
     w.close().wait().ok();
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// An actor told nothing about asking takes its rule from the run it joins: under a
+/// `pdrm-maddpg-ci` learner its copies ask (as μ_CI says; no commander runs here, so every
+/// request goes unanswered and is counted), and `--no-ask` keeps them quiet; an actor of a
+/// `pdrm-maddpg` run (the other tests) never asks.
+#[test]
+fn an_actor_takes_its_asking_from_the_run_it_joins() {
+    let d = dir("ask-from-run");
+    let run = "t-ask-from-run";
+    let port = free_port();
+    let l = learner_algo(&d, run, port, "pdrm-maddpg-ci", &[]);
+    let a = finish(
+        actor_with(&d, run, port, 0, 2, &[]),
+        Duration::from_secs(120),
+        "actor 0 (no flags)",
+    );
+    assert!(a["interaction"]["requests"].as_u64().unwrap() > 0, "{a}");
+    assert_eq!(a["interaction"]["answers"], 0, "{a}");
+    let q = finish(
+        actor_with(&d, run, port, 1, 2, &["--no-ask"]),
+        Duration::from_secs(120),
+        "actor 1 (--no-ask)",
+    );
+    assert_eq!(q["interaction"]["requests"], 0, "{q}");
+    sigterm(&l);
+    finish(l, Duration::from_secs(60), "learner");
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -107,6 +107,12 @@ pub struct ActorOptions {
     /// When the copies ask a commander, and whether they send it ground truth. Default:
     /// never (no commander).
     pub interaction: InteractionOptions,
+    /// Where `interaction` asks never because nothing was said: take the rule from the
+    /// run joined. A learner training an algorithm with CI ([`bus::CI_ALGOS`]) makes the
+    /// copies ask as its μ_CI says (every 1 s) and send the ground truth an oracle
+    /// commander answers from. Default false (`usg actor` sets it unless told `--no-ask`
+    /// or given an asking rule).
+    pub interaction_from_run: bool,
     /// Simulated seconds per wall-clock second, for a person at the console to keep up
     /// (None: as fast as the machine and the learner allow).
     pub pace: Option<f64>,
@@ -137,6 +143,7 @@ impl ActorOptions {
             max_episodes: None,
             join_timeout: Duration::from_secs(120),
             interaction: InteractionOptions::default(),
+            interaction_from_run: false,
             pace: None,
             lockstep: None,
             resumed_episodes: 0,
@@ -526,12 +533,21 @@ pub fn episode_metrics(
 pub const FRE_CI: &str = "fre-ci";
 
 /// The interaction the flags ask for, for a learner training `algo`: FRE-CI is ACS-ACL
-/// with CI frozen, and its UAVs never ask, whatever the flags say.
+/// with CI frozen, and its UAVs never ask, whatever the flags say; where the flags said
+/// nothing (`from_run`), a learner with CI makes them ask as its μ_CI says.
 fn interaction_for(
     mut asked: interaction::InteractionOptions,
+    from_run: bool,
     algo: &str,
     id: u32,
 ) -> interaction::InteractionOptions {
+    if from_run && asked.ask == interaction::AskRule::Never && bus::CI_ALGOS.contains(&algo) {
+        tracing::info!(
+            "actor {id}: the learner trains `{algo}`: the copies ask as its μ_CI says and send the ground truth (--no-ask to play alone)"
+        );
+        asked.ask = interaction::AskRule::Learned { every_s: 1.0 };
+        asked.oracle_truth = true;
+    }
     if algo == FRE_CI && asked.ask != interaction::AskRule::Never {
         tracing::warn!(
             "actor {id}: the learner trains `{FRE_CI}` (CI frozen): this actor will not ask a commander"
@@ -581,7 +597,12 @@ pub fn run(
         return Ok(summary);
     };
 
-    let interaction = interaction_for(opts.interaction, &uav_pol.algo, opts.id);
+    let interaction = interaction_for(
+        opts.interaction,
+        opts.interaction_from_run,
+        &uav_pol.algo,
+        opts.id,
+    );
     let first_seed = seed_base(opts.seed, opts.id) + opts.resumed_episodes;
     let mut rollout =
         Rollout::new(&sc, opts.envs, first_seed).with_interaction(interaction, opts.id);

@@ -457,6 +457,8 @@ mod tests {
             expect: 16,
             env_cols: (0..5).chain(5 + 4 * ng..7 + 4 * ng).collect(),
             pol_cols: (5..5 + 4 * ng).chain(7 + 4 * ng..o).collect(),
+            icc: true,
+            heads: usg_policy::ale::AleHeads::Evolution,
         };
         let w = bus::Weights {
             team: Team::Uav,

@@ -35,6 +35,11 @@ use std::collections::BTreeMap;
 /// ([`Flow`]), and weights stamped with the learner's incarnation and scenario.
 pub const SCHEMA_VERSION: u16 = 5;
 
+/// The UAV algorithms, as weights messages name them (`Weights::algo`), that run the
+/// Continuous Interaction mechanism: their actors ask a commander as the learner's μ_CI
+/// says. An actor told nothing about asking takes its rule from this list.
+pub const CI_ALGOS: [&str; 3] = ["pdrm-maddpg-ci", "acs-acl", "fre-ale"];
+
 /// Four bytes that open every bulk message: "USG" and a format byte.
 const BULK_MAGIC: [u8; 4] = *b"USGb";
 
@@ -400,6 +405,98 @@ impl TransitionBatch {
             }
         }
         Ok(())
+    }
+}
+
+/// The ranges a learner takes as plausible for one team's transitions of its game: a
+/// batch outside them is well formed but did not come from that game (a bug, or a peer
+/// that means harm), and is refused before it reaches the replay pool.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plausible {
+    /// Steps in one batch at most.
+    pub max_steps: u32,
+    /// |observation value| at most (next observations too).
+    pub obs: f32,
+    /// |action value| at most.
+    pub act: f32,
+    /// |reward| and |team reward| of one step at most.
+    pub reward: f32,
+}
+
+/// Why a well-formed transition batch was refused as implausible.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Implausible {
+    /// More steps than a batch may hold.
+    Steps,
+    /// An observation value out of range.
+    Observation,
+    /// An action value out of range.
+    Action,
+    /// A reward out of range.
+    Reward,
+}
+
+impl Implausible {
+    pub const ALL: [Implausible; 4] = [
+        Implausible::Steps,
+        Implausible::Observation,
+        Implausible::Action,
+        Implausible::Reward,
+    ];
+
+    /// The name metrics and logs give it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Implausible::Steps => "steps",
+            Implausible::Observation => "observation",
+            Implausible::Action => "action",
+            Implausible::Reward => "reward",
+        }
+    }
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+impl TransitionBatch {
+    /// Checks the batch against `p`: the reason and a sentence naming the first value
+    /// outside it. Run after [`validate`](Self::validate) (lengths and finiteness).
+    pub fn check_plausible(&self, p: &Plausible) -> Result<(), (Implausible, String)> {
+        if self.steps > p.max_steps {
+            return Err((
+                Implausible::Steps,
+                format!("{} steps, more than {} a batch", self.steps, p.max_steps),
+            ));
+        }
+        for (why, name, v, bound) in [
+            (Implausible::Observation, "obs", &self.obs, p.obs),
+            (Implausible::Observation, "next_obs", &self.next_obs, p.obs),
+            (Implausible::Action, "act", &self.act, p.act),
+            (Implausible::Reward, "reward", &self.reward, p.reward),
+            (
+                Implausible::Reward,
+                "team_reward",
+                &self.team_reward,
+                p.reward,
+            ),
+        ] {
+            if let Some(k) = first_beyond(v, bound) {
+                return Err((why, format!("`{name}[{k}]` is {}, beyond ±{bound}", v[k])));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The index of the first value of `v` whose magnitude exceeds `bound`; one pass without
+/// an early exit in the common case, none.
+fn first_beyond(v: &[f32], bound: f32) -> Option<usize> {
+    let most = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+    if most <= bound {
+        None
+    } else {
+        v.iter().position(|x| x.abs() > bound)
     }
 }
 

@@ -23,6 +23,14 @@ pub struct Inlet {
     /// Each team's transition shape, by [`Team::index`]: a batch of another shape is
     /// rejected here, before it takes a slot of the queue.
     shapes: [Shape; 2],
+    /// Each team's plausible ranges (None: any finite value), by [`Team::index`]: a batch
+    /// outside them is refused before it takes a slot of the queue.
+    plausible: [Option<bus::Plausible>; 2],
+    /// Batches refused as implausible, by [`bus::Implausible::index`] (never reset: the
+    /// run's totals).
+    implausible: [AtomicU64; 4],
+    /// Batches refused as implausible, by actor (at most [`MAX_ACTORS`] actors named).
+    implausible_by_actor: Mutex<std::collections::BTreeMap<u32, u64>>,
     capacity: usize,
     queued: AtomicU64,
     dropped_batches: AtomicU64,
@@ -54,10 +62,22 @@ impl Inlet {
     /// An inlet whose queue holds `capacity` batches of the teams' `shapes` (by
     /// [`Team::index`]), and the loop's end of that queue.
     pub fn new(capacity: usize, shapes: [Shape; 2]) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
+        Inlet::bounded(capacity, shapes, [None; 2])
+    }
+
+    /// [`new`](Self::new), refusing batches outside each team's `plausible` ranges.
+    pub fn bounded(
+        capacity: usize,
+        shapes: [Shape; 2],
+        plausible: [Option<bus::Plausible>; 2],
+    ) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity);
         let inlet = Inlet {
             tx,
             shapes,
+            plausible,
+            implausible: Default::default(),
+            implausible_by_actor: Mutex::new(Default::default()),
             capacity: capacity.max(1),
             queued: AtomicU64::new(0),
             dropped_batches: AtomicU64::new(0),
@@ -96,6 +116,7 @@ impl Inlet {
                     (b.n_agents, b.obs_dim, b.act_dim)
                 );
             }
+            Ok(b) if b.team == team && self.refuse_implausible(&b) => {}
             Ok(b) if b.team == team => {
                 let steps = b.steps as u64;
                 {
@@ -145,6 +166,53 @@ impl Inlet {
                 );
             }
         }
+    }
+
+    /// Whether `b` is outside its team's plausible ranges; if so it is counted (rejected,
+    /// by reason and by actor), its actor's credit settled, and the actor named in a
+    /// warning (the first refusal of each reason, then at powers of two).
+    fn refuse_implausible(&self, b: &TransitionBatch) -> bool {
+        let Some(p) = &self.plausible[b.team.index()] else {
+            return false;
+        };
+        let Err((why, what)) = b.check_plausible(p) else {
+            return false;
+        };
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        let n = self.implausible[why.index()].fetch_add(1, Ordering::Relaxed) + 1;
+        {
+            let mut by = self
+                .implausible_by_actor
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            if by.len() < MAX_ACTORS || by.contains_key(&b.actor_id) {
+                *by.entry(b.actor_id).or_insert(0) += 1;
+            }
+        }
+        self.settle(b.actor_id);
+        if n.is_power_of_two() {
+            tracing::warn!(
+                "refused an implausible {} batch from actor {} ({} refused for its {} so far): {what}",
+                b.team.as_str(),
+                b.actor_id,
+                n,
+                why.as_str()
+            );
+        }
+        true
+    }
+
+    /// Batches refused as implausible so far, by reason ([`bus::Implausible::ALL`] order).
+    pub fn implausible(&self) -> [u64; 4] {
+        std::array::from_fn(|k| self.implausible[k].load(Ordering::Relaxed))
+    }
+
+    /// Batches refused as implausible so far, by actor.
+    pub fn implausible_by_actor(&self) -> std::collections::BTreeMap<u32, u64> {
+        self.implausible_by_actor
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// An actor's liveliness token came up or went.
@@ -412,6 +480,48 @@ mod tests {
         let mut c = Counters::default();
         inlet.sync(&mut c);
         assert_eq!(c.rejected, 3);
+    }
+
+    /// A well-formed batch outside the game's ranges (an action of 5, a reward of 1e9, an
+    /// observation of 40, too many steps) is refused before the queue, counted by reason
+    /// and by actor, and settles its actor's credit; one inside them is taken.
+    #[test]
+    fn an_implausible_batch_is_refused_by_reason_and_actor() {
+        let p = bus::Plausible {
+            max_steps: 64,
+            obs: 1.0,
+            act: 1.0,
+            reward: 100.0,
+        };
+        let (inlet, rx) = Inlet::bounded(8, [(2, 3, 1); 2], [Some(p); 2]);
+        let enc = |b: &TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b.clone()));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(&batch(Team::Uav, 0, 4)));
+        assert!(rx.try_recv().is_ok(), "a plausible batch was not taken");
+        let mut bad = Vec::new();
+        let mut b = batch(Team::Uav, 1, 4);
+        b.act[3] = 5.0;
+        bad.push(b);
+        let mut b = batch(Team::Uav, 2, 4);
+        b.team_reward[0] = 1e9;
+        bad.push(b);
+        let mut b = batch(Team::Uav, 3, 4);
+        b.next_obs[7] = -40.0;
+        bad.push(b);
+        bad.push(batch(Team::Uav, 4, 65));
+        for b in &bad {
+            inlet.on_transitions(Team::Uav, Some(7), &enc(b));
+        }
+        assert!(
+            rx.try_recv().is_err(),
+            "an implausible batch reached the queue"
+        );
+        assert_eq!(inlet.implausible(), [1, 1, 1, 1]);
+        assert_eq!(inlet.implausible_by_actor().get(&7), Some(&4));
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!(c.rejected, 4);
+        // Every refused batch settles the actor's credit, as the one taken will.
+        assert_eq!(inlet.settled().get(&7), Some(&4));
     }
 
     #[test]

@@ -50,11 +50,13 @@ pub enum UavAlgo {
     /// channel the commander's intentions seed ([`usg_policy::ale`]), and the volition
     /// share buffer pool.
     AcsAcl,
-    /// ACS-ACL with CI frozen (the paper's FRE-CI): no commander, the ALE policy on a
-    /// channel nothing seeds, the volition pool refilled from the replay pool.
+    /// ACS-ACL with CI frozen (the paper's FRE-CI): no commander, the ALE policy with the
+    /// inter-member channel in name only (no member reads or writes it), the volition pool
+    /// refilled from the replay pool.
     FreCi,
     /// ACS-ACL with ALE frozen (the paper's FRE-ALE): CI and the volition pool, the
-    /// paper's actor reading the channel the intentions seed (nothing writes it).
+    /// members' turns on the channel the intentions seed (read and written as in
+    /// ACS-ACL), and the paper's plain actor in place of the learning-evolution heads.
     FreAle,
 }
 
@@ -94,9 +96,10 @@ impl UavAlgo {
         )
     }
 
-    /// Whether the UAVs act with the ALE policy.
+    /// Whether the UAVs act with the ALE policy (in one of its modes: the ablations'
+    /// are [`uav_ale_shape`]'s).
     pub fn ale(self) -> bool {
-        matches!(self, UavAlgo::AcsAcl | UavAlgo::FreCi)
+        matches!(self, UavAlgo::AcsAcl | UavAlgo::FreCi | UavAlgo::FreAle)
     }
 
     /// The width of the channel the UAVs' policy reads (0: none).
@@ -115,7 +118,9 @@ impl UavAlgo {
 
 /// The UAVs' ALE policy for `algo` on `sc`, if it has one. M_env reads the UAV itself (its
 /// position, heading, lock flag) and its nearest neighbour; M_pol what the group holds of
-/// each UGV (bearing, distance, age, velocity).
+/// each UGV (bearing, distance, age, velocity). FRE-CI's channel is in name only
+/// (`icc = false`); FRE-ALE's members take their turns on it and the paper's plain actor
+/// acts after them (`heads = Plain`).
 pub fn uav_ale_shape(algo: UavAlgo, sc: &Scenario) -> Option<usg_policy::ale::AleShape> {
     if !algo.ale() {
         return None;
@@ -133,6 +138,12 @@ pub fn uav_ale_shape(algo: UavAlgo, sc: &Scenario) -> Option<usg_policy::ale::Al
         expect: ALE_EXPECT,
         env_cols,
         pol_cols,
+        icc: algo != UavAlgo::FreCi,
+        heads: if algo == UavAlgo::FreAle {
+            usg_policy::ale::AleHeads::Plain
+        } else {
+            usg_policy::ale::AleHeads::Evolution
+        },
     })
 }
 
@@ -521,6 +532,23 @@ impl LearnerConfig {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod algo_tests {
+    use super::UavAlgo;
+
+    /// The actors take their asking rule from the bus schema's list: it must name exactly
+    /// the algorithms that run CI.
+    #[test]
+    fn the_bus_names_the_ci_algorithms_the_learner_runs() {
+        let ci: Vec<&str> = UavAlgo::ALL
+            .iter()
+            .filter(|a| a.ci())
+            .map(|a| a.name())
+            .collect();
+        assert_eq!(ci, usg_bus_schema::CI_ALGOS.to_vec());
     }
 }
 

@@ -723,9 +723,9 @@ impl TeamLearner {
     /// `channel` columns narrower (no channel after each agent's observation) saved in `t`
     /// ([`state`] order of `steps`): its critics, with their targets, optimiser moments and
     /// step counts, and its actors too where this learner's are the same plain stack
-    /// reading the channel after the observation (`fre-ale`). The channel's first-layer
-    /// weights, and their moments, start at zero, so each widened network computes what
-    /// the narrow one did, whatever the channel holds. ALE actors (`acs-acl`, `fre-ci`) are
+    /// reading the channel after the observation. The channel's first-layer weights, and
+    /// their moments, start at zero, so each widened network computes what the narrow one
+    /// did, whatever the channel holds. ALE actors (`acs-acl`, `fre-ci`, `fre-ale`) are
     /// another network and are left as they are. Returns whether the actors came too. How
     /// the channel algorithms start from a trained `pdrm-maddpg` (the paper's schedule:
     /// PDRM-MADDPG, then CI, then ALE).
@@ -863,8 +863,8 @@ fn widen_rows(
     })
 }
 
-/// A plain actor stack that reads a channel after the observation (`fre-ale`) says so
-/// in its weights ([`usg_policy::CHANNEL_MARKER`]); an ALE policy says it by its split.
+/// A plain actor stack that reads a channel after the observation says so in its
+/// weights ([`usg_policy::CHANNEL_MARKER`]); an ALE policy says it by its split.
 pub fn with_channel_marker(spec: &TeamSpec, mut t: Vec<bus::Tensor>) -> Vec<bus::Tensor> {
     let channel = spec.obs_dim - crate::policy_obs_dim(spec);
     if channel > 0 && !usg_policy::ale::is_ale(&t, ACTOR) {
@@ -951,7 +951,7 @@ mod tests {
         l.pd.as_ref().unwrap()
     }
 
-    /// A learner started from a narrower one (`fre-ale` or `acs-acl` from `pdrm-maddpg`)
+    /// A learner started from a narrower one (`acs-acl` from `pdrm-maddpg`)
     /// values every state and action as the narrow critics did, whatever the channel holds,
     /// for the PB- and PD-Critics, their twins and targets; plain actors act as the narrow
     /// ones did, ALE actors are untouched.
@@ -974,12 +974,14 @@ mod tests {
             expect: 4,
             env_cols: vec![0, 1],
             pol_cols: vec![2, 3, 4],
+            icc: true,
+            heads: usg_policy::ale::AleHeads::Evolution,
         };
         let mut with_ale = TeamLearner::with_actors(spec(o + g), Some(&ale), hyper, 2, &dev);
         let before = values(with_ale.actor.params()[0].clone());
         assert!(!with_ale.load_widened(&t, &steps, g).unwrap());
         assert_eq!(values(with_ale.actor.params()[0].clone()), before);
-        // Plain actors reading the channel (fre-ale) come along, widened.
+        // Plain actors reading the channel come along, widened.
         let mut wide = TeamLearner::new(spec(o + g), hyper, 2, &dev);
         assert!(wide.load_widened(&t, &steps, g).unwrap());
         let mut rng = Rng::new(3, 0);

@@ -846,9 +846,11 @@ pub fn run(
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
     let (l, resumed) = Learners::restore_or_new(&opts)?;
     let shape = |r: &Replay| (r.n, r.obs_dim, r.act_dim);
-    let (inlet, rx) = Inlet::new(
+    let p = Some(plausible(&opts.scenario));
+    let (inlet, rx) = Inlet::bounded(
         opts.config.queue_batches,
         [shape(&l.uav_replay), shape(&l.ugv_replay)],
+        [p, p],
     );
     let subs = subscribe(session, &keys, &inlet)?;
     let _token = session
@@ -1485,7 +1487,7 @@ impl<'a> Service<'a> {
 
     /// The learner's metrics now, with the queue at `fill`.
     fn metrics(&self, fill: f64) -> Metrics {
-        learner_metrics(
+        let mut m = learner_metrics(
             &self.l.counters,
             fill,
             self.started,
@@ -1495,7 +1497,15 @@ impl<'a> Service<'a> {
                 self.failures(),
                 self.nonfinite.get(),
             ),
-        )
+        );
+        let refused = self.inlet.implausible();
+        for why in bus::Implausible::ALL {
+            m.values.insert(
+                format!("bus_implausible_{}", why.as_str()),
+                refused[why.index()] as f64,
+            );
+        }
+        m
     }
 
     /// The final checkpoint (and the replay pools), a last validation, and a last word on
@@ -1605,6 +1615,24 @@ fn incarnation_now() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(1, |d| d.as_micros() as u64)
         .max(1)
+}
+
+/// Steps in one transition batch at most: an actor's batch is `envs × flush_steps`
+/// (default 4 × 50 = 200), and a batch of more is refused as implausible.
+pub const MAX_BATCH_STEPS: u32 = 65_536;
+
+/// The ranges of a plausible transition of `sc`'s game, for both teams: observations
+/// (and the ALE channel after them) within [`usg_sim::OBS_BOUND`], actions within
+/// [−1, 1], rewards within the reward terms' per-step bound
+/// ([`usg_sim::config::RewardConfig::step_bound`]), each with a margin for rounding.
+pub fn plausible(sc: &usg_sim::Scenario) -> bus::Plausible {
+    let reward = sc.reward.step_bound(sc.uav.count);
+    bus::Plausible {
+        max_steps: MAX_BATCH_STEPS,
+        obs: usg_sim::OBS_BOUND * (1.0 + 1e-4),
+        act: 1.0 + 1e-6,
+        reward: (reward * (1.0 + 1e-3) + 1e-3) as f32,
+    }
 }
 
 /// The learner's metrics; `(actors_alive, failures, nonfinite)` from the inlet and the

@@ -699,10 +699,11 @@ fn validation_plays_the_current_ugvs_only_once_they_have_learned() {
 }
 
 /// A one-step game only a channel solves: agent 0 sees a sign b ∈ {−1, 1}, agent 1 sees
-/// nothing of it, and both are paid −(a_i − 0.6·b)². Agent 1's best plain action is 0;
-/// with the ALE channel, agent 0 writes b on its turn and agent 1 reads it on the next.
-fn channel_game(ale: bool) -> (f32, f32) {
-    use usg_policy::ale::AleShape;
+/// nothing of it, and both are paid −(a_i − 0.6·b)². Agent 1's best action without the
+/// channel is 0; with it, agent 0 writes b on its turn and agent 1 reads it on the next.
+/// `algo` is `acs-acl`, `fre-ale` or `fre-ci`, each with its mode of the ALE policy.
+fn channel_game(algo: &str) -> (f32, f32) {
+    use usg_policy::ale::{AleHeads, AleShape};
     // The channel of the algorithms that have one (the width their weights carry).
     let (n, o, g) = (2usize, 2usize, usg_learner::ALE_CHANNEL);
     let shape = AleShape {
@@ -713,9 +714,15 @@ fn channel_game(ale: bool) -> (f32, f32) {
         expect: 8,
         env_cols: vec![0],
         pol_cols: vec![1],
+        icc: algo != "fre-ci",
+        heads: if algo == "fre-ale" {
+            AleHeads::Plain
+        } else {
+            AleHeads::Evolution
+        },
     };
     let spec = TeamSpec {
-        algo: if ale { "fre-ci" } else { "fre-ale" }.into(),
+        algo: algo.into(),
         n,
         obs_dim: o + g,
         act_dim: 1,
@@ -730,7 +737,7 @@ fn channel_game(ale: bool) -> (f32, f32) {
         ..Hyper::default()
     };
     let dev = Device::flex();
-    let mut l = TeamLearner::with_actors(spec, ale.then_some(&shape), hyper, 4, &dev);
+    let mut l = TeamLearner::with_actors(spec, Some(&shape), hyper, 4, &dev);
     let mut rng = Rng::new(5, 6);
     let steps = 4096;
     let mut b = one_step_batch(n, &[0.0, 0.0], &mut rng, steps);
@@ -778,17 +785,22 @@ fn channel_game(ale: bool) -> (f32, f32) {
     (mean[0], mean[1])
 }
 
+/// The ablations' channel rules, through learning: ACS-ACL's members and FRE-ALE's (ALE
+/// frozen, the channel active) solve the game through the channel; FRE-CI's (the channel
+/// in name only) cannot.
 #[test]
-fn only_the_ale_channel_solves_a_game_that_needs_one() {
-    let (up, down) = channel_game(true);
-    assert!(
-        up - down > 0.6,
-        "ALE: agent 1 acts {up:.3} when b = 1 and {down:.3} when b = −1 (optimum ±0.6)"
-    );
-    let (up, down) = channel_game(false);
+fn the_channel_solves_a_game_that_needs_one_except_in_name_only() {
+    for algo in ["acs-acl", "fre-ale"] {
+        let (up, down) = channel_game(algo);
+        assert!(
+            up - down > 0.6,
+            "{algo}: agent 1 acts {up:.3} when b = 1 and {down:.3} when b = −1 (optimum ±0.6)"
+        );
+    }
+    let (up, down) = channel_game("fre-ci");
     assert!(
         (up - down).abs() < 0.1,
-        "the plain actor cannot see b, yet acts {up:.3} / {down:.3}"
+        "fre-ci: agent 1 cannot hear b, yet acts {up:.3} / {down:.3}"
     );
 }
 

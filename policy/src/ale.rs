@@ -31,6 +31,15 @@
 //! | `ko`, `kp` (W_κo, W_κp) | E + G → G | sigmoid |
 //! | `env`, `pol` (M_env, M_pol) | cols + 2G → 64 → 32 → act | LeakyReLU, tanh (section 4.1) |
 //! | `bal` (P_bal) | 2·act + 2G → 32 → act | LeakyReLU, tanh |
+//!
+//! The two ablations of the paper's section 4.3 are modes of the same policy
+//! ([`AleShape::icc`], [`AleShape::heads`]):
+//! * FRE-CI keeps the inter-member channel "in name only" (`icc = false`): no agent reads
+//!   what another wrote and nothing is written; every agent's Re_i and Wr_i are zero, so
+//!   the heads act on the agent's own observation, and the channel stays empty;
+//! * FRE-ALE freezes the learning evolution (`heads = Plain`): the turns on the channel
+//!   (eqs. 22–28, the ICC) run as above, and in place of M_env, M_pol and P_bal the paper's
+//!   plain actor (`act`: obs + 2G → 150 → 50 → act, ReLU, tanh) acts on `[o_i, Re_i, Wr_i]`.
 
 use crate::{Act, InferenceMlp, MlpConfig, StackedMlp, WeightsError};
 use burn::tensor::{Device, Tensor};
@@ -39,6 +48,9 @@ use usg_bus_schema as bus;
 
 /// The networks of an ALE policy, in the order of [`AleNet::nets`].
 pub const ALE_NETS: [&str; 9] = ["z", "ml", "re", "wr", "ko", "kp", "env", "pol", "bal"];
+/// The networks of an ALE policy with the plain head (FRE-ALE), in the order of
+/// [`AleNet::nets`]: the channel's nets, then the paper's actor.
+pub const PLAIN_NETS: [&str; 7] = ["z", "ml", "re", "wr", "ko", "kp", "act"];
 const Z: usize = 0;
 const ML: usize = 1;
 const RE: usize = 2;
@@ -48,6 +60,8 @@ const KP: usize = 5;
 const ENV: usize = 6;
 const POL: usize = 7;
 const BAL: usize = 8;
+/// The plain head's place in a [`PLAIN_NETS`] policy.
+const ACT: usize = 6;
 
 /// The LeakyReLU slope of the ALE nets (PyTorch's default).
 const LEAK: f32 = 0.01;
@@ -55,6 +69,24 @@ const LEAK: f32 = 0.01;
 /// The name, after a policy's prefix, of the tensor that holds its observation split:
 /// `[|env|, |pol|, env columns…, pol columns…]`.
 pub const COLS: &str = "cols";
+/// The name, after a policy's prefix, of the tensor that holds its mode:
+/// `[icc, plain]`, each 1 or 0 ([`AleShape::icc`], [`AleHeads::Plain`]). Absent: the
+/// full policy (ICC on, the learning-evolution heads).
+pub const MODE: &str = "mode";
+
+/// What acts after the turns on the channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum AleHeads {
+    /// The learning-evolution heads M_env, M_pol and P_bal (eqs. 29–34).
+    #[default]
+    Evolution,
+    /// The paper's plain actor on `[o_i, Re_i, Wr_i]` (FRE-ALE: ALE frozen).
+    Plain,
+}
+
+fn yes() -> bool {
+    true
+}
 
 /// The widths of an ALE policy.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -73,6 +105,13 @@ pub struct AleShape {
     pub env_cols: Vec<usize>,
     /// The observation columns M_pol reads (o^pol: what the agent holds of the enemy).
     pub pol_cols: Vec<usize>,
+    /// Whether the channel carries what the members write (the ICC). False (FRE-CI):
+    /// every agent reads an empty channel and what it would write is kept by nobody.
+    #[serde(default = "yes")]
+    pub icc: bool,
+    /// What acts after the turns.
+    #[serde(default)]
+    pub heads: AleHeads,
 }
 
 impl AleShape {
@@ -103,7 +142,7 @@ impl AleShape {
         Ok(())
     }
 
-    /// The configuration of each net, in [`ALE_NETS`] order.
+    /// The configuration of each net, in [`net_names`](Self::net_names) order.
     pub fn configs(&self) -> Vec<MlpConfig> {
         let (n, e, g, a) = (self.n, self.expect, self.channel, self.act);
         let mlp = |sizes: Vec<usize>, hidden: Act, output: Act| MlpConfig {
@@ -114,13 +153,19 @@ impl AleShape {
             feature_norm: false,
         };
         let leak = Act::LeakyRelu(LEAK);
-        vec![
+        let mut nets = vec![
             mlp(vec![self.obs, 64, e], leak, Act::Tanh),
             mlp(vec![e, e], Act::Linear, Act::Linear),
             mlp(vec![2 * e + g, g], Act::Linear, Act::Sigmoid),
             mlp(vec![e + g, g], Act::Linear, Act::Tanh),
             mlp(vec![e + g, g], Act::Linear, Act::Sigmoid),
             mlp(vec![e + g, g], Act::Linear, Act::Sigmoid),
+        ];
+        if self.heads == AleHeads::Plain {
+            nets.push(crate::nets::actor_config(n, self.obs + 2 * g, a));
+            return nets;
+        }
+        nets.extend([
             mlp(
                 vec![self.env_cols.len() + 2 * g, 64, 32, a],
                 leak,
@@ -132,7 +177,26 @@ impl AleShape {
                 Act::Tanh,
             ),
             mlp(vec![2 * a + 2 * g, 32, a], leak, Act::Tanh),
-        ]
+        ]);
+        nets
+    }
+
+    /// The names of the nets, in [`configs`](Self::configs) order.
+    pub fn net_names(&self) -> &'static [&'static str] {
+        match self.heads {
+            AleHeads::Evolution => &ALE_NETS,
+            AleHeads::Plain => &PLAIN_NETS,
+        }
+    }
+
+    /// The mode as a bus tensor named `{prefix}.mode` (see [`MODE`]).
+    fn mode_tensor(&self, prefix: &str) -> bus::Tensor {
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        bus::Tensor {
+            name: format!("{prefix}.{MODE}"),
+            shape: vec![2],
+            data: vec![flag(self.icc), flag(self.heads == AleHeads::Plain)],
+        }
     }
 
     /// The observation split as a bus tensor named `{prefix}.cols`.
@@ -202,6 +266,7 @@ impl AleShape {
         let list = |r: std::ops::Range<usize>| -> Result<Vec<usize>, WeightsError> {
             cols.data[r].iter().map(|&v| idx(v)).collect()
         };
+        let (icc, heads) = read_mode(tensors, prefix)?;
         let shape = AleShape {
             n,
             obs,
@@ -210,9 +275,44 @@ impl AleShape {
             expect,
             env_cols: list(2..2 + ne)?,
             pol_cols: list(2 + ne..2 + ne + np)?,
+            icc,
+            heads,
         };
         shape.validate().map_err(|_| bad())?;
         Ok(shape)
+    }
+}
+
+/// The mode of the ALE policy named `prefix` in `tensors` ([`MODE`]): whether its channel
+/// carries the members' writes, and its heads. Without the tensor, the full policy.
+fn read_mode(tensors: &[bus::Tensor], prefix: &str) -> Result<(bool, AleHeads), WeightsError> {
+    let name = format!("{prefix}.{MODE}");
+    let Some(t) = tensors.iter().find(|t| t.name == name) else {
+        return Ok((true, AleHeads::Evolution));
+    };
+    let flag = |v: f32| {
+        if v == 1.0 {
+            Some(true)
+        } else if v == 0.0 {
+            Some(false)
+        } else {
+            None
+        }
+    };
+    match (t.shape.as_slice(), t.data.as_slice()) {
+        ([2], &[i, p]) if flag(i).is_some() && flag(p).is_some() => Ok((
+            flag(i) == Some(true),
+            if flag(p) == Some(true) {
+                AleHeads::Plain
+            } else {
+                AleHeads::Evolution
+            },
+        )),
+        _ => Err(WeightsError::Shape {
+            name,
+            got: t.shape.clone(),
+            want: vec![2],
+        }),
     }
 }
 
@@ -251,7 +351,8 @@ fn runs(cols: &[usize]) -> Vec<(usize, usize)> {
     out
 }
 
-/// The ALE policy of a team in burn: nine stacks, [`ALE_NETS`] order.
+/// The ALE policy of a team in burn: one stack per net, in
+/// [`AleShape::net_names`] order.
 #[derive(Debug, Clone)]
 pub struct AleNet {
     pub shape: AleShape,
@@ -285,25 +386,35 @@ impl AleNet {
         let (n, o, gw) = (sh.n, sh.obs, sh.channel);
         let obs = x.clone().narrow(2, 0, o);
         let mut g = x.narrow(2, o, gw).narrow(0, 0, 1);
-        let s = self.nets[Z].forward(obs.clone());
-        let v = self.nets[ML].forward(s.clone());
-        let mut read = Vec::with_capacity(n);
-        let mut write = Vec::with_capacity(n);
-        for i in 0..n {
-            let si = s.clone().narrow(0, i, 1);
-            let vi = v.clone().narrow(0, i, 1);
-            let theta =
-                self.nets[RE].forward_agent(i, Tensor::cat(vec![si.clone(), vi, g.clone()], 2));
-            read.push(theta * g.clone());
-            let sg = Tensor::cat(vec![si, g.clone()], 2);
-            let f = self.nets[WR].forward_agent(i, sg.clone());
-            let ko = self.nets[KO].forward_agent(i, sg.clone());
-            let kp = self.nets[KP].forward_agent(i, sg);
-            g = (ko * f + kp * g).clamp(-1.0, 1.0);
-            write.push(g.clone());
+        let (read, write) = if sh.icc {
+            let s = self.nets[Z].forward(obs.clone());
+            let v = self.nets[ML].forward(s.clone());
+            let mut read = Vec::with_capacity(n);
+            let mut write = Vec::with_capacity(n);
+            for i in 0..n {
+                let si = s.clone().narrow(0, i, 1);
+                let vi = v.clone().narrow(0, i, 1);
+                let theta =
+                    self.nets[RE].forward_agent(i, Tensor::cat(vec![si.clone(), vi, g.clone()], 2));
+                read.push(theta * g.clone());
+                let sg = Tensor::cat(vec![si, g.clone()], 2);
+                let f = self.nets[WR].forward_agent(i, sg.clone());
+                let ko = self.nets[KO].forward_agent(i, sg.clone());
+                let kp = self.nets[KP].forward_agent(i, sg);
+                g = (ko * f + kp * g).clamp(-1.0, 1.0);
+                write.push(g.clone());
+            }
+            (Tensor::cat(read, 0), Tensor::cat(write, 0))
+        } else {
+            // The channel in name only: nothing read, nothing written.
+            g = g.zeros_like();
+            let none = obs.clone().narrow(2, 0, 1).zeros_like().repeat_dim(2, gw);
+            (none.clone(), none)
+        };
+        if sh.heads == AleHeads::Plain {
+            let pre = self.nets[ACT].forward_pre(Tensor::cat(vec![obs, read, write], 2));
+            return (pre, g);
         }
-        let read = Tensor::cat(read, 0);
-        let write = Tensor::cat(write, 0);
         let pick = |cols: &[usize]| -> Tensor<3> {
             Tensor::cat(
                 runs(cols)
@@ -330,9 +441,9 @@ impl AleNet {
         self.activate_output(self.forward_pre(x).0)
     }
 
-    /// The output activation of P_bal (tanh).
+    /// The output activation of the last net (P_bal's, or the plain head's: tanh).
     pub fn activate_output(&self, pre: Tensor<3>) -> Tensor<3> {
-        self.nets[BAL].activate_output(pre)
+        self.nets[self.nets.len() - 1].activate_output(pre)
     }
 
     /// A copy whose parameters are autodiff leaves.
@@ -343,7 +454,8 @@ impl AleNet {
         }
     }
 
-    /// Every net's parameters, nets in [`ALE_NETS`] order, each in its own order.
+    /// Every net's parameters, nets in [`AleShape::net_names`] order, each in its own
+    /// order.
     pub fn params(&self) -> Vec<Tensor<3>> {
         self.nets.iter().flat_map(StackedMlp::params).collect()
     }
@@ -375,10 +487,13 @@ impl AleNet {
         let mut out: Vec<bus::Tensor> = self
             .nets
             .iter()
-            .zip(ALE_NETS)
+            .zip(self.shape.net_names())
             .flat_map(|(n, name)| n.to_bus(&format!("{prefix}.{name}")))
             .collect();
         out.push(self.shape.cols_tensor(prefix));
+        if !self.shape.icc || self.shape.heads != AleHeads::Evolution {
+            out.push(self.shape.mode_tensor(prefix));
+        }
         out
     }
 
@@ -389,10 +504,23 @@ impl AleNet {
         prefix: &str,
         device: &Device,
     ) -> Result<AleNet, WeightsError> {
+        let (icc, heads) = read_mode(tensors, prefix)?;
+        if (icc, heads) != (shape.icc, shape.heads) {
+            return Err(WeightsError::Invalid {
+                name: format!("{prefix}.{MODE}"),
+                why: format!(
+                    "a policy with the channel {} and {:?} heads, not {} and {:?} (another algorithm's weights?)",
+                    if icc { "on" } else { "in name only" },
+                    heads,
+                    if shape.icc { "on" } else { "in name only" },
+                    shape.heads
+                ),
+            });
+        }
         let nets = shape
             .configs()
             .iter()
-            .zip(ALE_NETS)
+            .zip(shape.net_names())
             .map(|(c, name)| StackedMlp::from_bus(c, tensors, &format!("{prefix}.{name}"), device))
             .collect::<Result<_, _>>()?;
         Ok(AleNet {
@@ -437,7 +565,7 @@ impl AleInference {
         let nets = shape
             .configs()
             .iter()
-            .zip(ALE_NETS)
+            .zip(shape.net_names())
             .map(|(c, name)| InferenceMlp::from_bus(c, tensors, &format!("{prefix}.{name}")))
             .collect::<Result<_, _>>()?;
         Ok(AleInference { shape, nets })
@@ -464,7 +592,50 @@ impl AleInference {
         mut trace: Option<&mut AleTrace>,
     ) {
         let sh = &self.shape;
-        let (n, o, gw, e, a) = (sh.n, sh.obs, sh.channel, sh.expect, sh.act);
+        let (n, o, gw, a) = (sh.n, sh.obs, sh.channel, sh.act);
+        let mut read = vec![0f32; n * gw];
+        let mut write = vec![0f32; n * gw];
+        if sh.icc {
+            self.turns(obs, g, (&mut read, &mut write), trace.as_deref_mut());
+        } else {
+            // The channel in name only: nothing read, nothing written.
+            g.fill(0.0);
+            if let Some(t) = trace.as_deref_mut() {
+                for v in [&mut t.read_gate, &mut t.open, &mut t.prohibit] {
+                    v.resize(n * gw, 0.0);
+                }
+            }
+        }
+        let mut x = Vec::with_capacity(o + 2 * gw);
+        if sh.heads == AleHeads::Plain {
+            for i in 0..n {
+                x.clear();
+                x.extend_from_slice(&obs[i * o..(i + 1) * o]);
+                x.extend_from_slice(&read[i * gw..(i + 1) * gw]);
+                x.extend_from_slice(&write[i * gw..(i + 1) * gw]);
+                self.nets[ACT].forward(i, &x, &mut out[i * a..(i + 1) * a]);
+            }
+        } else {
+            self.heads(obs, (&read, &write), out, trace.as_deref_mut());
+        }
+        if let Some(t) = trace {
+            t.read = read;
+            t.write = write;
+        }
+    }
+
+    /// The agents' turns on the channel `g` (eqs. 22–28): each agent's read into `read`
+    /// and the channel after its write into `write` (`n × G` each), `g` left as the last
+    /// agent wrote it.
+    fn turns(
+        &self,
+        obs: &[f32],
+        g: &mut [f32],
+        (read, write): (&mut [f32], &mut [f32]),
+        mut trace: Option<&mut AleTrace>,
+    ) {
+        let sh = &self.shape;
+        let (n, o, gw, e) = (sh.n, sh.obs, sh.channel, sh.expect);
         let mut s = vec![0f32; n * e];
         let mut v = vec![0f32; n * e];
         for i in 0..n {
@@ -472,8 +643,6 @@ impl AleInference {
             let si = s[i * e..(i + 1) * e].to_vec();
             self.nets[ML].forward(i, &si, &mut v[i * e..(i + 1) * e]);
         }
-        let mut read = vec![0f32; n * gw];
-        let mut write = vec![0f32; n * gw];
         let (mut theta, mut f, mut ko, mut kp) = (
             vec![0f32; gw],
             vec![0f32; gw],
@@ -509,6 +678,20 @@ impl AleInference {
                 t.prohibit.extend_from_slice(&kp);
             }
         }
+    }
+
+    /// The learning-evolution heads (eqs. 29–34): each agent's executed action into `out`
+    /// from its observation, its read and the channel after its write.
+    fn heads(
+        &self,
+        obs: &[f32],
+        (read, write): (&[f32], &[f32]),
+        out: &mut [f32],
+        mut trace: Option<&mut AleTrace>,
+    ) {
+        let sh = &self.shape;
+        let (n, o, gw, a) = (sh.n, sh.obs, sh.channel, sh.act);
+        let mut x = Vec::with_capacity(2 * a + 2 * gw);
         let (mut a_env, mut a_pol) = (vec![0f32; a], vec![0f32; a]);
         for i in 0..n {
             let (re, wr) = (&read[i * gw..(i + 1) * gw], &write[i * gw..(i + 1) * gw]);
@@ -533,10 +716,6 @@ impl AleInference {
                 t.a_env.extend_from_slice(&a_env);
                 t.a_pol.extend_from_slice(&a_pol);
             }
-        }
-        if let Some(t) = trace {
-            t.read = read;
-            t.write = write;
         }
     }
 }

@@ -369,6 +369,8 @@ pub enum WeightsError {
         got: Vec<u32>,
         want: Vec<u32>,
     },
+    #[error("tensor `{name}`: {why}")]
+    Invalid { name: String, why: String },
 }
 
 /// The weight and bias tensors of every layer of a `cfg` stack named `{prefix}.{k}.w|b`,

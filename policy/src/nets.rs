@@ -109,7 +109,8 @@ impl CiPolicy {
 }
 
 /// The name of the tensor by which a plain actor stack says it reads a channel of that
-/// many values after the observation (`fre-ale`): one value, the width.
+/// many values after the observation (the checkpoints of earlier `fre-ale` runs, whose
+/// plain actor read the channel): one value, the width.
 pub const CHANNEL_MARKER: &str = "actor.channel";
 
 /// The marker tensor of a plain actor stack reading a `width`-wide channel.
@@ -141,9 +142,11 @@ fn channel_marker_of(tensors: &[bus::Tensor]) -> Result<usize, WeightsError> {
 /// A team's deterministic policy as an actor process runs it: the actor stack of a
 /// weights message, in plain Rust. Three kinds, told apart by the tensors:
 /// * a plain actor on the observation (MADDPG, PDRM-MADDPG, the UGVs);
-/// * a plain actor on the observation and a channel it only reads (`fre-ale`: the
-///   commander's intention seeds the channel, nothing writes it);
-/// * the ALE policy ([`crate::ale`]), which reads and writes the channel in turn.
+/// * a plain actor on the observation and a channel it only reads (the checkpoints of
+///   earlier `fre-ale` runs);
+/// * the ALE policy ([`crate::ale`]) in one of its modes, which reads and writes the
+///   channel in turn (`acs-acl`; `fre-ale` with the plain head) or keeps it empty
+///   (`fre-ci`).
 #[derive(Debug, Clone)]
 pub struct TeamPolicy {
     pub version: u64,

@@ -5,7 +5,7 @@
 use burn::tensor::Device;
 use burn::tensor::{Tensor, TensorData};
 use usg_bus_schema as bus;
-use usg_policy::ale::{AleInference, AleNet, AleShape, write_channel};
+use usg_policy::ale::{AleHeads, AleInference, AleNet, AleShape, write_channel};
 use usg_policy::{TeamPolicy, tensor_vec};
 
 fn shape() -> AleShape {
@@ -17,7 +17,25 @@ fn shape() -> AleShape {
         expect: 16,
         env_cols: vec![0, 1, 2, 3, 4, 13, 14],
         pol_cols: vec![5, 6, 7, 8, 9, 10, 11, 12, 15, 16, 17, 18],
+        icc: true,
+        heads: AleHeads::Evolution,
     }
+}
+
+/// The three modes: ACS-ACL's, FRE-CI's (the channel in name only) and FRE-ALE's (the
+/// plain head after the turns).
+fn modes() -> [AleShape; 3] {
+    [
+        shape(),
+        AleShape {
+            icc: false,
+            ..shape()
+        },
+        AleShape {
+            heads: AleHeads::Plain,
+            ..shape()
+        },
+    ]
 }
 
 /// Deterministic values in [-1, 1).
@@ -61,7 +79,12 @@ fn batch(sh: &AleShape, obs: &[Vec<f32>], g: &[Vec<f32>]) -> Vec<f32> {
 
 #[test]
 fn the_inference_copy_acts_as_the_training_copy() {
-    let sh = shape();
+    for sh in modes() {
+        inference_acts_as_training(sh);
+    }
+}
+
+fn inference_acts_as_training(sh: AleShape) {
     let dev = Device::flex();
     let net = AleNet::init(&sh, 7, &dev);
     let p = AleInference::from_bus(&net.to_bus("actor"), "actor", (sh.n, sh.obs, sh.act)).unwrap();
@@ -82,7 +105,9 @@ fn the_inference_copy_acts_as_the_training_copy() {
             let want = act[i * b + r];
             assert!(
                 (out[i] - want).abs() < 1e-5,
-                "row {r} agent {i}: {} vs {want}",
+                "{:?}, icc {}: row {r} agent {i}: {} vs {want}",
+                sh.heads,
+                sh.icc,
                 out[i]
             );
         }
@@ -97,6 +122,7 @@ fn the_inference_copy_acts_as_the_training_copy() {
     // The team policy an actor builds from the weights message is the same policy.
     let team = TeamPolicy::from_weights(&weights(&net), (sh.n, sh.obs, sh.act)).unwrap();
     assert_eq!(team.channel(), sh.channel);
+    assert_eq!(p.shape, sh, "the mode travels with the weights");
     let (mut g1, mut g2) = (g[0].clone(), g[0].clone());
     let (mut a1, mut a2) = (vec![0f32; sh.n], vec![0f32; sh.n]);
     team.act_channel(&obs[0], &mut g1, &mut a1);
@@ -222,6 +248,89 @@ fn the_order_of_the_turns_matters_to_the_channel() {
     // Without a channel the swap would only permute the actions; with it the later
     // agents read something else.
     assert_ne!((a1[0], a1[1]), (a2[1], a2[0]));
+}
+
+/// Agent `i`'s action and the channel after one decision of `p`.
+fn decide(p: &AleInference, obs: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let mut g = g.to_vec();
+    let mut out = vec![0f32; p.shape.n * p.shape.act];
+    p.act(obs, &mut g, &mut out);
+    (out, g)
+}
+
+/// FRE-CI: the channel exists in name only. No agent's action depends on what another
+/// agent observes or on the channel it is handed, and nothing is left in the channel, in
+/// the inference copy and in the burn copy.
+#[test]
+fn fre_ci_agents_neither_read_nor_write_the_channel() {
+    let sh = modes()[1].clone();
+    let dev = Device::flex();
+    let net = AleNet::init(&sh, 13, &dev);
+    let p = AleInference::from_bus(&net.to_bus("actor"), "actor", (sh.n, sh.obs, sh.act)).unwrap();
+    let (n, o) = (sh.n, sh.obs);
+    let obs = values(31, n * o);
+    let (a, g_after) = decide(&p, &obs, &values(32, sh.channel));
+    assert!(g_after.iter().all(|&v| v == 0.0), "written: {g_after:?}");
+    // Another channel handed in: the same actions.
+    let (a2, _) = decide(&p, &obs, &values(33, sh.channel));
+    assert_eq!(a, a2, "an agent read the channel");
+    // Agent 0 sees something else: only agent 0's action moves.
+    let mut other = obs.clone();
+    other[..o].copy_from_slice(&values(34, o));
+    let (a3, _) = decide(&p, &other, &values(32, sh.channel));
+    assert_ne!(a3[0], a[0]);
+    assert_eq!(a3[1..], a[1..], "agent 0's observation reached the others");
+    let x = tensor3(
+        batch(&sh, &[obs], &[values(32, sh.channel)]),
+        [n, 1, o + sh.channel],
+        &dev,
+    );
+    let (_, g_out) = net.forward_pre(x);
+    assert!(tensor_vec(&g_out).iter().all(|&v| v == 0.0));
+}
+
+/// FRE-ALE: the members take their turns on the channel as in ACS-ACL (what they write
+/// moves it, and a later agent acts on what an earlier one saw), and the plain head acts.
+#[test]
+fn fre_ale_members_write_the_channel_and_later_agents_act_on_it() {
+    let sh = modes()[2].clone();
+    let dev = Device::flex();
+    let net = AleNet::init(&sh, 17, &dev);
+    let t = net.to_bus("actor");
+    assert!(t.iter().any(|x| x.name == "actor.act.0.w"));
+    assert!(!t.iter().any(|x| x.name.starts_with("actor.bal.")));
+    let p = AleInference::from_bus(&t, "actor", (sh.n, sh.obs, sh.act)).unwrap();
+    let (n, o) = (sh.n, sh.obs);
+    let obs = values(41, n * o);
+    let g0 = values(42, sh.channel);
+    let (a, g_after) = decide(&p, &obs, &g0);
+    let moved: f32 = g_after.iter().zip(&g0).map(|(x, y)| (x - y).abs()).sum();
+    assert!(moved > 1e-3, "nothing written: {g_after:?}");
+    // Agent 0 sees something else: the last agent, whose own observation is the same,
+    // acts otherwise, through the channel alone.
+    let mut other = obs.clone();
+    other[..o].copy_from_slice(&values(43, o));
+    let (a2, _) = decide(&p, &other, &g0);
+    assert_ne!(
+        a2[n - 1],
+        a[n - 1],
+        "agent 0's turn did not reach agent {}",
+        n - 1
+    );
+}
+
+#[test]
+fn a_mode_tensor_that_does_not_fit_is_refused_by_name() {
+    let sh = modes()[1].clone();
+    let net = AleNet::init(&sh, 1, &Device::flex());
+    let mut t = net.to_bus("actor");
+    let m = t.iter_mut().find(|x| x.name == "actor.mode").unwrap();
+    m.data[0] = 0.5;
+    let e = AleInference::from_bus(&t, "actor", (sh.n, sh.obs, sh.act)).unwrap_err();
+    assert!(e.to_string().contains("actor.mode"), "{e}");
+    // ACS-ACL's weights carry no mode tensor, and read as the full policy.
+    let full = AleNet::init(&shape(), 1, &Device::flex()).to_bus("actor");
+    assert!(!full.iter().any(|x| x.name == "actor.mode"));
 }
 
 #[test]

@@ -225,6 +225,38 @@ pub struct RewardConfig {
 }
 
 impl RewardConfig {
+    /// An upper bound on the magnitude of any one step's reward of a game with `uavs`
+    /// UAVs: the team reward, a UAV's member reward, and a UGV's reward (and so the UGVs'
+    /// mean), each the sum of its terms at their largest (a potential-based lock term at
+    /// `lock_potential · max(γ, 1)` of its coefficient, the approach and flee terms at
+    /// their clamp of 2 step lengths, the team separation penalty for every UAV pair).
+    /// What a learner takes as the range of a plausible reward (a transition outside it
+    /// did not come from this game).
+    pub fn step_bound(&self, uavs: usize) -> f64 {
+        let pot = if self.lock_potential > 0.0 {
+            self.lock_potential * self.shaping_gamma.abs().max(1.0)
+        } else {
+            1.0
+        };
+        let pairs = (uavs * uavs.saturating_sub(1) / 2) as f64;
+        let team = self.team_detect.abs()
+            + self.team_lock.abs() * pot
+            + self.team_all_locked.abs()
+            + self.team_lock_event.abs()
+            + self.team_separation.abs() * pairs
+            + self.team_worse_progress.abs() * self.shaping_gamma.abs().max(1.0);
+        let member = 2.0 * self.member_approach.abs()
+            + self.member_lock.abs() * pot
+            + self.member_separation.abs()
+            + self.wall.abs();
+        let ugv = 2.0 * self.ugv_flee.abs()
+            + self.ugv_locked.abs()
+            + self.ugv_detected.abs()
+            + self.ugv_separation.abs()
+            + self.wall.abs();
+        team.max(member).max(ugv)
+    }
+
     /// The share of the dense terms paid in an episode that starts after `episodes` of the
     /// run (`dense_anneal_episodes`): 1 while annealing is off.
     pub fn dense_scale(&self, episodes: u64) -> f64 {

@@ -20,6 +20,12 @@ pub mod record;
 pub mod rng;
 pub mod world;
 
+/// Every observation value a world writes lies in [−OBS_BOUND, OBS_BOUND] (positions,
+/// directions, distance and age ratios, velocities as fractions of the top speed); the
+/// ALE channel that may follow an observation is clamped to the same range. A learner
+/// takes a value outside it as a transition that did not come from this game.
+pub const OBS_BOUND: f32 = 1.0;
+
 pub use batch::BatchEnv;
 pub use config::{ConfigError, Scenario, UAV_ACT_DIM, UGV_ACT_DIM};
 pub use world::{StepInfo, Vehicle, World};

@@ -2,7 +2,9 @@
 
 use std::f64::consts::PI;
 use usg_sim::eval::{PolicySpec, run_episode, run_episode_with};
-use usg_sim::policy::{EvaderParams, ScriptedEvader, ScriptedSearcher, intercept_time};
+use usg_sim::policy::{
+    EvaderParams, ScriptedEvader, ScriptedSearcher, UavPolicy, UgvPolicy, intercept_time,
+};
 use usg_sim::world::{V2, integrate_unicycle};
 use usg_sim::{BatchEnv, Scenario, Vehicle, World};
 
@@ -135,7 +137,7 @@ fn turn_and_speed_bounds_hold_over_a_random_episode() {
             w.uav_obs()
                 .iter()
                 .chain(w.ugv_obs())
-                .all(|x| x.is_finite() && x.abs() <= 1.0 + 1e-6)
+                .all(|x| x.is_finite() && x.abs() <= usg_sim::OBS_BOUND + 1e-6)
         );
         assert!(
             w.member_reward()
@@ -143,6 +145,55 @@ fn turn_and_speed_bounds_hold_over_a_random_episode() {
                 .chain(w.ugv_reward())
                 .all(|x| x.is_finite())
         );
+    }
+}
+
+/// `RewardConfig::step_bound` bounds every step's team, member and UGV reward, with the
+/// built-in rewards and with the potential-based terms on, over scripted and random play.
+#[test]
+fn every_step_reward_is_within_the_reward_configs_bound() {
+    let mut shaped = Scenario::resolve("1").unwrap();
+    shaped.reward.lock_potential = 50.0;
+    shaped.reward.team_worse_progress = 50.0;
+    for sc in [
+        Scenario::resolve("1").unwrap(),
+        Scenario::resolve("2").unwrap(),
+        shaped,
+    ] {
+        let bound = sc.reward.step_bound(sc.uav.count);
+        assert!(bound.is_finite() && bound > 0.0);
+        let mut worst = 0f64;
+        for seed in 0..3u64 {
+            let mut w = World::new(&sc, seed);
+            let mut u = ScriptedSearcher::default();
+            let mut g = ScriptedEvader::new(seed, 2, EvaderParams::default());
+            let mut rng = usg_sim::rng::Rng::new(seed, 9);
+            let mut ua = vec![0f32; sc.uav.count * usg_sim::UAV_ACT_DIM];
+            let mut ga = vec![0f32; sc.ugv.count * usg_sim::UGV_ACT_DIM];
+            u.reset(&w);
+            g.reset(&w);
+            while !w.done() {
+                if seed == 2 {
+                    ua.iter_mut().for_each(|a| *a = rng.symmetric_f32());
+                } else {
+                    u.act(&w, w.uav_obs(), &mut ua);
+                }
+                g.act(&w, w.ugv_obs(), &mut ga);
+                let info = w.step(&ua, &ga);
+                for &r in std::iter::once(&info.team_reward)
+                    .chain(w.member_reward())
+                    .chain(w.ugv_reward())
+                {
+                    worst = worst.max(f64::from(r).abs());
+                }
+            }
+        }
+        assert!(
+            worst <= bound * (1.0 + 1e-6),
+            "{}: a step paid {worst}, the bound is {bound}",
+            sc.name
+        );
+        assert!(worst > 0.0, "{}: no reward at all", sc.name);
     }
 }
 

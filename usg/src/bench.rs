@@ -1056,6 +1056,7 @@ fn time_train(
         ask_every: None,
         ask_learned: false,
         oracle_truth: false,
+        no_ask: false,
         answer_timeout: 10.0,
         pace: None,
     };

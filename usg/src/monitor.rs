@@ -318,10 +318,24 @@ pub fn render(s: &Snapshot) -> String {
     );
     // A figure not heard yet reads `-`, not NaN.
     let l = |k: &str| s.learner.get(k).map_or("-".into(), |v| format!("{v:.0}"));
+    // The batches refused as implausible, by reason, where there are some.
+    let implausible: Vec<String> = s
+        .learner
+        .iter()
+        .filter_map(|(k, v)| {
+            let why = k.strip_prefix("bus_implausible_")?;
+            (*v > 0.0).then(|| format!("{v:.0} {why}"))
+        })
+        .collect();
+    let implausible = if implausible.is_empty() {
+        String::new()
+    } else {
+        format!(" (implausible: {})", implausible.join(", "))
+    };
     let _ = writeln!(
         o,
         "learner: {} UAV updates · {} episodes · weights v{} · queue {}% · {} env steps/s · \
-         dropped {} steps · rejected {} · lost {} batches · failures {}",
+         dropped {} steps · rejected {}{implausible} · lost {} batches · failures {}",
         l("uav_updates"),
         l("episodes"),
         s.weights

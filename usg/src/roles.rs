@@ -318,6 +318,12 @@ pub struct ActorArgs {
     /// `usg train --commander oracle`, which sets it).
     #[arg(long)]
     pub oracle_truth: bool,
+    /// Never ask a commander. Without this or an asking rule (--ask-every,
+    /// --ask-learned), an actor joining a run whose learner trains with CI
+    /// (`pdrm-maddpg-ci`, `acs-acl`, `fre-ale`) asks as its μ_CI says and sends the ground
+    /// truth; any other run's actor never asks.
+    #[arg(long, conflicts_with_all = ["ask_every", "ask_learned"])]
+    pub no_ask: bool,
     /// Simulated seconds after which an unanswered request is given up (counted).
     #[arg(long, default_value_t = 10.0)]
     pub answer_timeout: f64,
@@ -372,6 +378,7 @@ impl ActorArgs {
         o.noise.uav_scale = self.uav_noise_scale;
         o.opponents = self.mix();
         o.interaction = self.interaction();
+        o.interaction_from_run = !self.no_ask && !self.ask_learned && self.ask_every.is_none();
         o.pace = self.pace;
         o
     }
