@@ -180,15 +180,7 @@ impl Inlet {
         };
         self.rejected.fetch_add(1, Ordering::Relaxed);
         let n = self.implausible[why.index()].fetch_add(1, Ordering::Relaxed) + 1;
-        {
-            let mut by = self
-                .implausible_by_actor
-                .lock()
-                .unwrap_or_else(|p| p.into_inner());
-            if by.len() < MAX_ACTORS || by.contains_key(&b.actor_id) {
-                *by.entry(b.actor_id).or_insert(0) += 1;
-            }
-        }
+        bump(&self.implausible_by_actor, b.actor_id);
         self.settle(b.actor_id);
         if n.is_power_of_two() {
             tracing::warn!(
@@ -303,10 +295,7 @@ impl Inlet {
     }
 
     fn settle(&self, actor: u32) {
-        let mut s = self.settled.lock().unwrap_or_else(|p| p.into_inner());
-        if s.contains_key(&actor) || s.len() < MAX_ACTORS {
-            *s.entry(actor).or_insert(0) += 1;
-        }
+        bump(&self.settled, actor);
     }
 
     /// Each actor's settled batches, for the flow control.
@@ -354,6 +343,15 @@ impl Inlet {
         take(&mut c.rejected, &self.rejected);
         take(&mut c.rejected_metrics, &self.rejected_metrics);
         take(&mut c.lost_batches, &self.lost_batches);
+    }
+}
+
+/// Counts one for `actor` in a per-actor count of at most [`MAX_ACTORS`] actors (beyond,
+/// a new actor is not counted).
+fn bump(counts: &Mutex<std::collections::BTreeMap<u32, u64>>, actor: u32) {
+    let mut c = counts.lock().unwrap_or_else(|p| p.into_inner());
+    if c.contains_key(&actor) || c.len() < MAX_ACTORS {
+        *c.entry(actor).or_insert(0) += 1;
     }
 }
 

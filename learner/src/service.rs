@@ -1487,7 +1487,7 @@ impl<'a> Service<'a> {
 
     /// The learner's metrics now, with the queue at `fill`.
     fn metrics(&self, fill: f64) -> Metrics {
-        let mut m = learner_metrics(
+        learner_metrics(
             &self.l.counters,
             fill,
             self.started,
@@ -1496,16 +1496,9 @@ impl<'a> Service<'a> {
                 self.inlet.actors_alive(),
                 self.failures(),
                 self.nonfinite.get(),
+                self.inlet.implausible(),
             ),
-        );
-        let refused = self.inlet.implausible();
-        for why in bus::Implausible::ALL {
-            m.values.insert(
-                format!("bus_implausible_{}", why.as_str()),
-                refused[why.index()] as f64,
-            );
-        }
-        m
+        )
     }
 
     /// The final checkpoint (and the replay pools), a last validation, and a last word on
@@ -1635,14 +1628,14 @@ pub fn plausible(sc: &usg_sim::Scenario) -> bus::Plausible {
     }
 }
 
-/// The learner's metrics; `(actors_alive, failures, nonfinite)` from the inlet and the
-/// loop.
+/// The learner's metrics; `(actors_alive, failures, nonfinite, implausible)` from the
+/// inlet and the loop (`implausible` by [`bus::Implausible::index`]).
 fn learner_metrics(
     c: &Counters,
     fill: f64,
     started: Instant,
     steps0: u64,
-    (actors_alive, failures, nonfinite): (usize, u64, u64),
+    (actors_alive, failures, nonfinite, implausible): (usize, u64, u64, [u64; 4]),
 ) -> Metrics {
     let secs = started.elapsed().as_secs_f64().max(1e-9);
     let mut v = BTreeMap::new();
@@ -1666,6 +1659,12 @@ fn learner_metrics(
         ("learner_nonfinite_skips", nonfinite as f64),
     ] {
         v.insert(k.to_string(), x);
+    }
+    for why in bus::Implausible::ALL {
+        v.insert(
+            format!("bus_implausible_{}", why.as_str()),
+            implausible[why.index()] as f64,
+        );
     }
     Metrics {
         schema_version: SCHEMA_VERSION,

@@ -290,19 +290,12 @@ fn read_mode(tensors: &[bus::Tensor], prefix: &str) -> Result<(bool, AleHeads), 
     let Some(t) = tensors.iter().find(|t| t.name == name) else {
         return Ok((true, AleHeads::Evolution));
     };
-    let flag = |v: f32| {
-        if v == 1.0 {
-            Some(true)
-        } else if v == 0.0 {
-            Some(false)
-        } else {
-            None
-        }
-    };
+    // Each flag 1 or 0.
+    let bit = |v: f32| (v == 0.0 || v == 1.0).then_some(v == 1.0);
     match (t.shape.as_slice(), t.data.as_slice()) {
-        ([2], &[i, p]) if flag(i).is_some() && flag(p).is_some() => Ok((
-            flag(i) == Some(true),
-            if flag(p) == Some(true) {
+        ([2], &[i, p]) if bit(i).is_some() && bit(p).is_some() => Ok((
+            i == 1.0,
+            if p == 1.0 {
                 AleHeads::Plain
             } else {
                 AleHeads::Evolution
