@@ -1,7 +1,7 @@
 //! `usg train --population`, run as a user runs it: two members of a short recipe trained
 //! in two segments, the worse taking a copy of the better after the first, the better of
 //! the last segment copied out; the same command again retrains nothing, and another
-//! folder gets the same output byte for byte.
+//! folder, its members trained side by side, gets the same output byte for byte.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -21,8 +21,9 @@ fn dir() -> PathBuf {
     d
 }
 
-/// `usg train --population 2 --exchange-every 4 --episodes 8` into `d/out`; its stderr.
-fn population(d: &Path, out: &str) -> String {
+/// `usg train --population 2 --exchange-every 4 --episodes 8 --member-jobs JOBS` into
+/// `d/out`; its stderr.
+fn population(d: &Path, out: &str, jobs: u32) -> String {
     let p = |f: &str| d.join(f).to_string_lossy().to_string();
     let o = Command::new(env!("CARGO_BIN_EXE_usg"))
         .args([
@@ -42,6 +43,7 @@ fn population(d: &Path, out: &str) -> String {
         ])
         .args(["--seed", "3", "--out", &p(out), "--scripted-ugvs", "1"])
         .args(["--population", "2", "--exchange-every", "4"])
+        .args(["--member-jobs", &jobs.to_string()])
         .output()
         .expect("running usg train");
     let err = String::from_utf8_lossy(&o.stderr).to_string();
@@ -73,7 +75,7 @@ fn modified(p: &Path) -> SystemTime {
 #[test]
 fn a_population_exchanges_its_worst_member_and_ends_with_its_best() {
     let d = dir();
-    let err = population(&d, "a");
+    let err = population(&d, "a", 1);
     let a = d.join("a");
     let r = rows(&a);
     assert_eq!(r.len(), 4, "two members, two segments: {r:?}\n{err}");
@@ -153,7 +155,7 @@ fn a_population_exchanges_its_worst_member_and_ends_with_its_best() {
 
     // The same command again: nothing retrained, nothing exchanged twice.
     let t0 = modified(&a.join("members/0/checkpoint.usgc"));
-    let again = population(&d, "a");
+    let again = population(&d, "a", 1);
     assert!(
         !again.contains("trains") && !again.contains("resumes"),
         "{again}"
@@ -161,8 +163,8 @@ fn a_population_exchanges_its_worst_member_and_ends_with_its_best() {
     assert_eq!(modified(&a.join("members/0/checkpoint.usgc")), t0);
     assert_eq!(rows(&a), r);
 
-    // Another folder: the same output byte for byte.
-    population(&d, "b");
+    // Another folder, the two members side by side: the same output byte for byte.
+    population(&d, "b", 2);
     assert_eq!(std::fs::read(d.join("b/checkpoint.usgc")).unwrap(), ck);
     assert_eq!(rows(&d.join("b")), r);
     let _ = std::fs::remove_dir_all(&d);
@@ -180,6 +182,10 @@ fn a_population_refuses_what_it_cannot_run() {
             "--exchange-every",
         ),
         (vec!["--population", "0"], "at least 2 members"),
+        (
+            vec!["--population", "2", "--member-jobs", "0"],
+            "--member-jobs",
+        ),
         (
             vec!["--population", "2", "--config", &p("no-eval.toml")],
             "eval_every",

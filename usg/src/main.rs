@@ -76,6 +76,11 @@ enum Cmd {
         /// With --population: episodes between exchanges.
         #[arg(long, default_value_t = 100, value_name = "EPISODES")]
         exchange_every: u64,
+        /// With --population: members trained side by side within a segment (each a
+        /// `usg train` process of its own; a member's run is the same byte for byte
+        /// however many share the machine). Default 1: one after another.
+        #[arg(long, default_value_t = 1, value_name = "N")]
+        member_jobs: u32,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -401,6 +406,7 @@ fn main() -> Result<()> {
             free,
             population,
             exchange_every,
+            member_jobs,
             ..
         } => {
             // The members' command line is this one's, less what the population sets.
@@ -413,6 +419,7 @@ fn main() -> Result<()> {
                 population::Population {
                     members: population,
                     exchange_every,
+                    jobs: member_jobs,
                 },
                 t.seed,
                 &t.out,

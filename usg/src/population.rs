@@ -23,8 +23,11 @@
 //! byte. An interrupted population resumes: a member already at a segment's end is not
 //! retrained, and an exchange already in `population.csv` is not made again.
 //!
-//! Departures from the paper's PBT: members train one after another, not in parallel
-//! (two cores; the cost is K single runs either way); only the UAVs' actor and critic
+//! Members of a segment train `--member-jobs` at a time, each as its own `usg train`
+//! process (lockstep makes a member's run independent of what shares the machine).
+//!
+//! Departures from the paper's PBT: members wait for each other at every segment's end
+//! (the exchange is synchronous, not asynchronous as in the paper's workers); only the UAVs' actor and critic
 //! learning rates are perturbed, not the reward weights; members start from the same
 //! settings rather than sampled ones.
 
@@ -57,6 +60,8 @@ pub struct Population {
     pub members: u32,
     /// Episodes per segment between exchanges.
     pub exchange_every: u64,
+    /// Members trained at once within a segment (at least 1).
+    pub jobs: u32,
 }
 
 /// One row of `population.csv`.
@@ -305,13 +310,14 @@ fn copy_run(from: &Path, to: &Path) -> Result<()> {
 /// without those the population sets for each member: --population, --exchange-every,
 /// --seed, --out, --config and --episodes, each with its value.
 pub fn member_args(raw: &[String]) -> Vec<String> {
-    const SET: [&str; 6] = [
+    const SET: [&str; 7] = [
         "--population",
         "--exchange-every",
         "--seed",
         "--out",
         "--config",
         "--episodes",
+        "--member-jobs",
     ];
     let mut v = Vec::new();
     let mut skip = false;
@@ -421,6 +427,9 @@ pub fn train(
     if p.exchange_every == 0 {
         bail!("--exchange-every must be at least 1 episode");
     }
+    if p.jobs == 0 {
+        bail!("--member-jobs must be at least 1");
+    }
     if free {
         bail!("a population runs in lockstep (each member the same on any machine): drop --free");
     }
@@ -451,25 +460,43 @@ pub fn train(
     let mut start = vec![0u64; p.members as usize];
     for (i, &end) in ends.iter().enumerate() {
         let segment = i as u32 + 1;
-        for k in 0..p.members {
-            let d = member_dir(out, k);
-            if trained_episodes(&d).is_some_and(|e| e >= end) {
-                continue;
+        let todo: Vec<u32> = (0..p.members)
+            .filter(|&k| !trained_episodes(&member_dir(out, k)).is_some_and(|e| e >= end))
+            .collect();
+        for wave in todo.chunks(p.jobs as usize) {
+            let trained: Vec<Result<f64>> = std::thread::scope(|s| {
+                let handles: Vec<_> = wave
+                    .iter()
+                    .map(|&k| {
+                        let d = member_dir(out, k);
+                        let mut a = args.clone();
+                        a.extend([
+                            "--seed".into(),
+                            seeds[k as usize].to_string(),
+                            "--config".into(),
+                            d.join("config.toml").to_string_lossy().to_string(),
+                            "--episodes".into(),
+                            end.to_string(),
+                        ]);
+                        let what = format!(
+                            "population: member {k}, segment {segment} of {} (to {end} episodes),",
+                            ends.len()
+                        );
+                        let exe = &exe;
+                        s.spawn(move || train_in(exe, &d, &a, end, &what))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err(anyhow::anyhow!("a member's thread panicked")))
+                    })
+                    .collect()
+            });
+            for (r, &k) in trained.into_iter().zip(wave) {
+                r.with_context(|| format!("population member {k}"))?;
             }
-            let mut a = args.clone();
-            a.extend([
-                "--seed".into(),
-                seeds[k as usize].to_string(),
-                "--config".into(),
-                d.join("config.toml").to_string_lossy().to_string(),
-                "--episodes".into(),
-                end.to_string(),
-            ]);
-            let what = format!(
-                "population: member {k}, segment {segment} of {} (to {end} episodes),",
-                ends.len()
-            );
-            train_in(&exe, &d, &a, end, &what)?;
         }
         let last = i + 1 == ends.len();
         let done: Vec<&Row> = log.iter().filter(|r| r.segment == segment).collect();
