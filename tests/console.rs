@@ -1,7 +1,9 @@
 //! The commander's console in a real headless browser (Debian's `chromium`, driven through
 //! `chromedriver`'s WebDriver API): the page loads, shows the followed copy's situation, and
 //! a correction and an assignment made in the page come back over Zenoh as the intention
-//! an actor receives. `.ci/run` installs both packages where they are missing.
+//! an actor receives; requests without the console's token, from another site or by a
+//! DNS name, or not in JSON, change nothing. `.ci/run` installs both packages where they
+//! are missing.
 //!
 //! Set `USG_CONSOLE_SCREENSHOT=FILE.png` to keep the page's screenshot.
 
@@ -23,14 +25,34 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// One HTTP/1.1 exchange (Connection: close): status and body.
+/// One HTTP/1.1 exchange (Connection: close) with JSON: status and body.
 fn http(port: u16, method: &str, path: &str, body: Option<&Value>) -> (u16, String) {
+    let host = format!("127.0.0.1:{port}");
+    let head = [
+        ("Host", host.as_str()),
+        ("Content-Type", "application/json"),
+    ];
+    request(port, method, path, &head, body)
+}
+
+/// One HTTP/1.1 exchange with exactly these headers (and Content-Length): status and body.
+fn request(
+    port: u16,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Option<&Value>,
+) -> (u16, String) {
     let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connecting");
     s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let body = body.map(|b| b.to_string()).unwrap_or_default();
+    let mut head = format!("{method} {path} HTTP/1.1\r\n");
+    for (k, v) in headers {
+        head.push_str(&format!("{k}: {v}\r\n"));
+    }
     write!(
         s,
-        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        "{head}Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
         body.len()
     )
     .unwrap();
@@ -172,6 +194,30 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
             .spawn()
             .unwrap(),
     );
+    // The console's token, as an operator reads it: from the address the commander logs.
+    let stderr = commander.0.stderr.take().unwrap();
+    let (token_tx, token_rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)).map_while(Result::ok) {
+            if let Some((_, t)) = line.split_once("/?token=") {
+                let t: String = t.chars().take_while(|c| c.is_ascii_hexdigit()).collect();
+                let _ = token_tx.send(t);
+            }
+        }
+    });
+    let token = token_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the commander logging its console's address");
+    assert_eq!(token.len(), 32, "a 128-bit token: {token}");
+    let page = |method: &str, path: &str, body: Option<&Value>| {
+        let host = format!("127.0.0.1:{page_port}");
+        let head = [
+            ("Host", host.as_str()),
+            ("Content-Type", "application/json"),
+            ("X-Usg-Token", token.as_str()),
+        ];
+        request(page_port, method, path, &head, body)
+    };
     // The test plays the actor: its own session, its report, its answers.
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
@@ -217,11 +263,89 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
                 .wait()
                 .unwrap();
             let ok = TcpStream::connect(("127.0.0.1", page_port)).is_ok()
-                && http(page_port, "GET", "/state", None)
-                    .1
-                    .contains("\"request\":7");
+                && page("GET", "/state", None).1.contains("\"request\":7");
             ok.then_some(())
         },
+    );
+
+    // Whoever lacks the token, or calls from another site or by another name, or sends
+    // something other than JSON, changes nothing: each forged answer to request 7 is
+    // refused before it is read (the browser answers request 7 below, so one let through
+    // would fail the test there).
+    let forged = json!({"request": 7, "hold_s": 5.0});
+    let own = format!("127.0.0.1:{page_port}");
+    let rebound = format!("console.example.net:{page_port}");
+    let evil_origin = "http://evil.example.com".to_string();
+    let wrong = "0".repeat(32);
+    let cases: [(&str, Vec<(&str, &str)>, u16); 6] = [
+        (
+            "no token",
+            vec![("Host", &own), ("Content-Type", "application/json")],
+            401,
+        ),
+        (
+            "a wrong token",
+            vec![
+                ("Host", &own),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", &wrong),
+            ],
+            401,
+        ),
+        (
+            "another site's page",
+            vec![
+                ("Host", &own),
+                ("Origin", &evil_origin),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", &token),
+            ],
+            403,
+        ),
+        (
+            "a rebound DNS name",
+            vec![
+                ("Host", &rebound),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", &token),
+            ],
+            403,
+        ),
+        (
+            "no Host",
+            vec![
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", &token),
+            ],
+            403,
+        ),
+        (
+            "a form's text/plain",
+            vec![
+                ("Host", &own),
+                ("Content-Type", "text/plain"),
+                ("X-Usg-Token", &token),
+            ],
+            415,
+        ),
+    ];
+    for (what, head, want) in &cases {
+        let (st, body) = request(page_port, "POST", "/answer", head, Some(&forged));
+        assert_eq!(st, *want, "{what}: {body}");
+    }
+    let (st, _) = request(page_port, "GET", "/state", &[("Host", &own)], None);
+    assert_eq!(st, 401, "the state without a token");
+    let (st, _) = request(page_port, "GET", "/", &[("Host", &own)], None);
+    assert_eq!(st, 401, "the page without a token");
+    let state: Value = serde_json::from_str(&page("GET", "/state", None).1).unwrap();
+    assert_eq!(state["denied"], cases.len() as u64 + 2, "{state}");
+    assert_eq!(
+        (state["answered"].as_u64(), state["refused"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert!(
+        state["queue"].to_string().contains("\"request\":7"),
+        "{state}"
     );
 
     let _driver = Killed(
@@ -265,7 +389,7 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
         wd_port,
         "POST",
         &s("/url"),
-        Some(json!({"url": format!("http://127.0.0.1:{page_port}/")})),
+        Some(json!({"url": format!("http://127.0.0.1:{page_port}/?token={token}")})),
     );
     let find = |css: &str| -> String {
         let v = wd(
@@ -367,14 +491,13 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
     let b = world.intel()[0].last_pos;
     assert!((b.x - p[0]).abs() < 1e-9 && (b.y - p[1]).abs() < 1e-9);
     // The request is answered: a second answer to it is refused, and the log has it.
-    let (st, body) = http(
-        page_port,
+    let (st, body) = page(
         "POST",
         "/answer",
         Some(&json!({"request": 7, "hold_s": 5.0})),
     );
     assert_eq!(st, 409, "{body}");
-    let (st, body) = http(page_port, "POST", "/answer", Some(&json!({"nonsense": 1})));
+    let (st, body) = page("POST", "/answer", Some(&json!({"nonsense": 1})));
     assert_eq!(st, 400, "{body}");
     let _ = Command::new("kill")
         .args(["-TERM", &commander.0.id().to_string()])

@@ -12,11 +12,20 @@
 //! Requests of other copies, and those of the followed copy nobody answers within the
 //! console's timeout, fall back to the oracle where it has the ground truth, or expire; the
 //! service counts both.
+//!
+//! The console is closed to everyone but the person given its address ([`Access`]): every
+//! request carries the run's console token (`?token=` in the address the commander logs at
+//! start, then the `X-Usg-Token` header the page sends), its `Host` must name the machine
+//! by address or as `localhost` (no DNS name another site could rebind), a browser's
+//! `Origin` must be the console's own, answers must be `application/json`, and at most
+//! [`MAX_CONNECTIONS`] connections are served at once. A refused request changes nothing
+//! and is counted (`denied`).
 
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 use usg_bus_schema::{
@@ -28,6 +37,139 @@ const PAGE: &str = include_str!("console.html");
 const MAX_REQUEST: usize = 64 << 10;
 /// Reports of the followed copy kept for the UAVs' trail.
 const TRAIL: usize = 60;
+/// Connections served at once; more are answered 503 and closed.
+pub const MAX_CONNECTIONS: usize = 32;
+/// The header the page sends its token in.
+pub const TOKEN_HEADER: &str = "x-usg-token";
+
+/// Who may use the console: whoever holds its token.
+#[derive(Clone)]
+pub struct Access {
+    token: String,
+}
+
+impl std::fmt::Debug for Access {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Access { token: <hidden> }")
+    }
+}
+
+impl Access {
+    /// A fresh token of 128 bits from the operating system's randomness.
+    pub fn random() -> Result<Access, String> {
+        let mut b = [0u8; 16];
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut b))
+            .map_err(|e| format!("reading /dev/urandom for the console token: {e}"))?;
+        Ok(Access {
+            token: b.iter().map(|x| format!("{x:02x}")).collect(),
+        })
+    }
+
+    /// A token the operator chose (for a cluster whose console address is written down
+    /// beforehand): 16 to 128 characters of `A–Z a–z 0–9 - _`.
+    pub fn with_token(token: &str) -> Result<Access, String> {
+        let ok = (16..=128).contains(&token.len())
+            && token
+                .bytes()
+                .all(|c| c.is_ascii_alphanumeric() || c == b'-' || c == b'_');
+        if !ok {
+            return Err(format!(
+                "the console token must be 16 to 128 characters of A-Z a-z 0-9 - _ (got {} characters)",
+                token.len()
+            ));
+        }
+        Ok(Access {
+            token: token.into(),
+        })
+    }
+
+    /// The token, for the address the commander logs.
+    pub fn token(&self) -> &str {
+        &self.token
+    }
+
+    /// Whether `given` is the token, compared in time independent of where they differ.
+    fn admits(&self, given: &str) -> bool {
+        let (a, b) = (self.token.as_bytes(), given.as_bytes());
+        a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    }
+}
+
+/// Whether a `Host` header names this machine in a way no other site can take over: an IP
+/// address or `localhost`, with or without a port.
+fn host_allowed(host: &str) -> bool {
+    let name = if let Some(v6) = host.strip_prefix('[') {
+        match v6.split_once(']') {
+            Some((addr, rest)) if rest.is_empty() || rest.starts_with(':') => {
+                return addr.parse::<std::net::Ipv6Addr>().is_ok();
+            }
+            _ => return false,
+        }
+    } else {
+        host.rsplit_once(':').map_or(host, |(h, _)| h)
+    };
+    name.eq_ignore_ascii_case("localhost") || name.parse::<std::net::Ipv4Addr>().is_ok()
+}
+
+/// What was wrong with a request's credentials, as the status and the reason sent back.
+fn check(
+    access: &Access,
+    method: &str,
+    target: &str,
+    h: &Headers,
+) -> Result<(), (&'static str, String)> {
+    let host = h.host.as_deref().unwrap_or("");
+    if !host_allowed(host) {
+        return Err((
+            "403 Forbidden",
+            format!("Host {host:?} is not this machine's address or localhost"),
+        ));
+    }
+    if let Some(o) = &h.origin {
+        let own = format!("http://{host}");
+        if !o.eq_ignore_ascii_case(&own) {
+            return Err((
+                "403 Forbidden",
+                format!("a request from {o:?}: only the console's own page ({own}) may call it"),
+            ));
+        }
+    }
+    let query = target.split_once('?').map_or("", |(_, q)| q);
+    let from_query = query
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("token="))
+        .unwrap_or("");
+    let given = h.token.as_deref().unwrap_or(from_query);
+    if !access.admits(given) {
+        return Err((
+            "401 Unauthorized",
+            "no console token, or not this console's (the address the commander logged at start has it)".into(),
+        ));
+    }
+    if method == "POST"
+        && !h
+            .content_type
+            .as_deref()
+            .is_some_and(|t| t.split(';').next().unwrap_or("").trim() == "application/json")
+    {
+        return Err((
+            "415 Unsupported Media Type",
+            "an answer must be sent as application/json".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The request headers the console reads.
+#[derive(Default)]
+struct Headers {
+    len: usize,
+    host: Option<String>,
+    origin: Option<String>,
+    token: Option<String>,
+    content_type: Option<String>,
+}
 
 /// What a person sends from the page for one request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -156,7 +298,11 @@ pub struct ConsoleState {
     pub answered: u64,
     pub fell_back: u64,
     pub expired: u64,
+    /// Answers refused as malformed or for a request not waiting.
     pub refused: u64,
+    /// Requests refused for their credentials (token, host, origin, content type) or
+    /// turned away over the connection bound.
+    pub denied: u64,
 }
 
 #[derive(Serialize)]
@@ -169,6 +315,7 @@ struct StateView<'a> {
     fell_back: u64,
     expired: u64,
     refused: u64,
+    denied: u64,
 }
 
 #[derive(Serialize)]
@@ -238,6 +385,7 @@ impl ConsoleState {
             fell_back: self.fell_back,
             expired: self.expired,
             refused: self.refused,
+            denied: self.denied,
         };
         serde_json::to_string(&v).unwrap_or_else(|_| "{}".into())
     }
@@ -247,25 +395,43 @@ impl ConsoleState {
 /// intention made of it, checked.
 pub type Answered = (SituationReport, Intention);
 
-/// Serves the console on `listener` until `stop` is set. Answers go to `tx`.
+/// Serves the console on `listener` until `stop` is set, to whoever `access` admits.
+/// Answers go to `tx`.
 pub fn serve(
     listener: TcpListener,
     state: Arc<Mutex<ConsoleState>>,
     tx: mpsc::Sender<Answered>,
+    access: Access,
     stop: usg_bus_schema::session::Shutdown,
 ) {
     if let Err(e) = listener.set_nonblocking(true) {
         tracing::warn!("console: {e}");
         return;
     }
+    let live = Arc::new(AtomicUsize::new(0));
     while !stop.is_set() {
         match listener.accept() {
-            Ok((s, _)) => {
-                let (state, tx) = (state.clone(), tx.clone());
+            Ok((mut s, _)) => {
+                if live.load(Ordering::Acquire) >= MAX_CONNECTIONS {
+                    state.lock().unwrap_or_else(|p| p.into_inner()).denied += 1;
+                    let _ = s.set_nonblocking(false);
+                    let _ = s.set_write_timeout(Some(Duration::from_millis(200)));
+                    let _ = respond(
+                        &mut s,
+                        "503 Service Unavailable",
+                        "text/plain",
+                        "the console serves a few connections at once: try again",
+                    );
+                    continue;
+                }
+                live.fetch_add(1, Ordering::AcqRel);
+                let (state, tx, access, live) =
+                    (state.clone(), tx.clone(), access.clone(), live.clone());
                 std::thread::spawn(move || {
-                    if let Err(e) = handle(s, &state, &tx) {
+                    if let Err(e) = handle(s, &state, &tx, &access) {
                         tracing::debug!("console: {e}");
                     }
+                    live.fetch_sub(1, Ordering::AcqRel);
                 });
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
@@ -291,36 +457,54 @@ fn handle(
     mut s: TcpStream,
     state: &Mutex<ConsoleState>,
     tx: &mpsc::Sender<Answered>,
+    access: &Access,
 ) -> std::io::Result<()> {
     s.set_nonblocking(false)?;
     s.set_read_timeout(Some(Duration::from_secs(5)))?;
-    let mut r = BufReader::new(s.try_clone()?);
+    s.set_write_timeout(Some(Duration::from_secs(5)))?;
+    let mut r = BufReader::new(s.try_clone()?).take(MAX_REQUEST as u64);
     let mut line = String::new();
-    r.read_line(&mut line)?;
+    if r.read_line(&mut line)? == 0 {
+        // Connected and closed without a request (a port probe): nothing to answer.
+        return Ok(());
+    }
     let mut parts = line.split_whitespace();
-    let (method, path) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let mut len = 0usize;
-    let mut head = 0usize;
+    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let mut h = Headers::default();
     loop {
-        let mut h = String::new();
-        if r.read_line(&mut h)? == 0 || h == "\r\n" || h == "\n" {
+        let mut l = String::new();
+        if r.read_line(&mut l)? == 0 || l == "\r\n" || l == "\n" {
+            if r.limit() == 0 {
+                return respond(
+                    &mut s,
+                    "431 Request Header Fields Too Large",
+                    "text/plain",
+                    "headers too large",
+                );
+            }
             break;
         }
-        head += h.len();
-        if head > MAX_REQUEST {
-            return respond(
-                &mut s,
-                "431 Request Header Fields Too Large",
-                "text/plain",
-                "headers too large",
-            );
-        }
-        if let Some(v) = h.to_ascii_lowercase().strip_prefix("content-length:") {
-            len = v.trim().parse().unwrap_or(usize::MAX);
+        let Some((name, value)) = l.split_once(':') else {
+            continue;
+        };
+        let value = value.trim().to_string();
+        match name.trim().to_ascii_lowercase().as_str() {
+            "content-length" => h.len = value.parse().unwrap_or(usize::MAX),
+            "host" => h.host = Some(value),
+            "origin" => h.origin = Some(value),
+            "content-type" => h.content_type = Some(value.to_ascii_lowercase()),
+            TOKEN_HEADER => h.token = Some(value),
+            _ => {}
         }
     }
+    let mut r = r.into_inner();
+    if let Err((status, why)) = check(access, method, target, &h) {
+        state.lock().unwrap_or_else(|p| p.into_inner()).denied += 1;
+        return respond(&mut s, status, "text/plain", &why);
+    }
+    let len = h.len;
     let lock = || state.lock().unwrap_or_else(|p| p.into_inner());
-    match (method, path.split('?').next().unwrap_or("")) {
+    match (method, target.split('?').next().unwrap_or("")) {
         ("GET", "/") => respond(&mut s, "200 OK", "text/html; charset=utf-8", PAGE),
         ("GET", "/state") => {
             let body = lock().view();
@@ -379,5 +563,142 @@ fn handle(
             respond(&mut s, "200 OK", "application/json", "{\"ok\":true}")
         }
         _ => respond(&mut s, "404 Not Found", "text/plain", "not found"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_addresses_and_localhost_are_hosts() {
+        for ok in [
+            "127.0.0.1:8090",
+            "127.0.0.1",
+            "10.1.2.3:80",
+            "localhost:8090",
+            "LOCALHOST",
+            "[::1]:8090",
+            "[::1]",
+        ] {
+            assert!(host_allowed(ok), "{ok}");
+        }
+        for bad in [
+            "",
+            "evil.example.com",
+            "evil.example.com:8090",
+            "localhost.evil.com:8090",
+            "127.0.0.1.nip.io:8090",
+            "[::1",
+            "[not-v6]:80",
+            "[::1]x",
+        ] {
+            assert!(!host_allowed(bad), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_token_is_checked_in_full() {
+        let a = Access::with_token("abcdefghijklmnop").unwrap();
+        assert!(a.admits("abcdefghijklmnop"));
+        for wrong in [
+            "",
+            "abcdefghijklmno",
+            "abcdefghijklmnoq",
+            "abcdefghijklmnopq",
+        ] {
+            assert!(!a.admits(wrong), "{wrong}");
+        }
+        assert!(Access::with_token("short").is_err());
+        assert!(Access::with_token("has spaces in it, sixteen+").is_err());
+        let r = Access::random().unwrap();
+        assert_eq!(r.token().len(), 32);
+        assert_ne!(r.token(), Access::random().unwrap().token());
+        assert!(
+            !format!("{r:?}").contains(r.token()),
+            "the token kept out of logs"
+        );
+    }
+
+    #[test]
+    fn credentials_are_checked_host_origin_token_then_type() {
+        let a = Access::with_token("abcdefghijklmnop").unwrap();
+        let h = |host: &str, origin: Option<&str>, token: Option<&str>, kind: &str| Headers {
+            len: 0,
+            host: Some(host.into()),
+            origin: origin.map(String::from),
+            token: token.map(String::from),
+            content_type: Some(kind.into()),
+        };
+        let status = |r: Result<(), (&'static str, String)>| r.err().map(|e| e.0);
+        let tok = Some("abcdefghijklmnop");
+        let json = "application/json; charset=utf-8";
+        assert_eq!(
+            status(check(
+                &a,
+                "POST",
+                "/answer",
+                &h("127.0.0.1:1", None, tok, json)
+            )),
+            None
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "POST",
+                "/answer",
+                &h("127.0.0.1:1", Some("http://127.0.0.1:1"), tok, json)
+            )),
+            None
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "GET",
+                "/?token=abcdefghijklmnop",
+                &h("localhost:1", None, None, "")
+            )),
+            None
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "GET",
+                "/?token=abcdefghijklmno",
+                &h("localhost:1", None, None, "")
+            )),
+            Some("401 Unauthorized")
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "POST",
+                "/answer",
+                &h("127.0.0.1:1", Some("http://127.0.0.1:2"), tok, json)
+            )),
+            Some("403 Forbidden")
+        );
+        assert_eq!(
+            status(check(&a, "POST", "/answer", &h("a.b:1", None, tok, json))),
+            Some("403 Forbidden")
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "POST",
+                "/answer",
+                &h("127.0.0.1:1", None, tok, "text/plain")
+            )),
+            Some("415 Unsupported Media Type")
+        );
+        assert_eq!(
+            status(check(
+                &a,
+                "POST",
+                "/answer",
+                &h("127.0.0.1:1", None, None, json)
+            )),
+            Some("401 Unauthorized")
+        );
     }
 }

@@ -47,6 +47,8 @@ pub struct ConsoleOptions {
     /// An overdue request (and every other copy's) goes to the oracle where it has the
     /// ground truth; otherwise it expires.
     pub fallback: bool,
+    /// Who may use the page: the holder of its token.
+    pub access: console::Access,
 }
 
 /// What the commander did, printed as JSON when it exits.
@@ -204,10 +206,19 @@ pub fn run(
         Some(c) => {
             let l = std::net::TcpListener::bind(&c.addr)
                 .map_err(|e| anyhow::anyhow!("serving the console on {}: {e}", c.addr))?;
-            tracing::info!("commander console on http://{}/", l.local_addr()?);
-            let (v, sd) = (view.clone(), shutdown.clone());
+            let at = l.local_addr()?;
+            let host = if at.ip().is_unspecified() {
+                format!("127.0.0.1:{}", at.port())
+            } else {
+                at.to_string()
+            };
+            tracing::info!(
+                "commander console on http://{host}/?token={} (the token is this run's: keep the address to yourself)",
+                c.access.token()
+            );
+            let (v, sd, access) = (view.clone(), shutdown.clone(), c.access.clone());
             Some(std::thread::spawn(move || {
-                console::serve(l, v, human_tx, sd)
+                console::serve(l, v, human_tx, access, sd)
             }))
         }
         None => None,

@@ -477,6 +477,10 @@ pub struct CommanderArgs {
     /// Console mode: seconds (wall clock) a request waits for the person.
     #[arg(long, default_value_t = 30.0)]
     pub console_timeout: f64,
+    /// Console mode: the token every request to the page must carry (16 to 128 characters
+    /// of A-Z a-z 0-9 - _); default: a fresh random one, logged with the page's address.
+    #[arg(long)]
+    pub console_token: Option<String>,
     /// Console mode: let overdue requests, and other copies', expire rather than go to
     /// the oracle.
     #[arg(long)]
@@ -506,10 +510,16 @@ impl CommanderArgs {
                 if !(t.is_finite() && t > 0.0 && t <= 86_400.0) {
                     bail!("--console-timeout is {t}: it must be in (0, 86400] s");
                 }
+                let access = match &self.console_token {
+                    Some(t) => usg_commander::console::Access::with_token(t),
+                    None => usg_commander::console::Access::random(),
+                }
+                .map_err(anyhow::Error::msg)?;
                 Some(usg_commander::ConsoleOptions {
                     addr: addr.clone(),
                     timeout: std::time::Duration::from_secs_f64(t),
                     fallback: !self.no_fallback,
+                    access,
                 })
             }
             None => None,
