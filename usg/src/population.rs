@@ -556,6 +556,8 @@ mod tests {
             "--config=c.toml",
             "--episodes",
             "400",
+            "--member-jobs",
+            "2",
             "--scripted-ugvs",
             "1",
         ]);
