@@ -160,6 +160,122 @@ fn base64_decode(s: &str) -> Vec<u8> {
     out
 }
 
+/// The console's token, as an operator reads it: from the address the commander logs on
+/// `stderr` (kept drained to its end).
+fn console_token(stderr: std::process::ChildStderr) -> String {
+    let (token_tx, token_rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)).map_while(Result::ok) {
+            if let Some((_, t)) = line.split_once("/?token=") {
+                let t: String = t.chars().take_while(|c| c.is_ascii_hexdigit()).collect();
+                let _ = token_tx.send(t);
+            }
+        }
+    });
+    let token = token_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the commander logging its console's address");
+    assert_eq!(token.len(), 32, "a 128-bit token: {token}");
+    token
+}
+
+/// A JSON request to the console on `port` as its page sends it, with `token`.
+fn with_token(
+    port: u16,
+    token: &str,
+    method: &str,
+    path: &str,
+    body: Option<&Value>,
+) -> (u16, String) {
+    let host = format!("127.0.0.1:{port}");
+    let head = [
+        ("Host", host.as_str()),
+        ("Content-Type", "application/json"),
+        ("X-Usg-Token", token),
+    ];
+    request(port, method, path, &head, body)
+}
+
+/// Whoever lacks the token, or calls from another site or by another name, or sends
+/// something other than JSON, changes nothing: each forged answer to request 7 is
+/// refused before it is read (the browser answers request 7 below, so one let through
+/// would fail the test there).
+fn forgeries_change_nothing(port: u16, token: &str) {
+    let forged = json!({"request": 7, "hold_s": 5.0});
+    let own = format!("127.0.0.1:{port}");
+    let rebound = format!("console.example.net:{port}");
+    let evil_origin = "http://evil.example.com".to_string();
+    let wrong = "0".repeat(32);
+    let cases: [(&str, Vec<(&str, &str)>, u16); 6] = [
+        (
+            "no token",
+            vec![("Host", &own), ("Content-Type", "application/json")],
+            401,
+        ),
+        (
+            "a wrong token",
+            vec![
+                ("Host", &own),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", &wrong),
+            ],
+            401,
+        ),
+        (
+            "another site's page",
+            vec![
+                ("Host", &own),
+                ("Origin", &evil_origin),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", token),
+            ],
+            403,
+        ),
+        (
+            "a rebound DNS name",
+            vec![
+                ("Host", &rebound),
+                ("Content-Type", "application/json"),
+                ("X-Usg-Token", token),
+            ],
+            403,
+        ),
+        (
+            "no Host",
+            vec![("Content-Type", "application/json"), ("X-Usg-Token", token)],
+            403,
+        ),
+        (
+            "a form's text/plain",
+            vec![
+                ("Host", &own),
+                ("Content-Type", "text/plain"),
+                ("X-Usg-Token", token),
+            ],
+            415,
+        ),
+    ];
+    for (what, head, want) in &cases {
+        let (st, body) = request(port, "POST", "/answer", head, Some(&forged));
+        assert_eq!(st, *want, "{what}: {body}");
+    }
+    let (st, _) = request(port, "GET", "/state", &[("Host", &own)], None);
+    assert_eq!(st, 401, "the state without a token");
+    let (st, _) = request(port, "GET", "/", &[("Host", &own)], None);
+    assert_eq!(st, 401, "the page without a token");
+    let state: Value =
+        serde_json::from_str(&with_token(port, token, "GET", "/state", None).1).unwrap();
+    assert_eq!(state["denied"], cases.len() as u64 + 2, "{state}");
+    assert_eq!(
+        (state["answered"].as_u64(), state["refused"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert!(
+        state["queue"].to_string().contains("\"request\":7"),
+        "{state}"
+    );
+}
+
 #[test]
 fn a_correction_made_in_the_console_reaches_the_actor() {
     for bin in ["/usr/bin/chromium", "/usr/bin/chromedriver"] {
@@ -195,28 +311,9 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
             .unwrap(),
     );
     // The console's token, as an operator reads it: from the address the commander logs.
-    let stderr = commander.0.stderr.take().unwrap();
-    let (token_tx, token_rx) = std::sync::mpsc::channel::<String>();
-    std::thread::spawn(move || {
-        for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)).map_while(Result::ok) {
-            if let Some((_, t)) = line.split_once("/?token=") {
-                let t: String = t.chars().take_while(|c| c.is_ascii_hexdigit()).collect();
-                let _ = token_tx.send(t);
-            }
-        }
-    });
-    let token = token_rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("the commander logging its console's address");
-    assert_eq!(token.len(), 32, "a 128-bit token: {token}");
+    let token = console_token(commander.0.stderr.take().unwrap());
     let page = |method: &str, path: &str, body: Option<&Value>| {
-        let host = format!("127.0.0.1:{page_port}");
-        let head = [
-            ("Host", host.as_str()),
-            ("Content-Type", "application/json"),
-            ("X-Usg-Token", token.as_str()),
-        ];
-        request(page_port, method, path, &head, body)
+        with_token(page_port, &token, method, path, body)
     };
     // The test plays the actor: its own session, its report, its answers.
     let mut c = zenoh::Config::default();
@@ -268,86 +365,7 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
         },
     );
 
-    // Whoever lacks the token, or calls from another site or by another name, or sends
-    // something other than JSON, changes nothing: each forged answer to request 7 is
-    // refused before it is read (the browser answers request 7 below, so one let through
-    // would fail the test there).
-    let forged = json!({"request": 7, "hold_s": 5.0});
-    let own = format!("127.0.0.1:{page_port}");
-    let rebound = format!("console.example.net:{page_port}");
-    let evil_origin = "http://evil.example.com".to_string();
-    let wrong = "0".repeat(32);
-    let cases: [(&str, Vec<(&str, &str)>, u16); 6] = [
-        (
-            "no token",
-            vec![("Host", &own), ("Content-Type", "application/json")],
-            401,
-        ),
-        (
-            "a wrong token",
-            vec![
-                ("Host", &own),
-                ("Content-Type", "application/json"),
-                ("X-Usg-Token", &wrong),
-            ],
-            401,
-        ),
-        (
-            "another site's page",
-            vec![
-                ("Host", &own),
-                ("Origin", &evil_origin),
-                ("Content-Type", "application/json"),
-                ("X-Usg-Token", &token),
-            ],
-            403,
-        ),
-        (
-            "a rebound DNS name",
-            vec![
-                ("Host", &rebound),
-                ("Content-Type", "application/json"),
-                ("X-Usg-Token", &token),
-            ],
-            403,
-        ),
-        (
-            "no Host",
-            vec![
-                ("Content-Type", "application/json"),
-                ("X-Usg-Token", &token),
-            ],
-            403,
-        ),
-        (
-            "a form's text/plain",
-            vec![
-                ("Host", &own),
-                ("Content-Type", "text/plain"),
-                ("X-Usg-Token", &token),
-            ],
-            415,
-        ),
-    ];
-    for (what, head, want) in &cases {
-        let (st, body) = request(page_port, "POST", "/answer", head, Some(&forged));
-        assert_eq!(st, *want, "{what}: {body}");
-    }
-    let (st, _) = request(page_port, "GET", "/state", &[("Host", &own)], None);
-    assert_eq!(st, 401, "the state without a token");
-    let (st, _) = request(page_port, "GET", "/", &[("Host", &own)], None);
-    assert_eq!(st, 401, "the page without a token");
-    let state: Value = serde_json::from_str(&page("GET", "/state", None).1).unwrap();
-    assert_eq!(state["denied"], cases.len() as u64 + 2, "{state}");
-    assert_eq!(
-        (state["answered"].as_u64(), state["refused"].as_u64()),
-        (Some(0), Some(0))
-    );
-    assert!(
-        state["queue"].to_string().contains("\"request\":7"),
-        "{state}"
-    );
-
+    forgeries_change_nothing(page_port, &token);
     let _driver = Killed(
         Command::new("/usr/bin/chromedriver")
             .arg(format!("--port={wd_port}"))

@@ -498,12 +498,12 @@ fn handle(
         }
     }
     let mut r = r.into_inner();
+    let lock = || state.lock().unwrap_or_else(|p| p.into_inner());
     if let Err((status, why)) = check(access, method, target, &h) {
-        state.lock().unwrap_or_else(|p| p.into_inner()).denied += 1;
+        lock().denied += 1;
         return respond(&mut s, status, "text/plain", &why);
     }
     let len = h.len;
-    let lock = || state.lock().unwrap_or_else(|p| p.into_inner());
     match (method, target.split('?').next().unwrap_or("")) {
         ("GET", "/") => respond(&mut s, "200 OK", "text/html; charset=utf-8", PAGE),
         ("GET", "/state") => {

@@ -407,6 +407,55 @@ fn judge(
     Ok(rows)
 }
 
+/// Trains every member not yet at `end` episodes through segment `segment` of
+/// `segments`, `jobs` at a time, each as its own `usg train` process.
+fn train_segment(
+    exe: &Path,
+    out: &Path,
+    args: &[String],
+    seeds: &[u64],
+    (segment, segments, end): (u32, usize, u64),
+    jobs: u32,
+) -> Result<()> {
+    let todo: Vec<u32> = (0..seeds.len() as u32)
+        .filter(|&k| !trained_episodes(&member_dir(out, k)).is_some_and(|e| e >= end))
+        .collect();
+    for wave in todo.chunks(jobs as usize) {
+        let trained: Vec<Result<f64>> = std::thread::scope(|s| {
+            let handles: Vec<_> = wave
+                .iter()
+                .map(|&k| {
+                    let d = member_dir(out, k);
+                    let mut a = args.to_vec();
+                    a.extend([
+                        "--seed".into(),
+                        seeds[k as usize].to_string(),
+                        "--config".into(),
+                        d.join("config.toml").to_string_lossy().to_string(),
+                        "--episodes".into(),
+                        end.to_string(),
+                    ]);
+                    let what = format!(
+                        "population: member {k}, segment {segment} of {segments} (to {end} episodes),"
+                    );
+                    s.spawn(move || train_in(exe, &d, &a, end, &what))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a member's thread panicked")))
+                })
+                .collect()
+        });
+        for (r, &k) in trained.into_iter().zip(wave) {
+            r.with_context(|| format!("population member {k}"))?;
+        }
+    }
+    Ok(())
+}
+
 /// `usg train --population K`: `raw` is the command line after `train`.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
@@ -460,44 +509,7 @@ pub fn train(
     let mut start = vec![0u64; p.members as usize];
     for (i, &end) in ends.iter().enumerate() {
         let segment = i as u32 + 1;
-        let todo: Vec<u32> = (0..p.members)
-            .filter(|&k| !trained_episodes(&member_dir(out, k)).is_some_and(|e| e >= end))
-            .collect();
-        for wave in todo.chunks(p.jobs as usize) {
-            let trained: Vec<Result<f64>> = std::thread::scope(|s| {
-                let handles: Vec<_> = wave
-                    .iter()
-                    .map(|&k| {
-                        let d = member_dir(out, k);
-                        let mut a = args.clone();
-                        a.extend([
-                            "--seed".into(),
-                            seeds[k as usize].to_string(),
-                            "--config".into(),
-                            d.join("config.toml").to_string_lossy().to_string(),
-                            "--episodes".into(),
-                            end.to_string(),
-                        ]);
-                        let what = format!(
-                            "population: member {k}, segment {segment} of {} (to {end} episodes),",
-                            ends.len()
-                        );
-                        let exe = &exe;
-                        s.spawn(move || train_in(exe, &d, &a, end, &what))
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| {
-                        h.join()
-                            .unwrap_or_else(|_| Err(anyhow::anyhow!("a member's thread panicked")))
-                    })
-                    .collect()
-            });
-            for (r, &k) in trained.into_iter().zip(wave) {
-                r.with_context(|| format!("population member {k}"))?;
-            }
-        }
+        train_segment(&exe, out, &args, &seeds, (segment, ends.len(), end), p.jobs)?;
         let last = i + 1 == ends.len();
         let done: Vec<&Row> = log.iter().filter(|r| r.segment == segment).collect();
         if !done.is_empty() && (!last || done.iter().any(|r| r.action == "chosen")) {
