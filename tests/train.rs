@@ -9,6 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use usg_bus_schema::{self as bus, Keys, Metrics, Role, Team, TransitionBatch};
+use usg_learner::inlet;
 use zenoh::Wait;
 
 const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
@@ -317,6 +318,14 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     });
     assert_eq!(v(&before, "bus_implausible_action"), 1.0, "{before:?}");
     assert_eq!(v(&before, "bus_implausible_reward"), 0.0, "{before:?}");
+    // Episode reports of an actor that delivered no step: they wait for steps that never
+    // come, the flood beyond what may wait is refused, and none spends the budget.
+    let flood = inlet::MAX_UNEARNED_PER_ACTOR as u64 + 6;
+    put_episode_reports(&w, &keys, 77, flood);
+    let refused = wait_metrics(&sub, Duration::from_secs(30), "6 unearned", |m| {
+        v(m, "bus_unearned_episodes") >= 6.0
+    });
+    assert_eq!(v(&refused, "bus_unearned_episodes"), 6.0, "{refused:?}");
 
     let s0 = finish(a0, Duration::from_secs(120), "actor 0");
     let s1 = finish(a1, Duration::from_secs(120), "actor 1");
@@ -358,7 +367,23 @@ fn learner_and_two_actors_train_and_account_for_every_step() {
     w.close().wait().ok();
 }
 
-/// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
+/// `n` episode reports of actor `id`, on its own metrics key, that no step backs.
+fn put_episode_reports(w: &zenoh::Session, keys: &Keys, id: u32, n: u64) {
+    for k in 0..n {
+        let m = Metrics {
+            schema_version: bus::SCHEMA_VERSION,
+            role: Role::Actor,
+            id,
+            step: k,
+            values: [(bus::EPISODE_REWARD.to_string(), 1.0)].into(),
+        };
+        w.put(keys.metrics(Role::Actor, id), bus::encode_json(&m))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+    }
+}
+
 /// Six messages no learner should accept, on the transitions keys: garbage, a foreign
 /// schema version, a well-formed batch on another actor's key, a batch holding NaN, a
 /// batch of another shape, and a well-formed batch whose action (5) no actor can take.
@@ -453,6 +478,7 @@ fn check_run_outputs(out: &Path) {
     }
 }
 
+/// Validation during training, as `OUT/validation.csv` and `OUT/best.usgc` hold it.
 fn check_validation(out: &Path) {
     // Validation during training: a line per evaluation (every 40 updates and at the
     // end), win rates in [0, 1], and the best one kept as a checkpoint.
@@ -1173,11 +1199,20 @@ fn failure(c: Child, limit: Duration, what: &str) -> String {
 /// Kill -9 of the learner under a running actor process: the actor waits for a learner,
 /// and when one is back (resumed from the checkpoint, so its weights versions start lower
 /// than those the actor last held) it follows the new one's weights and goes on, until
-/// that learner finishes the run.
+/// that learner finishes the run. The first learner's clock is a day ahead of its
+/// successor's (its folder's last incarnation says so): the actor follows the successor
+/// all the same.
 #[test]
 fn an_actor_outlives_a_killed_learner_and_follows_its_successor() {
     let d = dir("outlive");
     let run = "t-outlive";
+    let ahead = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64
+        + 86_400_000_000;
+    std::fs::create_dir_all(d.join("out")).unwrap();
+    std::fs::write(d.join("out/incarnation"), ahead.to_string()).unwrap();
     let (port, l, w, sub, _keys) = learner_watched(&d, run);
     let a = actor(&d, run, port, 0, 100_000);
     wait_metrics(&sub, Duration::from_secs(90), "25 updates", |m| {
@@ -1208,6 +1243,73 @@ fn an_actor_outlives_a_killed_learner_and_follows_its_successor() {
     );
     assert_eq!(s["learner_losses"], 1, "{s}");
     assert_eq!(s["incarnations_seen"], 2, "it followed the successor: {s}");
+    // The successor took the incarnation after its predecessor's, not its own clock's.
+    let last = std::fs::read_to_string(d.join("out/incarnation")).unwrap();
+    assert_eq!(last.trim(), (ahead + 2).to_string());
+    drop(sub);
+    w.close().wait().ok();
+}
+
+/// Two actor processes under one id, and a second learner on the first's folder: the
+/// learner takes the first actor's batches and refuses the twin's, counted and with both
+/// speakers named in its log; the second learner is refused at start, naming the first.
+#[test]
+fn a_twin_actor_and_a_second_learner_on_one_folder_are_refused() {
+    let d = dir("twin");
+    let run = "t-twin";
+    let (port, l, w, sub, _keys) = learner_watched(&d, run);
+    let (st, _, err) = wait_exit(
+        learner(&d, run, free_port(), &[]),
+        Duration::from_secs(60),
+        "a second learner on the same folder",
+    );
+    assert!(
+        !st.success(),
+        "a second learner ran on the first's folder: {err}"
+    );
+    let first = l.id().to_string();
+    assert!(
+        err.contains("learner.lock") && err.contains(&first),
+        "{err}"
+    );
+
+    let a = actor(&d, run, port, 0, 100_000);
+    wait_metrics(&sub, Duration::from_secs(90), "updates", |m| {
+        v(m, "uav_updates") >= 5.0
+    });
+    let twin = actor(&d, run, port, 0, 100_000);
+    wait_metrics(&sub, Duration::from_secs(60), "the twin refused", |m| {
+        v(m, "bus_duplicate_actor_batches") >= 1.0
+    });
+    let before = wait_metrics(&sub, Duration::from_secs(30), "training on", |m| {
+        v(m, "uav_updates") >= 10.0
+    });
+    let (_, _, twin_err) = {
+        sigterm(&twin);
+        wait_exit(twin, Duration::from_secs(60), "the twin")
+    };
+    sigterm(&a);
+    let (_, _, first_err) = wait_exit(a, Duration::from_secs(60), "actor 0");
+    sigterm(&l);
+    let (st, _, learner_err) = wait_exit(l, Duration::from_secs(60), "the learner");
+    assert!(st.success(), "{learner_err}");
+    let speaker = |log: &str| {
+        let at = log
+            .find("actor 0: speaker ")
+            .unwrap_or_else(|| panic!("no speaker in the actor's log: {log}"));
+        log[at + 17..at + 33].to_string()
+    };
+    let (ours, theirs) = (speaker(&first_err), speaker(&twin_err));
+    let warned = learner_err
+        .lines()
+        .find(|l| l.contains("second process speaking as actor 0"))
+        .unwrap_or_else(|| panic!("no warning: {learner_err}"));
+    assert!(
+        warned.contains(&format!("speaker {theirs}"))
+            && warned.contains(&format!("actor 0 is speaker {ours}")),
+        "{warned} (first {ours}, twin {theirs})"
+    );
+    assert!(v(&before, "uav_updates") >= 10.0, "{before:?}");
     drop(sub);
     w.close().wait().ok();
 }

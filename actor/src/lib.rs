@@ -586,6 +586,8 @@ pub fn run(
         .declare_token(link.keys.alive(Role::Actor, opts.id))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the actor's liveliness token: {e}"))?;
+    // The name a learner gives this process if another speaks under the same id.
+    tracing::info!("actor {}: speaker {:016x}", opts.id, speaker());
     let stop_now = || shutdown.is_set() || learner.stopped.load(Ordering::SeqCst);
     let mut summary = ActorSummary {
         id: opts.id,
@@ -1218,12 +1220,25 @@ fn publish(
                 keys.transitions(b.team, b.actor_id),
                 bus::encode_bulk(&bus::Bulk::Transitions(b)),
             )
+            .attachment(bus::speaker_attachment(speaker()).to_vec())
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
         summary.sent_batches += 1;
     }
     Ok(())
+}
+
+/// This process's speaker nonce ([`bus::speaker_attachment`]): drawn once, at random, the
+/// same for every session the process opens (an actor that rejoins on a fresh session is
+/// still the one process speaking for its id).
+pub fn speaker() -> u64 {
+    static NONCE: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *NONCE.get_or_init(|| {
+        use std::hash::BuildHasher;
+        std::collections::hash_map::RandomState::new()
+            .hash_one((std::process::id(), std::time::SystemTime::now()))
+    })
 }
 
 /// Asks the learner's pool queryable for `team`'s snapshot `id`.

@@ -278,6 +278,21 @@ impl Keys {
     }
 }
 
+/// The attachment a process puts on every transition batch it publishes: its speaker
+/// nonce, drawn once per process, 8 bytes little-endian. Two processes that speak as one
+/// actor id carry two nonces, and the learner refuses the second ([`speaker_of`]).
+pub fn speaker_attachment(nonce: u64) -> [u8; 8] {
+    nonce.to_le_bytes()
+}
+
+/// The speaker nonce of a batch's attachment; None for no attachment or one of another
+/// length (a publisher that names no speaker is a speaker of its own, "none").
+pub fn speaker_of(attachment: Option<&[u8]>) -> Option<u64> {
+    attachment
+        .and_then(|a| <[u8; 8]>::try_from(a).ok())
+        .map(u64::from_le_bytes)
+}
+
 /// Whether a message that says it is actor `actor_id`'s came on that actor's key (`from`,
 /// from [`Keys::actor_of`]; `None`: a key of no actor): an actor cannot speak for another.
 pub fn speaks_for(from: Option<u32>, actor_id: u32) -> Result<(), DecodeError> {

@@ -2,7 +2,12 @@
 //! learner's counters. Written atomically (a temporary file, synced, then renamed over the
 //! old one), so a learner killed mid-write leaves the previous checkpoint intact.
 //!
-//! Format: the magic `USGc`, a little-endian u16 format version, then bincode 2.
+//! The checkpoint it replaces is kept beside it as `checkpoint.prev.usgc`, so a file
+//! found corrupt on resuming has a good one to fall back to ([`Checkpoint::load_or_previous`]).
+//!
+//! Format: the magic `USGc`, a little-endian u16 format version, bincode 2, then (from
+//! version 6) the FNV-1a 64-bit hash of the bincode bytes, little-endian: a file whose
+//! bytes changed after it was written, or that holds a non-finite value, does not load.
 
 use crate::maddpg::TeamSpec;
 use serde::{Deserialize, Serialize};
@@ -17,9 +22,19 @@ const MAGIC: [u8; 4] = *b"USGc";
 /// 4: the UAVs' opponent pool (for the UGVs). Version 3 files still load, with an empty one.
 /// 5: the interaction strategy μ_CI and its counters (`pdrm-maddpg-ci`). Version 4 files
 /// still load, with none.
-pub const CHECKPOINT_VERSION: u16 = 5;
+/// 6: version 5 and a checksum after it. Version 5 files still load, unchecked.
+pub const CHECKPOINT_VERSION: u16 = 6;
 /// The checkpoint's file name inside a run folder.
 pub const FILE_NAME: &str = "checkpoint.usgc";
+/// The checkpoint a run folder's latest replaced, kept to fall back to.
+pub const PREVIOUS_FILE_NAME: &str = "checkpoint.prev.usgc";
+
+/// FNV-1a, 64 bits: the checkpoint's checksum (a guard against damage, not an attacker).
+fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
 
 /// Counters that survive a restart.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -174,18 +189,24 @@ impl Checkpoint {
         let mut bytes = Vec::new();
         bytes.extend_from_slice(&MAGIC);
         bytes.extend_from_slice(&CHECKPOINT_VERSION.to_le_bytes());
-        bytes.extend(
-            bincode::serde::encode_to_vec(self, bincode::config::standard())
-                .map_err(|e| format!("encoding checkpoint: {e}"))?,
-        );
+        let body = bincode::serde::encode_to_vec(self, bincode::config::standard())
+            .map_err(|e| format!("encoding checkpoint: {e}"))?;
+        bytes.extend_from_slice(&body);
+        bytes.extend_from_slice(&fnv1a64(&body).to_le_bytes());
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
         }
         let tmp = path.with_extension("usgc.tmp");
+        // A run folder's checkpoint keeps the one it replaces (a file elsewhere does not).
+        let previous = (path.file_name() == Some(FILE_NAME.as_ref()) && path.exists())
+            .then(|| path.with_file_name(PREVIOUS_FILE_NAME));
         let write = || -> std::io::Result<()> {
             let mut f = std::fs::File::create(&tmp)?;
             f.write_all(&bytes)?;
             f.sync_all()?;
+            if let Some(prev) = &previous {
+                std::fs::rename(path, prev)?;
+            }
             std::fs::rename(&tmp, path)
         };
         write().map_err(|e| format!("writing checkpoint {}: {e}", path.display()))
@@ -222,15 +243,76 @@ impl Checkpoint {
         if let Some(c) = old {
             return Ok(c.into());
         }
-        if v != CHECKPOINT_VERSION {
-            return Err(format!(
-                "{} has checkpoint version {v}, this build reads version {CHECKPOINT_VERSION}",
-                file.display()
-            ));
-        }
+        let body = match v {
+            5 => &bytes[6..],
+            CHECKPOINT_VERSION if bytes.len() >= 14 => {
+                let (body, sum) = bytes[6..].split_at(bytes.len() - 14);
+                let want = u64::from_le_bytes(sum.try_into().expect("8 bytes"));
+                if fnv1a64(body) != want {
+                    return Err(format!(
+                        "{} is corrupt: its checksum does not match its contents",
+                        file.display()
+                    ));
+                }
+                body
+            }
+            CHECKPOINT_VERSION => return Err(format!("{} is corrupt: truncated", file.display())),
+            _ => {
+                return Err(format!(
+                    "{} has checkpoint version {v}, this build reads versions 3 to \
+                     {CHECKPOINT_VERSION}",
+                    file.display()
+                ));
+            }
+        };
         let (c, _): (Checkpoint, usize) =
-            bincode::serde::decode_from_slice(&bytes[6..], config).map_err(corrupt)?;
+            bincode::serde::decode_from_slice(body, config).map_err(corrupt)?;
+        c.check_finite().map_err(|what| {
+            format!(
+                "{} is corrupt: {what} holds a non-finite value",
+                file.display()
+            )
+        })?;
         Ok(c)
+    }
+
+    /// The name of the first tensor that holds a NaN or an infinity, if any.
+    fn check_finite(&self) -> Result<(), String> {
+        let teams = [("UAV", &self.uav.tensors), ("UGV", &self.ugv.tensors)];
+        let pools = [("UGV pool", &self.ugv_pool), ("UAV pool", &self.uav_pool)];
+        let ci = self.ci.iter().map(|(t, _)| ("μ_CI", t));
+        let tensors = teams
+            .into_iter()
+            .chain(ci)
+            .flat_map(|(who, ts)| ts.iter().map(move |t| (who.to_string(), t)))
+            .chain(pools.into_iter().flat_map(|(who, p)| {
+                p.members.iter().flat_map(move |m| {
+                    let who = format!("{who} snapshot {}", m.updates);
+                    m.weights.tensors.iter().map(move |t| (who.clone(), t))
+                })
+            }));
+        for (who, t) in tensors {
+            if t.data.iter().any(|x| !x.is_finite()) {
+                return Err(format!("the {who} tensor `{}`", t.name));
+            }
+        }
+        Ok(())
+    }
+
+    /// A run folder's checkpoint for resuming: `OUT/checkpoint.usgc`, or where it does not
+    /// load (corrupt, truncated, damaged, missing after a crash between two renames) the
+    /// checkpoint it replaced, `OUT/checkpoint.prev.usgc`, with why in the second value.
+    /// Neither loading is an error naming both.
+    pub fn load_or_previous(out: &Path) -> Result<(Checkpoint, Option<String>), String> {
+        let latest = Checkpoint::load(&out.join(FILE_NAME));
+        let e = match latest {
+            Ok(c) => return Ok((c, None)),
+            Err(e) => e,
+        };
+        match Checkpoint::load(&out.join(PREVIOUS_FILE_NAME)) {
+            Ok(c) => Ok((c, Some(e))),
+            Err(e2) => Err(format!("{e}; and the one before it: {e2}")),
+        }
     }
 }
 
@@ -435,6 +517,60 @@ mod tests {
         std::fs::write(&old, &v3[..v3.len() / 2]).unwrap();
         let e = Checkpoint::load(&old).unwrap_err();
         assert!(e.contains("corrupt"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A damaged checkpoint does not load (a flipped byte, a cut, a NaN written into a
+    /// tensor), and a run folder falls back to the checkpoint its latest replaced.
+    #[test]
+    fn a_damaged_checkpoint_is_refused_and_the_previous_one_taken() {
+        let dir = std::env::temp_dir().join(format!("usg-ckpt-bad-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut c = sample();
+        let path = dir.join(FILE_NAME);
+        c.save(&path).unwrap();
+        assert!(
+            !dir.join(PREVIOUS_FILE_NAME).exists(),
+            "a first save has none before it"
+        );
+        let older = c.counters.clone();
+        c.counters.uav_updates += 100;
+        c.save(&path).unwrap();
+        let prev = Checkpoint::load(&dir.join(PREVIOUS_FILE_NAME)).unwrap();
+        assert_eq!(prev.counters, older, "the previous checkpoint was not kept");
+        assert_eq!(
+            Checkpoint::load_or_previous(&dir).unwrap(),
+            (c.clone(), None)
+        );
+
+        let good = std::fs::read(&path).unwrap();
+        let mut flipped = good.clone();
+        flipped[good.len() / 2] ^= 0x10;
+        std::fs::write(&path, &flipped).unwrap();
+        let e = Checkpoint::load(&path).unwrap_err();
+        assert!(e.contains("checksum"), "{e}");
+        let (got, why) = Checkpoint::load_or_previous(&dir).unwrap();
+        assert_eq!(got.counters, older);
+        assert!(why.is_some_and(|w| w.contains("checksum")));
+        std::fs::write(&path, &good[..good.len() - 3]).unwrap();
+        assert!(Checkpoint::load(&path).unwrap_err().contains("corrupt"));
+
+        // A NaN saved with a valid checksum (a learner that wrote one) is refused too.
+        let mut nan = c.clone();
+        nan.ugv.tensors[0].data[0] = f32::NAN;
+        let elsewhere = dir.join("nan.usgc");
+        nan.save(&elsewhere).unwrap();
+        let e = Checkpoint::load(&elsewhere).unwrap_err();
+        assert!(e.contains("non-finite") && e.contains("UGV"), "{e}");
+
+        // Neither loading: both named.
+        std::fs::write(dir.join(PREVIOUS_FILE_NAME), b"USGc").unwrap();
+        let e = Checkpoint::load_or_previous(&dir).unwrap_err();
+        assert!(
+            e.contains(FILE_NAME) && e.contains(PREVIOUS_FILE_NAME),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

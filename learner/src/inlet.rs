@@ -3,6 +3,11 @@
 //! bus's threads; a bounded queue hands batches to the loop. A full queue drops the batch,
 //! a message that fails to decode or validate is rejected, a gap in an actor's sequence
 //! numbers is counted as lost: every one is a counter, none is silent, none stops training.
+//!
+//! An episode report counts only once its actor has delivered the steps of that episode
+//! (episodes earned ≤ steps delivered ÷ the episode length, per actor): a report ahead of
+//! its steps waits for them, and one that would wait beyond [`MAX_UNEARNED_PER_ACTOR`] is
+//! refused as unearned, so reports alone cannot spend a run's episode budget.
 
 use crate::checkpoint::Counters;
 use std::collections::HashMap;
@@ -13,6 +18,11 @@ use usg_bus_schema::{self as bus, Metrics, Team, TransitionBatch};
 
 /// Episode reports held for the loop at most; more are counted as rejected.
 pub const MAX_PENDING_EPISODES: usize = 65_536;
+
+/// Episode reports one actor may have waiting for their steps at most; beyond, a report is
+/// refused as unearned. An actor's copies all end their episodes at once, so this is also
+/// the most copies whose reports can wait together.
+pub const MAX_UNEARNED_PER_ACTOR: usize = 1024;
 
 /// `(agents, observation width, action width)` of one team's transitions.
 pub type Shape = (usize, usize, usize);
@@ -45,6 +55,18 @@ pub struct Inlet {
     /// The last sequence number seen from each actor and team.
     last_seq: Mutex<HashMap<(u32, Team), u64>>,
     episodes: Mutex<Vec<Metrics>>,
+    /// Steps in one episode of one copy (None: reports count as they come, unearned).
+    episode_steps: Option<u64>,
+    /// What each actor has delivered and been credited for (at most [`MAX_ACTORS`]).
+    earned: Mutex<Ledger>,
+    /// Episode reports refused as unearned (never reset: the run's total).
+    unearned: AtomicU64,
+    /// Which process speaks for each actor id (at most [`MAX_ACTORS`]).
+    speakers: Mutex<std::collections::BTreeMap<u32, Speaker>>,
+    /// How long an actor id's process may be silent before another may take the id.
+    speaker_silence: std::time::Duration,
+    /// Batches refused because a second process spoke as an actor (the run's total).
+    duplicates: AtomicU64,
     /// The actors' finished requests, for D_CI.
     ci_records: Mutex<Vec<bus::CiRecord>>,
     /// The actors whose liveliness tokens are up.
@@ -58,24 +80,91 @@ pub struct Inlet {
 /// and that actor falls back to its own resync (actor crate, `CREDIT_RESYNC`).
 pub const MAX_ACTORS: usize = 4096;
 
+/// How long the process that speaks for an actor id may be silent before another process
+/// may take the id over (a restarted actor whose predecessor was killed: its liveliness
+/// token can outlive it, twinned with the successor's). Longer than any gap between an
+/// actor's batches, a real-time paced one's (50 steps of 0.1 s) included.
+pub const SPEAKER_SILENCE: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// The process that speaks for an actor id: the nonce it attaches to its batches
+/// ([`bus::speaker_of`]; None for a publisher that attaches none) and when it was heard.
+struct Speaker {
+    nonce: Option<u64>,
+    heard: std::time::Instant,
+}
+
+/// Every actor's [`Earned`], and how many reports wait in all (at most
+/// [`MAX_PENDING_EPISODES`]).
+#[derive(Default)]
+struct Ledger {
+    actors: std::collections::BTreeMap<u32, Earned>,
+    waiting: usize,
+}
+
+impl Ledger {
+    /// `actor`'s entry, if it has one or there is room for one.
+    fn actor(&mut self, actor: u32) -> Option<&mut Earned> {
+        if !self.actors.contains_key(&actor) && self.actors.len() >= MAX_ACTORS {
+            return None;
+        }
+        Some(self.actors.entry(actor).or_default())
+    }
+}
+
+/// One actor's ledger of episodes: the steps it delivered (by [`Team::index`]), the
+/// episodes credited for them, and the reports waiting for their steps. Both teams' steps
+/// count: a team playing a frozen snapshot or the scripted evader sends none for that
+/// copy, but in every episode at least one team learns and sends all of its steps.
+#[derive(Default)]
+struct Earned {
+    steps: [u64; 2],
+    credited: u64,
+    waiting: std::collections::VecDeque<Metrics>,
+}
+
+impl Earned {
+    /// The waiting reports that the delivered steps now pay for, oldest first.
+    fn release(&mut self, episode_steps: u64) -> Vec<Metrics> {
+        let paid = self.steps[0].saturating_add(self.steps[1]) / episode_steps.max(1);
+        let mut out = Vec::new();
+        while self.credited < paid
+            && let Some(m) = self.waiting.pop_front()
+        {
+            self.credited += 1;
+            out.push(m);
+        }
+        out
+    }
+}
+
+/// Where the learner's inlet draws its lines: each team's plausible ranges (None: any
+/// finite value, by [`Team::index`]) and the steps of one episode of one copy, which every
+/// episode report must have been delivered (None: reports count as they come).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Bounds {
+    pub plausible: [Option<bus::Plausible>; 2],
+    pub episode_steps: Option<u32>,
+}
+
 impl Inlet {
     /// An inlet whose queue holds `capacity` batches of the teams' `shapes` (by
     /// [`Team::index`]), and the loop's end of that queue.
     pub fn new(capacity: usize, shapes: [Shape; 2]) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
-        Inlet::bounded(capacity, shapes, [None; 2])
+        Inlet::bounded(capacity, shapes, Bounds::default())
     }
 
-    /// [`new`](Self::new), refusing batches outside each team's `plausible` ranges.
+    /// [`new`](Self::new), refusing batches outside each team's plausible ranges and
+    /// counting episode reports only as their steps arrive ([`Bounds`]).
     pub fn bounded(
         capacity: usize,
         shapes: [Shape; 2],
-        plausible: [Option<bus::Plausible>; 2],
+        bounds: Bounds,
     ) -> (Arc<Inlet>, Receiver<TransitionBatch>) {
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity);
         let inlet = Inlet {
             tx,
             shapes,
-            plausible,
+            plausible: bounds.plausible,
             implausible: Default::default(),
             implausible_by_actor: Mutex::new(Default::default()),
             capacity: capacity.max(1),
@@ -89,6 +178,12 @@ impl Inlet {
             commanded_steps: AtomicU64::new(0),
             last_seq: Mutex::new(HashMap::new()),
             episodes: Mutex::new(Vec::new()),
+            episode_steps: bounds.episode_steps.map(u64::from),
+            earned: Mutex::new(Default::default()),
+            unearned: AtomicU64::new(0),
+            speakers: Mutex::new(Default::default()),
+            speaker_silence: SPEAKER_SILENCE,
+            duplicates: AtomicU64::new(0),
             ci_records: Mutex::new(Vec::new()),
             alive: Mutex::new(Default::default()),
             settled: Mutex::new(Default::default()),
@@ -96,8 +191,23 @@ impl Inlet {
         (Arc::new(inlet), rx)
     }
 
-    /// A message on `team`'s transitions key of actor `from` (`None`: not an actor's key).
+    /// A message on `team`'s transitions key of actor `from` (`None`: not an actor's key),
+    /// from a publisher that attached no speaker nonce.
     pub fn on_transitions(&self, team: Team, from: Option<u32>, bytes: &[u8]) {
+        self.on_transitions_from(team, from, None, bytes)
+    }
+
+    /// A message on `team`'s transitions key of actor `from`, whose publisher attached the
+    /// nonce `speaker` (see [`bus::speaker_of`]): the first process heard for an actor id
+    /// speaks for it until it is silent for [`SPEAKER_SILENCE`] or its liveliness token
+    /// goes; a second process's batches meanwhile are refused, counted, and named.
+    pub fn on_transitions_from(
+        &self,
+        team: Team,
+        from: Option<u32>,
+        speaker: Option<u64>,
+        bytes: &[u8],
+    ) {
         let want = self.shapes[team.index()];
         let batch = bus::decode_transitions(bytes)
             .and_then(|b| bus::speaks_for(from, b.actor_id).map(|()| b));
@@ -117,6 +227,7 @@ impl Inlet {
                 );
             }
             Ok(b) if b.team == team && self.refuse_implausible(&b) => {}
+            Ok(b) if b.team == team && self.refuse_second_speaker(&b, speaker) => {}
             Ok(b) if b.team == team => {
                 let steps = b.steps as u64;
                 {
@@ -133,6 +244,7 @@ impl Inlet {
                     let last = seen.entry(key).or_insert(b.seq);
                     *last = (*last).max(b.seq);
                 }
+                self.delivered(b.actor_id, team, steps);
                 self.queued.fetch_add(1, Ordering::Relaxed);
                 let commanded = b.commanded_steps() as u64;
                 let actor = b.actor_id;
@@ -194,6 +306,66 @@ impl Inlet {
         true
     }
 
+    /// Whether `b` comes from a second process speaking as its actor; if so it is counted
+    /// (rejected, and as a duplicate) and both processes named in a warning (the first
+    /// refusal, then at powers of two). Its credit is not settled: it is not this actor's.
+    fn refuse_second_speaker(&self, b: &TransitionBatch, speaker: Option<u64>) -> bool {
+        let now = std::time::Instant::now();
+        let owner = {
+            let mut s = self.speakers.lock().unwrap_or_else(|p| p.into_inner());
+            let full = s.len() >= MAX_ACTORS;
+            match s.get_mut(&b.actor_id) {
+                Some(o) if o.nonce == speaker => {
+                    o.heard = now;
+                    return false;
+                }
+                Some(o) if now.duration_since(o.heard) < self.speaker_silence => {
+                    (o.nonce, now.duration_since(o.heard))
+                }
+                Some(o) => {
+                    *o = Speaker {
+                        nonce: speaker,
+                        heard: now,
+                    };
+                    return false;
+                }
+                None if full => return false,
+                None => {
+                    s.insert(
+                        b.actor_id,
+                        Speaker {
+                            nonce: speaker,
+                            heard: now,
+                        },
+                    );
+                    return false;
+                }
+            }
+        };
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        let n = self.duplicates.fetch_add(1, Ordering::Relaxed) + 1;
+        if n.is_power_of_two() {
+            let name = |x: Option<u64>| x.map_or("none".to_string(), |x| format!("{x:016x}"));
+            tracing::warn!(
+                "refused a {} batch from a second process speaking as actor {} (speaker {}; \
+                 actor {} is speaker {}, heard {:.1} s ago): two processes share this actor \
+                 id ({n} batches refused so far)",
+                b.team.as_str(),
+                b.actor_id,
+                name(speaker),
+                b.actor_id,
+                name(owner.0),
+                owner.1.as_secs_f64()
+            );
+        }
+        true
+    }
+
+    /// Batches refused because a second process spoke as an actor, so far.
+    pub fn duplicates(&self) -> u64 {
+        self.duplicates.load(Ordering::Relaxed)
+    }
+
     /// Batches refused as implausible so far, by reason ([`bus::Implausible::ALL`] order).
     pub fn implausible(&self) -> [u64; 4] {
         std::array::from_fn(|k| self.implausible[k].load(Ordering::Relaxed))
@@ -214,6 +386,9 @@ impl Inlet {
             a.insert(id);
         } else {
             a.remove(&id);
+            // Every process of this id has gone: the next to speak for it may.
+            let mut s = self.speakers.lock().unwrap_or_else(|p| p.into_inner());
+            s.remove(&id);
         }
     }
 
@@ -244,12 +419,7 @@ impl Inlet {
                     tracing::warn!("dropped an episode report with an unknown value `{k}`");
                     return;
                 }
-                let mut q = self.episodes.lock().unwrap_or_else(|p| p.into_inner());
-                if q.len() < MAX_PENDING_EPISODES {
-                    q.push(m);
-                } else {
-                    self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
-                }
+                self.report(m);
             }
             Ok(_) => {}
             Err(e) => {
@@ -257,6 +427,101 @@ impl Inlet {
                 tracing::warn!("dropped an actor metrics message: {e}");
             }
         }
+    }
+
+    /// `steps` of `team` from `actor` arrived (queued or dropped for a full queue: either
+    /// way delivered); the reports they pay for go to the loop.
+    fn delivered(&self, actor: u32, team: Team, steps: u64) {
+        let Some(len) = self.episode_steps else {
+            return;
+        };
+        let paid = {
+            let mut l = self.earned.lock().unwrap_or_else(|p| p.into_inner());
+            let Some(a) = l.actor(actor) else {
+                return;
+            };
+            let s = &mut a.steps[team.index()];
+            *s = s.saturating_add(steps);
+            let paid = a.release(len);
+            l.waiting -= paid.len();
+            paid
+        };
+        self.to_loop(paid);
+    }
+
+    /// An episode report that decoded and validated: to the loop once its actor has
+    /// delivered its steps, waiting for them until then.
+    fn report(&self, m: Metrics) {
+        let Some(len) = self.episode_steps else {
+            return self.to_loop(vec![m]);
+        };
+        let actor = m.id;
+        let paid = {
+            let mut l = self.earned.lock().unwrap_or_else(|p| p.into_inner());
+            if l.waiting >= MAX_PENDING_EPISODES {
+                drop(l);
+                return self.refuse_unearned(actor, "the learner holds as many reports as it may");
+            }
+            let Some(a) = l.actor(actor) else {
+                drop(l);
+                return self.refuse_unearned(actor, "too many actors to keep a ledger for");
+            };
+            if a.waiting.len() >= MAX_UNEARNED_PER_ACTOR {
+                let why = format!(
+                    "{} reports already wait for steps it has not delivered ({} UAV / {} \
+                     UGV steps delivered, {} episodes credited, {len} steps each)",
+                    a.waiting.len(),
+                    a.steps[0],
+                    a.steps[1],
+                    a.credited
+                );
+                drop(l);
+                return self.refuse_unearned(actor, &why);
+            }
+            a.waiting.push_back(m);
+            let paid = a.release(len);
+            l.waiting = l.waiting + 1 - paid.len();
+            paid
+        };
+        self.to_loop(paid);
+    }
+
+    fn refuse_unearned(&self, actor: u32, why: &str) {
+        self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+        let n = self.unearned.fetch_add(1, Ordering::Relaxed) + 1;
+        if n.is_power_of_two() {
+            tracing::warn!(
+                "refused an episode report from actor {actor} as unearned ({n} refused so \
+                 far): {why}"
+            );
+        }
+    }
+
+    fn to_loop(&self, reports: Vec<Metrics>) {
+        if reports.is_empty() {
+            return;
+        }
+        let mut q = self.episodes.lock().unwrap_or_else(|p| p.into_inner());
+        for m in reports {
+            if q.len() < MAX_PENDING_EPISODES {
+                q.push(m);
+            } else {
+                self.rejected_metrics.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Episode reports refused as unearned so far.
+    pub fn unearned(&self) -> u64 {
+        self.unearned.load(Ordering::Relaxed)
+    }
+
+    /// Episode reports waiting for their actors' steps now.
+    pub fn waiting(&self) -> usize {
+        self.earned
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .waiting
     }
 
     /// A message on an actor's CI records key: the records are kept for the loop (at most
@@ -491,7 +756,11 @@ mod tests {
             act: 1.0,
             reward: 100.0,
         };
-        let (inlet, rx) = Inlet::bounded(8, [(2, 3, 1); 2], [Some(p); 2]);
+        let bounds = Bounds {
+            plausible: [Some(p); 2],
+            episode_steps: None,
+        };
+        let (inlet, rx) = Inlet::bounded(8, [(2, 3, 1); 2], bounds);
         let enc = |b: &TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b.clone()));
         inlet.on_transitions(Team::Uav, Some(7), &enc(&batch(Team::Uav, 0, 4)));
         assert!(rx.try_recv().is_ok(), "a plausible batch was not taken");
@@ -549,5 +818,141 @@ mod tests {
         let mut c = Counters::default();
         inlet.sync(&mut c);
         assert_eq!(c.rejected_metrics, 5);
+    }
+
+    /// Episode reports count only as their actor's steps arrive: ahead of them they wait,
+    /// beyond [`MAX_UNEARNED_PER_ACTOR`] waiting they are refused, and one actor's steps
+    /// never pay for another's reports.
+    #[test]
+    fn an_episode_counts_only_once_its_steps_are_delivered() {
+        let bounds = Bounds {
+            plausible: [None; 2],
+            episode_steps: Some(10),
+        };
+        let (inlet, _rx) = Inlet::bounded(64, [(2, 3, 1); 2], bounds);
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        let report = |id: u32, step: u64| {
+            let mut m = Metrics {
+                schema_version: bus::SCHEMA_VERSION,
+                role: bus::Role::Actor,
+                id,
+                step,
+                values: Default::default(),
+            };
+            m.values.insert(bus::EPISODE_REWARD.into(), 1.0);
+            bus::encode_json(&m)
+        };
+        for k in 0..3 {
+            inlet.on_actor_metrics(Some(7), &report(7, k));
+        }
+        assert!(
+            inlet.take_episodes().is_empty(),
+            "reports counted before any step"
+        );
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 0, 5)));
+        assert!(
+            inlet.take_episodes().is_empty(),
+            "half an episode paid for a report"
+        );
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 1, 5)));
+        assert_eq!(inlet.take_episodes().len(), 1);
+        // A batch refused (another shape's) pays nothing; the teams' steps add up.
+        let mut wide = batch(Team::Ugv, 0, 40);
+        wide.obs_dim = 4;
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(wide));
+        assert!(inlet.take_episodes().is_empty());
+        inlet.on_transitions(Team::Ugv, Some(7), &enc(batch(Team::Ugv, 1, 15)));
+        assert_eq!(
+            inlet.take_episodes().len(),
+            1,
+            "25 steps pay for two episodes"
+        );
+        assert_eq!(inlet.waiting(), 1);
+        // Actor 3's report is not paid by actor 7's steps.
+        inlet.on_actor_metrics(Some(3), &report(3, 0));
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 2, 5)));
+        let paid = inlet.take_episodes();
+        assert_eq!(paid.len(), 1);
+        assert_eq!(
+            (paid[0].id, paid[0].step),
+            (7, 2),
+            "not the oldest waiting report"
+        );
+        // A flood of reports: MAX_UNEARNED_PER_ACTOR wait, the rest are refused, counted.
+        for k in 0..MAX_UNEARNED_PER_ACTOR as u64 + 5 {
+            inlet.on_actor_metrics(Some(7), &report(7, 100 + k));
+        }
+        assert_eq!(inlet.waiting(), MAX_UNEARNED_PER_ACTOR + 1);
+        assert_eq!(inlet.unearned(), 5);
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!(c.rejected, 1);
+        assert_eq!(c.rejected_metrics, 5);
+        assert!(inlet.take_episodes().is_empty());
+        // Steps delivered later pay for what waits, one episode per 10 steps.
+        inlet.on_transitions(Team::Uav, Some(7), &enc(batch(Team::Uav, 3, 30)));
+        assert_eq!(inlet.take_episodes().len(), 3);
+    }
+
+    /// Two processes under one actor id: the first heard speaks for it, the second's
+    /// batches are refused and counted (its credit untouched) until the first is silent
+    /// for the speaker silence or its liveliness token goes; then the id is free again.
+    #[test]
+    fn a_second_process_under_one_actor_id_is_refused_until_the_first_is_gone() {
+        let (inlet, rx) = Inlet::new(64, [(2, 3, 1); 2]);
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        let (first, second) = (Some(0xa1), Some(0xb2));
+        inlet.on_actor_alive(7, true);
+        inlet.on_transitions_from(Team::Uav, Some(7), first, &enc(batch(Team::Uav, 0, 5)));
+        inlet.on_transitions_from(Team::Uav, Some(7), second, &enc(batch(Team::Uav, 0, 5)));
+        inlet.on_transitions_from(Team::Ugv, Some(7), None, &enc(batch(Team::Ugv, 0, 5)));
+        inlet.on_transitions_from(Team::Uav, Some(7), first, &enc(batch(Team::Uav, 1, 5)));
+        // Another actor id is another speaker's to take.
+        let eight = TransitionBatch {
+            actor_id: 8,
+            ..batch(Team::Uav, 0, 5)
+        };
+        inlet.on_transitions_from(Team::Uav, Some(8), second, &enc(eight));
+        assert_eq!(inlet.duplicates(), 2);
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!(c.rejected, 2);
+        let taken: Vec<(u32, u64)> = rx.try_iter().map(|b| (b.actor_id, b.seq)).collect();
+        assert_eq!(taken, vec![(7, 0), (7, 1), (8, 0)]);
+        // Nothing taken yet (the loop settles as it takes): the refused settled nothing.
+        assert_eq!(
+            inlet.settled().get(&7),
+            None,
+            "refused batches settled credit"
+        );
+        // Its token gone, the id is free: the next process to speak takes it.
+        inlet.on_actor_alive(7, false);
+        inlet.on_transitions_from(Team::Uav, Some(7), second, &enc(batch(Team::Uav, 0, 5)));
+        inlet.on_transitions_from(Team::Uav, Some(7), first, &enc(batch(Team::Uav, 2, 5)));
+        assert_eq!(inlet.duplicates(), 3, "the first, back, is now the second");
+        assert_eq!(rx.try_iter().count(), 1);
+    }
+
+    /// A speaker silent for longer than the speaker silence gives its id up.
+    #[test]
+    fn a_silent_speaker_gives_its_actor_id_up() {
+        let (inlet, rx) = Inlet::new(64, [(2, 3, 1); 2]);
+        let silence = std::time::Duration::from_millis(200);
+        let inlet = Inlet {
+            speaker_silence: silence,
+            ..Arc::into_inner(inlet).unwrap()
+        };
+        let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));
+        inlet.on_transitions_from(Team::Uav, Some(7), Some(1), &enc(batch(Team::Uav, 0, 5)));
+        std::thread::sleep(silence + std::time::Duration::from_millis(100));
+        inlet.on_transitions_from(Team::Uav, Some(7), Some(2), &enc(batch(Team::Uav, 0, 5)));
+        assert_eq!(inlet.duplicates(), 0, "the silent speaker kept its id");
+        inlet.on_transitions_from(Team::Uav, Some(7), Some(1), &enc(batch(Team::Uav, 1, 5)));
+        assert_eq!(
+            inlet.duplicates(),
+            1,
+            "the id went back to the silent speaker"
+        );
+        assert_eq!(rx.try_iter().count(), 2);
     }
 }

@@ -21,7 +21,7 @@
 use crate::checkpoint::{Checkpoint, Counters, FILE_NAME, TeamState};
 use crate::ci::CiLearner;
 use crate::episode_log::EpisodeLog;
-use crate::inlet::Inlet;
+use crate::inlet::{self, Inlet};
 use crate::lockstep::Reorder;
 use crate::maddpg::{Minibatch, TeamLearner, UpdateStats};
 use crate::pace::Pace;
@@ -32,7 +32,7 @@ use crate::validate::{EvalJob, Evals, Finished};
 use crate::{LearnerConfig, UavAlgo, uav_spec, ugv_spec};
 use anyhow::{Context, bail};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -185,7 +185,16 @@ impl Nets {
     /// Everything of this run's own checkpoint at `path`, which must be of the same
     /// algorithm and shapes.
     fn resume(&mut self, path: &std::path::Path, opts: &LearnerOptions) -> anyhow::Result<()> {
-        let c = Checkpoint::load(path).map_err(anyhow::Error::msg)?;
+        let (c, fell_back) = Checkpoint::load_or_previous(&opts.out).map_err(anyhow::Error::msg)?;
+        if let Some(why) = fell_back {
+            tracing::warn!(
+                "{why}: resuming from the checkpoint before it, {} ({} UAV updates)",
+                opts.out
+                    .join(crate::checkpoint::PREVIOUS_FILE_NAME)
+                    .display(),
+                c.counters.uav_updates
+            );
+        }
         if c.algo != opts.algo.name() || c.uav.spec != self.uav.spec || c.ugv.spec != self.ugv.spec
         {
             bail!(
@@ -335,7 +344,12 @@ impl Learners {
         let cfg = &opts.config;
         let mut nets = Nets::new(opts);
         let ckpt_path = opts.out.join(FILE_NAME);
-        let resumed = ckpt_path.exists();
+        // A crash between a save's two renames leaves only the previous checkpoint.
+        let resumed = ckpt_path.exists()
+            || opts
+                .out
+                .join(crate::checkpoint::PREVIOUS_FILE_NAME)
+                .exists();
         // The run folder `--init-from` names (its replay pools lie beside its checkpoint),
         // and the channel its UAV steps lack.
         let mut init = None;
@@ -390,7 +404,9 @@ impl Learners {
             mb_ugv: Minibatch::default(),
         };
         if resumed && cfg.save_replay {
-            l.restore_replays(&opts.out, 0);
+            if l.replays_match_checkpoint(&opts.out) {
+                l.restore_replays(&opts.out, 0);
+            }
         } else if let (Some((Some(dir), uav_pad)), true) = (&init, cfg.init_replay) {
             l.restore_replays(dir, *uav_pad);
         }
@@ -430,8 +446,61 @@ impl Learners {
         }
     }
 
+    /// Whether the replay pools in this run's folder `out` were written with the checkpoint
+    /// resumed from (`OUT/replay.stamp` holds its counters). Pools a clean exit left before
+    /// a later learner was killed after more checkpoints, or newer than the previous
+    /// checkpoint fallen back to, are left out, saying so; pools of a build that wrote no
+    /// stamp are taken, saying that.
+    fn replays_match_checkpoint(&self, out: &std::path::Path) -> bool {
+        let path = out.join(REPLAY_STAMP);
+        let want = replay_stamp(&self.counters);
+        match std::fs::read_to_string(&path) {
+            Ok(got) if got.trim() == want => true,
+            Ok(got) => {
+                tracing::warn!(
+                    "replay: the pools in {} were written with the checkpoint of {} \
+                     (updates, UGV updates, UAV steps, UGV steps), not this one's {}: they \
+                     are left out and the pools start empty",
+                    out.display(),
+                    got.trim(),
+                    want
+                );
+                false
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let any = [replay_path(out, Team::Uav), replay_path(out, Team::Ugv)]
+                    .iter()
+                    .any(|p| p.exists());
+                if any {
+                    tracing::warn!(
+                        "replay: {} is missing (pools of an older build): taking the pools \
+                         without knowing which checkpoint they were written with",
+                        path.display()
+                    );
+                }
+                true
+            }
+            Err(e) => {
+                tracing::warn!(
+                    "replay: reading {}: {e}: the pools start empty",
+                    path.display()
+                );
+                false
+            }
+        }
+    }
+
     /// Writes both replay pools to `out` for the next resume; a failure is logged, not fatal.
     fn save_replays(&self, out: &std::path::Path) {
+        // First the stamp goes: pools half written are never taken for this checkpoint's.
+        let stamp = out.join(REPLAY_STAMP);
+        if let Err(e) = std::fs::remove_file(&stamp)
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            tracing::warn!("replay: not saved: removing {}: {e}", stamp.display());
+            return;
+        }
+        let mut all = true;
         let pools = [
             ("UAV", replay_path(out, Team::Uav), Some(&self.uav_replay)),
             ("UGV", replay_path(out, Team::Ugv), Some(&self.ugv_replay)),
@@ -446,8 +515,14 @@ impl Learners {
                     path.display(),
                     t0.elapsed().as_secs_f64()
                 ),
-                Err(e) => tracing::warn!("replay: not saved: {e}"),
+                Err(e) => {
+                    all = false;
+                    tracing::warn!("replay: not saved: {e}")
+                }
             }
+        }
+        if all && let Err(e) = std::fs::write(&stamp, replay_stamp(&self.counters) + "\n") {
+            tracing::warn!("replay: writing {}: {e}", stamp.display());
         }
     }
 
@@ -792,7 +867,9 @@ fn subscribe(
                 .declare_subscriber(keys.all_transitions(team))
                 .callback(move |s| {
                     let from = k.actor_of(s.key_expr().as_str());
-                    inlet.on_transitions(team, from, &s.payload().to_bytes())
+                    let speaker = s.attachment().map(|a| a.to_bytes());
+                    let speaker = bus::speaker_of(speaker.as_deref());
+                    inlet.on_transitions_from(team, from, speaker, &s.payload().to_bytes())
                 })
                 .wait()
                 .map_err(|e| anyhow::anyhow!("subscribing to transitions: {e}"))?,
@@ -844,13 +921,18 @@ pub fn run(
 ) -> anyhow::Result<LearnerSummary> {
     opts.config.validate().map_err(anyhow::Error::msg)?;
     let keys = Keys::new(&opts.run).map_err(anyhow::Error::msg)?;
+    let _held = hold_run_folder(&opts.out)?;
     let (l, resumed) = Learners::restore_or_new(&opts)?;
     let shape = |r: &Replay| (r.n, r.obs_dim, r.act_dim);
     let p = Some(plausible(&opts.scenario));
+    let bounds = inlet::Bounds {
+        plausible: [p, p],
+        episode_steps: Some(opts.scenario.episode.steps),
+    };
     let (inlet, rx) = Inlet::bounded(
         opts.config.queue_batches,
         [shape(&l.uav_replay), shape(&l.ugv_replay)],
-        [p, p],
+        bounds,
     );
     let subs = subscribe(session, &keys, &inlet)?;
     let _token = session
@@ -1048,7 +1130,7 @@ impl<'a> Service<'a> {
         let mut out = Outlet::declare(
             session,
             keys,
-            incarnation_now(),
+            next_incarnation(&opts.out)?,
             bus::scenario_fingerprint(&opts.scenario.name, &opts.scenario),
         )?;
         if let Some(ls) = opts.lockstep {
@@ -1497,6 +1579,8 @@ impl<'a> Service<'a> {
                 self.failures(),
                 self.nonfinite.get(),
                 self.inlet.implausible(),
+                self.inlet.unearned(),
+                self.inlet.duplicates(),
             ),
         )
     }
@@ -1602,12 +1686,92 @@ pub fn replay_path(out: &std::path::Path, team: Team) -> PathBuf {
     })
 }
 
-/// A fresh incarnation: microseconds since the UNIX epoch (at least 1).
-fn incarnation_now() -> u64 {
-    std::time::SystemTime::now()
+/// The file that names the checkpoint a run folder's replay pools were written with.
+pub const REPLAY_STAMP: &str = "replay.stamp";
+
+/// What [`REPLAY_STAMP`] holds for a checkpoint with counters `c`.
+fn replay_stamp(c: &Counters) -> String {
+    format!(
+        "{} {} {} {}",
+        c.uav_updates, c.ugv_updates, c.uav_steps, c.ugv_steps
+    )
+}
+
+/// The file whose lock says a learner is at work in a run folder.
+pub const LOCK_FILE: &str = "learner.lock";
+
+/// Takes run folder `out` for this learner: an exclusive lock on `OUT/learner.lock`
+/// (which then holds this process's id), held while the returned file is open and let go
+/// by the system however the process ends, kill -9 included. A folder another learner
+/// holds is refused, naming that learner's process: two learners on one folder would
+/// write over each other's checkpoints.
+pub fn hold_run_folder(out: &Path) -> anyhow::Result<std::fs::File> {
+    use std::io::{Read, Seek, Write};
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join(LOCK_FILE);
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut pid = String::new();
+            let _ = f.read_to_string(&mut pid);
+            bail!(
+                "another learner (process {}) is at work in {} (it holds {}): two learners \
+                 on one folder would write over each other's checkpoints; stop that one, or \
+                 give this one another --out",
+                pid.trim(),
+                out.display(),
+                path.display()
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("locking {}", path.display()));
+        }
+    }
+    f.set_len(0)
+        .and_then(|()| f.rewind())
+        .and_then(|()| writeln!(f, "{}", std::process::id()))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(f)
+}
+
+/// Where a run folder keeps the last incarnation a learner of it took.
+pub const INCARNATION_FILE: &str = "incarnation";
+
+/// A fresh incarnation for a learner of run folder `out`: microseconds since the UNIX
+/// epoch, but always above the last one a learner of this folder took (kept in
+/// `OUT/incarnation`, written before anything is published), so that a successor whose
+/// clock is behind its predecessor's still outranks it with the actors, who follow the
+/// highest incarnation they hear. A file that does not read as a number is an error
+/// naming it: guessing low would leave the actors deaf to this learner.
+fn next_incarnation(out: &Path) -> anyhow::Result<u64> {
+    let path = out.join(INCARNATION_FILE);
+    let last = match std::fs::read_to_string(&path) {
+        Ok(s) => s.trim().parse::<u64>().with_context(|| {
+            format!(
+                "{} does not hold an incarnation (a number): remove it if no actor heard \
+                 this run's learners",
+                path.display()
+            )
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(1, |d| d.as_micros() as u64)
-        .max(1)
+        .map_or(0, |d| d.as_micros() as u64);
+    let next = now.max(last.saturating_add(1)).max(1);
+    let tmp = out.join(format!("{INCARNATION_FILE}.tmp"));
+    std::fs::write(&tmp, format!("{next}\n"))
+        .and_then(|()| std::fs::rename(&tmp, &path))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(next)
 }
 
 /// Steps in one transition batch at most: an actor's batch is `envs × flush_steps`
@@ -1628,14 +1792,21 @@ pub fn plausible(sc: &usg_sim::Scenario) -> bus::Plausible {
     }
 }
 
-/// The learner's metrics; `(actors_alive, failures, nonfinite, implausible)` from the
-/// inlet and the loop (`implausible` by [`bus::Implausible::index`]).
+/// The learner's metrics; `(actors_alive, failures, nonfinite, implausible, unearned,
+/// duplicates)` from the inlet and the loop (`implausible` by [`bus::Implausible::index`]).
 fn learner_metrics(
     c: &Counters,
     fill: f64,
     started: Instant,
     steps0: u64,
-    (actors_alive, failures, nonfinite, implausible): (usize, u64, u64, [u64; 4]),
+    (actors_alive, failures, nonfinite, implausible, unearned, duplicates): (
+        usize,
+        u64,
+        u64,
+        [u64; 4],
+        u64,
+        u64,
+    ),
 ) -> Metrics {
     let secs = started.elapsed().as_secs_f64().max(1e-9);
     let mut v = BTreeMap::new();
@@ -1654,6 +1825,8 @@ fn learner_metrics(
         ("bus_rejected", c.rejected as f64),
         ("bus_lost_batches", c.lost_batches as f64),
         ("bus_rejected_metrics", c.rejected_metrics as f64),
+        ("bus_unearned_episodes", unearned as f64),
+        ("bus_duplicate_actor_batches", duplicates as f64),
         ("bus_actors_alive", actors_alive as f64),
         ("learner_failures", failures as f64),
         ("learner_nonfinite_skips", nonfinite as f64),
@@ -1711,5 +1884,55 @@ impl Acc {
             .into_iter()
             .map(|(k, (sum, n))| (k, sum / n.max(1) as f64))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A learner's incarnation outranks the last of its folder whatever its clock says,
+    /// and a file that is not a number stops it with the file named.
+    #[test]
+    fn an_incarnation_outranks_the_folders_last_whatever_the_clock() {
+        let out = std::env::temp_dir().join(format!("usg-incarnation-{}", std::process::id()));
+        std::fs::create_dir_all(&out).unwrap();
+        let _ = std::fs::remove_file(out.join(INCARNATION_FILE));
+        let first = next_incarnation(&out).unwrap();
+        let second = next_incarnation(&out).unwrap();
+        assert!(second > first, "{second} after {first}");
+        // A predecessor whose clock was a day ahead of this one's.
+        let ahead = first + 86_400_000_000;
+        std::fs::write(out.join(INCARNATION_FILE), format!("{ahead}\n")).unwrap();
+        assert_eq!(next_incarnation(&out).unwrap(), ahead + 1);
+        assert_eq!(
+            std::fs::read_to_string(out.join(INCARNATION_FILE)).unwrap(),
+            format!("{}\n", ahead + 1),
+            "the new incarnation is kept for the next"
+        );
+        std::fs::write(out.join(INCARNATION_FILE), "yesterday").unwrap();
+        let e = format!("{:#}", next_incarnation(&out).unwrap_err());
+        assert!(e.contains(INCARNATION_FILE) && e.contains("number"), "{e}");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    /// A run folder is one learner's at a time: a second is refused with the first's
+    /// process named, and the folder is free again once the first lets go.
+    #[test]
+    fn a_run_folder_is_one_learners_at_a_time() {
+        let out = std::env::temp_dir().join(format!("usg-held-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let first = hold_run_folder(&out).unwrap();
+        let e = format!("{:#}", hold_run_folder(&out).unwrap_err());
+        let me = std::process::id().to_string();
+        assert!(e.contains(LOCK_FILE) && e.contains(&me), "{e}");
+        drop(first);
+        let again = hold_run_folder(&out).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(out.join(LOCK_FILE)).unwrap(),
+            format!("{me}\n")
+        );
+        drop(again);
+        std::fs::remove_dir_all(&out).unwrap();
     }
 }

@@ -332,10 +332,15 @@ pub fn render(s: &Snapshot) -> String {
     } else {
         format!(" (implausible: {})", implausible.join(", "))
     };
+    // Episode reports refused because their actor had not delivered their steps.
+    let unearned = match s.learner.get("bus_unearned_episodes") {
+        Some(&n) if n > 0.0 => format!(" · {n:.0} episode reports unearned"),
+        _ => String::new(),
+    };
     let _ = writeln!(
         o,
         "learner: {} UAV updates · {} episodes · weights v{} · queue {}% · {} env steps/s · \
-         dropped {} steps · rejected {}{implausible} · lost {} batches · failures {}",
+         dropped {} steps · rejected {}{implausible}{unearned} · lost {} batches · failures {}",
         l("uav_updates"),
         l("episodes"),
         s.weights
