@@ -1731,6 +1731,9 @@ fn intruder_case(via_router: bool) {
     }
     own_status_heard(&put, &seen, &keys);
     forge_everything(&put, &keys, &real);
+    // The other operations: a delete, a wildcard put, a queryable answering with forged
+    // weights, a liveliness token of the learner's. Held until the end of the test.
+    let (_queryable, _token) = forge_other_operations(&x, &keys, &real);
     put(keys.status(Role::Actor, 1), actor_1_status("after"));
     // One link, in order: once "after" is in, everything the intruder sent before it that
     // was let through is in too.
@@ -1740,11 +1743,42 @@ fn intruder_case(via_router: bool) {
         "after",
         "actor-1's own keys are open to it"
     );
+    // A query for the weights reaches the learner's queryable only.
+    let replies = monitor
+        .get(keys.weights(Team::Uav))
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap();
+    let mut answered = 0;
+    while let Ok(r) = replies.recv() {
+        let w = bus::decode_weights(&r.result().unwrap().payload().to_bytes()).unwrap();
+        assert!(w.version < u64::MAX, "the intruder's queryable answered");
+        answered += 1;
+    }
+    assert!(answered >= 1, "the learner's queryable did not answer");
     // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
     // `finished` would have sent the actor away before), the actor followed the learner's
     // weights, not the forged ones, and the learner saw nothing to reject.
     let ls = finish(l, Duration::from_secs(180), "learner");
     let s = finish(a0, Duration::from_secs(60), "actor 0");
+    // Through a router, the learner gone, no learner's token is left: the router never
+    // took the intruder's. Peer to peer, Zenoh's access control lets a liveliness token
+    // through that the rules deny (eclipse-zenoh/zenoh#1562, open): the monitor hears the
+    // intruder's; actors do not rest on the token alone (a learner silent for
+    // `LEARNER_LOST` is lost to them), and docs/operations.md says so.
+    let alive = monitor
+        .liveliness()
+        .get(keys.alive(Role::Learner, 0))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .unwrap();
+    let left: Vec<String> = std::iter::from_fn(|| alive.recv().ok())
+        .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
+        .collect();
+    assert!(
+        left.is_empty() || !via_router,
+        "a learner's token outlived the learner: {left:?}"
+    );
     assert!(s["episodes"].as_u64().unwrap() >= 40, "{s}");
     assert!(s["versions_seen"].as_u64().unwrap() > 1, "{s}");
     assert!(s["last_version"].as_u64().unwrap() < u64::MAX, "{s}");
@@ -1841,8 +1875,46 @@ fn forge_everything(put: &dyn Fn(String, Vec<u8>), keys: &Keys, real: &bus::Weig
     put(keys.metrics(Role::Actor, 0), b"FORGED".to_vec());
 }
 
+/// What an insider with actor 1's certificate tries beyond puts: a delete of the learner's
+/// status, a wildcard put over every status, a queryable on the UAV weights that answers
+/// with weights of version u64::MAX, and a liveliness token on the learner's key. The
+/// queryable and the token are returned, to be held while the run goes on.
+fn forge_other_operations(
+    x: &zenoh::Session,
+    keys: &Keys,
+    real: &bus::Weights,
+) -> (
+    zenoh::query::Queryable<()>,
+    zenoh::liveliness::LivelinessToken,
+) {
+    x.delete(keys.status(Role::Learner, 0)).wait().unwrap();
+    let every_status = keys.status(Role::Learner, 0).replace("/learner/0", "/**");
+    // Zenoh may refuse a put on a wildcard at the sender: not delivered either way.
+    let _ = x
+        .put(every_status, b"FORGED".to_vec())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait();
+    let mut forged = real.clone();
+    forged.version = u64::MAX;
+    let bytes = bus::encode_bulk(&bus::Bulk::Weights(forged));
+    let queryable = x
+        .declare_queryable(keys.weights(Team::Uav))
+        .callback(move |q| {
+            let _ = q.reply(q.key_expr().clone(), bytes.clone()).wait();
+        })
+        .wait()
+        .unwrap();
+    let token = x
+        .liveliness()
+        .declare_token(keys.alive(Role::Learner, 0))
+        .wait()
+        .unwrap();
+    (queryable, token)
+}
+
 /// Reads what the monitor hears until actor 1's own status says "after", failing on any
-/// forged message; the details of actor 1's statuses seen.
+/// forged message (a delete is one: no role deletes); the details of actor 1's statuses
+/// seen.
 fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
     let mut got = Vec::new();
     let t0 = Instant::now();
@@ -1855,7 +1927,9 @@ fn none_forged_until_after(seen: &MetricsSub, keys: &Keys) -> Vec<String> {
             continue;
         };
         let (k, b) = (s.key_expr().as_str().to_string(), s.payload().to_bytes());
-        let forged = if k == keys.weights(Team::Uav) {
+        let forged = if s.kind() == zenoh::sample::SampleKind::Delete {
+            true
+        } else if k == keys.weights(Team::Uav) {
             bus::decode_weights(&b).is_ok_and(|w| w.version == u64::MAX)
         } else if k == keys.flow() {
             bus::decode_json::<bus::Flow>(&b).is_ok_and(|f| f.incarnation == u64::MAX)
