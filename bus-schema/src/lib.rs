@@ -864,15 +864,19 @@ impl Lockstep {
     }
 
     /// The position of round `round` of actor `id`.
+    /// Saturating: a round no run reaches (a sender's sequence number near u64::MAX) is
+    /// a position past every other, which the learner refuses as too far ahead.
     pub fn position(&self, id: u32, round: u64) -> u64 {
-        round * self.actors as u64 + id as u64
+        round
+            .saturating_mul(self.actors as u64)
+            .saturating_add(id as u64)
     }
 
     /// The weights version actor `id` acts its round `round` with.
     pub fn version(&self, id: u32, round: u64) -> u64 {
         match round.checked_sub(self.window as u64) {
             None => 1,
-            Some(r) => self.position(id, r) + 2,
+            Some(r) => self.position(id, r).saturating_add(2),
         }
     }
 

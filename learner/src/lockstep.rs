@@ -210,6 +210,9 @@ mod tests {
         // Window 1, two actors: from next position 1, positions up to 4 are reachable.
         let e = r.push(batch(Team::Uav, 1, 5)).unwrap_err();
         assert!(e.contains("ahead"), "{e}");
+        // A sequence number no run reaches is too far ahead too, not an overflow.
+        let e = r.push(batch(Team::Uav, 1, u64::MAX)).unwrap_err();
+        assert!(e.contains("ahead"), "{e}");
         assert_eq!(
             r.held(),
             2,
