@@ -81,6 +81,10 @@ enum Cmd {
         /// however many share the machine). Default 1: one after another.
         #[arg(long, default_value_t = 1, value_name = "N")]
         member_jobs: u32,
+        /// With --population: which of a segment's validations score a member: their
+        /// mean, the last, or the best (the one its `best.usgc` rests on).
+        #[arg(long, value_enum, default_value_t = population::SelectBy::Mean)]
+        select_by: population::SelectBy,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -407,6 +411,7 @@ fn main() -> Result<()> {
             population,
             exchange_every,
             member_jobs,
+            select_by,
             ..
         } => {
             // The members' command line is this one's, less what the population sets.
@@ -420,6 +425,7 @@ fn main() -> Result<()> {
                     members: population,
                     exchange_every,
                     jobs: member_jobs,
+                    select_by,
                 },
                 t.seed,
                 &t.out,

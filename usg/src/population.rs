@@ -62,6 +62,21 @@ pub struct Population {
     pub exchange_every: u64,
     /// Members trained at once within a segment (at least 1).
     pub jobs: u32,
+    /// Which of a segment's validations score a member.
+    pub select_by: SelectBy,
+}
+
+/// Which of a segment's validation lines score a member (`--select-by`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum SelectBy {
+    /// Their mean: a member that learned early scores above one that learned late.
+    #[default]
+    Mean,
+    /// The segment's last one: where the member ends, on one validation's episodes.
+    Last,
+    /// The best one: the validation the member's `best.usgc` rests on (the output of a
+    /// study that reads `best.usgc`), the highest of several noisy draws.
+    Best,
 }
 
 /// One row of `population.csv`.
@@ -180,11 +195,11 @@ pub fn member_dir(out: &Path, k: u32) -> PathBuf {
     out.join(MEMBERS).join(k.to_string())
 }
 
-/// A member's score over its validation lines after `after` UAV updates: (mean win rate,
-/// mean team reward against the scripted evader). The win rate of a line is the one
+/// A member's score over its validation lines after `after` UAV updates, by `by`: (win
+/// rate, team reward against the scripted evader) of the mean, the last or the best line. The win rate of a line is the one
 /// against the scripted evader, or the lower of it and the one against the run's own UGVs
 /// where the line has both. Where the segment ran no validation, its last line counts.
-pub fn score(run: &Path, after: u64) -> Result<(f64, f64)> {
+pub fn score(run: &Path, after: u64, by: SelectBy) -> Result<(f64, f64)> {
     let p = run.join("validation.csv");
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     let mut lines = text.lines();
@@ -235,10 +250,19 @@ pub fn score(run: &Path, after: u64) -> Result<(f64, f64)> {
         );
     }
     let n = used.len() as f64;
-    Ok((
-        used.iter().map(|(_, w, _)| w).sum::<f64>() / n,
-        used.iter().map(|(_, _, r)| r).sum::<f64>() / n,
-    ))
+    let pick = |(_, w, r): &(u64, f64, f64)| (*w, *r);
+    Ok(match by {
+        SelectBy::Mean => (
+            used.iter().map(|(_, w, _)| w).sum::<f64>() / n,
+            used.iter().map(|(_, _, r)| r).sum::<f64>() / n,
+        ),
+        SelectBy::Last => used.last().map(|l| pick(l)).unwrap_or_default(),
+        // The first of equal bests, as the learner keeps `best.usgc` at the first.
+        SelectBy::Best => used
+            .iter()
+            .map(|l| pick(l))
+            .fold((f64::MIN, 0.0), |b, x| if x.0 > b.0 { x } else { b }),
+    })
 }
 
 /// Members from best to worst: by score, then by reward, then by index.
@@ -308,9 +332,9 @@ fn copy_run(from: &Path, to: &Path) -> Result<()> {
 
 /// The `usg train` arguments of the population's command line (what follows `train`)
 /// without those the population sets for each member: --population, --exchange-every,
-/// --seed, --out, --config and --episodes, each with its value.
+/// --seed, --out, --config, --episodes, --member-jobs and --select-by, each with its value.
 pub fn member_args(raw: &[String]) -> Vec<String> {
-    const SET: [&str; 7] = [
+    const SET: [&str; 8] = [
         "--population",
         "--exchange-every",
         "--seed",
@@ -318,6 +342,7 @@ pub fn member_args(raw: &[String]) -> Vec<String> {
         "--config",
         "--episodes",
         "--member-jobs",
+        "--select-by",
     ];
     let mut v = Vec::new();
     let mut skip = false;
@@ -356,13 +381,13 @@ fn read_config(path: &Path) -> Result<LearnerConfig> {
 /// the best member chosen. Returns the segment's rows of `population.csv`.
 fn judge(
     out: &Path,
-    seed: u64,
+    (seed, by): (u64, SelectBy),
     seeds: &[u64],
     (segment, end, last): (u32, u64, bool),
     start: &[u64],
 ) -> Result<Vec<Row>> {
     let scores = (0..seeds.len() as u32)
-        .map(|k| score(&member_dir(out, k), start[k as usize]))
+        .map(|k| score(&member_dir(out, k), start[k as usize], by))
         .collect::<Result<Vec<_>>>()?;
     let configs = (0..seeds.len() as u32)
         .map(|k| read_config(&member_dir(out, k).join("config.toml")))
@@ -520,7 +545,13 @@ pub fn train(
             }
             continue;
         }
-        let rows = judge(out, seed, &seeds, (segment, end, last), &start)?;
+        let rows = judge(
+            out,
+            (seed, p.select_by),
+            &seeds,
+            (segment, end, last),
+            &start,
+        )?;
         append_log(out, &rows)?;
         start = rows.iter().map(|r| r.uav_updates).collect();
         log.extend(rows);
@@ -570,6 +601,8 @@ mod tests {
             "400",
             "--member-jobs",
             "2",
+            "--select-by",
+            "last",
             "--scripted-ugvs",
             "1",
         ]);
@@ -630,19 +663,22 @@ mod tests {
         )
         .unwrap();
         // After 10 updates: lines at 20 and 30; the second counts its lower rate.
-        let (w, r) = score(&d, 10).unwrap();
+        let (w, r) = score(&d, 10, SelectBy::Mean).unwrap();
         assert!(
             (w - 0.15).abs() < 1e-12 && (r - 20.0).abs() < 1e-12,
             "{w} {r}"
         );
+        // By the last line, and by the best (0.2 at 20 against 0.1 at 30).
+        assert_eq!(score(&d, 10, SelectBy::Last).unwrap(), (0.1, 30.0));
+        assert_eq!(score(&d, 10, SelectBy::Best).unwrap(), (0.2, 10.0));
         // No line after 30: the last one.
-        assert_eq!(score(&d, 30).unwrap(), (0.1, 30.0));
+        assert_eq!(score(&d, 30, SelectBy::Mean).unwrap(), (0.1, 30.0));
         std::fs::write(
             d.join("validation.csv"),
             "uav_updates,episodes,win_scripted,win_self,team_reward_scripted\n1,1,x,,0\n",
         )
         .unwrap();
-        let e = score(&d, 0).unwrap_err();
+        let e = score(&d, 0, SelectBy::Mean).unwrap_err();
         assert!(format!("{e:#}").contains("`x` is not a number"), "{e:#}");
         let _ = std::fs::remove_dir_all(&d);
     }
