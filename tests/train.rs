@@ -1743,19 +1743,19 @@ fn intruder_case(via_router: bool) {
         "after",
         "actor-1's own keys are open to it"
     );
-    // A query for the weights reaches the learner's queryable only.
+    // A query for the weights reaches the learner's queryable only (which may have finished
+    // the run by now, so it need not answer; the intruder's, held to the end, would).
     let replies = monitor
         .get(keys.weights(Team::Uav))
         .timeout(Duration::from_secs(5))
         .wait()
         .unwrap();
-    let mut answered = 0;
     while let Ok(r) = replies.recv() {
-        let w = bus::decode_weights(&r.result().unwrap().payload().to_bytes()).unwrap();
-        assert!(w.version < u64::MAX, "the intruder's queryable answered");
-        answered += 1;
+        if let Ok(sample) = r.result() {
+            let w = bus::decode_weights(&sample.payload().to_bytes()).unwrap();
+            assert!(w.version < u64::MAX, "the intruder's queryable answered");
+        }
     }
-    assert!(answered >= 1, "the learner's queryable did not answer");
     // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
     // `finished` would have sent the actor away before), the actor followed the learner's
     // weights, not the forged ones, and the learner saw nothing to reject.

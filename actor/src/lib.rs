@@ -678,7 +678,7 @@ pub fn run(
             summary.env_steps += rollout.copies() as u64;
             if adder.due() {
                 let versions = (uav_pol.version, ugv_pol.version);
-                publish(session, &link.keys, &mut adder, versions, &mut summary)?;
+                publish(&link, &mut adder, versions, &mut summary)?;
             }
         }
         end_episode(
@@ -696,8 +696,7 @@ pub fn run(
     // Whatever is buffered goes out before leaving.
     if !adder.is_empty() && !learner.stopped.load(Ordering::SeqCst) {
         let versions = (uav_pol.version, ugv_pol.version);
-        publish(session, &link.keys, &mut adder, versions, &mut summary)
-            .context("flushing the last batch")?;
+        publish(&link, &mut adder, versions, &mut summary).context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
     summary.rejected_weights = client.rejected();
@@ -1204,8 +1203,7 @@ fn lockstep_weights(
 
 /// Sends the adder's batches (both teams', acted with weights `versions`) and counts them.
 fn publish(
-    session: &zenoh::Session,
-    keys: &Keys,
+    link: &Link,
     adder: &mut Adder,
     versions: (u64, u64),
     summary: &mut ActorSummary,
@@ -1215,13 +1213,19 @@ fn publish(
             Team::Uav => summary.sent_uav_steps += b.steps as u64,
             Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
         }
-        session
-            .put(
-                keys.transitions(b.team, b.actor_id),
-                bus::encode_bulk(&bus::Bulk::Transitions(b)),
-            )
-            .attachment(bus::speaker_attachment(speaker()).to_vec())
-            .congestion_control(zenoh::qos::CongestionControl::Block)
+        let put = link.session.put(
+            link.keys.transitions(b.team, b.actor_id),
+            bus::encode_bulk(&bus::Bulk::Transitions(b)),
+        );
+        // Peers only: through a router on the closed bus, puts with attachments made the
+        // router abort (an allocation of a pointer-sized length, in the compose test), so
+        // a routed actor names no speaker and the learner cannot tell its twin apart.
+        let put = if link.routed {
+            put
+        } else {
+            put.attachment(bus::speaker_attachment(speaker()).to_vec())
+        };
+        put.congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
         summary.sent_batches += 1;
