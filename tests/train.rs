@@ -1278,16 +1278,15 @@ fn a_twin_actor_and_a_second_learner_on_one_folder_are_refused() {
         v(m, "uav_updates") >= 5.0
     });
     let twin = actor(&d, run, port, 0, 100_000);
-    wait_metrics(&sub, Duration::from_secs(60), "the twin refused", |m| {
+    let refused = wait_metrics(&sub, Duration::from_secs(60), "the twin refused", |m| {
         v(m, "bus_duplicate_actor_batches") >= 1.0
     });
-    let before = wait_metrics(&sub, Duration::from_secs(30), "training on", |m| {
-        v(m, "uav_updates") >= 10.0
+    // Training goes on past the refusal, on the first actor's batches.
+    wait_metrics(&sub, Duration::from_secs(30), "training on", |m| {
+        v(m, "uav_updates") > v(&refused, "uav_updates")
     });
-    let (_, _, twin_err) = {
-        sigterm(&twin);
-        wait_exit(twin, Duration::from_secs(60), "the twin")
-    };
+    sigterm(&twin);
+    let (_, _, twin_err) = wait_exit(twin, Duration::from_secs(60), "the twin");
     sigterm(&a);
     let (_, _, first_err) = wait_exit(a, Duration::from_secs(60), "actor 0");
     sigterm(&l);
@@ -1309,7 +1308,6 @@ fn a_twin_actor_and_a_second_learner_on_one_folder_are_refused() {
             && warned.contains(&format!("actor 0 is speaker {ours}")),
         "{warned} (first {ours}, twin {theirs})"
     );
-    assert!(v(&before, "uav_updates") >= 10.0, "{before:?}");
     drop(sub);
     w.close().wait().ok();
 }
@@ -1743,38 +1741,17 @@ fn intruder_case(via_router: bool) {
         "after",
         "actor-1's own keys are open to it"
     );
-    // A query for the weights reaches the learner's queryable only (which may have finished
-    // the run by now, so it need not answer; the intruder's, held to the end, would).
-    let replies = monitor
-        .get(keys.weights(Team::Uav))
-        .timeout(Duration::from_secs(5))
-        .wait()
-        .unwrap();
-    while let Ok(r) = replies.recv() {
-        if let Ok(sample) = r.result() {
-            let w = bus::decode_weights(&sample.payload().to_bytes()).unwrap();
-            assert!(w.version < u64::MAX, "the intruder's queryable answered");
-        }
-    }
+    no_forged_weights_answer(&monitor, &keys);
     // The run goes on as if nothing happened: the learner reaches its 40 episodes (a forged
     // `finished` would have sent the actor away before), the actor followed the learner's
     // weights, not the forged ones, and the learner saw nothing to reject.
     let ls = finish(l, Duration::from_secs(180), "learner");
     let s = finish(a0, Duration::from_secs(60), "actor 0");
-    // Through a router, the learner gone, no learner's token is left: the router never
-    // took the intruder's. Peer to peer, Zenoh's access control lets a liveliness token
-    // through that the rules deny (eclipse-zenoh/zenoh#1562, open): the monitor hears the
-    // intruder's; actors do not rest on the token alone (a learner silent for
-    // `LEARNER_LOST` is lost to them), and docs/operations.md says so.
-    let alive = monitor
-        .liveliness()
-        .get(keys.alive(Role::Learner, 0))
-        .timeout(Duration::from_secs(2))
-        .wait()
-        .unwrap();
-    let left: Vec<String> = std::iter::from_fn(|| alive.recv().ok())
-        .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
-        .collect();
+    // Through a router, the learner gone, no learner's token is left: the router never took
+    // the intruder's. Peer to peer, Zenoh's access control lets that token through
+    // (eclipse-zenoh/zenoh#1562, open); actors do not rest on the token alone (a learner
+    // silent for `LEARNER_LOST` is lost to them), and docs/operations.md says so.
+    let left = learner_tokens(&monitor, &keys);
     assert!(
         left.is_empty() || !via_router,
         "a learner's token outlived the learner: {left:?}"
@@ -1795,6 +1772,35 @@ fn intruder_case(via_router: bool) {
         assert!(st.success(), "router: {err}");
     }
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A query for the UAV weights is answered by the learner's queryable only: the learner
+/// may have finished the run, so it need not answer; the intruder's, held to the end, would.
+fn no_forged_weights_answer(monitor: &zenoh::Session, keys: &Keys) {
+    let replies = monitor
+        .get(keys.weights(Team::Uav))
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap();
+    while let Ok(r) = replies.recv() {
+        if let Ok(sample) = r.result() {
+            let w = bus::decode_weights(&sample.payload().to_bytes()).unwrap();
+            assert!(w.version < u64::MAX, "the intruder's queryable answered");
+        }
+    }
+}
+
+/// The learner liveliness tokens the monitor finds (2 s at most).
+fn learner_tokens(monitor: &zenoh::Session, keys: &Keys) -> Vec<String> {
+    let alive = monitor
+        .liveliness()
+        .get(keys.alive(Role::Learner, 0))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .unwrap();
+    std::iter::from_fn(|| alive.recv().ok())
+        .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
+        .collect()
 }
 
 /// The first UAV weights the monitor hears (60 s at most).

@@ -278,22 +278,21 @@ impl Checkpoint {
 
     /// The name of the first tensor that holds a NaN or an infinity, if any.
     fn check_finite(&self) -> Result<(), String> {
-        let teams = [("UAV", &self.uav.tensors), ("UGV", &self.ugv.tensors)];
-        let pools = [("UGV pool", &self.ugv_pool), ("UAV pool", &self.uav_pool)];
-        let ci = self.ci.iter().map(|(t, _)| ("μ_CI", t));
-        let tensors = teams
-            .into_iter()
-            .chain(ci)
-            .flat_map(|(who, ts)| ts.iter().map(move |t| (who.to_string(), t)))
-            .chain(pools.into_iter().flat_map(|(who, p)| {
-                p.members.iter().flat_map(move |m| {
-                    let who = format!("{who} snapshot {}", m.updates);
-                    m.weights.tensors.iter().map(move |t| (who.clone(), t))
-                })
-            }));
-        for (who, t) in tensors {
-            if t.data.iter().any(|x| !x.is_finite()) {
-                return Err(format!("the {who} tensor `{}`", t.name));
+        let bad = |who: &str, ts: &[bus::Tensor]| match ts
+            .iter()
+            .find(|t| t.data.iter().any(|x| !x.is_finite()))
+        {
+            Some(t) => Err(format!("the {who} tensor `{}`", t.name)),
+            None => Ok(()),
+        };
+        bad("UAV", &self.uav.tensors)?;
+        bad("UGV", &self.ugv.tensors)?;
+        if let Some((ts, _)) = &self.ci {
+            bad("μ_CI", ts)?;
+        }
+        for (who, pool) in [("UGV pool", &self.ugv_pool), ("UAV pool", &self.uav_pool)] {
+            for m in &pool.members {
+                bad(&format!("{who} snapshot {}", m.updates), &m.weights.tensors)?;
             }
         }
         Ok(())

@@ -314,32 +314,27 @@ impl Inlet {
         let owner = {
             let mut s = self.speakers.lock().unwrap_or_else(|p| p.into_inner());
             let full = s.len() >= MAX_ACTORS;
+            let heard = Speaker {
+                nonce: speaker,
+                heard: now,
+            };
             match s.get_mut(&b.actor_id) {
-                Some(o) if o.nonce == speaker => {
-                    o.heard = now;
-                    return false;
-                }
-                Some(o) if now.duration_since(o.heard) < self.speaker_silence => {
+                // Another process, heard lately: the id is its.
+                Some(o)
+                    if o.nonce != speaker && now.duration_since(o.heard) < self.speaker_silence =>
+                {
                     (o.nonce, now.duration_since(o.heard))
                 }
+                // The same process, or the id's silent one given up.
                 Some(o) => {
-                    *o = Speaker {
-                        nonce: speaker,
-                        heard: now,
-                    };
+                    *o = heard;
                     return false;
                 }
-                None if full => return false,
-                None => {
-                    s.insert(
-                        b.actor_id,
-                        Speaker {
-                            nonce: speaker,
-                            heard: now,
-                        },
-                    );
+                None if !full => {
+                    s.insert(b.actor_id, heard);
                     return false;
                 }
+                None => return false,
             }
         };
         self.rejected.fetch_add(1, Ordering::Relaxed);
@@ -517,7 +512,8 @@ impl Inlet {
     }
 
     /// Episode reports waiting for their actors' steps now.
-    pub fn waiting(&self) -> usize {
+    #[cfg(test)]
+    fn waiting(&self) -> usize {
         self.earned
             .lock()
             .unwrap_or_else(|p| p.into_inner())
