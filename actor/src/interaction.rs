@@ -375,7 +375,7 @@ impl Interaction {
             let (asking, explored) = if learned {
                 let chosen: Vec<usize> = match &self.policy {
                     Some(p) => (0..features.len())
-                        .filter(|&i| p.value(i, &features[i]) > p.request_cost)
+                        .filter(|&i| p.asks(i, &features[i]))
                         .collect(),
                     None => Vec::new(),
                 };

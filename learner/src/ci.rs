@@ -7,8 +7,12 @@
 //! 1. an actor's finished request arrives as a [`CiRecord`] (lines 6–8: the group
 //!    perceived, asked, and the exchange joined D_CI);
 //! 2. R_in = ρ_in·E_v + B_k (eq. 17, line 9), with E_v the metres of UGV position error
-//!    the answer removed and B_k the initial interactive learning reward B attenuated by
-//!    `attenuation` per interaction so far: B_k = B·max(0, 1 − attenuation·k);
+//!    the answer removed and B_k the initial interactive learning reward B after k
+//!    answered interactions of the run, attenuated by Table 1's weight-adjusting factor λ
+//!    once every η·N interactions (η the attenuation step size, N the attenuation base):
+//!    B_k = B·λ^(k / (η·N)) — with Table 1's values a factor 0.96 every 6 interactions,
+//!    so that σ·B_k falls under the default request cost after about 980 (see
+//!    [`CiConfig::b_k`]);
 //! 3. R_st = ρ_st·E_e (eq. 18, line 13), with E_e the team reward the intention's window
 //!    brought over what the group gets on its own: Σ_window (r_t − r̄), r̄ the running mean
 //!    team reward per step of the episodes reported;
@@ -16,7 +20,9 @@
 //! 5. μ_CI^{t+1} = E_t(D_CI^{t+1}) (eq. 15, line 12): μ_CI regresses R_CI on the
 //!    requesting UAV's inputs, so its output is the expected value of asking in that
 //!    situation; the actors ask where it exceeds the request cost (eq. 20's argmax over
-//!    ask / do not ask, with a do-not-ask value of 0 and a cost per request).
+//!    ask / do not ask, with a do-not-ask value of 0 and a cost per request). D_CI keeps
+//!    each row's earned part (R_CI less σ·B_k) and a regression step adds σ·B at the
+//!    step's k, so that μ_CI's value fades with B rather than with the rows' turnover.
 //!
 //! Departures and decisions (docs/acs-acl.md has them all, with reasons):
 //! * E_t, E_v and E_e are left undefined by the paper; they are the measures above.
@@ -45,9 +51,20 @@ pub struct CiConfig {
     pub rho_in: f64,
     /// ρ_st, the weight of E_e in R_st. Table 1: 0.22.
     pub rho_st: f64,
-    /// B's attenuation per interaction: B_k = B·max(0, 1 − attenuation·k). Table 1: 1e-4
-    /// (B is spent after 10,000 interactions).
-    pub attenuation: f64,
+    /// Table 1's attenuation step size η: with the attenuation base N, B is multiplied by
+    /// the weight-adjusting factor once every η·N answered interactions. Table 1: 1e-4.
+    pub attenuation_step: f64,
+    /// Table 1's attenuation base N (answered interactions). Table 1: 60,000. The paper's
+    /// 6,000 episodes at this project's ~9 requests an episode make about 54,000.
+    pub attenuation_base: f64,
+    /// Table 1's weight-adjusting factor λ, in (0, 1]: B's factor per attenuation step
+    /// (1: B never fades). Table 1: 0.96.
+    pub weight_adjust: f64,
+    /// The linear schedule of earlier builds, B_k = B·max(0, 1 − attenuation·k), used
+    /// instead of the one above where a config names it (run folders written before it).
+    /// Default: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub attenuation: Option<f64>,
     /// What a request costs, in R_CI units: a UAV asks where μ_CI's value exceeds it.
     /// Default 1 (about 20 m of position error removed, at Table 1's σ and ρ_in, with
     /// nothing gained in reward). The paper has no cost; without one, asking always pays.
@@ -74,7 +91,10 @@ impl Default for CiConfig {
             sigma: 0.3,
             rho_in: 0.16,
             rho_st: 0.22,
-            attenuation: 1e-4,
+            attenuation_step: 1e-4,
+            attenuation_base: 60_000.0,
+            weight_adjust: 0.96,
+            attenuation: None,
             request_cost: 1.0,
             explore: 0.05,
             value_scale: 100.0,
@@ -99,7 +119,12 @@ impl CiConfig {
         range("sigma", self.sigma, 0.0, 1.0)?;
         range("rho_in", self.rho_in, 0.0, 1e6)?;
         range("rho_st", self.rho_st, 0.0, 1e6)?;
-        range("attenuation", self.attenuation, 0.0, 1.0)?;
+        range("attenuation_step", self.attenuation_step, 1e-12, 1.0)?;
+        range("attenuation_base", self.attenuation_base, 1e-6, 1e12)?;
+        range("weight_adjust", self.weight_adjust, 1e-12, 1.0)?;
+        if let Some(a) = self.attenuation {
+            range("attenuation", a, 0.0, 1.0)?;
+        }
         range("request_cost", self.request_cost, 0.0, 1e9)?;
         range("explore", self.explore, 0.0, 1.0)?;
         range("value_scale", self.value_scale, 1e-6, 1e9)?;
@@ -108,6 +133,18 @@ impl CiConfig {
         range("capacity", self.capacity as f64, 1.0, 1e8)?;
         range("updates_per_record", self.updates_per_record, 0.0, 1000.0)?;
         Ok(())
+    }
+
+    /// B after `k` answered interactions: B·λ^(k / (η·N)), or the linear schedule where
+    /// `attenuation` is set.
+    pub fn b_k(&self, k: u64) -> f64 {
+        match self.attenuation {
+            Some(a) => self.b * (1.0 - a * k as f64).max(0.0),
+            None => {
+                let steps = k as f64 / (self.attenuation_step * self.attenuation_base);
+                self.b * self.weight_adjust.powf(steps)
+            }
+        }
     }
 }
 
@@ -122,7 +159,7 @@ pub struct CiReward {
     pub r_ci: f64,
 }
 
-/// D_CI for one UAV: inputs and R_CI targets, a ring.
+/// D_CI for one UAV: inputs and the earned part of R_CI (R_CI less σ·B_k), a ring.
 #[derive(Debug, Clone, Default)]
 struct Rows {
     x: Vec<[f32; CI_FEATURES]>,
@@ -211,7 +248,7 @@ impl CiLearner {
         } else {
             0.0
         };
-        let b_k = c.b * (1.0 - c.attenuation * self.interactions as f64).max(0.0);
+        let b_k = c.b_k(self.interactions);
         let r_in = c.rho_in * e_v + b_k;
         let r_st = c.rho_st * e_e;
         CiReward {
@@ -228,7 +265,7 @@ impl CiLearner {
     /// Returns the reward, and makes the updates it is owed due.
     pub fn add(&mut self, r: &CiRecord) -> CiReward {
         let w = self.reward(r);
-        let y = (w.r_ci / self.cfg.value_scale) as f32;
+        let y = ((w.r_ci - self.cfg.sigma * w.b_k) / self.cfg.value_scale) as f32;
         for (u, f) in r.uavs.iter().zip(&r.features) {
             let Some(rows) = self.rows.get_mut(*u as usize) else {
                 continue;
@@ -264,10 +301,13 @@ impl CiLearner {
         last
     }
 
-    /// One regression step: `Σ_i mean_b (μ_i(x) − y)²` over the UAVs that have rows.
+    /// One regression step: `Σ_i mean_b (μ_i(x) − y)²` over the UAVs that have rows, y a
+    /// row's earned part plus σ·B at the run's interaction count now.
     fn step(&mut self) -> Option<CiStats> {
         let n = self.rows.len();
         let b = self.cfg.batch;
+        let bonus =
+            (self.cfg.sigma * self.cfg.b_k(self.interactions) / self.cfg.value_scale) as f32;
         if self.rows.iter().all(|r| r.x.is_empty()) {
             return None;
         }
@@ -283,7 +323,7 @@ impl CiLearner {
                 } else {
                     let k = (self.rng.next_u64() % rows.x.len() as u64) as usize;
                     x.extend(rows.x[k]);
-                    y.push(rows.y[k]);
+                    y.push(rows.y[k] + bonus);
                     mask.push(1.0);
                 }
             }

@@ -1,5 +1,6 @@
 //! The CI mechanism's learning side: R_CI as eqs. 16–18 and Table 1 give it, B's
-//! attenuation, and μ_CI fitted to the interaction history.
+//! attenuation, μ_CI fitted to the interaction history, and asking that μ_CI decides once
+//! B has faded.
 
 use burn::tensor::Device;
 use usg_bus_schema::{CI_FEATURES, CiRecord};
@@ -39,22 +40,98 @@ fn r_ci_follows_eqs_16_to_18_with_table_1() {
     let u = ci.reward(&record(0, 0.0, false, 30.0, (160.0, 200)));
     assert_eq!((u.e_v, u.e_e), (0.0, 0.0));
     assert!((u.r_ci - 0.3 * 2600.0).abs() < 1e-9);
-    // B attenuates by 1e-4 per answered interaction and is spent after 10,000.
-    for _ in 0..5000 {
+    // B fades by Table 1's weight-adjusting factor 0.96 once every η·N = 1e-4 · 60,000 =
+    // 6 answered interactions; unanswered requests do not attenuate it.
+    for _ in 0..6 {
         ci.add(&record(0, 0.0, true, 0.0, (0.0, 0)));
     }
-    assert!((ci.reward(&record(0, 0.0, false, 0.0, (0.0, 0))).b_k - 1300.0).abs() < 1e-6);
+    let b = |ci: &CiLearner| ci.reward(&record(0, 0.0, false, 0.0, (0.0, 0))).b_k;
+    assert!((b(&ci) - 2600.0 * 0.96).abs() < 1e-9, "{}", b(&ci));
     for _ in 0..6000 {
         ci.add(&record(0, 0.0, false, 0.0, (0.0, 0)));
     }
-    assert_eq!(
-        ci.interactions, 5000,
-        "unanswered requests do not attenuate B"
-    );
-    for _ in 0..5000 {
+    assert_eq!(ci.interactions, 6, "unanswered requests do not attenuate B");
+    for _ in 0..594 {
         ci.add(&record(0, 0.0, true, 0.0, (0.0, 0)));
     }
-    assert_eq!(ci.reward(&record(0, 0.0, false, 0.0, (0.0, 0))).b_k, 0.0);
+    assert!(
+        (b(&ci) - 2600.0 * 0.96f64.powi(100)).abs() < 1e-9,
+        "{}",
+        b(&ci)
+    );
+    // σ·B is under the default request cost of 1 from about the 980th interaction on.
+    let cfg = CiConfig::default();
+    assert!(cfg.sigma * cfg.b_k(975) > 1.0 && cfg.sigma * cfg.b_k(985) < 1.0);
+    // The linear schedule of earlier run folders, where a config names it.
+    let linear = CiConfig {
+        attenuation: Some(1e-4),
+        ..CiConfig::default()
+    };
+    assert!((linear.b_k(5000) - 1300.0).abs() < 1e-6);
+    assert_eq!(linear.b_k(10_000), 0.0);
+    let text = toml::to_string(&CiConfig::default()).unwrap();
+    assert!(!text.contains("attenuation ="), "{text}");
+    let old: CiConfig = toml::from_str("attenuation = 0.0001").unwrap();
+    assert_eq!(old.attenuation, Some(1e-4));
+    assert!(
+        CiConfig {
+            weight_adjust: 1.5,
+            ..cfg
+        }
+        .validate()
+        .is_err()
+    );
+}
+
+/// While B is large every UAV asks everywhere, as a fixed schedule would; once B has faded
+/// μ_CI decides: a UAV whose answers never brought anything stops asking, and one whose
+/// answers paid in one situation asks there and not elsewhere. The decision is the actors'
+/// (`CiPolicy::asks` on the weights they receive).
+#[test]
+fn once_b_fades_mu_ci_asks_only_where_asking_paid() {
+    let mut ci = CiLearner::new(CiConfig::default(), 6, 3, &Device::flex());
+    let asks = |ci: &CiLearner, i: usize, x: f32| {
+        let p = usg_policy::CiPolicy::from_weights(&ci.weights(1), 6).unwrap();
+        p.asks(i, &[x; CI_FEATURES])
+    };
+    // UAV 1's answers in situation 0.9 removed 250 m of error (earned R_CI = 0.3 · 0.16 ·
+    // 250 = 12), in situation 0.1 none; UAV 3's answers never removed any.
+    let mut feed = |ci: &mut CiLearner, n: usize| {
+        for k in 0..n {
+            let (x, gain) = if k % 2 == 0 { (0.9, 250.0) } else { (0.1, 0.0) };
+            ci.add(&record(1, x, true, gain, (0.0, 0)));
+            ci.add(&record(3, x, true, 0.0, (0.0, 0)));
+            ci.update();
+        }
+    };
+    feed(&mut ci, 150);
+    assert!(ci.interactions == 300 && ci.cfg.sigma * ci.cfg.b_k(300) > 100.0);
+    for (i, x) in [(1, 0.9), (1, 0.1), (3, 0.9), (3, 0.1)] {
+        assert!(asks(&ci, i, x), "B large: UAV {i} asks in situation {x}");
+    }
+    feed(&mut ci, 1850);
+    assert!(ci.cfg.sigma * ci.cfg.b_k(ci.interactions) < 1e-3);
+    let v = |i: usize, x: f32| ci.value(i, &[x; CI_FEATURES]);
+    assert!(
+        asks(&ci, 1, 0.9),
+        "UAV 1 asks where it paid: value {}",
+        v(1, 0.9)
+    );
+    assert!(
+        !asks(&ci, 1, 0.1),
+        "UAV 1 stops where it did not: value {}",
+        v(1, 0.1)
+    );
+    assert!(
+        !asks(&ci, 3, 0.9),
+        "UAV 3 stops asking: value {}",
+        v(3, 0.9)
+    );
+    assert!(
+        !asks(&ci, 3, 0.1),
+        "UAV 3 stops asking: value {}",
+        v(3, 0.1)
+    );
 }
 
 /// Where asking has paid (a situation whose answers removed much error) μ_CI learns a

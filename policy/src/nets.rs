@@ -106,6 +106,12 @@ impl CiPolicy {
         self.net.forward(i, x, &mut out);
         out[0] as f64 * self.value_scale
     }
+
+    /// Whether UAV `i` asks for its input `x` (eq. 20's argmax over ask and do not ask):
+    /// its value of asking exceeds the request cost.
+    pub fn asks(&self, i: usize, x: &[f32]) -> bool {
+        self.value(i, x) > self.request_cost
+    }
 }
 
 /// The name of the tensor by which a plain actor stack says it reads a channel of that
