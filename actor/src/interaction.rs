@@ -102,6 +102,58 @@ pub struct InteractionCounts {
     pub told_known: u64,
     /// Sum of simulated seconds from report to the answer applying.
     pub latency_s: f64,
+    /// UAV decisions whether to ask (one per UAV at each decision point of a copy) and
+    /// how many of them asked, by [`Situation`] and by third of the episode: where a
+    /// learned strategy asks differs from a fixed schedule, which asks at every one.
+    pub decisions: [u64; Situation::COUNT],
+    pub asked: [u64; Situation::COUNT],
+    pub decisions_by_third: [u64; 3],
+    pub asked_by_third: [u64; 3],
+}
+
+/// What a UAV knew when it decided whether to ask, from its μ_CI inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Situation {
+    /// The group has never seen a UGV.
+    NoneSeen,
+    /// UGVs seen before, none detected now.
+    SeenBefore,
+    /// A UGV detected now, this UAV holding none.
+    Detected,
+    /// This UAV holds a UGV within the lock radius.
+    Holding,
+}
+
+impl Situation {
+    pub const COUNT: usize = 4;
+    pub const ALL: [Situation; 4] = [
+        Situation::NoneSeen,
+        Situation::SeenBefore,
+        Situation::Detected,
+        Situation::Holding,
+    ];
+
+    /// The situation of μ_CI inputs `x` ([`ci_features`]).
+    pub fn of(x: &[f32; CI_FEATURES]) -> Situation {
+        if x[4] > 0.5 {
+            Situation::Holding
+        } else if x[3] > 0.0 {
+            Situation::Detected
+        } else if x[2] >= 1.0 {
+            Situation::NoneSeen
+        } else {
+            Situation::SeenBefore
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Situation::NoneSeen => "none_seen",
+            Situation::SeenBefore => "seen_before",
+            Situation::Detected => "detected",
+            Situation::Holding => "holding",
+        }
+    }
 }
 
 impl InteractionCounts {
@@ -117,6 +169,24 @@ impl InteractionCounts {
         self.error_after_known += o.error_after_known;
         self.told_known += o.told_known;
         self.latency_s += o.latency_s;
+        for k in 0..Situation::COUNT {
+            self.decisions[k] += o.decisions[k];
+            self.asked[k] += o.asked[k];
+        }
+        for k in 0..3 {
+            self.decisions_by_third[k] += o.decisions_by_third[k];
+            self.asked_by_third[k] += o.asked_by_third[k];
+        }
+    }
+
+    /// The fraction of UAV decisions that asked, by situation ([`Situation::ALL`]'s
+    /// order) and by third of the episode; `None` where no decision was made.
+    pub fn ask_rates(&self) -> ([Option<f64>; Situation::COUNT], [Option<f64>; 3]) {
+        let rate = |a: u64, d: u64| (d > 0).then(|| a as f64 / d as f64);
+        (
+            std::array::from_fn(|k| rate(self.asked[k], self.decisions[k])),
+            std::array::from_fn(|k| rate(self.asked_by_third[k], self.decisions_by_third[k])),
+        )
     }
 
     /// The counts as episode metrics, `ci_*`.
@@ -385,13 +455,27 @@ impl Interaction {
                 } else if self.rng.uniform() < explore {
                     ((0..features.len()).collect(), true)
                 } else {
-                    // Decided not to ask: the next decision comes `every` later.
-                    self.copies[k].closed_at = Some(now);
-                    continue;
+                    (Vec::new(), false)
                 }
             } else {
                 ((0..features.len()).collect(), false)
             };
+            let third = ((3.0 * features.first().map_or(0.0, |f| f[8])) as usize).min(2);
+            for (i, f) in features.iter().enumerate() {
+                let s = Situation::of(f) as usize;
+                let a = asking.contains(&i) as u64;
+                self.count(k, |n| {
+                    n.decisions[s] += 1;
+                    n.asked[s] += a;
+                    n.decisions_by_third[third] += 1;
+                    n.asked_by_third[third] += a;
+                });
+            }
+            if asking.is_empty() {
+                // Decided not to ask: the next decision comes `every` later.
+                self.copies[k].closed_at = Some(now);
+                continue;
+            }
             let id = CopyId {
                 actor_id: self.actor_id,
                 env: k as u32,

@@ -713,5 +713,68 @@ mod tests {
             }
         }
         assert!(answered.iter().any(|r| r.info_gain_m > 0.0));
+        // With no μ_CI every UAV asks at every decision, whatever the situation.
+        let t = r.interaction.total;
+        assert_eq!(t.decisions.iter().sum::<u64>(), 6 * asked as u64);
+        assert_eq!(t.asked, t.decisions);
+        assert_eq!(t.asked_by_third, t.decisions_by_third);
+    }
+
+    /// A μ_CI under which no request is worth its cost, without exploration, decides at
+    /// every decision point and never asks; the tallies say in which situations it
+    /// decided.
+    #[test]
+    fn a_strategy_that_values_nothing_decides_and_never_asks() {
+        use crate::interaction::{AskRule, InteractionOptions, Situation};
+        use usg_policy::{CiPolicy, MU_CI, MU_CI_RULE, mu_ci_config};
+        let mut sc = Scenario::default();
+        sc.episode.steps = 300;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let opts = InteractionOptions {
+            ask: AskRule::Learned { every_s: 1.0 },
+            oracle_truth: true,
+            answer_timeout_s: 5.0,
+        };
+        let mut tensors = mu_ci_config(6)
+            .init(4, &burn::tensor::Device::flex())
+            .to_bus(MU_CI);
+        tensors.push(usg_bus_schema::Tensor {
+            name: MU_CI_RULE.into(),
+            shape: vec![3],
+            data: vec![1e9, 0.0, 1.0],
+        });
+        let w = usg_bus_schema::Weights {
+            team: Team::Uav,
+            version: 1,
+            algo: "mu-ci".into(),
+            incarnation: 0,
+            scenario: String::new(),
+            tensors,
+        };
+        let mut r = Rollout::new(&sc, 1, 9).with_interaction(opts, 1);
+        r.interaction
+            .set_policy(CiPolicy::from_weights(&w, 6).unwrap());
+        let mut adder = Adder::new(1, us, gs, 1 << 20);
+        while !r.done() {
+            assert!(r.step(&uav, &ugv, 0.1, &mut adder).is_empty(), "asked");
+        }
+        let t = r.interaction.total;
+        // A decision a simulated second: 30 in 300 steps of 0.1 s, six UAVs each.
+        assert_eq!(t.decisions.iter().sum::<u64>(), 6 * 30, "{t:?}");
+        assert_eq!(t.decisions_by_third, [60, 60, 60], "{t:?}");
+        assert_eq!((t.asked, t.asked_by_third, t.requests), ([0; 4], [0; 3], 0));
+        let (by_situation, by_third) = t.ask_rates();
+        assert_eq!(by_third, [Some(0.0); 3]);
+        let decided = Situation::ALL
+            .iter()
+            .zip(by_situation)
+            .filter(|(_, r)| r.is_some())
+            .count();
+        assert!(
+            decided >= 1 && t.decisions[Situation::NoneSeen as usize] > 0,
+            "{t:?}"
+        );
     }
 }

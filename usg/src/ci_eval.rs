@@ -10,7 +10,9 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
-use usg_actor::interaction::{AskRule, Interaction, InteractionCounts, InteractionOptions};
+use usg_actor::interaction::{
+    AskRule, Interaction, InteractionCounts, InteractionOptions, Situation,
+};
 use usg_commander::{Oracle, OracleConfig};
 use usg_learner::checkpoint::Checkpoint;
 use usg_policy::CiPolicy;
@@ -40,12 +42,18 @@ pub fn mu_ci_of(path: &Path, n_uav: usize) -> Result<Option<CiPolicy>> {
 }
 
 /// The exchanges of an evaluation, summed over its episodes.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct EvalInteraction {
     pub rule: &'static str,
     pub counts: InteractionCounts,
     /// Requests per episode.
     pub requests_per_episode: f64,
+    /// The fraction of UAV decisions that asked, by situation (`none_seen`,
+    /// `seen_before`, `detected`, `holding`; null where none was decided) and by third
+    /// of the episode: a fixed schedule asks at every decision, a learned strategy where
+    /// μ_CI values asking.
+    pub ask_rate_by_situation: std::collections::BTreeMap<&'static str, Option<f64>>,
+    pub ask_rate_by_third: [Option<f64>; 3],
 }
 
 /// Plays `episodes` episodes on seeds `seed0…` with the commander in the loop.
@@ -89,7 +97,14 @@ pub fn evaluate(
         counts.add(c);
     }
     let n = episodes.max(1) as f64;
+    let (by_situation, by_third) = counts.ask_rates();
     let summary = EvalInteraction {
+        ask_rate_by_situation: Situation::ALL
+            .iter()
+            .map(|s| s.name())
+            .zip(by_situation)
+            .collect(),
+        ask_rate_by_third: by_third,
         rule: match ask {
             AskRule::Never => "never",
             AskRule::Every { .. } => "schedule",

@@ -691,6 +691,22 @@ fn run_eval(
                 n.told_known,
                 n.error_after / n.told.max(1) as f64
             );
+            let pct =
+                |r: &Option<f64>| r.map_or("–".to_string(), |r| format!("{:.0}%", 100.0 * r));
+            let by: Vec<String> = l
+                .ask_rate_by_situation
+                .iter()
+                .map(|(k, r)| format!("{k} {}", pct(r)))
+                .collect();
+            println!(
+                "UAV decisions that asked: {}; by third of the episode {}",
+                by.join(", "),
+                l.ask_rate_by_third
+                    .iter()
+                    .map(pct)
+                    .collect::<Vec<_>>()
+                    .join(" / ")
+            );
         }
     }
     Ok(())
