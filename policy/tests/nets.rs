@@ -228,20 +228,44 @@ fn adam_moments_never_go_subnormal() {
     assert!(tensor_vec(&net.params()[0]).iter().all(|w| w.is_finite()));
 }
 
-/// The soft update moves a target by τ of the way.
+/// The soft update moves every parameter of a target (each layer's weights and biases)
+/// by τ of the way.
 #[test]
 fn soft_update_is_a_convex_step() {
     let dev = Device::flex();
     let cfg = actor_config(2, 4, 1);
-    let online = cfg.init(1, &dev);
+    let mut online = cfg.init(1, &dev);
+    // Shifted, so that biases (zero at init) differ between the two as well.
+    online.set_params(
+        online
+            .params()
+            .into_iter()
+            .map(|t| t.add_scalar(0.5))
+            .collect(),
+    );
     let mut target = cfg.init(2, &dev);
-    let before = tensor_vec(&target.params()[0]);
+    let before: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
+    let on: Vec<Vec<f32>> = online.params().iter().map(tensor_vec).collect();
     target.soft_update(&online, 0.25);
-    let after = tensor_vec(&target.params()[0]);
-    let on = tensor_vec(&online.params()[0]);
-    for k in 0..before.len() {
-        let want = 0.75 * before[k] + 0.25 * on[k];
-        assert!((after[k] - want).abs() < 1e-6);
+    let after: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
+    assert!(
+        after.len() >= 6,
+        "three layers' weights and biases: {}",
+        after.len()
+    );
+    for (p, ((b, o), a)) in before.iter().zip(&on).zip(&after).enumerate() {
+        assert_eq!(a.len(), b.len());
+        assert!(b != o, "parameter {p}: target and online start apart");
+        for k in 0..b.len() {
+            let want = 0.75 * b[k] + 0.25 * o[k];
+            assert!(
+                (a[k] - want).abs() < 1e-6,
+                "parameter {p}, value {k}: {} is not 0.75·{} + 0.25·{}",
+                a[k],
+                b[k],
+                o[k]
+            );
+        }
     }
 }
 

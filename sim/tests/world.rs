@@ -514,6 +514,9 @@ fn intercept_time_solves_the_meeting_triangle() {
     assert!(intercept_time(V2::new(10.0, 0.0), V2::new(9.2, 0.0), 8.6).is_none());
 }
 
+/// The scripted searcher wins about a quarter of scenario 1's episodes against the
+/// scripted evader (25.2% of the 1,000 test episodes; 29 of these 120), random UAVs none:
+/// the thresholds sit two standard deviations of 120 draws at 25% under and over.
 #[test]
 fn the_scripted_searcher_beats_random_uavs() {
     let sc = Scenario::resolve("1").unwrap();
@@ -524,8 +527,14 @@ fn the_scripted_searcher_beats_random_uavs() {
     };
     let scripted = wins(PolicySpec::Scripted);
     let random = wins(PolicySpec::Random);
-    assert!(random <= 3, "random UAVs won {random} of 120");
-    assert!(scripted >= 10, "scripted UAVs won only {scripted} of 120");
+    assert!(
+        random <= 2,
+        "random UAVs won {random} of 120, expected about none"
+    );
+    assert!(
+        (21..=40).contains(&scripted),
+        "scripted UAVs won {scripted} of 120, expected about 30 (25%)"
+    );
 }
 
 /// With `reward.approach_free`, a UAV whose nearest UGV another UAV already holds is paid
