@@ -74,6 +74,13 @@ pub struct Inlet {
     /// Batches settled per actor (taken, dropped, or rejected with the actor named): the
     /// actors' credit ([`bus::Flow::settled`]). At most [`MAX_ACTORS`] actors.
     settled: Mutex<std::collections::BTreeMap<u32, u64>>,
+    /// Batches in the queue by actor (at most [`MAX_ACTORS`] actors): once the queue is
+    /// half full, an actor holding its share of it has its next batch dropped, so that
+    /// one actor, however fast or hostile, cannot crowd the others out.
+    in_queue: Mutex<std::collections::BTreeMap<u32, u64>>,
+    /// Batches dropped because their actor held its share of a half-full queue (the
+    /// run's total; they count among the dropped batches too).
+    over_share: AtomicU64,
 }
 
 /// Actors whose credit the learner tracks at most; a batch of another is still taken,
@@ -187,6 +194,8 @@ impl Inlet {
             ci_records: Mutex::new(Vec::new()),
             alive: Mutex::new(Default::default()),
             settled: Mutex::new(Default::default()),
+            in_queue: Mutex::new(Default::default()),
+            over_share: AtomicU64::new(0),
         };
         (Arc::new(inlet), rx)
     }
@@ -241,13 +250,23 @@ impl Inlet {
                         self.lost_batches
                             .fetch_add(b.seq - prev - 1, Ordering::Relaxed);
                     }
-                    let last = seen.entry(key).or_insert(b.seq);
-                    *last = (*last).max(b.seq);
+                    // Bounded: beyond MAX_ACTORS actors' two teams, a new actor's gaps go
+                    // uncounted.
+                    if seen.contains_key(&key) || seen.len() < 2 * MAX_ACTORS {
+                        let last = seen.entry(key).or_insert(b.seq);
+                        *last = (*last).max(b.seq);
+                    }
                 }
                 self.delivered(b.actor_id, team, steps);
-                self.queued.fetch_add(1, Ordering::Relaxed);
                 let commanded = b.commanded_steps() as u64;
                 let actor = b.actor_id;
+                if !self.enter(actor) {
+                    self.dropped_batches.fetch_add(1, Ordering::Relaxed);
+                    self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
+                    self.settle(actor);
+                    return;
+                }
+                self.queued.fetch_add(1, Ordering::Relaxed);
                 match self.tx.try_send(b) {
                     Ok(()) if team == Team::Uav => {
                         self.uav_steps.fetch_add(steps, Ordering::Relaxed);
@@ -256,6 +275,7 @@ impl Inlet {
                     Ok(()) => {}
                     Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                         self.queued.fetch_sub(1, Ordering::Relaxed);
+                        self.leave(actor);
                         self.dropped_batches.fetch_add(1, Ordering::Relaxed);
                         self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
                         self.settle(actor);
@@ -278,6 +298,50 @@ impl Inlet {
                 );
             }
         }
+    }
+
+    /// Counts a batch of `actor` into the queue, unless the queue is half full or more and
+    /// `actor` already holds its share of it: the capacity over the actors (those alive,
+    /// or holding batches, whichever are more), at least one. A refusal is counted and
+    /// the actor named (at the first and then at powers of two).
+    fn enter(&self, actor: u32) -> bool {
+        let mut q = self.in_queue.lock().unwrap_or_else(|p| p.into_inner());
+        let held = q.get(&actor).copied().unwrap_or(0);
+        if 2 * self.queued.load(Ordering::Relaxed) >= self.capacity as u64 {
+            let holders = q.values().filter(|&&n| n > 0).count() + usize::from(held == 0);
+            let share = (self.capacity / self.actors_alive().max(holders).max(1)).max(1);
+            if held >= share as u64 {
+                let n = self.over_share.fetch_add(1, Ordering::Relaxed) + 1;
+                if n.is_power_of_two() {
+                    tracing::warn!(
+                        "dropped a batch of actor {actor}: it holds {held} of the queue's \
+                         {} slots, its share while the queue is half full ({n} so dropped)",
+                        self.capacity
+                    );
+                }
+                return false;
+            }
+        }
+        if q.contains_key(&actor) || q.len() < MAX_ACTORS {
+            *q.entry(actor).or_insert(0) += 1;
+        }
+        true
+    }
+
+    /// A batch of `actor` left the queue (taken, or not queued after all).
+    fn leave(&self, actor: u32) {
+        let mut q = self.in_queue.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = q.get_mut(&actor) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                q.remove(&actor);
+            }
+        }
+    }
+
+    /// Batches dropped because their actor held its share of a half-full queue.
+    pub fn over_share(&self) -> u64 {
+        self.over_share.load(Ordering::Relaxed)
     }
 
     /// Whether `b` is outside its team's plausible ranges; if so it is counted (rejected,
@@ -552,6 +616,7 @@ impl Inlet {
     /// The loop took a batch of `actor` from the queue.
     pub fn took(&self, actor: u32) {
         self.queued.fetch_sub(1, Ordering::Relaxed);
+        self.leave(actor);
         self.settle(actor);
     }
 
@@ -677,6 +742,44 @@ mod tests {
         // Synced counters start again from zero.
         inlet.sync(&mut c);
         assert_eq!(c.rejected, 3);
+    }
+
+    /// Once the queue is half full, an actor that holds its share of it (the capacity
+    /// over the actors) has its next batch dropped and counted, while another actor's
+    /// still gets in; a taken batch gives its actor room again.
+    #[test]
+    fn no_actor_crowds_the_others_out_of_a_half_full_queue() {
+        let (inlet, rx) = Inlet::new(8, [(2, 3, 1); 2]);
+        let enc = |actor: u32, seq: u64| {
+            let mut b = batch(Team::Uav, seq, 5);
+            b.actor_id = actor;
+            bus::encode_bulk(&bus::Bulk::Transitions(b))
+        };
+        inlet.on_actor_alive(1, true);
+        inlet.on_actor_alive(2, true);
+        // Actor 1 alone: up to half the queue, then its share of two live actors (4).
+        for seq in 0..6 {
+            inlet.on_transitions(Team::Uav, Some(1), &enc(1, seq));
+        }
+        assert_eq!(inlet.fill(), 0.5, "actor 1 holds 4 of 8 slots, its share");
+        assert_eq!(inlet.over_share(), 2);
+        inlet.on_transitions(Team::Uav, Some(2), &enc(2, 0));
+        assert_eq!(inlet.fill(), 5.0 / 8.0, "actor 2's batch got in");
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!((c.dropped_batches, c.dropped_steps), (2, 10));
+        assert_eq!(
+            inlet.settled()[&1],
+            2,
+            "the dropped batches settle actor 1's credit"
+        );
+        // Actor 1's batch taken: it has room for one more, not two.
+        assert_eq!(rx.try_recv().unwrap().actor_id, 1);
+        inlet.took(1);
+        inlet.on_transitions(Team::Uav, Some(1), &enc(1, 6));
+        inlet.on_transitions(Team::Uav, Some(1), &enc(1, 7));
+        assert_eq!(inlet.fill(), 5.0 / 8.0);
+        assert_eq!(inlet.over_share(), 3);
     }
 
     #[test]

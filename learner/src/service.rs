@@ -1581,6 +1581,7 @@ impl<'a> Service<'a> {
                 self.inlet.implausible(),
                 self.inlet.unearned(),
                 self.inlet.duplicates(),
+                self.inlet.over_share(),
             ),
         )
     }
@@ -1799,11 +1800,12 @@ fn learner_metrics(
     fill: f64,
     started: Instant,
     steps0: u64,
-    (actors_alive, failures, nonfinite, implausible, unearned, duplicates): (
+    (actors_alive, failures, nonfinite, implausible, unearned, duplicates, over_share): (
         usize,
         u64,
         u64,
         [u64; 4],
+        u64,
         u64,
         u64,
     ),
@@ -1827,6 +1829,7 @@ fn learner_metrics(
         ("bus_rejected_metrics", c.rejected_metrics as f64),
         ("bus_unearned_episodes", unearned as f64),
         ("bus_duplicate_actor_batches", duplicates as f64),
+        ("bus_over_share_batches", over_share as f64),
         ("bus_actors_alive", actors_alive as f64),
         ("learner_failures", failures as f64),
         ("learner_nonfinite_skips", nonfinite as f64),

@@ -337,10 +337,15 @@ pub fn render(s: &Snapshot) -> String {
         Some(&n) if n > 0.0 => format!(" · {n:.0} episode reports unearned"),
         _ => String::new(),
     };
+    // Batches dropped because their actor held its share of a half-full queue.
+    let over_share = match s.learner.get("bus_over_share_batches") {
+        Some(&n) if n > 0.0 => format!(" ({n:.0} batches over their actor's share)"),
+        _ => String::new(),
+    };
     let _ = writeln!(
         o,
         "learner: {} UAV updates · {} episodes · weights v{} · queue {}% · {} env steps/s · \
-         dropped {} steps · rejected {}{implausible}{unearned} · lost {} batches · failures {}",
+         dropped {} steps{over_share} · rejected {}{implausible}{unearned} · lost {} batches · failures {}",
         l("uav_updates"),
         l("episodes"),
         s.weights
