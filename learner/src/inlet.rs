@@ -43,6 +43,9 @@ pub struct Inlet {
     implausible_by_actor: Mutex<std::collections::BTreeMap<u32, u64>>,
     capacity: usize,
     queued: AtomicU64,
+    /// [`batch_bytes`] of the batches in the queue, at most `max_bytes`.
+    queued_bytes: AtomicU64,
+    max_bytes: u64,
     dropped_batches: AtomicU64,
     dropped_steps: AtomicU64,
     rejected: AtomicU64,
@@ -81,6 +84,19 @@ pub struct Inlet {
     /// Batches dropped because their actor held its share of a half-full queue (the
     /// run's total; they count among the dropped batches too).
     over_share: AtomicU64,
+}
+
+/// The queue's bound in bytes of the batches it holds (their arrays as the learner holds
+/// them): 256 MiB, some 270,000 steps of scenario 1, twenty times what 32 actors' credit
+/// puts in flight. A batch that would take the queue past it is dropped and counted as
+/// if the queue were full.
+pub const MAX_QUEUE_BYTES: u64 = 256 << 20;
+
+/// The bytes a batch's arrays take in memory.
+pub fn batch_bytes(b: &TransitionBatch) -> u64 {
+    let floats =
+        b.obs.len() + b.act.len() + b.reward.len() + b.team_reward.len() + b.next_obs.len();
+    (4 * floats + b.terminal.len() + std::mem::size_of::<bus::Volition>() * b.volition.len()) as u64
 }
 
 /// Actors whose credit the learner tracks at most; a batch of another is still taken,
@@ -151,6 +167,8 @@ impl Earned {
 pub struct Bounds {
     pub plausible: [Option<bus::Plausible>; 2],
     pub episode_steps: Option<u32>,
+    /// The queue's bound in bytes (None: [`MAX_QUEUE_BYTES`]).
+    pub max_queue_bytes: Option<u64>,
 }
 
 impl Inlet {
@@ -176,6 +194,8 @@ impl Inlet {
             implausible_by_actor: Mutex::new(Default::default()),
             capacity: capacity.max(1),
             queued: AtomicU64::new(0),
+            queued_bytes: AtomicU64::new(0),
+            max_bytes: bounds.max_queue_bytes.unwrap_or(MAX_QUEUE_BYTES),
             dropped_batches: AtomicU64::new(0),
             dropped_steps: AtomicU64::new(0),
             rejected: AtomicU64::new(0),
@@ -260,7 +280,8 @@ impl Inlet {
                 self.delivered(b.actor_id, team, steps);
                 let commanded = b.commanded_steps() as u64;
                 let actor = b.actor_id;
-                if !self.enter(actor) {
+                let bytes = batch_bytes(&b);
+                if !self.enter(actor, bytes) {
                     self.dropped_batches.fetch_add(1, Ordering::Relaxed);
                     self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
                     self.settle(actor);
@@ -275,7 +296,7 @@ impl Inlet {
                     Ok(()) => {}
                     Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                         self.queued.fetch_sub(1, Ordering::Relaxed);
-                        self.leave(actor);
+                        self.leave(actor, bytes);
                         self.dropped_batches.fetch_add(1, Ordering::Relaxed);
                         self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
                         self.settle(actor);
@@ -303,10 +324,19 @@ impl Inlet {
     /// Counts a batch of `actor` into the queue, unless the queue is half full or more and
     /// `actor` already holds its share of it: the capacity over the actors (those alive,
     /// or holding batches, whichever are more), at least one. A refusal is counted and
-    /// the actor named (at the first and then at powers of two).
-    fn enter(&self, actor: u32) -> bool {
+    /// the actor named (at the first and then at powers of two). A batch of `bytes` that
+    /// would take the queue past its bound in bytes is refused too.
+    fn enter(&self, actor: u32, bytes: u64) -> bool {
         let mut q = self.in_queue.lock().unwrap_or_else(|p| p.into_inner());
         let held = q.get(&actor).copied().unwrap_or(0);
+        if self
+            .queued_bytes
+            .load(Ordering::Relaxed)
+            .saturating_add(bytes)
+            > self.max_bytes
+        {
+            return false;
+        }
         if 2 * self.queued.load(Ordering::Relaxed) >= self.capacity as u64 {
             let holders = q.values().filter(|&&n| n > 0).count() + usize::from(held == 0);
             let share = (self.capacity / self.actors_alive().max(holders).max(1)).max(1);
@@ -325,12 +355,18 @@ impl Inlet {
         if q.contains_key(&actor) || q.len() < MAX_ACTORS {
             *q.entry(actor).or_insert(0) += 1;
         }
+        self.queued_bytes.fetch_add(bytes, Ordering::Relaxed);
         true
     }
 
-    /// A batch of `actor` left the queue (taken, or not queued after all).
-    fn leave(&self, actor: u32) {
+    /// A batch of `actor` and `bytes` left the queue (taken, or not queued after all).
+    fn leave(&self, actor: u32, bytes: u64) {
         let mut q = self.in_queue.lock().unwrap_or_else(|p| p.into_inner());
+        let _ = self
+            .queued_bytes
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| {
+                Some(n.saturating_sub(bytes))
+            });
         if let Some(n) = q.get_mut(&actor) {
             *n = n.saturating_sub(1);
             if *n == 0 {
@@ -613,11 +649,11 @@ impl Inlet {
         std::mem::take(&mut *self.ci_records.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
-    /// The loop took a batch of `actor` from the queue.
-    pub fn took(&self, actor: u32) {
+    /// The loop took batch `b` from the queue.
+    pub fn took(&self, b: &TransitionBatch) {
         self.queued.fetch_sub(1, Ordering::Relaxed);
-        self.leave(actor);
-        self.settle(actor);
+        self.leave(b.actor_id, batch_bytes(b));
+        self.settle(b.actor_id);
     }
 
     fn settle(&self, actor: u32) {
@@ -734,8 +770,9 @@ mod tests {
             ),
             (2, 1, 6, 3)
         );
-        assert_eq!(rx.try_recv().unwrap().seq, 0);
-        inlet.took(7);
+        let b = rx.try_recv().unwrap();
+        assert_eq!(b.seq, 0);
+        inlet.took(&b);
         assert_eq!(inlet.fill(), 0.5);
         // The actor's batches settled: the one taken and the one dropped.
         assert_eq!(inlet.settled()[&7], 2);
@@ -774,12 +811,53 @@ mod tests {
             "the dropped batches settle actor 1's credit"
         );
         // Actor 1's batch taken: it has room for one more, not two.
-        assert_eq!(rx.try_recv().unwrap().actor_id, 1);
-        inlet.took(1);
+        let b = rx.try_recv().unwrap();
+        assert_eq!(b.actor_id, 1);
+        inlet.took(&b);
         inlet.on_transitions(Team::Uav, Some(1), &enc(1, 6));
         inlet.on_transitions(Team::Uav, Some(1), &enc(1, 7));
         assert_eq!(inlet.fill(), 5.0 / 8.0);
         assert_eq!(inlet.over_share(), 3);
+        // Bounded in bytes too: the five batches held, and none when they are all taken.
+        let held = 5 * batch_bytes(&batch(Team::Uav, 0, 5));
+        assert_eq!(inlet.queued_bytes.load(Ordering::Relaxed), held);
+        while let Ok(b) = rx.try_recv() {
+            inlet.took(&b);
+        }
+        assert_eq!(
+            (inlet.fill(), inlet.queued_bytes.load(Ordering::Relaxed)),
+            (0.0, 0)
+        );
+    }
+
+    /// A batch that would take the queue past its bound in bytes is dropped and counted,
+    /// whatever its count of batches.
+    #[test]
+    fn the_queue_is_bounded_in_bytes() {
+        let steps = 100;
+        let one = batch_bytes(&batch(Team::Uav, 0, steps));
+        assert!(one > 100 * 4 * 17, "{one}: 17 floats a step at least");
+        let bounds = Bounds {
+            max_queue_bytes: Some(3 * one + one / 2),
+            ..Bounds::default()
+        };
+        let (inlet, rx) = Inlet::bounded(64, [(2, 3, 1); 2], bounds);
+        let enc = |seq| bus::encode_bulk(&bus::Bulk::Transitions(batch(Team::Uav, seq, steps)));
+        for seq in 0..4 {
+            inlet.on_transitions(Team::Uav, Some(7), &enc(seq));
+        }
+        assert_eq!(
+            inlet.fill(),
+            3.0 / 64.0,
+            "three batches fit, the fourth does not"
+        );
+        let mut c = Counters::default();
+        inlet.sync(&mut c);
+        assert_eq!((c.dropped_batches, c.dropped_steps), (1, steps as u64));
+        let b = rx.try_recv().unwrap();
+        inlet.took(&b);
+        inlet.on_transitions(Team::Uav, Some(7), &enc(4));
+        assert_eq!(inlet.fill(), 3.0 / 64.0, "room again once one was taken");
     }
 
     #[test]
@@ -858,6 +936,7 @@ mod tests {
         let bounds = Bounds {
             plausible: [Some(p); 2],
             episode_steps: None,
+            max_queue_bytes: None,
         };
         let (inlet, rx) = Inlet::bounded(8, [(2, 3, 1); 2], bounds);
         let enc = |b: &TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b.clone()));
@@ -927,6 +1006,7 @@ mod tests {
         let bounds = Bounds {
             plausible: [None; 2],
             episode_steps: Some(10),
+            max_queue_bytes: None,
         };
         let (inlet, _rx) = Inlet::bounded(64, [(2, 3, 1); 2], bounds);
         let enc = |b: TransitionBatch| bus::encode_bulk(&bus::Bulk::Transitions(b));

@@ -928,6 +928,7 @@ pub fn run(
     let bounds = inlet::Bounds {
         plausible: [p, p],
         episode_steps: Some(opts.scenario.episode.steps),
+        max_queue_bytes: None,
     };
     let (inlet, rx) = Inlet::bounded(
         opts.config.queue_batches,
@@ -1234,7 +1235,7 @@ impl<'a> Service<'a> {
 
     /// Batch `b` is off the queue: its actor's credit is settled.
     fn took(&mut self, b: &TransitionBatch) {
-        self.inlet.took(b.actor_id);
+        self.inlet.took(b);
         self.taken_since_flow += 1;
     }
 
