@@ -89,7 +89,13 @@ fn r_ci_follows_eqs_16_to_18_with_table_1() {
 /// (`CiPolicy::asks` on the weights they receive).
 #[test]
 fn once_b_fades_mu_ci_asks_only_where_asking_paid() {
-    let mut ci = CiLearner::new(CiConfig::default(), 6, 3, &Device::flex());
+    // Outputs in units of 10 R_CI (the default is 100): finer near the request cost, so
+    // that the test's 2,000 updates fit "nothing" well under it.
+    let cfg = CiConfig {
+        value_scale: 10.0,
+        ..CiConfig::default()
+    };
+    let mut ci = CiLearner::new(cfg, 6, 3, &Device::flex());
     let asks = |ci: &CiLearner, i: usize, x: f32| {
         let p = usg_policy::CiPolicy::from_weights(&ci.weights(1), 6).unwrap();
         p.asks(i, &[x; CI_FEATURES])
@@ -112,6 +118,13 @@ fn once_b_fades_mu_ci_asks_only_where_asking_paid() {
     feed(&mut ci, 1850);
     assert!(ci.cfg.sigma * ci.cfg.b_k(ci.interactions) < 1e-3);
     let v = |i: usize, x: f32| ci.value(i, &[x; CI_FEATURES]);
+    eprintln!(
+        "values after B faded: UAV 1 {:.3} / {:.3}, UAV 3 {:.3} / {:.3} (request cost 1)",
+        v(1, 0.9),
+        v(1, 0.1),
+        v(3, 0.9),
+        v(3, 0.1)
+    );
     assert!(
         asks(&ci, 1, 0.9),
         "UAV 1 asks where it paid: value {}",
