@@ -358,6 +358,39 @@ mod tests {
         TeamPolicy::from_weights(&w, (n, obs, act)).unwrap()
     }
 
+    /// What the asking tests play: the default scenario cut to `steps` steps, each team's
+    /// shape and a fresh policy for it, and options that ask by `ask` and send the oracle
+    /// its ground truth.
+    struct Asking {
+        sc: Scenario,
+        us: (usize, usize, usize),
+        gs: (usize, usize, usize),
+        uav: TeamPolicy,
+        ugv: TeamPolicy,
+        opts: InteractionOptions,
+    }
+
+    fn asking(steps: u32, ask: crate::interaction::AskRule, answer_timeout_s: f64) -> Asking {
+        let mut sc = Scenario::default();
+        sc.episode.steps = steps;
+        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
+        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
+        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
+        let opts = InteractionOptions {
+            ask,
+            oracle_truth: true,
+            answer_timeout_s,
+        };
+        Asking {
+            sc,
+            us,
+            gs,
+            uav,
+            ugv,
+            opts,
+        }
+    }
+
     /// The largest gap between the recorded actions and what `p` does on the recorded
     /// observations.
     fn off_policy(b: &bus::TransitionBatch, p: &TeamPolicy) -> f32 {
@@ -537,19 +570,17 @@ mod tests {
     /// asked. The truth goes only into the messages for the commander.
     #[test]
     fn ground_truth_reaches_no_policy() {
-        use crate::interaction::{AskRule, InteractionOptions};
-        let mut sc = Scenario::default();
-        sc.episode.steps = 60;
-        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
-        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
-        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
-        let asking = InteractionOptions {
-            ask: AskRule::Every { seconds: 1.0 },
-            oracle_truth: true,
-            answer_timeout_s: 2.0,
-        };
+        use crate::interaction::AskRule;
+        let Asking {
+            sc,
+            us,
+            gs,
+            uav,
+            ugv,
+            opts: asks_every_second,
+        } = asking(60, AskRule::Every { seconds: 1.0 }, 2.0);
         let mut plain = Rollout::new(&sc, 2, 11);
-        let mut asks = Rollout::new(&sc, 2, 11).with_interaction(asking, 0);
+        let mut asks = Rollout::new(&sc, 2, 11).with_interaction(asks_every_second, 0);
         let (mut a1, mut a2) = (
             Adder::new(0, us, gs, 1 << 20),
             Adder::new(0, us, gs, 1 << 20),
@@ -580,18 +611,16 @@ mod tests {
     /// Answers from an oracle fold into the copies and tag the steps taken under them.
     #[test]
     fn steps_under_an_intention_carry_its_tag() {
-        use crate::interaction::{AskRule, InteractionOptions};
+        use crate::interaction::AskRule;
         use usg_commander::{Oracle, OracleConfig};
-        let mut sc = Scenario::default();
-        sc.episode.steps = 300;
-        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
-        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
-        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
-        let opts = InteractionOptions {
-            ask: AskRule::Every { seconds: 3.0 },
-            oracle_truth: true,
-            answer_timeout_s: 5.0,
-        };
+        let Asking {
+            sc,
+            us,
+            gs,
+            uav,
+            ugv,
+            opts,
+        } = asking(300, AskRule::Every { seconds: 3.0 }, 5.0);
         let oracle = Oracle::new(OracleConfig {
             hold_s: 5.0,
             ..OracleConfig::default()
@@ -652,18 +681,16 @@ mod tests {
     /// reward of the window the intention held.
     #[test]
     fn learned_asking_leaves_one_record_per_request() {
-        use crate::interaction::{AskRule, InteractionOptions};
+        use crate::interaction::AskRule;
         use usg_commander::{Oracle, OracleConfig};
-        let mut sc = Scenario::default();
-        sc.episode.steps = 400;
-        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
-        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
-        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
-        let opts = InteractionOptions {
-            ask: AskRule::Learned { every_s: 1.0 },
-            oracle_truth: true,
-            answer_timeout_s: 5.0,
-        };
+        let Asking {
+            sc,
+            us,
+            gs,
+            uav,
+            ugv,
+            opts,
+        } = asking(400, AskRule::Learned { every_s: 1.0 }, 5.0);
         let oracle = Oracle::new(OracleConfig {
             hold_s: 4.0,
             availability: 0.7,
@@ -725,18 +752,16 @@ mod tests {
     /// decided.
     #[test]
     fn a_strategy_that_values_nothing_decides_and_never_asks() {
-        use crate::interaction::{AskRule, InteractionOptions, Situation};
+        use crate::interaction::{AskRule, Situation};
         use usg_policy::{CiPolicy, MU_CI, MU_CI_RULE, mu_ci_config};
-        let mut sc = Scenario::default();
-        sc.episode.steps = 300;
-        let us = (sc.uav.count, sc.uav_obs_dim(), UAV_ACT_DIM);
-        let gs = (sc.ugv.count, sc.ugv_obs_dim(), UGV_ACT_DIM);
-        let (uav, ugv) = (policy(Team::Uav, us, 1), policy(Team::Ugv, gs, 2));
-        let opts = InteractionOptions {
-            ask: AskRule::Learned { every_s: 1.0 },
-            oracle_truth: true,
-            answer_timeout_s: 5.0,
-        };
+        let Asking {
+            sc,
+            us,
+            gs,
+            uav,
+            ugv,
+            opts,
+        } = asking(300, AskRule::Learned { every_s: 1.0 }, 5.0);
         let mut tensors = mu_ci_config(6)
             .init(4, &burn::tensor::Device::flex())
             .to_bus(MU_CI);

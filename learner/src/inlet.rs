@@ -282,9 +282,7 @@ impl Inlet {
                 let actor = b.actor_id;
                 let bytes = batch_bytes(&b);
                 if !self.enter(actor, bytes) {
-                    self.dropped_batches.fetch_add(1, Ordering::Relaxed);
-                    self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
-                    self.settle(actor);
+                    self.drop_batch(actor, steps);
                     return;
                 }
                 self.queued.fetch_add(1, Ordering::Relaxed);
@@ -297,9 +295,7 @@ impl Inlet {
                     Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                         self.queued.fetch_sub(1, Ordering::Relaxed);
                         self.leave(actor, bytes);
-                        self.dropped_batches.fetch_add(1, Ordering::Relaxed);
-                        self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
-                        self.settle(actor);
+                        self.drop_batch(actor, steps);
                     }
                 }
             }
@@ -328,7 +324,6 @@ impl Inlet {
     /// would take the queue past its bound in bytes is refused too.
     fn enter(&self, actor: u32, bytes: u64) -> bool {
         let mut q = self.in_queue.lock().unwrap_or_else(|p| p.into_inner());
-        let held = q.get(&actor).copied().unwrap_or(0);
         if self
             .queued_bytes
             .load(Ordering::Relaxed)
@@ -337,6 +332,7 @@ impl Inlet {
         {
             return false;
         }
+        let held = q.get(&actor).copied().unwrap_or(0);
         if 2 * self.queued.load(Ordering::Relaxed) >= self.capacity as u64 {
             let holders = q.values().filter(|&&n| n > 0).count() + usize::from(held == 0);
             let share = (self.capacity / self.actors_alive().max(holders).max(1)).max(1);
@@ -357,6 +353,13 @@ impl Inlet {
         }
         self.queued_bytes.fetch_add(bytes, Ordering::Relaxed);
         true
+    }
+
+    /// A batch of `actor` with `steps` steps found no room: counted, its credit settled.
+    fn drop_batch(&self, actor: u32, steps: u64) {
+        self.dropped_batches.fetch_add(1, Ordering::Relaxed);
+        self.dropped_steps.fetch_add(steps, Ordering::Relaxed);
+        self.settle(actor);
     }
 
     /// A batch of `actor` and `bytes` left the queue (taken, or not queued after all).

@@ -102,7 +102,7 @@ fn once_b_fades_mu_ci_asks_only_where_asking_paid() {
     };
     // UAV 1's answers in situation 0.9 removed 250 m of error (earned R_CI = 0.3 · 0.16 ·
     // 250 = 12), in situation 0.1 none; UAV 3's answers never removed any.
-    let mut feed = |ci: &mut CiLearner, n: usize| {
+    let feed = |ci: &mut CiLearner, n: usize| {
         for k in 0..n {
             let (x, gain) = if k % 2 == 0 { (0.9, 250.0) } else { (0.1, 0.0) };
             ci.add(&record(1, x, true, gain, (0.0, 0)));
@@ -117,34 +117,15 @@ fn once_b_fades_mu_ci_asks_only_where_asking_paid() {
     }
     feed(&mut ci, 1850);
     assert!(ci.cfg.sigma * ci.cfg.b_k(ci.interactions) < 1e-3);
-    let v = |i: usize, x: f32| ci.value(i, &[x; CI_FEATURES]);
-    eprintln!(
-        "values after B faded: UAV 1 {:.3} / {:.3}, UAV 3 {:.3} / {:.3} (request cost 1)",
-        v(1, 0.9),
-        v(1, 0.1),
-        v(3, 0.9),
-        v(3, 0.1)
-    );
-    assert!(
-        asks(&ci, 1, 0.9),
-        "UAV 1 asks where it paid: value {}",
-        v(1, 0.9)
-    );
-    assert!(
-        !asks(&ci, 1, 0.1),
-        "UAV 1 stops where it did not: value {}",
-        v(1, 0.1)
-    );
-    assert!(
-        !asks(&ci, 3, 0.9),
-        "UAV 3 stops asking: value {}",
-        v(3, 0.9)
-    );
-    assert!(
-        !asks(&ci, 3, 0.1),
-        "UAV 3 stops asking: value {}",
-        v(3, 0.1)
-    );
+    for (i, x, want, what) in [
+        (1, 0.9, true, "UAV 1 asks where it paid"),
+        (1, 0.1, false, "UAV 1 stops where it did not"),
+        (3, 0.9, false, "UAV 3 stops asking"),
+        (3, 0.1, false, "UAV 3 stops asking"),
+    ] {
+        let v = ci.value(i, &[x; CI_FEATURES]);
+        assert_eq!(asks(&ci, i, x), want, "{what} (situation {x}): value {v}");
+    }
 }
 
 /// Where asking has paid (a situation whose answers removed much error) μ_CI learns a

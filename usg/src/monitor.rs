@@ -332,16 +332,19 @@ pub fn render(s: &Snapshot) -> String {
     } else {
         format!(" (implausible: {})", implausible.join(", "))
     };
+    // A learner count, worded by `say`, where it is above zero.
+    let nonzero = |key: &str, say: &dyn Fn(f64) -> String| match s.learner.get(key) {
+        Some(&n) if n > 0.0 => say(n),
+        _ => String::new(),
+    };
     // Episode reports refused because their actor had not delivered their steps.
-    let unearned = match s.learner.get("bus_unearned_episodes") {
-        Some(&n) if n > 0.0 => format!(" · {n:.0} episode reports unearned"),
-        _ => String::new(),
-    };
+    let unearned = nonzero("bus_unearned_episodes", &|n| {
+        format!(" · {n:.0} episode reports unearned")
+    });
     // Batches dropped because their actor held its share of a half-full queue.
-    let over_share = match s.learner.get("bus_over_share_batches") {
-        Some(&n) if n > 0.0 => format!(" ({n:.0} batches over their actor's share)"),
-        _ => String::new(),
-    };
+    let over_share = nonzero("bus_over_share_batches", &|n| {
+        format!(" ({n:.0} batches over their actor's share)")
+    });
     let _ = writeln!(
         o,
         "learner: {} UAV updates · {} episodes · weights v{} · queue {}% · {} env steps/s · \
