@@ -339,12 +339,12 @@ impl CiLearner {
         let loss = (err.clone() * err).mean().mul_scalar(n as f32);
         let grads = loss.clone().backward();
         let g = StackedMlp::clip_grad_norm(tracked.grads(&grads), 20.0);
+        let loss = scalar(loss.inner()) / n as f32;
+        // The tracked copy shares the net's storage: gone, Adam writes it in place.
+        drop((tracked, grads));
         self.opt.step(&mut self.net, g);
         self.updates += 1;
-        Some(CiStats {
-            loss: scalar(loss.inner()) / n as f32,
-            value_mean,
-        })
+        Some(CiStats { loss, value_mean })
     }
 
     /// μ_CI and the decision rule as a weights message of `version` (team UAV, algorithm

@@ -275,11 +275,18 @@ impl Critic {
         }
     }
 
-    fn soft_update(&mut self, tau: f32) {
-        self.target.soft_update(&self.q, tau);
-        if let Some(t) = &mut self.twin {
-            t.target.soft_update(&t.q, tau);
-        }
+    /// The targets' soft update; returns the parameters copied rather than written in place.
+    fn soft_update(&mut self, tau: f32) -> usize {
+        let twin = match &mut self.twin {
+            Some(t) => t.target.soft_update(&t.q, tau),
+            None => 0,
+        };
+        self.target.soft_update(&self.q, tau) + twin
+    }
+
+    /// Parameters its optimisers (and its twin's) updated through a copy ([`Adam::copies`]).
+    fn copies(&self) -> u64 {
+        self.opt.copies + self.twin.as_ref().map_or(0, |t| t.copies())
     }
 
     /// The critic and its twin with their checkpoint names: `name`, `{name}2`.
@@ -343,16 +350,21 @@ impl ActorNet {
         }
     }
 
-    /// One Adam step of these parameters.
+    /// One Adam step of these parameters, in place where nothing else holds them.
     fn step(&mut self, opt: &mut Adam, grads: Vec<Tensor<3>>) {
-        let p = opt.step_params(self.params(), grads);
+        let params = match self {
+            ActorNet::Mlp(m) => m.take_params(),
+            ActorNet::Ale(a) => a.take_params(),
+        };
+        let p = opt.step_params(params, grads);
         match self {
             ActorNet::Mlp(m) => m.set_params(p),
             ActorNet::Ale(a) => a.set_params(p),
         }
     }
 
-    pub fn soft_update(&mut self, online: &ActorNet, tau: f32) {
+    /// Returns the parameters copied rather than written in place.
+    pub fn soft_update(&mut self, online: &ActorNet, tau: f32) -> usize {
         match (self, online) {
             (ActorNet::Mlp(t), ActorNet::Mlp(o)) => t.soft_update(o, tau),
             (ActorNet::Ale(t), ActorNet::Ale(o)) => t.soft_update(o, tau),
@@ -398,6 +410,9 @@ pub struct TeamLearner {
     own_slot: Option<Tensor<3>>,
     /// Gradient updates taken.
     pub updates: u64,
+    /// Soft-update parameters written through a copy, their storage being shared (see
+    /// [`copies`](Self::copies)).
+    soft_copies: u64,
     /// Seed of the target-smoothing noise (drawn from `(seed, updates)`, so a restored
     /// learner draws what the original would have).
     seed: u64,
@@ -478,6 +493,7 @@ impl TeamLearner {
             pd,
             own_slot,
             updates: 0,
+            soft_copies: 0,
             seed,
             spec,
             hyper,
@@ -631,10 +647,12 @@ impl TeamLearner {
             stats.nonfinite_skipped += 1;
             return false;
         }
-        self.actor.step(&mut self.actor_opt, g);
         let mu = tensor_vec(&mu.inner());
         stats.saturated =
             mu.iter().filter(|v| v.abs() > 0.99).count() as f32 / mu.len().max(1) as f32;
+        // The tracked copy shares the actors' storage: gone, Adam writes it in place.
+        drop((tracked, grads));
+        self.actor.step(&mut self.actor_opt, g);
         stats.actor_stepped = 1.0;
         true
     }
@@ -643,14 +661,27 @@ impl TeamLearner {
     /// the averaged actors (`actor_average`) with their own rate.
     fn soft_updates(&mut self) {
         let tau = self.hyper.tau;
-        self.actor_target.soft_update(&self.actor, tau);
-        self.pb.soft_update(tau);
+        let mut copies = self.actor_target.soft_update(&self.actor, tau);
+        copies += self.pb.soft_update(tau);
         if let Some(pd) = &mut self.pd {
-            pd.soft_update(tau);
+            copies += pd.soft_update(tau);
         }
         if let Some(avg) = &mut self.actor_avg {
-            avg.soft_update(&self.actor, self.hyper.actor_average);
+            copies += avg.soft_update(&self.actor, self.hyper.actor_average);
         }
+        self.soft_copies += copies as u64;
+    }
+
+    /// How many parameter updates (Adam steps and soft updates, over every network) were
+    /// written through a copy since this learner was made, rather than into the
+    /// parameter's own storage. Targets and averages start as clones of their networks,
+    /// so their first updates copy; after that a copy means something still holds a
+    /// parameter (an autodiff graph kept past its step), which costs time, not results.
+    pub fn copies(&self) -> u64 {
+        self.soft_copies
+            + self.actor_opt.copies
+            + self.pb.copies()
+            + self.pd.as_ref().map_or(0, Critic::copies)
     }
 
     /// The (PB-)critics as bus tensors named `pb.*`, for an evaluator that compares their
@@ -905,6 +936,8 @@ fn fit(c: &mut Critic, x: Tensor<3>, target: Tensor<3>, clip: f32) -> Fit {
     let (g, grad_norm) = StackedMlp::clip_grad_norm_measured(tracked.grads(&grads), clip);
     let loss = scalar(mse.inner());
     let finite = loss.is_finite() && grad_norm.is_finite();
+    // The tracked copy shares the critic's storage: gone, Adam writes it in place.
+    drop((tracked, grads));
     if finite {
         c.opt.step(&mut c.q, g);
     }

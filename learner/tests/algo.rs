@@ -858,3 +858,39 @@ fn feature_normalised_learners_learn_and_carry_the_setting() {
         assert!((mean[i] - targets[i]).abs() < 0.15, "agent {i}: {mean:?}");
     }
 }
+
+/// Adam and the soft updates write each parameter into its own storage once nothing else
+/// holds it: only the first update of a network cloned into its target (and average)
+/// copies. A copy later means an autodiff graph or a tracked copy outlived its step.
+#[test]
+fn updates_write_the_parameters_in_place_after_the_first() {
+    let dev = Device::flex();
+    let pdrm = spec("pdrm-maddpg", CriticInput::Joint, CriticReward::Team, true);
+    let variants = [
+        ("pdrm-maddpg", Hyper::default()),
+        (
+            "pdrm-maddpg, twin critics, averaged actors, delay 2",
+            Hyper {
+                twin_critics: true,
+                actor_average: 0.01,
+                policy_delay: 2,
+                ..Hyper::default()
+            },
+        ),
+    ];
+    for (name, hyper) in variants {
+        let (mut l, _, mut pool) = one_step_game(&pdrm, hyper, &dev);
+        let mut mb = Minibatch::default();
+        for _ in 0..2 {
+            pool.sample(32, &mut mb);
+            l.update(&mb);
+        }
+        let after_first = l.copies();
+        assert!(after_first > 0, "{name}: the clones' first updates copy");
+        for _ in 0..20 {
+            pool.sample(32, &mut mb);
+            l.update(&mb);
+        }
+        assert_eq!(l.copies(), after_first, "{name}: later updates copied");
+    }
+}

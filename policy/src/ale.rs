@@ -453,11 +453,20 @@ impl AleNet {
         self.nets.iter().flat_map(StackedMlp::params).collect()
     }
 
+    /// The parameters moved out, in [`params`](Self::params) order, for an update that
+    /// writes them in place; [`set_params`](Self::set_params) puts them back.
+    pub fn take_params(&mut self) -> Vec<Tensor<3>> {
+        self.nets
+            .iter_mut()
+            .flat_map(StackedMlp::take_params)
+            .collect()
+    }
+
     /// Replaces the parameters (in [`params`](Self::params) order).
     pub fn set_params(&mut self, p: Vec<Tensor<3>>) {
         let mut it = p.into_iter();
         for net in &mut self.nets {
-            let k = net.layers.len() * 2;
+            let k = net.param_count();
             net.set_params(it.by_ref().take(k).collect());
         }
     }
@@ -467,11 +476,14 @@ impl AleNet {
         self.nets.iter().flat_map(|n| n.grads(grads)).collect()
     }
 
-    /// `self ← (1 − τ)·self + τ·online`.
-    pub fn soft_update(&mut self, online: &AleNet, tau: f32) {
-        for (t, o) in self.nets.iter_mut().zip(&online.nets) {
-            t.soft_update(o, tau);
-        }
+    /// `self ← (1 − τ)·self + τ·online`; returns the parameters copied rather than
+    /// written in place ([`StackedMlp::soft_update`]).
+    pub fn soft_update(&mut self, online: &AleNet, tau: f32) -> usize {
+        self.nets
+            .iter_mut()
+            .zip(&online.nets)
+            .map(|(t, o)| t.soft_update(o, tau))
+            .sum()
     }
 
     /// The parameters as bus tensors `{prefix}.{net}.{layer}.w|b`, and the split as

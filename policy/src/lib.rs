@@ -12,7 +12,8 @@
 //!   [`usg_bus_schema::Weights`] message; [`InferenceMlp`] runs the same networks from that
 //!   message without burn (faster at batch 1, see STACK-NOTES) — a test checks both agree.
 
-use burn::tensor::{Device, Tensor, TensorData, activation};
+use burn::backend::{BackendTensor, DispatchTensorKind};
+use burn::tensor::{DType, Device, Tensor, TensorData, activation};
 use serde::{Deserialize, Serialize};
 use usg_bus_schema as bus;
 
@@ -234,14 +235,25 @@ impl StackedMlp {
             .collect()
     }
 
+    /// How many parameter tensors the stack has: a weight and a bias per layer.
+    pub fn param_count(&self) -> usize {
+        2 * (self.cfg.sizes.len() - 1)
+    }
+
+    /// The parameters moved out, in [`params`](Self::params) order, for an update that
+    /// writes them in place; [`set_params`](Self::set_params) puts them back.
+    pub fn take_params(&mut self) -> Vec<Tensor<3>> {
+        std::mem::take(&mut self.layers)
+            .into_iter()
+            .flat_map(|(w, b)| [w, b])
+            .collect()
+    }
+
     /// Replaces the parameters (in [`params`](Self::params) order).
     pub fn set_params(&mut self, p: Vec<Tensor<3>>) {
-        assert_eq!(p.len(), self.layers.len() * 2, "parameter count");
+        assert_eq!(p.len(), self.param_count(), "parameter count");
         let mut it = p.into_iter();
-        for l in &mut self.layers {
-            l.0 = it.next().unwrap();
-            l.1 = it.next().unwrap();
-        }
+        self.layers = std::iter::from_fn(|| Some((it.next()?, it.next()?))).collect();
     }
 
     /// Gradients of a [`tracked`](Self::tracked) copy, plain tensors, in `params` order.
@@ -289,21 +301,33 @@ impl StackedMlp {
         (grads.into_iter().map(|g| g * scale.clone()).collect(), mean)
     }
 
-    /// `self ← (1 − τ)·self + τ·online`, on plain tensors, one fused loop per parameter.
-    pub fn soft_update(&mut self, online: &StackedMlp, tau: f32) {
-        let device = self.layers[0].0.device();
-        let mix = |t: &Tensor<3>, o: &Tensor<3>| -> Tensor<3> {
-            let mut tv = tensor_vec(t);
-            let ov = tensor_vec(o);
-            for (a, b) in tv.iter_mut().zip(&ov) {
-                *a += tau * (b - *a);
-            }
-            Tensor::from_data(TensorData::new(tv, t.dims()), &device)
+    /// `self ← (1 − τ)·self + τ·online`, on plain tensors, one fused loop per parameter,
+    /// written into the target's own storage (see [`update_values`]). Returns how many
+    /// parameters had to be copied instead (shared storage: the first update after a
+    /// target was cloned from its network).
+    pub fn soft_update(&mut self, online: &StackedMlp, tau: f32) -> usize {
+        let mix = |t: Tensor<3>, o: &Tensor<3>| -> (Tensor<3>, bool) {
+            update_values(t, |tv| {
+                with_values(o, |ov| {
+                    for (a, b) in tv.iter_mut().zip(ov) {
+                        *a += tau * (b - *a);
+                    }
+                })
+            })
         };
-        for (t, o) in self.layers.iter_mut().zip(&online.layers) {
-            t.0 = mix(&t.0, &o.0);
-            t.1 = mix(&t.1, &o.1);
-        }
+        let mut copies = 0;
+        let layers = std::mem::take(&mut self.layers);
+        self.layers = layers
+            .into_iter()
+            .zip(&online.layers)
+            .map(|((w, b), (ow, ob))| {
+                let (w, w_in_place) = mix(w, ow);
+                let (b, b_in_place) = mix(b, ob);
+                copies += usize::from(!w_in_place) + usize::from(!b_in_place);
+                (w, b)
+            })
+            .collect();
+        copies
     }
 
     /// The parameters as bus tensors named `{prefix}.{layer}.w` / `.b`.
@@ -414,11 +438,61 @@ fn find<'a>(
 
 /// The values of a tensor, row-major.
 pub fn tensor_vec<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    with_values(t, <[f32]>::to_vec)
+}
+
+/// The values of a tensor, copied out through burn (an autodiff tensor, another backend,
+/// a non-contiguous view).
+fn copied_values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.clone()
         .inner()
         .into_data()
         .try_into_vec::<f32>()
         .expect("float tensors hold f32")
+}
+
+/// `f` on the values of `t`, row-major: a view of its storage where it is a contiguous
+/// f32 tensor of the flex backend (no copy), a copy otherwise.
+pub fn with_values<const D: usize, R>(t: &Tensor<D>, f: impl FnOnce(&[f32]) -> R) -> R {
+    let d = t.clone().into_dispatch();
+    if let DispatchTensorKind::Flex(BackendTensor::Float(ft)) = &d.kind
+        && ft.dtype() == DType::F32
+        && let Some(values) = ft.as_slice::<f32>()
+    {
+        return f(values);
+    }
+    f(&copied_values(t))
+}
+
+/// `f` on the values of `t`, row-major, written into `t`'s own storage where it holds it
+/// alone (a contiguous f32 tensor of the flex backend whose buffer nothing else shares);
+/// otherwise on a copy that becomes the returned tensor. The second value says which:
+/// true in place. The values `f` sees and leaves are the same either way, so a result
+/// never depends on which path was taken.
+///
+/// Adam and the soft updates go through here: each parameter read out of burn and written
+/// back cost two copies of it an update (BENCHMARKS.md, "where the rest goes").
+pub fn update_values<const D: usize>(
+    t: Tensor<D>,
+    f: impl FnOnce(&mut [f32]),
+) -> (Tensor<D>, bool) {
+    let mut d = t.into_dispatch();
+    if let DispatchTensorKind::Flex(BackendTensor::Float(ft)) = &mut d.kind
+        && ft.dtype() == DType::F32
+        && let Some((start, end)) = ft.layout().contiguous_offsets()
+        && let Some(storage) = ft.try_storage_mut::<f32>()
+    {
+        f(&mut storage[start..end]);
+        return (Tensor::from_dispatch(d), true);
+    }
+    let t = Tensor::<D>::from_dispatch(d);
+    let (dims, device) = (t.dims(), t.device());
+    let mut values = copied_values(&t);
+    f(&mut values);
+    (
+        Tensor::from_data(TensorData::new(values, dims), &device),
+        false,
+    )
 }
 
 /// Gradients smaller than this in magnitude count as zero in [`Adam::step`], and moments
@@ -434,10 +508,10 @@ pub const TINY_GRAD: f32 = 1e-15;
 pub const TINY_MOMENT: f32 = 1e-30;
 
 /// Adam (Kingma & Ba), PyTorch's defaults (β1 0.9, β2 0.999, ε 1e-8). The moments live in
-/// plain vectors and the update is one fused loop per parameter (reading the parameter
-/// and its gradient out of burn once, writing the result back once), rather than a dozen
-/// elementwise tensor operations: at these sizes that is most of an update's cost (see
-/// BENCHMARKS.md). Its state (moments, step count) is part of a checkpoint.
+/// plain vectors and the update is one fused loop per parameter, on the parameter's own
+/// storage and a view of its gradient ([`update_values`], [`with_values`]), rather than a
+/// dozen elementwise tensor operations: at these sizes that is most of an update's cost
+/// (see BENCHMARKS.md). Its state (moments, step count) is part of a checkpoint.
 #[derive(Debug, Clone)]
 pub struct Adam {
     /// Learning rate.
@@ -452,6 +526,10 @@ pub struct Adam {
     pub v: Vec<Vec<f32>>,
     /// The parameters' shapes.
     dims: Vec<[usize; 3]>,
+    /// Parameters this optimiser had to update through a copy since it was made, their
+    /// storage being shared (a diagnostic: after a network's first step every update
+    /// should be in place; not part of a checkpoint).
+    pub copies: u64,
 }
 
 impl Adam {
@@ -467,17 +545,19 @@ impl Adam {
             m: zeros(),
             v: zeros(),
             dims,
+            copies: 0,
         }
     }
 
-    /// One update of `net` with `grads` (plain tensors, `params` order).
+    /// One update of `net` with `grads` (plain tensors, `params` order), in place where
+    /// nothing else holds the parameters (a [`tracked`](StackedMlp::tracked) copy, say).
     pub fn step(&mut self, net: &mut StackedMlp, grads: Vec<Tensor<3>>) {
-        let p = self.step_params(net.params(), grads);
+        let p = self.step_params(net.take_params(), grads);
         net.set_params(p);
     }
 
     /// One update of `params` (the list [`Adam::new`] was made for) with `grads`; returns
-    /// the new parameters.
+    /// the new parameters (the same storage where `params` held theirs alone).
     pub fn step_params(&mut self, params: Vec<Tensor<3>>, grads: Vec<Tensor<3>>) -> Vec<Tensor<3>> {
         self.t += 1;
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
@@ -486,25 +566,28 @@ impl Adam {
         let c2 = 1.0 - b2.powi(t);
         let step = self.lr / c1;
         let inv_c2 = 1.0 / c2;
-        let Some(device) = params.first().map(|p| p.device()) else {
-            return params;
-        };
         let mut out = Vec::with_capacity(params.len());
         for (k, (p, g)) in params.into_iter().zip(grads).enumerate() {
-            let mut p = tensor_vec(&p);
-            let g = tensor_vec(&g);
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
-            // Zipped, so the loop has no bounds checks and vectorises. Nothing in it may
-            // become subnormal (see `TINY_GRAD`): the selects keep every value normal or zero.
-            for (((pi, &gi), mi), vi) in p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let gi = if gi.abs() < TINY_GRAD { 0.0 } else { gi };
-                let mn = b1 * *mi + (1.0 - b1) * gi;
-                let vn = b2 * *vi + (1.0 - b2) * gi * gi;
-                *mi = if mn.abs() < TINY_MOMENT { 0.0 } else { mn };
-                *vi = if vn < TINY_MOMENT { 0.0 } else { vn };
-                *pi -= *mi / ((*vi * inv_c2).sqrt() + eps) * step;
-            }
-            out.push(Tensor::from_data(TensorData::new(p, self.dims[k]), &device));
+            let (p, in_place) = update_values(p, |p| {
+                with_values(&g, |g| {
+                    // Zipped, so the loop has no bounds checks and vectorises. Nothing in it
+                    // may become subnormal (see `TINY_GRAD`): the selects keep every value
+                    // normal or zero.
+                    for (((pi, &gi), mi), vi) in
+                        p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut())
+                    {
+                        let gi = if gi.abs() < TINY_GRAD { 0.0 } else { gi };
+                        let mn = b1 * *mi + (1.0 - b1) * gi;
+                        let vn = b2 * *vi + (1.0 - b2) * gi * gi;
+                        *mi = if mn.abs() < TINY_MOMENT { 0.0 } else { mn };
+                        *vi = if vn < TINY_MOMENT { 0.0 } else { vn };
+                        *pi -= *mi / ((*vi * inv_c2).sqrt() + eps) * step;
+                    }
+                })
+            });
+            self.copies += u64::from(!in_place);
+            out.push(p);
         }
         out
     }

@@ -2,6 +2,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use usg_bus_schema as bus;
 use usg_policy::{
     ACTOR, Act, Adam, InferenceMlp, MlpConfig, StackedMlp, TeamPolicy, actor_config, tensor_vec,
+    update_values, with_values,
 };
 
 fn input(n: usize, b: usize, d: usize, seed: u32) -> Vec<f32> {
@@ -347,4 +348,38 @@ fn feature_norm_travels_with_the_weights_and_cancels_the_features_scale() {
         r1.iter().zip(&r7).any(|(p, q)| (p - q).abs() > 1e-2),
         "without the normalisation the scale shows"
     );
+}
+
+/// A parameter is written in place where it holds its storage alone and through a copy
+/// where it shares it, with the same values either way; the shared original is left as
+/// it was; a view that is not contiguous is read in row-major order.
+#[test]
+fn in_place_and_copied_updates_agree() {
+    let dev = Device::flex();
+    let values = input(2, 3, 4, 11);
+    let a = Tensor::<3>::from_data(TensorData::new(values.clone(), [2, 3, 4]), &dev);
+    let b = a.clone();
+    let double = |v: &mut [f32]| v.iter_mut().for_each(|x| *x = *x * 2.0 + 1.0);
+    let (a2, a_in_place) = update_values(a, double);
+    assert!(!a_in_place, "a shared buffer is copied");
+    assert_eq!(tensor_vec(&b), values, "the other holder keeps its values");
+    let (b2, b_in_place) = update_values(b, double);
+    assert!(b_in_place, "a buffer held alone is written in place");
+    let want: Vec<f32> = values.iter().map(|x| x * 2.0 + 1.0).collect();
+    assert_eq!(tensor_vec(&a2), want);
+    assert_eq!(tensor_vec(&b2), want);
+
+    let t = Tensor::<3>::from_data(TensorData::new(values.clone(), [2, 3, 4]), &dev);
+    let swapped = t.clone().swap_dims(1, 2);
+    let row_major = swapped
+        .clone()
+        .into_data()
+        .try_into_vec::<f32>()
+        .expect("f32");
+    assert_ne!(row_major, values, "the view is permuted");
+    assert_eq!(with_values(&swapped, <[f32]>::to_vec), row_major);
+    let (s2, in_place) = update_values(swapped, double);
+    assert!(!in_place, "a permuted view is copied");
+    let want: Vec<f32> = row_major.iter().map(|x| x * 2.0 + 1.0).collect();
+    assert_eq!(tensor_vec(&s2), want);
 }

@@ -1,5 +1,6 @@
 //! `usg`: the one executable of the system. Thin: parse, dispatch, report errors.
 
+mod alloc;
 mod bench;
 mod certs;
 mod ci_eval;
@@ -388,6 +389,7 @@ enum BenchCmd {
 }
 
 fn main() -> Result<()> {
+    alloc::keep_freed_memory();
     let cli = Cli::parse();
     init_logging();
     match cli.cmd {
