@@ -12,8 +12,9 @@ const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nu
 /// The UAVs' actor and critic learning rates of the default learner settings.
 const LRS: (f64, f64) = (1e-4, 1e-3);
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("usg-population-test-{}", std::process::id()));
+/// A fresh folder of this test's own (tests may share a process).
+fn dir(test: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usg-population-test-{}-{test}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     std::fs::write(d.join("short.toml"), SCENARIO).unwrap();
@@ -24,6 +25,11 @@ fn dir() -> PathBuf {
 /// `usg train --population 2 --exchange-every 4 --episodes 8 --member-jobs JOBS` into
 /// `d/out`; its stderr.
 fn population(d: &Path, out: &str, jobs: u32) -> String {
+    population_with(d, out, jobs, &["--episodes", "8"])
+}
+
+/// The same with `extra` arguments (among them `--episodes`).
+fn population_with(d: &Path, out: &str, jobs: u32, extra: &[&str]) -> String {
     let p = |f: &str| d.join(f).to_string_lossy().to_string();
     let o = Command::new(env!("CARGO_BIN_EXE_usg"))
         .args([
@@ -33,14 +39,8 @@ fn population(d: &Path, out: &str, jobs: u32) -> String {
             "--scenario",
             &p("short.toml"),
         ])
-        .args([
-            "--config",
-            &p("learner.toml"),
-            "--episodes",
-            "8",
-            "--actors",
-            "1",
-        ])
+        .args(["--config", &p("learner.toml"), "--actors", "1"])
+        .args(extra)
         .args(["--seed", "3", "--out", &p(out), "--scripted-ugvs", "1"])
         .args(["--population", "2", "--exchange-every", "4"])
         .args(["--member-jobs", &jobs.to_string()])
@@ -74,7 +74,7 @@ fn modified(p: &Path) -> SystemTime {
 
 #[test]
 fn a_population_exchanges_its_worst_member_and_ends_with_its_best() {
-    let d = dir();
+    let d = dir("exchange");
     let err = population(&d, "a", 1);
     let a = d.join("a");
     let r = rows(&a);
@@ -170,9 +170,94 @@ fn a_population_exchanges_its_worst_member_and_ends_with_its_best() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `--select-by exam`: each member's final checkpoint and `best.usgc` play an exam; the
+/// member with the best candidate is the output, that candidate its `best.usgc`, and the
+/// scores in population.csv are the exam's.
+#[test]
+fn an_exam_chooses_the_member_and_its_checkpoint() {
+    let d = dir("exam");
+    let args = [
+        "--episodes",
+        "4",
+        "--select-by",
+        "exam",
+        "--exam-episodes",
+        "12",
+    ];
+    let err = population_with(&d, "e", 2, &args);
+    let e = d.join("e");
+    let r = rows(&e);
+    assert_eq!(r.len(), 2, "one segment, two members: {r:?}\n{err}");
+    let mut candidates = Vec::new();
+    for k in 0..2 {
+        let m = e.join(format!("members/{k}"));
+        for name in ["checkpoint.usgc", "best.usgc"] {
+            assert!(
+                err.contains(&format!("exam of member {k}, {name}: ")),
+                "{err}"
+            );
+            let cached = std::fs::read_dir(&m)
+                .unwrap()
+                .flatten()
+                .map(|f| f.file_name().to_string_lossy().to_string())
+                .find(|f| f.starts_with(&format!("exam-{}-", name.replace('.', "_"))))
+                .unwrap_or_else(|| panic!("member {k} has no exam of {name}"));
+            let s: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(m.join(&cached)).unwrap()).unwrap();
+            assert_eq!(
+                (s["episodes"].as_u64(), s["seed0"].as_u64()),
+                (Some(12), Some(1_000_000))
+            );
+            let (w, rw) = (
+                s["win_rate"].as_f64().unwrap(),
+                s["mean_team_reward"].as_f64().unwrap(),
+            );
+            candidates.push((w, rw, k, m.join(name)));
+        }
+    }
+    // Each member's score is its better candidate's, as population.csv says.
+    for k in 0..2usize {
+        let best = candidates[2 * k..2 * k + 2]
+            .iter()
+            .map(|c| (c.0, c.1))
+            .fold((f64::MIN, f64::MIN), |a, b| if b > a { b } else { a });
+        let got: (f64, f64) = (r[k][7].parse().unwrap(), r[k][8].parse().unwrap());
+        assert!(
+            (got.0 - best.0).abs() < 1e-9 && (got.1 - best.1).abs() < 1e-6,
+            "member {k}: {got:?} against {best:?}"
+        );
+    }
+    let winner =
+        candidates.iter().fold(
+            &candidates[0],
+            |a, b| if (b.0, b.1) > (a.0, a.1) { b } else { a },
+        );
+    let chosen: Vec<&Vec<String>> = r.iter().filter(|row| row[9] == "chosen").collect();
+    assert_eq!(chosen.len(), 1, "{r:?}");
+    assert_eq!(chosen[0][3], winner.2.to_string(), "{r:?}");
+    assert_eq!(
+        std::fs::read(e.join("best.usgc")).unwrap(),
+        std::fs::read(&winner.3).unwrap(),
+        "best.usgc is the exam's winner"
+    );
+    assert_eq!(
+        std::fs::read(e.join("checkpoint.usgc")).unwrap(),
+        std::fs::read(e.join(format!("members/{}/checkpoint.usgc", winner.2))).unwrap()
+    );
+    // Again: nothing retrained, the exams read back, the same output.
+    let again = population_with(&d, "e", 2, &args);
+    assert!(!again.contains("trains"), "{again}");
+    assert_eq!(rows(&e), r);
+    assert_eq!(
+        std::fs::read(e.join("best.usgc")).unwrap(),
+        std::fs::read(&winner.3).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn a_population_refuses_what_it_cannot_run() {
-    let d = dir();
+    let d = dir("refuse");
     let p = |f: &str| d.join(f).to_string_lossy().to_string();
     std::fs::write(d.join("no-eval.toml"), "eval_every = 0\n").unwrap();
     for (extra, says) in [

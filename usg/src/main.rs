@@ -83,9 +83,15 @@ enum Cmd {
         #[arg(long, default_value_t = 1, value_name = "N")]
         member_jobs: u32,
         /// With --population: which of a segment's validations score a member: their
-        /// mean, the last, or the best (the one its `best.usgc` rests on).
+        /// mean, the last, or the best (the one its `best.usgc` rests on); or `exam`: at
+        /// the end each member's final checkpoint and `best.usgc` play --exam-episodes
+        /// episodes against the scripted evader (seeds from 1,000,000), the best of them is
+        /// OUT/best.usgc and its member the output.
         #[arg(long, value_enum, default_value_t = population::SelectBy::Mean)]
         select_by: population::SelectBy,
+        /// With --select-by exam: the episodes of each checkpoint's exam.
+        #[arg(long, default_value_t = 1000, value_name = "EPISODES")]
+        exam_episodes: u64,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -414,6 +420,7 @@ fn main() -> Result<()> {
             exchange_every,
             member_jobs,
             select_by,
+            exam_episodes,
             ..
         } => {
             // The members' command line is this one's, less what the population sets.
@@ -428,8 +435,9 @@ fn main() -> Result<()> {
                     exchange_every,
                     jobs: member_jobs,
                     select_by,
+                    exam_episodes,
                 },
-                t.seed,
+                (t.seed, &t.scenario),
                 &t.out,
                 t.config.as_deref(),
                 episodes,

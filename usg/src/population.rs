@@ -42,6 +42,12 @@ pub const MEMBERS: &str = "members";
 pub const LOG: &str = "population.csv";
 /// Member k's seed is the run's seed plus k times this.
 pub const SEED_STRIDE: u64 = 1000;
+/// The exam of `--select-by exam` plays the episodes from this seed on: a range of its
+/// own, apart from the test seeds (from 0), the learner's validation (from 500,000) and
+/// the lever range (from 2,000,000).
+pub const EXAM_SEED: u64 = 1_000_000;
+/// The file under a member's run folder that caches each candidate's exam.
+const EXAM_PREFIX: &str = "exam-";
 /// A copied member's learning rates are each multiplied by one of these.
 pub const PERTURB: [f32; 2] = [0.8, 1.25];
 /// Files of a member's run folder that an exchange copies (with its replay pools).
@@ -64,6 +70,8 @@ pub struct Population {
     pub jobs: u32,
     /// Which of a segment's validations score a member.
     pub select_by: SelectBy,
+    /// With [`SelectBy::Exam`]: the episodes of each candidate's exam.
+    pub exam_episodes: u64,
 }
 
 /// Which of a segment's validation lines score a member (`--select-by`).
@@ -77,6 +85,12 @@ pub enum SelectBy {
     /// The best one: the validation the member's `best.usgc` rests on (the output of a
     /// study that reads `best.usgc`), the highest of several noisy draws.
     Best,
+    /// An exam at the end: each member's final checkpoint and its `best.usgc` play
+    /// `--exam-episodes` episodes against the scripted evader from [`EXAM_SEED`]; the
+    /// member with the best candidate is the output and OUT/best.usgc is that candidate.
+    /// Ten times the episodes of one validation, on seeds nothing else uses. Exchanges
+    /// before the last segment go by the mean validation.
+    Exam,
 }
 
 /// One row of `population.csv`.
@@ -252,7 +266,7 @@ pub fn score(run: &Path, after: u64, by: SelectBy) -> Result<(f64, f64)> {
     let n = used.len() as f64;
     let pick = |(_, w, r): &(u64, f64, f64)| (*w, *r);
     Ok(match by {
-        SelectBy::Mean => (
+        SelectBy::Mean | SelectBy::Exam => (
             used.iter().map(|(_, w, _)| w).sum::<f64>() / n,
             used.iter().map(|(_, _, r)| r).sum::<f64>() / n,
         ),
@@ -334,7 +348,7 @@ fn copy_run(from: &Path, to: &Path) -> Result<()> {
 /// without those the population sets for each member: --population, --exchange-every,
 /// --seed, --out, --config, --episodes, --member-jobs and --select-by, each with its value.
 pub fn member_args(raw: &[String]) -> Vec<String> {
-    const SET: [&str; 8] = [
+    const SET: [&str; 9] = [
         "--population",
         "--exchange-every",
         "--seed",
@@ -343,6 +357,7 @@ pub fn member_args(raw: &[String]) -> Vec<String> {
         "--episodes",
         "--member-jobs",
         "--select-by",
+        "--exam-episodes",
     ];
     let mut v = Vec::new();
     let mut skip = false;
@@ -381,13 +396,20 @@ fn read_config(path: &Path) -> Result<LearnerConfig> {
 /// the best member chosen. Returns the segment's rows of `population.csv`.
 fn judge(
     out: &Path,
-    (seed, by): (u64, SelectBy),
+    (seed, p, scenario): (u64, Population, &str),
     seeds: &[u64],
     (segment, end, last): (u32, u64, bool),
     start: &[u64],
 ) -> Result<Vec<Row>> {
     let scores = (0..seeds.len() as u32)
-        .map(|k| score(&member_dir(out, k), start[k as usize], by))
+        .map(|k| {
+            let run = member_dir(out, k);
+            if last && p.select_by == SelectBy::Exam {
+                exam(&run, k, scenario, p.exam_episodes).map(|(w, r, _)| (w, r))
+            } else {
+                score(&run, start[k as usize], p.select_by)
+            }
+        })
         .collect::<Result<Vec<_>>>()?;
     let configs = (0..seeds.len() as u32)
         .map(|k| read_config(&member_dir(out, k).join("config.toml")))
@@ -430,6 +452,52 @@ fn judge(
         })
         .collect();
     Ok(rows)
+}
+
+/// Member `k`'s exam ([`SelectBy::Exam`]): its final checkpoint and its `best.usgc` (where
+/// it has one) against the scripted evader on `episodes` episodes from [`EXAM_SEED`], each
+/// cached in the member's folder; the better of the two by win rate, then team reward, as
+/// (win rate, mean team reward, its file).
+fn exam(run: &Path, k: u32, scenario: &str, episodes: u64) -> Result<(f64, f64, PathBuf)> {
+    if episodes == 0 {
+        bail!("--exam-episodes must be at least 1");
+    }
+    let sc = usg_sim::Scenario::resolve(scenario)?;
+    let mut best: Option<(f64, f64, PathBuf)> = None;
+    for name in [
+        usg_learner::checkpoint::FILE_NAME,
+        usg_learner::service::BEST_FILE,
+    ] {
+        let file = run.join(name);
+        if !file.exists() {
+            continue;
+        }
+        let cache = run.join(format!(
+            "{EXAM_PREFIX}{}-{}-{episodes}-{EXAM_SEED}.json",
+            crate::study::safe(name),
+            crate::study::safe(scenario)
+        ));
+        let s = crate::study::scored(
+            &sc,
+            &file.to_string_lossy(),
+            "scripted",
+            episodes,
+            EXAM_SEED,
+            &cache,
+        )?;
+        eprintln!(
+            "population: exam of member {k}, {name}: {:.1}% of {episodes} episodes against the scripted evader (team reward {:.1})",
+            100.0 * s.win_rate,
+            s.mean_team_reward
+        );
+        let better = best
+            .as_ref()
+            .is_none_or(|b| (s.win_rate, s.mean_team_reward) > (b.0, b.1));
+        if better {
+            best = Some((s.win_rate, s.mean_team_reward, file));
+        }
+    }
+    best.with_context(|| format!("{} holds no checkpoint to examine", run.display()))
 }
 
 /// Trains every member not yet at `end` episodes through segment `segment` of
@@ -481,12 +549,13 @@ fn train_segment(
     Ok(())
 }
 
-/// `usg train --population K`: `raw` is the command line after `train`.
+/// `usg train --population K`: `raw` is the command line after `train`, `scenario` its
+/// `--scenario`.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     raw: &[String],
     p: Population,
-    seed: u64,
+    (seed, scenario): (u64, &str),
     out: &Path,
     config: Option<&Path>,
     episodes: u64,
@@ -547,7 +616,7 @@ pub fn train(
         }
         let rows = judge(
             out,
-            (seed, p.select_by),
+            (seed, p, scenario),
             &seeds,
             (segment, end, last),
             &start,
@@ -563,6 +632,19 @@ pub fn train(
         .context("population.csv names no chosen member")?;
     let chosen = r.member;
     copy_run(&member_dir(out, chosen), out)?;
+    if p.select_by == SelectBy::Exam {
+        // The exam's results are cached: this reads them back.
+        let (win, _, file) = exam(&member_dir(out, chosen), chosen, scenario, p.exam_episodes)?;
+        let dest = out.join(usg_learner::service::BEST_FILE);
+        std::fs::copy(&file, &dest)
+            .with_context(|| format!("copying {} to {}", file.display(), dest.display()))?;
+        eprintln!(
+            "population: {} is member {chosen}'s {} ({:.1}% in the exam)",
+            dest.display(),
+            file.file_name().unwrap_or_default().to_string_lossy(),
+            100.0 * win
+        );
+    }
     for k in 0..p.members {
         crate::study::remove_replays(&member_dir(out, k));
     }
@@ -603,6 +685,7 @@ mod tests {
             "2",
             "--select-by",
             "last",
+            "--exam-episodes=500",
             "--scripted-ugvs",
             "1",
         ]);
