@@ -2038,6 +2038,7 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     let router = || spawn(&["router".into(), "--listen".into(), ep.clone()]);
     let client = |role: &[&str]| client_role(&d, run, &ep, role);
     let mut r = router();
+    let first = StderrLines::read(&mut r);
     // A watcher through the router, to see training start well before the run's end (the
     // roles start once it has joined, so that none waits out its connect timeout).
     let w = joined("the watcher", || {
@@ -2073,7 +2074,9 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     // kill -9 of the router, and a new one on the same endpoint.
     r.kill().unwrap();
     r.wait().unwrap();
-    let r = router();
+    drop(first);
+    let mut r = router();
+    let mut successor = StderrLines::read(&mut r);
     // The learner's 60 episodes can only come through the new router.
     let ls = finish(l, Duration::from_secs(180), "learner");
     assert_eq!(ls["episodes"], 60, "{ls}");
@@ -2084,10 +2087,81 @@ fn clients_of_a_killed_router_carry_on_through_its_successor() {
     assert!(s["episodes"].as_u64().unwrap() >= 60, "{s}");
     assert_eq!(s["incarnations_seen"], 1, "{s}");
     w.close().wait().ok();
+    // Its start line comes once its session is open: only then does it handle SIGTERM.
+    if let Err(e) = successor.wait_for("router: ", Duration::from_secs(60)) {
+        panic!("the successor router routed the run but never said it had opened: {e}");
+    }
     sigterm(&r);
-    let (st, _, err) = wait_exit(r, Duration::from_secs(30), "router");
-    assert!(st.success(), "router: {err}");
+    let t0 = Instant::now();
+    let st = loop {
+        if let Some(st) = r.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            r.kill().ok();
+            r.wait().ok();
+            panic!(
+                "the router did not exit within 30 s of SIGTERM: {}",
+                successor.so_far()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(st.success(), "router ({st}): {}", successor.so_far());
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A child's stderr read line by line from its start (its stdout drained), so that a test
+/// can wait for a line and a failure can show everything it wrote.
+struct StderrLines {
+    lines: std::sync::mpsc::Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl StderrLines {
+    fn read(c: &mut Child) -> StderrLines {
+        use std::io::BufRead;
+        let (tx, lines) = std::sync::mpsc::channel();
+        let err = c.stderr.take().expect("a piped stderr");
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(err).lines() {
+                let Ok(l) = l else { break };
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut out = c.stdout.take().expect("a piped stdout");
+        std::thread::spawn(move || std::io::copy(&mut out, &mut std::io::sink()));
+        StderrLines {
+            lines,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Waits until a line holding `needle` has come; the lines so far where it does not.
+    fn wait_for(&mut self, needle: &str, limit: Duration) -> Result<(), String> {
+        let t0 = Instant::now();
+        while !self.seen.iter().any(|l| l.contains(needle)) {
+            let left = limit.saturating_sub(t0.elapsed());
+            match self.lines.recv_timeout(left) {
+                Ok(l) => self.seen.push(l),
+                Err(_) => {
+                    return Err(format!(
+                        "no `{needle}` within {limit:?}; stderr so far:\n{}",
+                        self.seen.join("\n")
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Everything written so far.
+    fn so_far(&mut self) -> String {
+        self.seen.extend(self.lines.try_iter());
+        self.seen.join("\n")
+    }
 }
 
 /// `usg alive`, a container healthcheck: it finds the learner of a run by its liveliness
