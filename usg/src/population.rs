@@ -648,8 +648,12 @@ pub fn train(
     for k in 0..p.members {
         crate::study::remove_replays(&member_dir(out, k));
     }
+    let judged = match p.select_by {
+        SelectBy::Exam => "the exam",
+        _ => "its last segment's validation",
+    };
     eprintln!(
-        "population: member {chosen} (seed {}) is the output, {:.1}% in its last segment's validation; {} holds its checkpoint, {} the history",
+        "population: member {chosen} (seed {}) is the output, {:.1}% in {judged}; {} holds its checkpoint, {} the history",
         r.seed,
         100.0 * r.score,
         out.join(usg_learner::checkpoint::FILE_NAME).display(),
