@@ -11,8 +11,9 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 const SCENARIO: &str = "name = \"short\"\n[episode]\nsteps = 150\n";
-/// The run's episode budget: long enough for every fault to fall within the run.
-const EPISODES: u64 = 600;
+/// The run's episode budget: long enough for every fault to fall within the run (600
+/// ended before the partition once the learner ran faster).
+const EPISODES: u64 = 1500;
 const CONFIG: &str = "batch = 32\nreplay_capacity = 20000\nwarmup_steps = 200\nupdates_per_step = 0.0625\npublish_every = 4\ncheckpoint_every = 10\nmetrics_every = 5\neval_every = 400\neval_episodes = 3\n";
 
 fn repo() -> PathBuf {

@@ -30,8 +30,8 @@ pub fn keep_freed_memory() -> bool {
         if operator_set {
             return false;
         }
-        // SAFETY: mallopt only sets allocator parameters; `main` calls this before any
-        // thread starts. It returns 1 where it took the value.
+        // SAFETY: mallopt only sets allocator parameters; `main` calls this right after
+        // parsing its arguments, before any thread starts. It returns 1 where it took the value.
         unsafe {
             let mmap = libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD as libc::c_int);
             let trim = libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD as libc::c_int);

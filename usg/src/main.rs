@@ -395,8 +395,18 @@ enum BenchCmd {
 }
 
 fn main() -> Result<()> {
-    alloc::keep_freed_memory();
     let cli = Cli::parse();
+    // The commands whose learner or evaluation allocates per update take the allocator
+    // settings; the roles that mostly talk (router, actors as their own processes,
+    // commander, monitor) keep glibc's defaults: under the settings, in the compose test,
+    // the router aborted on a bogus allocation twice and actors died silently twice (not
+    // understood; actors in the `usg train` process are unaffected in every test).
+    if matches!(
+        cli.cmd,
+        Cmd::Train { .. } | Cmd::Learner { .. } | Cmd::Eval { .. } | Cmd::Bench { .. }
+    ) {
+        alloc::keep_freed_memory();
+    }
     init_logging();
     match cli.cmd {
         Cmd::Train {
