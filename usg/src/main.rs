@@ -394,17 +394,24 @@ enum BenchCmd {
     },
 }
 
+impl Cmd {
+    /// The commands whose learner or evaluation allocates per update, which take the
+    /// allocator settings (`alloc`). The roles that mostly talk (router, actors as their
+    /// own processes, commander, monitor) keep glibc's defaults: under the settings, in the
+    /// compose test, the router aborted on a bogus allocation twice and actors died
+    /// silently twice (not understood; actors inside `usg train` are unaffected in every
+    /// test).
+    fn allocates_per_update(&self) -> bool {
+        matches!(
+            self,
+            Cmd::Train { .. } | Cmd::Learner { .. } | Cmd::Eval { .. } | Cmd::Bench { .. }
+        )
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    // The commands whose learner or evaluation allocates per update take the allocator
-    // settings; the roles that mostly talk (router, actors as their own processes,
-    // commander, monitor) keep glibc's defaults: under the settings, in the compose test,
-    // the router aborted on a bogus allocation twice and actors died silently twice (not
-    // understood; actors in the `usg train` process are unaffected in every test).
-    if matches!(
-        cli.cmd,
-        Cmd::Train { .. } | Cmd::Learner { .. } | Cmd::Eval { .. } | Cmd::Bench { .. }
-    ) {
+    if cli.cmd.allocates_per_update() {
         alloc::keep_freed_memory();
     }
     init_logging();
