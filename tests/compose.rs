@@ -55,6 +55,8 @@ struct Cluster {
     env: Vec<(String, String)>,
     /// The image built for this test, removed with the cluster (a failed run too).
     image: String,
+    /// When the test started, in Unix seconds: where `deaths` reads the engine's events from.
+    since: u64,
 }
 
 impl Cluster {
@@ -83,6 +85,40 @@ impl Cluster {
         panic!(
             "no container of {service} replica {k} in project {}",
             self.project
+        )
+    }
+    /// Every exit of container `c`'s processes since the test began, as the engine saw
+    /// it (exit code and whether the kernel's OOM killer did it), and the last lines of
+    /// its stderr over all its starts: what a failure message needs to say why a
+    /// container restarted.
+    fn deaths(&self, c: &str) -> String {
+        let until = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs() + 1);
+        let events = run(Command::new("docker").args([
+            "events",
+            "--since",
+            &self.since.to_string(),
+            "--until",
+            &until.to_string(),
+            "--filter",
+            &format!("container={c}"),
+            "--filter",
+            "event=die",
+            "--filter",
+            "event=oom",
+            "--format",
+            "{{.Status}} exitCode={{index .Actor.Attributes \"exitCode\"}}",
+        ]));
+        let err = logs(c).1;
+        let lines: Vec<&str> = err.lines().collect();
+        let tail = lines[lines.len().saturating_sub(30)..].join("\n");
+        format!(
+            "{c}: exits seen by the engine: [{}], OOMKilled now: {}; its stderr's last lines:\n{tail}",
+            String::from_utf8_lossy(&events.stdout)
+                .trim()
+                .replace('\n', "; "),
+            inspect(c, "{{.State.OOMKilled}}"),
         )
     }
     fn down(&self) {
@@ -141,6 +177,9 @@ fn own_ids() -> (String, String) {
 /// small learner settings, and the cluster's settings: `None`, saying why, where no
 /// Docker engine or Compose answers.
 fn start() -> Option<(Cluster, PathBuf, String)> {
+    let since = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     if !Command::new("docker")
         .args(["info", "--format", "{{.ServerVersion}}"])
         .output()
@@ -193,6 +232,7 @@ fn start() -> Option<(Cluster, PathBuf, String)> {
         compose,
         env,
         image: tag.clone(),
+        since,
     };
     Some((cluster, d, tag))
 }
@@ -424,20 +464,15 @@ fn the_run_ends_with_every_actor(cluster: &Cluster, learner: &str, d: &Path, res
             || logs(&c).1,
         );
         let s = last_json(&logs(&c).0);
-        let warned = || -> String {
-            let err = logs(&c).1;
-            let w: Vec<&str> = err.lines().filter(|l| l.contains("usg")).collect();
-            w.join("\n")
-        };
         assert!(
             s["episodes"].as_u64().unwrap() > 0,
             "{c} played nothing: {s}\n{}",
-            warned()
+            cluster.deaths(&c)
         );
         assert!(
             s["incarnations_seen"].as_u64().unwrap() >= 2,
             "{c} did not follow the restarted learner: {s}\n{}",
-            warned()
+            cluster.deaths(&c)
         );
         ids.push(s["id"].as_u64().unwrap());
     }
