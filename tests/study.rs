@@ -188,6 +188,23 @@ fn a_study_trains_each_seed_once_and_reports_the_spread() {
     let (c, _) = ok(&["study", "compare", &a_s, &a_s, "--json"].map(String::from));
     assert_eq!(f(&c["iqm_diff"]), 0.0);
     assert_eq!(f(&c["probability_of_improvement"]), 0.5);
+    // The table of several studies names what each does not share and its spread.
+    let out = usg(&["study", "table", &a_s].map(String::from));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let pct = |x: &Value| format!("{:.1}%", 100.0 * f(x));
+    let cell = format!("{} / {}", pct(&three["worst"]), pct(&three["median"]));
+    assert!(text.contains(&cell) && text.contains("4–6"), "{text}");
+    let out = usg(&["study", "table", "no-such-study.json"].map(String::from));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no-such-study.json"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 

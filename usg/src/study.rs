@@ -82,6 +82,13 @@ pub enum Sub {
         #[arg(long)]
         json: bool,
     },
+    /// Several studies as one markdown table: each study's recipe (the arguments it does not
+    /// share with the others), seeds, and final and `best.usgc` worst / median / IQM.
+    Table {
+        /// Study folders (their `study.json`) or study JSON files (`usg study --json`).
+        #[arg(required = true)]
+        studies: Vec<PathBuf>,
+    },
 }
 
 /// The fixed part of a study folder.
@@ -265,8 +272,13 @@ pub struct StudyResult {
 
 /// `usg study …`.
 pub fn command(a: Args) -> Result<()> {
-    if let Some(Sub::Compare { a, b, json }) = a.cmd {
-        return compare(&a, &b, json);
+    match a.cmd {
+        Some(Sub::Compare { a, b, json }) => return compare(&a, &b, json),
+        Some(Sub::Table { studies }) => {
+            print!("{}", table_of(&studies)?);
+            return Ok(());
+        }
+        None => {}
     }
     let out = a.out.clone().expect("clap requires --out");
     if a.seeds.is_empty() {
@@ -1087,4 +1099,146 @@ fn compare(a: &Path, b: &Path, json: bool) -> Result<()> {
         c.probability_of_improvement
     );
     Ok(())
+}
+
+/// A study folder's `study.json`, or a study JSON file.
+fn load_any(p: &Path) -> Result<StudyResult> {
+    if p.is_dir() {
+        return load(p);
+    }
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("reading {} as a study (`usg study --json`)", p.display()))
+}
+
+/// A `usg train` command line as its options, each with the values that follow it
+/// (`--x=y` counts as `--x y`).
+fn options(train: &[String]) -> Vec<Vec<String>> {
+    let mut out: Vec<Vec<String>> = Vec::new();
+    for a in train {
+        match a.strip_prefix("--") {
+            Some(_) => out.push(a.splitn(2, '=').map(String::from).collect()),
+            None => match out.last_mut() {
+                Some(o) => o.push(a.clone()),
+                None => out.push(vec![a.clone()]),
+            },
+        }
+    }
+    out
+}
+
+/// Seeds as runs of consecutive numbers: `10–14, 20`.
+fn seed_runs(seeds: &[u64]) -> String {
+    let mut s: Vec<u64> = seeds.to_vec();
+    s.sort_unstable();
+    s.dedup();
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < s.len() {
+        let mut j = i;
+        while j + 1 < s.len() && s[j + 1] == s[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j == i {
+            s[i].to_string()
+        } else {
+            format!("{}–{}", s[i], s[j])
+        });
+        i = j + 1;
+    }
+    parts.join(", ")
+}
+
+/// Named studies as one markdown table: a line with the `usg train` arguments all of them
+/// share, then a row per study with the rest of its recipe, its seeds and test episodes, the
+/// final checkpoints' and `best.usgc`'s worst / median / IQM, its traps and the scripted
+/// searcher on the same test seeds.
+pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
+    let opts: Vec<Vec<Vec<String>>> = studies.iter().map(|(_, r)| options(&r.train)).collect();
+    let shared: Vec<Vec<String>> = opts
+        .first()
+        .map(|first| {
+            first
+                .iter()
+                .filter(|o| opts.iter().all(|os| os.contains(o)))
+                .cloned()
+                .collect()
+        })
+        .unwrap_or_default();
+    let line = |os: &[Vec<String>]| os.iter().map(|o| o.join(" ")).collect::<Vec<_>>().join(" ");
+    let spread = |worst: f64, median: f64, iqm: f64, ci: [f64; 2]| {
+        format!(
+            "{} / {} / {} {}",
+            pct(worst),
+            pct(median),
+            pct(iqm),
+            pct_ci(ci)
+        )
+    };
+    let mut s = format!(
+        "Every study: `usg train {}` and the recipe below; worst / median / IQM [95% bootstrap CI] of the seeds' win rates against the scripted evader\n\n",
+        line(&shared)
+    );
+    s += "| study | recipe | training seeds | test episodes | final | best.usgc | traps | scripted searcher |\n|---|---|---|---|---|---|---|---|\n";
+    for ((name, r), os) in studies.iter().zip(&opts) {
+        let own: Vec<Vec<String>> = os.iter().filter(|o| !shared.contains(o)).cloned().collect();
+        let seeds: Vec<u64> = r.per_seed.iter().map(|p| p.seed).collect();
+        s += &format!(
+            "| {name} | {} | {} | {} from {} | {} | {} | {} of {} | {} |\n",
+            if own.is_empty() {
+                "–".to_string()
+            } else {
+                format!("`{}`", line(&own))
+            },
+            seed_runs(&seeds),
+            r.eval_episodes,
+            r.eval_seed,
+            spread(r.worst, r.median, r.iqm, r.iqm_ci),
+            r.best
+                .as_ref()
+                .map_or("–".into(), |b| spread(b.worst, b.median, b.iqm, b.iqm_ci)),
+            r.traps,
+            r.per_seed.len(),
+            pct(r.scripted.win_rate)
+        );
+    }
+    s
+}
+
+/// `usg study table PATH…`: each study named by its folder or its file's stem.
+fn table_of(paths: &[PathBuf]) -> Result<String> {
+    let mut studies = Vec::new();
+    for p in paths {
+        let name = if p.is_dir() {
+            p.file_name()
+        } else {
+            p.file_stem()
+        }
+        .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into());
+        studies.push((name, load_any(p)?));
+    }
+    Ok(studies_table(&studies))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_read_as_runs_and_options_keep_their_values() {
+        assert_eq!(
+            seed_runs(&[14, 10, 11, 12, 13, 20, 22, 21, 3]),
+            "3, 10–14, 20–22"
+        );
+        assert_eq!(seed_runs(&[7]), "7");
+        let o = options(&["--episodes", "400", "--select-by=exam", "--free"].map(String::from));
+        assert_eq!(
+            o,
+            [
+                vec!["--episodes", "400"],
+                vec!["--select-by", "exam"],
+                vec!["--free"]
+            ]
+        );
+    }
 }
