@@ -1213,19 +1213,13 @@ fn publish(
             Team::Uav => summary.sent_uav_steps += b.steps as u64,
             Team::Ugv => summary.sent_ugv_steps += b.steps as u64,
         }
-        let put = link.session.put(
-            link.keys.transitions(b.team, b.actor_id),
-            bus::encode_bulk(&bus::Bulk::Transitions(b)),
-        );
-        // Peers only: through a router on the closed bus, puts with attachments made the
-        // router abort (an allocation of a pointer-sized length, in the compose test), so
-        // a routed actor names no speaker and the learner cannot tell its twin apart.
-        let put = if link.routed {
-            put
-        } else {
-            put.attachment(bus::speaker_attachment(speaker()).to_vec())
-        };
-        put.congestion_control(zenoh::qos::CongestionControl::Block)
+        link.session
+            .put(
+                link.keys.transitions(b.team, b.actor_id),
+                bus::encode_bulk(&bus::Bulk::Transitions(b)),
+            )
+            .attachment(bus::speaker_attachment(speaker()).to_vec())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(|e| anyhow::anyhow!("publishing transitions: {e}"))?;
         summary.sent_batches += 1;
