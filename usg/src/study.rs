@@ -1166,7 +1166,11 @@ pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
         })
         .unwrap_or_default();
     let line = |os: &[Vec<String>]| os.iter().map(|o| o.join(" ")).collect::<Vec<_>>().join(" ");
-    let spread = |worst: f64, median: f64, iqm: f64, ci: [f64; 2]| {
+    // One seed has no spread: its rate alone.
+    let spread = |n: usize, worst: f64, median: f64, iqm: f64, ci: [f64; 2]| {
+        if n == 1 {
+            return pct(worst);
+        }
         format!(
             "{} / {} / {} {}",
             pct(worst),
@@ -1176,7 +1180,7 @@ pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
         )
     };
     let mut s = format!(
-        "Every study: `usg train {}` and the recipe below; worst / median / IQM [95% bootstrap CI] of the seeds' win rates against the scripted evader\n\n",
+        "Every study: `usg train {}` and the recipe below; worst / median / IQM [95% bootstrap CI] of the seeds' win rates against the scripted evader (a study of one seed: its rate)\n\n",
         line(&shared)
     );
     s += "| study | recipe | training seeds | test episodes | final | best.usgc | traps | scripted searcher |\n|---|---|---|---|---|---|---|---|\n";
@@ -1193,10 +1197,10 @@ pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
             seed_runs(&seeds),
             r.eval_episodes,
             r.eval_seed,
-            spread(r.worst, r.median, r.iqm, r.iqm_ci),
-            r.best
-                .as_ref()
-                .map_or("–".into(), |b| spread(b.worst, b.median, b.iqm, b.iqm_ci)),
+            spread(r.per_seed.len(), r.worst, r.median, r.iqm, r.iqm_ci),
+            r.best.as_ref().map_or("–".into(), |b| {
+                spread(r.per_seed.len(), b.worst, b.median, b.iqm, b.iqm_ci)
+            }),
             r.traps,
             r.per_seed.len(),
             pct(r.scripted.win_rate)
