@@ -1187,6 +1187,7 @@ pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
     for ((name, r), os) in studies.iter().zip(&opts) {
         let own: Vec<Vec<String>> = os.iter().filter(|o| !shared.contains(o)).cloned().collect();
         let seeds: Vec<u64> = r.per_seed.iter().map(|p| p.seed).collect();
+        let n = seeds.len();
         s += &format!(
             "| {name} | {} | {} | {} from {} | {} | {} | {} of {} | {} |\n",
             if own.is_empty() {
@@ -1197,12 +1198,12 @@ pub fn studies_table(studies: &[(String, StudyResult)]) -> String {
             seed_runs(&seeds),
             r.eval_episodes,
             r.eval_seed,
-            spread(r.per_seed.len(), r.worst, r.median, r.iqm, r.iqm_ci),
-            r.best.as_ref().map_or("–".into(), |b| {
-                spread(r.per_seed.len(), b.worst, b.median, b.iqm, b.iqm_ci)
-            }),
+            spread(n, r.worst, r.median, r.iqm, r.iqm_ci),
+            r.best.as_ref().map_or("–".into(), |b| spread(
+                n, b.worst, b.median, b.iqm, b.iqm_ci
+            )),
             r.traps,
-            r.per_seed.len(),
+            n,
             pct(r.scripted.win_rate)
         );
     }
