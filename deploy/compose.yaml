@@ -21,7 +21,9 @@
 # Certificates: the one-shot `certs` service makes a CA and every identity into five
 # volumes, one per role; each container mounts only its own role's (an actor's holds the
 # actors' keys, never the learner's, router's, commander's or monitor's). The open bus is
-# the explicit override deploy/compose.open.yaml.
+# the explicit override deploy/compose.open.yaml. The set is bound to USG_RUN: its rules
+# open that run's keys alone, and a role started in another run refuses it (a new
+# USG_RUN needs `docker-compose down -v`, or other volumes, for certificates of its own).
 #
 # Actors are one service scaled: replica K names itself actor K − 1 from its container's
 # name (`--id auto`), so ids and seeds are distinct and a restarted replica keeps its own.
@@ -42,7 +44,7 @@ x-role: &role
 services:
   certs:
     <<: *image
-    command: ["certs", "/certs", "--split", "--if-missing",
+    command: ["certs", "/certs", "--split", "--if-missing", "--run", "${USG_RUN:-cluster}",
               "--actors", "${USG_MAX_ACTORS:-16}", "--host", "router"]
     volumes:
       - certs-router:/certs/router

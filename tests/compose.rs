@@ -322,6 +322,9 @@ fn strangers_are_refused(cluster: &Cluster, d: &Path, tag: &str, net: &str) {
             "alive",
             "--role",
             "router",
+            // The cluster's certificates are bound to its run (`USG_RUN`).
+            "--run",
+            "ct",
             "--mode",
             "client",
             "--connect-timeout",

@@ -1642,6 +1642,126 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `usg ARGS` that must fail: its stderr.
+fn usg_fails(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "usg {args:?} succeeded: {err}");
+    err
+}
+
+fn mode_of(p: &Path) -> u32 {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(p).unwrap().permissions().mode() & 0o777
+}
+
+#[test]
+fn certificates_bound_to_a_run_take_actors_added_later() {
+    let d = dir("bound");
+    let (c, ca) = (d.join("certs"), d.join("ca").join("ca.key"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let run = "t-bound";
+    let m = usg_json(&[
+        "certs",
+        &s(&c),
+        "--actors",
+        "1",
+        "--run",
+        run,
+        "--ca-key",
+        &s(&ca),
+        "--days",
+        "1",
+    ]);
+    assert_eq!(m["run"], run, "{m}");
+    assert_eq!(
+        (
+            mode_of(&c),
+            mode_of(&c.join("actor-0.key")),
+            mode_of(&ca.parent().unwrap()),
+            mode_of(&ca)
+        ),
+        (0o700, 0o600, 0o700, 0o600),
+        "the set's folder, a key, the CA key's folder and the CA key"
+    );
+    // A role of another run refuses the set at start, naming both runs.
+    let e = usg_fails(&[
+        "alive",
+        "--role",
+        "learner",
+        "--run",
+        "other",
+        "--secure",
+        &s(&c),
+        "--connect-timeout",
+        "0",
+    ]);
+    assert!(
+        e.contains("for run `t-bound`") && e.contains("run `other`"),
+        "{e}"
+    );
+    // The CA key never goes inside the set, and --add checks it is the set's own.
+    let e = usg_fails(&[
+        "certs",
+        &s(&d.join("c2")),
+        "--ca-key",
+        &s(&d.join("c2").join("ca.key")),
+    ]);
+    assert!(e.contains("apart from the set"), "{e}");
+    let other = d.join("other-ca").join("ca.key");
+    usg_json(&[
+        "certs",
+        &s(&d.join("c3")),
+        "--actors",
+        "1",
+        "--ca-key",
+        &s(&other),
+    ]);
+    let e = usg_fails(&["certs", &s(&c), "--add", "2", "--ca-key", &s(&other)]);
+    assert!(e.contains("is not the key of"), "{e}");
+    let roles = || -> Value {
+        serde_json::from_str(&std::fs::read_to_string(c.join("roles.json")).unwrap()).unwrap()
+    };
+    assert_eq!(roles()["actors"], 1, "a refused --add changes nothing");
+    let added = usg_json(&["certs", &s(&c), "--add", "2", "--ca-key", &s(&ca)]);
+    assert_eq!(
+        added["identities"],
+        serde_json::json!(["actor-1", "actor-2"]),
+        "{added}"
+    );
+    assert_eq!(
+        (roles()["actors"].clone(), roles()["run"].clone()),
+        (3.into(), run.into()),
+        "one made and two added, still bound to the run"
+    );
+    // The added actor-2 trains with a learner whose certificate predates it; the
+    // learner's certificate, made for a day, is warned about at its start.
+    let port = free_port();
+    let l = secure_role(&d, &c, run, port, false, &["learner", "--episodes", "4"]);
+    let a = secure_role(
+        &d,
+        &c,
+        run,
+        port,
+        false,
+        &["actor", "--id", "2", "--envs", "2"],
+    );
+    let (st, out, err) = wait_exit(l, Duration::from_secs(120), "learner");
+    assert!(st.success(), "learner: {err}");
+    let summary: Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert!(summary["episodes"].as_u64().unwrap() >= 4, "{summary}");
+    assert!(
+        err.contains("learner's certificate") && err.contains("expires in"),
+        "no expiry warning: {err}"
+    );
+    let (st, _, err) = wait_exit(a, Duration::from_secs(60), "actor-2");
+    assert!(st.success(), "actor-2: {err}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn an_authenticated_actor_cannot_publish_what_is_not_its_own() {
     intruder_case(false);

@@ -7,7 +7,8 @@
 //! * `ca.pem` — the run's own certificate authority, the only one the roles trust;
 //! * `<name>.pem` and `<name>.key` — this process's certificate and private key, whose common
 //!   name is its identity: `learner`, `commander`, `actor-<id>`, `monitor`, `router`;
-//! * `roles.json` — how many actor identities exist (`{"actors": N}`), for the access rules.
+//! * `roles.json` — how many actor identities exist and, where the set is bound to one run,
+//!   its name (`{"actors": N, "run": "NAME"}`), for the access rules.
 //!
 //! Identity is the certificate's common name under the run's CA; host names are not checked
 //! (`verify_name_on_connect` is off), so one set of certificates serves any addresses. A
@@ -15,7 +16,8 @@
 //!
 //! The access rules ([`access_control`]) are the same in every process and enforced by
 //! every session on what reaches it (ingress); whatever a session sends is allowed out. Any
-//! authenticated process may subscribe, query and watch liveliness under `usg/**`. Beyond
+//! authenticated process may subscribe, query and watch liveliness under the run's keys
+//! (`usg/**`, or `usg/<run>/**` where the set is bound to a run). Beyond
 //! that:
 //!
 //! | identity | may publish | may answer queries on | liveliness token |
@@ -26,7 +28,9 @@
 //! | `monitor` | – | – | – |
 //! | `router` | everything (it forwards; it enforces the same rules on what it receives) | | |
 //!
-//! The keys are relative to `usg/<run>/`, for any run. Payloads that name an actor are
+//! The keys are relative to `usg/<run>/`: the bound run's alone where `roles.json` names one
+//! (`usg certs --run NAME`; a process of another run is refused at start, and its
+//! certificate opens nothing in this run), any run where it does not. Payloads that name an actor are
 //! checked against the key they came on by their readers (the learner's inlet, the
 //! commander), so an actor cannot speak for another even inside its own keys.
 
@@ -47,7 +51,13 @@ pub const MAX_ACTORS: u32 = 4096;
 pub struct Roles {
     /// Actor identities `actor-0` … `actor-<actors - 1>`.
     pub actors: u32,
+    /// The one run whose keys the rules open (`usg/<run>/…`); none: every run's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
 }
+
+/// How long before its certificate expires a process warns, seconds (a day).
+pub const EXPIRY_WARNING_S: i64 = 24 * 3600;
 
 /// The learner's identity.
 pub const LEARNER: &str = "learner";
@@ -79,6 +89,10 @@ pub struct Secure {
     pub dir: PathBuf,
     /// The certificate's common name, e.g. `actor-3`.
     pub name: String,
+    /// The run this process takes part in, checked against the run `roles.json` binds;
+    /// none for a process of no run (a router).
+    #[serde(default)]
+    pub run: Option<String>,
 }
 
 impl Secure {
@@ -86,7 +100,14 @@ impl Secure {
         Secure {
             dir: dir.into(),
             name: name.into(),
+            run: None,
         }
+    }
+
+    /// The same identity, taking part in `run`.
+    pub fn in_run(mut self, run: impl Into<String>) -> Secure {
+        self.run = Some(run.into());
+        self
     }
 
     /// This identity's certificate and key files.
@@ -113,11 +134,31 @@ impl Secure {
                 r.actors
             ));
         }
+        if let Some(run) = &r.run {
+            crate::Keys::new(run)
+                .map_err(|e| format!("--secure: {} binds run `{run}`: {e}", p.display()))?;
+        }
         Ok(r)
+    }
+
+    /// When this identity's certificate stops being valid, as Unix seconds.
+    pub fn not_after(&self) -> Result<i64, String> {
+        let (cert, _) = self.files();
+        not_after(&cert).map_err(|e| format!("--secure {}: {e}", self.dir.display()))
     }
 
     /// Checks that the files exist and that the identity is one the roles file knows.
     fn check(&self, roles: &Roles) -> Result<(), String> {
+        if let (Some(bound), Some(run)) = (&roles.run, &self.run)
+            && bound != run
+        {
+            return Err(format!(
+                "--secure {}: these certificates are for run `{bound}` (roles.json), this \
+                 process is in run `{run}`: give it --run {bound}, or make this run's \
+                 certificates with `usg certs DIR --run {run}`",
+                self.dir.display()
+            ));
+        }
         if !identities(roles.actors).contains(&self.name) {
             return Err(format!(
                 "--secure {}: `{}` is not an identity of this bus (its roles file has {} \
@@ -185,9 +226,67 @@ impl Secure {
         set("transport/link/tls/enable_mtls", "true")?;
         set("transport/link/tls/verify_name_on_connect", "false")?;
         set("transport/link/tls/close_link_on_expiration", "true")?;
-        set("access_control", &access_control(roles.actors).to_string())?;
+        set("access_control", &access_control(&roles).to_string())?;
         Ok(())
     }
+
+    /// Fails on an expired certificate, warns of one that expires within
+    /// [`EXPIRY_WARNING_S`], and otherwise starts a thread that warns that long before it
+    /// does (a link closes when its certificate expires: `close_link_on_expiration`).
+    pub fn watch_expiry(&self) -> Result<(), String> {
+        let end = self.not_after()?;
+        let left = end - unix_now();
+        let name = self.name.clone();
+        let (cert, _) = self.files();
+        if left <= 0 {
+            return Err(format!(
+                "--secure: {}'s certificate {} expired {} h ago; make new ones with `usg certs`",
+                name,
+                cert.display(),
+                -left / 3600
+            ));
+        }
+        if left <= EXPIRY_WARNING_S {
+            tracing::warn!(
+                "{name}'s certificate {} expires in {:.1} h: its links close then",
+                cert.display(),
+                left as f64 / 3600.0
+            );
+            return Ok(());
+        }
+        let spawned = std::thread::Builder::new()
+            .name("cert-expiry".into())
+            .spawn(move || {
+                let wait = (left - EXPIRY_WARNING_S).max(0) as u64;
+                std::thread::sleep(std::time::Duration::from_secs(wait));
+                tracing::warn!(
+                    "{name}'s certificate {} expires in 24 h: its links close then; make new \
+                     ones with `usg certs`",
+                    cert.display()
+                );
+            });
+        if let Err(e) = spawned {
+            tracing::warn!("no expiry warning for {}: {e}", self.name);
+        }
+        Ok(())
+    }
+}
+
+fn unix_now() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() as i64)
+}
+
+/// The end of a PEM certificate's validity, as Unix seconds.
+pub fn not_after(cert: &Path) -> Result<i64, String> {
+    let text = std::fs::read(cert).map_err(|e| format!("reading {}: {e}", cert.display()))?;
+    let (_, pem) = x509_parser::pem::parse_x509_pem(&text)
+        .map_err(|e| format!("{} is not a PEM certificate: {e}", cert.display()))?;
+    let x = pem
+        .parse_x509()
+        .map_err(|e| format!("{} is not an X.509 certificate: {e}", cert.display()))?;
+    Ok(x.validity().not_after.timestamp())
 }
 
 /// The certificate and key files of identity `name` in `dir`.
@@ -225,17 +324,19 @@ const ALL_MESSAGES: [&str; 9] = [
     "liveliness_query",
 ];
 
-/// Zenoh's `access_control` section for a bus with `actors` actor identities (see the
-/// module's table). Default deny; only TLS links are subjects at all.
-pub fn access_control(actors: u32) -> Value {
-    let k = |s: &str| format!("usg/*/{s}");
+/// Zenoh's `access_control` section for the identities of `roles` (see the module's
+/// table), under the run it binds or any run. Default deny; only TLS links are subjects.
+pub fn access_control(roles: &Roles) -> Value {
+    let actors = roles.actors;
+    let run = roles.run.as_deref().unwrap_or("*");
+    let k = |s: &str| format!("usg/{run}/{s}");
     let mut rules = vec![
         json!({"id": "send", "messages": ALL_MESSAGES, "flows": ["egress"],
                "permission": "allow", "key_exprs": ["**"]}),
         json!({"id": "watch", "flows": ["ingress"], "permission": "allow",
                "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber",
                             "liveliness_query"],
-               "key_exprs": ["usg/**"]}),
+               "key_exprs": [format!("usg/{run}/**")]}),
         json!({"id": "forward", "flows": ["ingress"], "permission": "allow",
                "messages": ALL_MESSAGES, "key_exprs": ["**"]}),
     ];
@@ -308,4 +409,74 @@ pub fn access_control(actors: u32) -> Value {
         "subjects": subjects,
         "policies": policies,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every key expression of the rules, with the id of the rule it is in.
+    fn keys(acl: &Value) -> Vec<(String, String)> {
+        acl["rules"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| {
+                let id = r["id"].as_str().unwrap().to_string();
+                r["key_exprs"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(move |k| (id.clone(), k.as_str().unwrap().to_string()))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_set_bound_to_a_run_opens_that_runs_keys_alone() {
+        let bound = Roles {
+            actors: 2,
+            run: Some("r1".into()),
+        };
+        let any = Roles {
+            actors: 2,
+            run: None,
+        };
+        for (id, k) in keys(&access_control(&bound)) {
+            // Only what a session sends, and what the router forwards, is not run-scoped.
+            let open = id == "send" || id == "forward";
+            assert!(
+                k.starts_with("usg/r1/") || (open && k == "**"),
+                "rule {id} opens {k}"
+            );
+        }
+        let any_keys = keys(&access_control(&any));
+        assert!(any_keys.iter().any(|(_, k)| k == "usg/*/transitions/*/1"));
+        assert!(
+            any_keys
+                .iter()
+                .any(|(id, k)| id == "watch" && k == "usg/*/**")
+        );
+    }
+
+    #[test]
+    fn an_old_roles_file_reads_as_any_run_and_a_bound_one_refuses_other_runs() {
+        let old: Roles = serde_json::from_str(r#"{"actors": 3}"#).unwrap();
+        assert_eq!(old.run, None);
+        assert_eq!(serde_json::to_string(&old).unwrap(), r#"{"actors":3}"#);
+        let bound = Roles {
+            actors: 3,
+            run: Some("r1".into()),
+        };
+        let dir = std::env::temp_dir().join(format!("usg-secure-{}", std::process::id()));
+        let me = Secure::new(&dir, "actor-0");
+        // The run check comes first: no files are needed to refuse another run.
+        let e = me.clone().in_run("r2").check(&bound).unwrap_err();
+        assert!(e.contains("for run `r1`") && e.contains("run `r2`"), "{e}");
+        // The same run, or a process of no run (a router), gets past it to the files.
+        for s in [me.clone().in_run("r1"), Secure::new(&dir, "router")] {
+            let e = s.check(&bound).unwrap_err();
+            assert!(e.contains("is missing"), "{e}");
+        }
+    }
 }

@@ -127,6 +127,9 @@ impl BusOptions {
     pub fn open(&self) -> Result<zenoh::Session, String> {
         use zenoh::Wait;
         let c = self.config()?;
+        if let Some(sec) = &self.secure {
+            sec.watch_expiry()?;
+        }
         let client = self.mode.as_deref() == Some("client");
         let wait_s = self.connect_timeout_ms.unwrap_or(0) as f64 / 1000.0;
         if client {

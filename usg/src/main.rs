@@ -140,32 +140,9 @@ enum Cmd {
     /// certificate and key per identity (learner, commander, monitor, router, actor-0 …).
     /// Copy `ca.pem`, `roles.json` and a process's own `<name>.pem` and `<name>.key` to the
     /// machine that runs it.
-    Certs {
-        /// Directory to write them to.
-        dir: PathBuf,
-        /// Actor identities to make: actor-0 … actor-<N-1>.
-        #[arg(long, default_value_t = 16)]
-        actors: u32,
-        /// Days the certificates stay valid.
-        #[arg(long, default_value_t = 365)]
-        days: u32,
-        /// More subject names (DNS names or IP addresses) for every certificate, beside
-        /// localhost and 127.0.0.1 (repeatable; host names are not checked by the roles).
-        #[arg(long)]
-        host: Vec<String>,
-        /// Replace the certificates already in DIR.
-        #[arg(long, conflicts_with = "if_missing")]
-        force: bool,
-        /// Where DIR holds a set already, leave it and succeed (a cluster's one-shot
-        /// certificate service runs on every `up`).
-        #[arg(long)]
-        if_missing: bool,
-        /// One folder per role (DIR/router, learner, commander, monitor, actors), each
-        /// with ca.pem, roles.json and only that role's certificates and keys: what one
-        /// container of the role mounts.
-        #[arg(long)]
-        split: bool,
-    },
+    /// With --run NAME the set serves that run alone; with --ca-key FILE the CA key is kept
+    /// there, and `--add N --ca-key FILE` adds actors later without a new CA.
+    Certs(certs::CertsArgs),
     /// A Zenoh router for the roles to reach in client mode (`--mode client --connect …`):
     /// listens on `tcp/127.0.0.1:7447` (`tls/…` with --secure) until Ctrl-C, and with
     /// --secure enforces the closed bus's access rules on what it forwards.
@@ -472,27 +449,7 @@ fn main() -> Result<()> {
             bus,
         } => roles::actor(id.resolve()?, &scenario, seed, episodes, lockstep, a, bus)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
-        Cmd::Certs {
-            dir,
-            actors,
-            days,
-            host,
-            force,
-            if_missing,
-            split,
-        } => {
-            let layout = if split {
-                certs::Layout::Split
-            } else {
-                certs::Layout::Flat
-            };
-            let existing = match (force, if_missing) {
-                (true, _) => certs::Existing::Replace,
-                (_, true) => certs::Existing::Keep,
-                _ => certs::Existing::Refuse,
-            };
-            run_certs(&dir, actors, days, &host, layout, existing)?
-        }
+        Cmd::Certs(a) => certs::run(&a)?,
         Cmd::Router { bus } => roles::router(bus)?,
         Cmd::Monitor {
             bus,
@@ -558,45 +515,6 @@ fn init_logging() {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-}
-
-/// `usg certs`: the closed bus's certificates, what was made on stderr, the manifest as
-/// JSON on stdout.
-fn run_certs(
-    dir: &Path,
-    actors: u32,
-    days: u32,
-    host: &[String],
-    layout: certs::Layout,
-    existing: certs::Existing,
-) -> Result<()> {
-    let m = certs::make(dir, actors, days, host, layout, existing)?;
-    if !m.made {
-        eprintln!(
-            "certs: {} holds them already; nothing changed",
-            m.dir.display()
-        );
-    } else if layout == certs::Layout::Split {
-        eprintln!(
-            "certs: {} identities in {}/{{{}}} (valid {} days): mount each folder into its \
-             role's containers only",
-            m.identities.len(),
-            m.dir.display(),
-            certs::FOLDERS.join(","),
-            m.valid_days
-        );
-    } else {
-        eprintln!(
-            "certs: {} identities in {} (valid {} days): {} … ; copy ca.pem, roles.json \
-         and a process's own NAME.pem and NAME.key to its machine",
-            m.identities.len(),
-            m.dir.display(),
-            m.valid_days,
-            m.identities[..m.identities.len().min(5)].join(", ")
-        );
-    }
-    println!("{}", serde_json::to_string(&m)?);
-    Ok(())
 }
 
 /// `usg record`: one episode of the matchup, every step written as JSON to `out`.

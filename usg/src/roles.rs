@@ -59,7 +59,11 @@ impl BusArgs {
             listen: self.listen.clone(),
             multicast_scouting: false,
             config_file: self.zenoh_config.clone(),
-            secure: self.secure.as_ref().map(|d| secure::Secure::new(d, name)),
+            // A router serves the bus, not one run: the roles check the run they are in.
+            secure: self.secure.as_ref().map(|d| match name {
+                secure::ROUTER => secure::Secure::new(d, name),
+                _ => secure::Secure::new(d, name).in_run(&self.run),
+            }),
             connect_timeout_ms: Some((self.connect_timeout.max(0.0) * 1000.0).round() as u64),
         };
         if o.connect.is_empty() && o.listen.is_empty() && o.config_file.is_none() {
