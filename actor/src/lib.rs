@@ -599,27 +599,9 @@ pub fn run(
         return Ok(summary);
     };
 
-    let interaction = interaction_for(
-        opts.interaction,
-        opts.interaction_from_run,
-        &uav_pol.algo,
-        opts.id,
-    );
-    let first_seed = seed_base(opts.seed, opts.id) + opts.resumed_episodes;
-    let mut rollout =
-        Rollout::new(&sc, opts.envs, first_seed).with_interaction(interaction, opts.id);
-    rollout.uav_noise_scale = opts.noise.uav_scale as f32;
+    let (mut rollout, mut adder) = rollout_for(&opts, &uav_pol, uav_shape, ugv_shape);
     let commander = CommanderLink::open(&link, &rollout, sc.uav.count)?;
     let mut caches = Team::ALL.map(|_| SnapshotCache::new(opts.snapshot_cache));
-    // The UAVs' steps carry the channel their policy reads (ALE and its ablations).
-    let (n, o, a) = uav_shape;
-    let mut adder = Adder::new(
-        opts.id,
-        (n, o + uav_pol.channel(), a),
-        ugv_shape,
-        opts.flush_steps.max(1) * rollout.copies(),
-    )
-    .sending_empty(opts.lockstep.is_some());
     let mut credit = Credit::new();
     let mut turning = Turning(Instant::now());
     'episodes: loop {
@@ -630,21 +612,16 @@ pub fn run(
         );
         let sigma = opts.noise.at(episodes) as f32;
         rollout.anneal(episodes);
-        // Each copy draws whom it plays this episode.
-        let pools = Team::ALL.map(|t| {
-            learner.pools[t.index()]
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .clone()
-        });
-        let draws = rollout.draw(&opts.opponents, [&pools[0], &pools[1]], |team, id| {
-            caches[team.index()].get(id, |id| {
-                fetch_snapshot(session, &link.keys, &client, team, id)
-            })
-        });
-        for d in draws {
-            summary.opponent_draws[d.code() as usize] += 1;
-        }
+        draw_opponents(
+            &link,
+            &learner,
+            &client,
+            &opts.opponents,
+            &mut rollout,
+            &mut caches,
+        )
+        .into_iter()
+        .for_each(|d| summary.opponent_draws[d.code() as usize] += 1);
         while !rollout.done() {
             if stop_now() {
                 break 'episodes;
@@ -710,6 +687,59 @@ pub fn run(
     );
     drop(subs);
     Ok(summary)
+}
+
+/// The actor's copies of the game with the interaction the run asks for, and the adder
+/// that batches their steps (the UAVs' carrying the channel their policy reads: ALE and
+/// its ablations).
+fn rollout_for(
+    opts: &ActorOptions,
+    uav_pol: &TeamPolicy,
+    uav_shape: weights::Shape,
+    ugv_shape: weights::Shape,
+) -> (Rollout, Adder) {
+    let interaction = interaction_for(
+        opts.interaction,
+        opts.interaction_from_run,
+        &uav_pol.algo,
+        opts.id,
+    );
+    let first_seed = seed_base(opts.seed, opts.id) + opts.resumed_episodes;
+    let mut rollout =
+        Rollout::new(&opts.scenario, opts.envs, first_seed).with_interaction(interaction, opts.id);
+    rollout.uav_noise_scale = opts.noise.uav_scale as f32;
+    let (n, o, a) = uav_shape;
+    let adder = Adder::new(
+        opts.id,
+        (n, o + uav_pol.channel(), a),
+        ugv_shape,
+        opts.flush_steps.max(1) * rollout.copies(),
+    )
+    .sending_empty(opts.lockstep.is_some());
+    (rollout, adder)
+}
+
+/// Each copy draws whom it plays this episode from the pools the learner announced,
+/// fetching the snapshots it draws into `caches`.
+fn draw_opponents(
+    link: &Link,
+    learner: &LearnerState,
+    client: &WeightsClient,
+    mix: &OpponentMix,
+    rollout: &mut Rollout,
+    caches: &mut [SnapshotCache; 2],
+) -> Vec<Draw> {
+    let pools = Team::ALL.map(|t| {
+        learner.pools[t.index()]
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    });
+    rollout.draw(mix, [&pools[0], &pools[1]], |team, id| {
+        caches[team.index()].get(id, |id| {
+            fetch_snapshot(link.session, &link.keys, client, team, id)
+        })
+    })
 }
 
 /// This actor's link to the bus: its session, the run's keys and its id.

@@ -717,6 +717,26 @@ fn raw_zenoh_rate(payloads: &[Vec<u8>], steps: u32, seconds: f64, work: RawWork)
     Ok(n as f64 * steps as f64 / el)
 }
 
+/// A learner of run `bench` writing to `out` that takes batches and never trains
+/// (`updates_per_step` at its floor, warm-up the whole replay pool).
+fn bus_learner_options(sc: &Scenario, out: &Path) -> usg_learner::service::LearnerOptions {
+    let mut config = usg_learner::LearnerConfig::default();
+    config.updates_per_step = 1e-6;
+    config.warmup_steps = config.replay_capacity;
+    usg_learner::service::LearnerOptions {
+        run: "bench".into(),
+        algo: usg_learner::UavAlgo::PdrmMaddpg,
+        scenario: sc.clone(),
+        seed: 0,
+        out: out.to_path_buf(),
+        episodes: None,
+        config,
+        init_from: None,
+        init_ugvs: None,
+        lockstep: None,
+    }
+}
+
 /// The learner's real path: subscriber callback (decode, validate), bounded queue, replay
 /// insert, with the learner's flow control honoured by the publisher (as actors do), and
 /// no training (`updates_per_step` at its floor), so the bus path alone is timed.
@@ -734,21 +754,7 @@ fn learner_path_rate(
     let (ls, ps) = loopback_pair()?;
     let out = std::env::temp_dir().join(format!("usg-bench-bus-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let mut config = usg_learner::LearnerConfig::default();
-    config.updates_per_step = 1e-6;
-    config.warmup_steps = config.replay_capacity;
-    let opts = usg_learner::service::LearnerOptions {
-        run: "bench".into(),
-        algo: usg_learner::UavAlgo::PdrmMaddpg,
-        scenario: sc.clone(),
-        seed: 0,
-        out: out.clone(),
-        episodes: None,
-        config,
-        init_from: None,
-        init_ugvs: None,
-        lockstep: None,
-    };
+    let opts = bus_learner_options(sc, &out);
     let shutdown = Shutdown::new();
     let counters: Arc<Mutex<(u64, u64)>> = Arc::default();
     let rejected = Arc::new(AtomicU64::new(0));

@@ -155,6 +155,30 @@ pub fn wrap_to_width(text: &str, max: f64, measure: impl Fn(&str) -> f64) -> Vec
     lines
 }
 
+/// Where the recording's locks happened: each UGV's lock onsets, and every UGV's place at
+/// each simultaneous lock event (the step nearest its time).
+fn lock_points(rec: &Recording) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    let mut onsets = Vec::new();
+    for k in 1..rec.steps.len() {
+        for (j, g) in rec.steps[k].ugvs.iter().enumerate() {
+            if rec.steps[k].locked[j] && !rec.steps[k - 1].locked[j] {
+                onsets.push((g.x, g.y));
+            }
+        }
+    }
+    let mut events = Vec::new();
+    for &t in &rec.lock_events {
+        if let Some(s) = rec
+            .steps
+            .iter()
+            .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
+        {
+            events.extend(s.ugvs.iter().map(|g| (g.x, g.y)));
+        }
+    }
+    (onsets, events)
+}
+
 /// Draws every track in its own colour (UAVs thin, cool colours; UGVs thick, warm), start
 /// points (UAV circle, UGV triangle), every UGV lock onset (small black ring) and every
 /// simultaneous lock event (black cross at each UGV), with a legend and axes in metres.
@@ -226,15 +250,7 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         })
         .map_err(e)?;
     }
-    // Lock onsets of single UGVs.
-    let mut onsets = Vec::new();
-    for k in 1..rec.steps.len() {
-        for j in 0..ng {
-            if rec.steps[k].locked[j] && !rec.steps[k - 1].locked[j] {
-                onsets.push((rec.steps[k].ugvs[j].x, rec.steps[k].ugvs[j].y));
-            }
-        }
-    }
+    let (onsets, events) = lock_points(rec);
     chart
         .draw_series(
             onsets
@@ -244,16 +260,6 @@ pub fn draw(rec: &Recording, out: &Path) -> Result<()> {
         .map_err(e)?
         .label("UGV lock onset")
         .legend(|(x, y)| Circle::new((x + 10, y), 4, BLACK.stroke_width(1)));
-    let mut events = Vec::new();
-    for &t in &rec.lock_events {
-        if let Some(s) = rec
-            .steps
-            .iter()
-            .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
-        {
-            events.extend(s.ugvs.iter().map(|g| (g.x, g.y)));
-        }
-    }
     chart
         .draw_series(
             events

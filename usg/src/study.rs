@@ -860,8 +860,7 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
     let n = r.per_seed.len().max(1);
     let w = (160 + 90 * n as u32).max(640);
     let root = BitMapBackend::new(out, (w, 480)).into_drawing_area();
-    type Err = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
-    let e = |e: Err| anyhow::anyhow!("drawing {}: {e}", out.display());
+    let e = |e: DrawErr| anyhow::anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(e)?;
     let name = Scenario::resolve(&r.scenario).map_or(r.scenario.clone(), |s| s.name);
     let title = format!("{name}: win rate per training seed against the scripted evader");
@@ -938,6 +937,34 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
         .map_err(e)?
         .label(format!("scripted searcher {}", pct(r.scripted.win_rate)))
         .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], grey.stroke_width(2)));
+    seed_points(&mut chart, r, e)?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}
+
+/// The study figure's chart: seeds across, win rate (%) up.
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+type DrawErr = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
+
+/// Each seed's win rate and Wilson interval (●: final checkpoint, black in the one-lock
+/// trap; ○: best.usgc), with their legend entries.
+fn seed_points(
+    chart: &mut Chart,
+    r: &StudyResult,
+    e: impl Fn(DrawErr) -> anyhow::Error + Copy,
+) -> Result<()> {
     let dot = RGBColor(200, 60, 40);
     for (i, p) in r.per_seed.iter().enumerate() {
         let x = i as f64 - 0.08;
@@ -984,15 +1011,6 @@ fn draw(r: &StudyResult, out: &Path) -> Result<()> {
             .label("best.usgc")
             .legend(move |(x, y)| Circle::new((x + 9, y), 5, dot.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()
-        .map_err(e)?;
-    root.present().map_err(e)?;
     Ok(())
 }
 
