@@ -161,6 +161,17 @@ fn usg_json(args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// `usg ARGS` that must fail: its stderr.
+fn usg_fails(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
+        .args(args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "usg {args:?} succeeded: {err}");
+    err
+}
+
 fn sigterm(c: &Child) {
     let ok = Command::new("kill")
         .args(["-TERM", &c.id().to_string()])
@@ -1592,12 +1603,8 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     certs(&theirs, 2);
     // Making a directory's CA again would strand its certificates: refused, nothing lost.
     let before = std::fs::read(mine.join("ca.pem")).unwrap();
-    let again = Command::new(env!("CARGO_BIN_EXE_usg"))
-        .args(["certs", mine.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    let again = usg_fails(&["certs", mine.to_str().unwrap()]);
+    assert!(again.contains("--force"), "{again}");
     assert_eq!(std::fs::read(mine.join("ca.pem")).unwrap(), before);
     let port = free_port();
     let run = "t-closed";
@@ -1640,17 +1647,6 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     sigterm(&l);
     finish(l, Duration::from_secs(60), "learner");
     let _ = std::fs::remove_dir_all(&d);
-}
-
-/// `usg ARGS` that must fail: its stderr.
-fn usg_fails(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_usg"))
-        .args(args)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "usg {args:?} succeeded: {err}");
-    err
 }
 
 fn mode_of(p: &Path) -> u32 {
@@ -2355,16 +2351,8 @@ fn split_certificates_give_each_role_only_its_own_keys() {
         assert_eq!(std::fs::read(c.join(f).join("ca.pem")).unwrap(), ca, "{f}");
         assert!(c.join(f).join("roles.json").exists(), "{f}");
     }
-    let again = Command::new(env!("CARGO_BIN_EXE_usg"))
-        .args(["certs", c.to_str().unwrap(), "--split"])
-        .output()
-        .unwrap();
-    assert!(!again.status.success());
-    assert!(
-        String::from_utf8_lossy(&again.stderr).contains("holds a CA already"),
-        "{}",
-        String::from_utf8_lossy(&again.stderr)
-    );
+    let again = usg_fails(&["certs", c.to_str().unwrap(), "--split"]);
+    assert!(again.contains("holds a CA already"), "{again}");
     let kept = usg_json(&["certs", c.to_str().unwrap(), "--split", "--if-missing"]);
     assert_eq!(kept["made"], false, "{kept}");
     assert_eq!(std::fs::read(c.join("learner/ca.pem")).unwrap(), ca);

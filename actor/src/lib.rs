@@ -635,18 +635,9 @@ pub fn run(
             hold_back(&link, &learner, &client, &mut loop_state, &stop_now)
                 .map_err(|e| interrupted(e, &summary))?;
             let pols = (&mut uav_pol, &mut ugv_pol);
-            match opts.lockstep {
-                // A round acts with one version throughout: chosen at its start.
-                Some(ls) if adder.is_empty() => {
-                    let at = (opts.id, adder.round());
-                    let w = (&*client, &mut turning, &mut summary);
-                    let went = lockstep_weights(ls, at, pols, w, &stop_now);
-                    if !went.map_err(|e| interrupted(e, &summary))? {
-                        break 'episodes;
-                    }
-                }
-                Some(_) => {}
-                None => follow(&client, pols, &mut summary),
+            let w = (&*client, &mut turning, &mut summary);
+            if !step_weights(opts.lockstep, (opts.id, &adder), pols, w, &stop_now)? {
+                break 'episodes;
             }
             commander.deliver(&mut rollout);
             let asks = rollout.step(&uav_pol, &ugv_pol, sigma, &mut adder);
@@ -676,17 +667,60 @@ pub fn run(
         publish(&link, &mut adder, versions, &mut summary).context("flushing the last batch")?;
     }
     summary.last_version = uav_pol.version;
-    summary.rejected_weights = client.rejected();
-    summary.snapshots_fetched = caches.iter().map(|c| c.fetched).sum();
-    summary.snapshot_failures = caches.iter().map(|c| c.failed).sum();
-    summary.interaction = rollout.interaction.total;
-    summary.rejected_intentions = commander.inbox.rejected.load(Ordering::Relaxed);
+    summary.tally(&client, &caches, &rollout, &commander);
     link.status(
         RoleState::Stopped,
         serde_json::to_string(&summary).unwrap_or_default(),
     );
     drop(subs);
     Ok(summary)
+}
+
+/// The weights a step acts with: in lockstep, at a round's start, the version the round
+/// is owed (a round acts with one version throughout); without it, the newest heard. False
+/// where the run stopped while it waited.
+fn step_weights(
+    lockstep: Option<bus::Lockstep>,
+    (id, adder): (u32, &Adder),
+    pols: (&mut Arc<TeamPolicy>, &mut Arc<TeamPolicy>),
+    (client, turning, summary): (&WeightsClient, &mut Turning, &mut ActorSummary),
+    stop_now: &dyn Fn() -> bool,
+) -> anyhow::Result<bool> {
+    match lockstep {
+        Some(ls) if adder.is_empty() => {
+            let at = (id, adder.round());
+            lockstep_weights(
+                ls,
+                at,
+                pols,
+                (client, &mut *turning, &mut *summary),
+                stop_now,
+            )
+            .map_err(|e| interrupted(e, summary))
+        }
+        Some(_) => Ok(true),
+        None => {
+            follow(client, pols, summary);
+            Ok(true)
+        }
+    }
+}
+
+impl ActorSummary {
+    /// What the run's parts counted, at its end.
+    fn tally(
+        &mut self,
+        client: &WeightsClient,
+        caches: &[SnapshotCache; 2],
+        rollout: &Rollout,
+        commander: &CommanderLink,
+    ) {
+        self.rejected_weights = client.rejected();
+        self.snapshots_fetched = caches.iter().map(|c| c.fetched).sum();
+        self.snapshot_failures = caches.iter().map(|c| c.failed).sum();
+        self.interaction = rollout.interaction.total;
+        self.rejected_intentions = commander.inbox.rejected.load(Ordering::Relaxed);
+    }
 }
 
 /// The actor's copies of the game with the interaction the run asks for, and the adder

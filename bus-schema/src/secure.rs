@@ -56,6 +56,32 @@ pub struct Roles {
     pub run: Option<String>,
 }
 
+impl Roles {
+    /// Reads and checks `dir`'s roles file, naming it in any error.
+    pub fn read(dir: &Path) -> Result<Roles, String> {
+        let p = dir.join(ROLES_FILE);
+        let text = std::fs::read_to_string(&p).map_err(|e| {
+            format!(
+                "reading {}: {e} (make the directory with `usg certs`)",
+                p.display()
+            )
+        })?;
+        let r: Roles = serde_json::from_str(&text)
+            .map_err(|e| format!("{} is not a roles file: {e}", p.display()))?;
+        if r.actors > MAX_ACTORS {
+            return Err(format!(
+                "{} names {} actors, more than {MAX_ACTORS}",
+                p.display(),
+                r.actors
+            ));
+        }
+        if let Some(run) = &r.run {
+            crate::Keys::new(run).map_err(|e| format!("{} binds run `{run}`: {e}", p.display()))?;
+        }
+        Ok(r)
+    }
+}
+
 /// How long before its certificate expires a process warns, seconds (a day).
 pub const EXPIRY_WARNING_S: i64 = 24 * 3600;
 
@@ -117,34 +143,7 @@ impl Secure {
 
     /// Reads `roles.json`, naming the file in any error.
     pub fn roles(&self) -> Result<Roles, String> {
-        let p = self.dir.join(ROLES_FILE);
-        let text = std::fs::read_to_string(&p).map_err(|e| {
-            format!(
-                "--secure {}: reading {}: {e} (make the directory with `usg certs`)",
-                self.dir.display(),
-                p.display()
-            )
-        })?;
-        let r: Roles = serde_json::from_str(&text)
-            .map_err(|e| format!("--secure: {} is not a roles file: {e}", p.display()))?;
-        if r.actors > MAX_ACTORS {
-            return Err(format!(
-                "--secure: {} names {} actors, more than {MAX_ACTORS}",
-                p.display(),
-                r.actors
-            ));
-        }
-        if let Some(run) = &r.run {
-            crate::Keys::new(run)
-                .map_err(|e| format!("--secure: {} binds run `{run}`: {e}", p.display()))?;
-        }
-        Ok(r)
-    }
-
-    /// When this identity's certificate stops being valid, as Unix seconds.
-    pub fn not_after(&self) -> Result<i64, String> {
-        let (cert, _) = self.files();
-        not_after(&cert).map_err(|e| format!("--secure {}: {e}", self.dir.display()))
+        Roles::read(&self.dir).map_err(|e| format!("--secure {}: {e}", self.dir.display()))
     }
 
     /// Checks that the files exist and that the identity is one the roles file knows.
@@ -234,10 +233,14 @@ impl Secure {
     /// [`EXPIRY_WARNING_S`], and otherwise starts a thread that warns that long before it
     /// does (a link closes when its certificate expires: `close_link_on_expiration`).
     pub fn watch_expiry(&self) -> Result<(), String> {
-        let end = self.not_after()?;
-        let left = end - unix_now();
-        let name = self.name.clone();
         let (cert, _) = self.files();
+        let pem = std::fs::read(&cert)
+            .map_err(|e| format!("--secure: reading {}: {e}", cert.display()))?;
+        let left = certificate(&pem)
+            .map_err(|e| format!("--secure: {}: {e}", cert.display()))?
+            .not_after
+            - unix_now();
+        let name = self.name.clone();
         if left <= 0 {
             return Err(format!(
                 "--secure: {}'s certificate {} expired {} h ago; make new ones with `usg certs`",
@@ -278,15 +281,25 @@ fn unix_now() -> i64 {
         .map_or(0, |d| d.as_secs() as i64)
 }
 
-/// The end of a PEM certificate's validity, as Unix seconds.
-pub fn not_after(cert: &Path) -> Result<i64, String> {
-    let text = std::fs::read(cert).map_err(|e| format!("reading {}: {e}", cert.display()))?;
-    let (_, pem) = x509_parser::pem::parse_x509_pem(&text)
-        .map_err(|e| format!("{} is not a PEM certificate: {e}", cert.display()))?;
+/// What the roles and `usg certs` read of a certificate.
+pub struct CertificateInfo {
+    /// The end of its validity, Unix seconds.
+    pub not_after: i64,
+    /// Its subject public key.
+    pub public_key: Vec<u8>,
+}
+
+/// Reads a PEM certificate.
+pub fn certificate(pem: &[u8]) -> Result<CertificateInfo, String> {
+    let (_, pem) =
+        x509_parser::pem::parse_x509_pem(pem).map_err(|e| format!("not a PEM certificate: {e}"))?;
     let x = pem
         .parse_x509()
-        .map_err(|e| format!("{} is not an X.509 certificate: {e}", cert.display()))?;
-    Ok(x.validity().not_after.timestamp())
+        .map_err(|e| format!("not an X.509 certificate: {e}"))?;
+    Ok(CertificateInfo {
+        not_after: x.validity().not_after.timestamp(),
+        public_key: x.public_key().subject_public_key.data.to_vec(),
+    })
 }
 
 /// The certificate and key files of identity `name` in `dir`.

@@ -76,13 +76,10 @@ pub struct CertsArgs {
 /// Runs `usg certs`: makes a set, or adds actors to one; prints what it made as JSON.
 pub fn run(a: &CertsArgs) -> Result<()> {
     let m = match a.add {
-        Some(n) => add(
-            &a.dir,
-            n,
-            a.ca_key.as_deref().unwrap_or(Path::new("")),
-            a.days,
-            &a.host,
-        )?,
+        Some(n) => {
+            let key = a.ca_key.as_deref().context("--add needs --ca-key FILE")?;
+            add(&a.dir, n, key, a.days, &a.host)?
+        }
         None => make(&Options {
             dir: &a.dir,
             actors: a.actors,
@@ -414,11 +411,7 @@ pub fn add(dir: &Path, count: u32, ca_key: &Path, days: u32, hosts: &[String]) -
     };
     outside(ca_key, &homes)?;
     let roles_file = actors_home.join(ROLES_FILE);
-    let mut roles: Roles = serde_json::from_str(
-        &std::fs::read_to_string(&roles_file)
-            .with_context(|| format!("reading {}", roles_file.display()))?,
-    )
-    .with_context(|| format!("{} is not a roles file", roles_file.display()))?;
+    let mut roles = Roles::read(&actors_home).map_err(|e| anyhow::anyhow!("--add: {e}"))?;
     let total = roles.actors.checked_add(count).filter(|t| *t <= MAX_ACTORS);
     let Some(total) = total else {
         bail!(
@@ -433,9 +426,9 @@ pub fn add(dir: &Path, count: u32, ca_key: &Path, days: u32, hosts: &[String]) -
         .with_context(|| format!("reading the CA key {}", ca_key.display()))?;
     let key = KeyPair::from_pem(&key_pem)
         .with_context(|| format!("{} is not a private key", ca_key.display()))?;
-    if ca_public_key(&ca_pem).with_context(|| format!("reading {}", ca_file.display()))?
-        != key.public_key_raw()
-    {
+    let ca = secure::certificate(ca_pem.as_bytes())
+        .map_err(|e| anyhow::anyhow!("{}: {e}", ca_file.display()))?;
+    if ca.public_key != key.public_key_raw() {
         bail!(
             "--ca-key {} is not the key of {}",
             ca_key.display(),
@@ -474,14 +467,4 @@ pub fn add(dir: &Path, count: u32, ca_key: &Path, days: u32, hosts: &[String]) -
         made: true,
         run: roles.run,
     })
-}
-
-/// The subject public key of a PEM certificate.
-fn ca_public_key(pem: &str) -> Result<Vec<u8>> {
-    let (_, p) = x509_parser::pem::parse_x509_pem(pem.as_bytes())
-        .map_err(|e| anyhow::anyhow!("not a PEM certificate: {e}"))?;
-    let x = p
-        .parse_x509()
-        .map_err(|e| anyhow::anyhow!("not an X.509 certificate: {e}"))?;
-    Ok(x.public_key().subject_public_key.data.to_vec())
 }
