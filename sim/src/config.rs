@@ -199,6 +199,13 @@ pub struct RewardConfig {
     /// nearest known where another UAV locks every one), so that while one UAV holds a
     /// UGV the rest are paid for closing on the other, not for crowding the one held.
     pub approach_free: bool,
+    /// Who `member_lock` pays. false (the default): every UAV within the lock radius of
+    /// some UGV. true: a UAV only while it is the *sole* UAV within the lock radius of
+    /// some UGV: the difference reward of the lock (Wolpert & Tumer 2002: the team's lock
+    /// count with this UAV, less the count without it), so a second UAV on a UGV already
+    /// held earns nothing from the lock term, and a member's lock pay rises only by
+    /// holding a UGV no other UAV holds. The team terms are unchanged.
+    pub member_lock_sole: bool,
     /// Team shaping on the UGV held *least* (0, the default: off). A potential
     /// Φ = `team_worse_progress` × min over UGVs of p_j, where p_j is 1 while UGV j is
     /// locked and otherwise ½ · exp(−d_j / `team_worse_scale`), d_j the distance from UGV j
@@ -360,6 +367,7 @@ impl Default for RewardConfig {
             lock_potential: 0.0,
             shaping_gamma: 0.99,
             approach_free: false,
+            member_lock_sole: false,
             team_worse_progress: 0.0,
             team_worse_scale: 50.0,
             dense_anneal_episodes: 0,

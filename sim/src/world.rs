@@ -608,10 +608,18 @@ impl World {
             .fold(1.0, f64::min)
     }
 
-    /// Whether UAV i is within the lock radius of some UGV (from this step's distances).
+    /// Whether UAV i's lock is paid `member_lock` this step (from this step's distances):
+    /// while it is within the lock radius of some UGV, or, with `reward.member_lock_sole`,
+    /// of some UGV no other UAV is within the lock radius of.
     fn member_locking(&self, i: usize) -> bool {
         let ng = self.ugvs.len();
-        (0..ng).any(|j| self.dist[i * ng + j] <= self.sc.lock.radius)
+        let nu = self.uavs.len();
+        let r = self.sc.lock.radius;
+        let near = |k: usize, j: usize| self.dist[k * ng + j] <= r;
+        (0..ng).any(|j| {
+            near(i, j)
+                && !(self.sc.reward.member_lock_sole && (0..nu).any(|k| k != i && near(k, j)))
+        })
     }
 
     /// The UGV whose last-known position is nearest to UAV i, with that distance.

@@ -562,6 +562,41 @@ fn approach_free_pays_the_spare_uavs_for_the_ugv_nobody_holds() {
     );
 }
 
+/// With `reward.member_lock_sole`, `member_lock` pays a UAV only for a UGV no other UAV
+/// is within the lock radius of: two UAVs on one UGV earn nothing from it, the UAV alone on
+/// the other UGV its full pay; by default all three are paid. The team reward is the same.
+#[test]
+fn a_sole_member_lock_pays_nothing_for_crowding_a_held_ugv() {
+    let rewards = |sole: bool| {
+        let mut sc = formation_scenario();
+        sc.reward.member_lock_sole = sole;
+        sc.validate().unwrap();
+        let mut w = World::new(&sc, 0);
+        let (mut u, g) = formation(60.0, true);
+        // UAV 2 beside UAV 0 on UGV 0, 0.5 m south of it.
+        u[2] = veh(60.0, 40.0 - 0.5, 0.0, 8.6);
+        w.set_state(&u, &g);
+        let info = w.step(&[0.0; 6], &[0.0, 1.0, 0.0, 1.0]);
+        assert_eq!(w.locked(), &[true, true]);
+        (w.member_reward().to_vec(), info.team_reward)
+    };
+    let (every, team_every) = rewards(false);
+    let (sole, team_sole) = rewards(true);
+    let lock = formation_scenario().reward.member_lock as f32;
+    for i in [0, 1, 2] {
+        assert!(
+            every[i] > 0.9 * lock,
+            "default: UAV {i} earned {}",
+            every[i]
+        );
+    }
+    assert!(sole[1] > 0.9 * lock, "the sole locker earned {}", sole[1]);
+    for i in [0, 2] {
+        assert!(sole[i] < 0.1 * lock, "crowding: UAV {i} earned {}", sole[i]);
+    }
+    assert_eq!(team_every, team_sole);
+}
+
 /// `reward.team_worse_progress`: a potential on the UGV held least pays for closing on it
 /// and for the second lock, nothing for holding the first; off, the term is zero.
 #[test]
