@@ -127,7 +127,8 @@ impl Role {
     }
 }
 
-/// Every key expression of one run. The only place key strings are built.
+/// Every key expression of one run. The only place key strings are built; the access
+/// rules of a closed bus are made from its [`grants`](Keys::grants).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Keys {
     root: String,
@@ -276,6 +277,86 @@ impl Keys {
     pub fn all_pool_weights(&self, team: Team) -> String {
         format!("{}/pool/{}/*", self.root, team.as_str())
     }
+    /// Every status key of one role (`status/actor/*`).
+    pub fn role_status(&self, role: Role) -> String {
+        format!("{}/status/{}/*", self.root, role.as_str())
+    }
+    /// The keys of every run as patterns (`usg/*/…`), for access rules that bind no run.
+    pub fn any_run() -> Keys {
+        Keys {
+            root: "usg/*".into(),
+        }
+    }
+
+    /// What `who` may do on this run's keys beyond watching them: the table the closed
+    /// bus's access rules are made from ([`secure::access_control`]), written with the same
+    /// methods the roles publish with, so a key and its rule cannot drift apart.
+    pub fn grants(&self, who: Speaker) -> Grants {
+        let teams = [Team::Uav, Team::Ugv];
+        match who {
+            Speaker::Learner => Grants {
+                puts: [
+                    self.all_weights(),
+                    self.flow(),
+                    self.ci_weights(),
+                    self.role_status(Role::Learner),
+                    self.role_metrics(Role::Learner),
+                ]
+                .into_iter()
+                .chain(teams.map(|t| self.pool(t)))
+                .collect(),
+                answers: [self.all_weights(), self.ci_weights()]
+                    .into_iter()
+                    .chain(teams.map(|t| self.all_pool_weights(t)))
+                    .collect(),
+                token: self.role_alive(Role::Learner),
+            },
+            Speaker::Commander => Grants {
+                puts: vec![
+                    self.all_intentions(),
+                    self.role_status(Role::Commander),
+                    self.role_metrics(Role::Commander),
+                ],
+                answers: Vec::new(),
+                token: self.role_alive(Role::Commander),
+            },
+            Speaker::Actor(a) => Grants {
+                puts: teams
+                    .map(|t| self.transitions(t, a))
+                    .into_iter()
+                    .chain([
+                        self.report(a),
+                        self.truth(a),
+                        self.ci_records(a),
+                        self.status(Role::Actor, a),
+                        self.metrics(Role::Actor, a),
+                    ])
+                    .collect(),
+                answers: Vec::new(),
+                token: self.alive(Role::Actor, a),
+            },
+        }
+    }
+}
+
+/// An identity of a closed bus that speaks on a run's keys (a monitor and a router only
+/// listen and forward).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Speaker {
+    Learner,
+    Commander,
+    Actor(u32),
+}
+
+/// What one [`Speaker`] may do on a run's keys beyond watching them ([`Keys::grants`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Grants {
+    /// Keys it may publish on.
+    pub puts: Vec<String>,
+    /// Keys it may answer queries on (declare a queryable, reply).
+    pub answers: Vec<String>,
+    /// The key of its liveliness token.
+    pub token: String,
 }
 
 /// The attachment a process puts on every transition batch it publishes: its speaker

@@ -22,18 +22,20 @@
 //!
 //! | identity | may publish | may answer queries on | liveliness token |
 //! |---|---|---|---|
-//! | `learner` | `weights/*`, `flow`, `pool/**`, `ci/weights`, `status/learner/*`, `metrics/learner/*` | `weights/*`, `pool/**`, `ci/weights` | `alive/learner/*` |
+//! | `learner` | `weights/*`, `flow`, `ci/weights`, `status/learner/*`, `metrics/learner/*`, `pool/uav`, `pool/ugv` | `weights/*`, `ci/weights`, `pool/uav/*`, `pool/ugv/*` | `alive/learner/*` |
 //! | `commander` | `intentions/*`, `status/commander/*`, `metrics/commander/*` | – | `alive/commander/*` |
-//! | `actor-<id>` | `transitions/*/<id>`, `reports/<id>`, `truth/<id>`, `ci/records/<id>`, `status/actor/<id>`, `metrics/actor/<id>` | – | `alive/actor/<id>` |
+//! | `actor-<id>` | `transitions/uav/<id>`, `transitions/ugv/<id>`, `reports/<id>`, `truth/<id>`, `ci/records/<id>`, `status/actor/<id>`, `metrics/actor/<id>` | – | `alive/actor/<id>` |
 //! | `monitor` | – | – | – |
 //! | `router` | everything (it forwards; it enforces the same rules on what it receives) | | |
 //!
+//! The table is [`Keys::grants`], written with the methods the roles build their keys with.
 //! The keys are relative to `usg/<run>/`: the bound run's alone where `roles.json` names one
 //! (`usg certs --run NAME`; a process of another run is refused at start, and its
 //! certificate opens nothing in this run), any run where it does not. Payloads that name an actor are
 //! checked against the key they came on by their readers (the learner's inlet, the
 //! commander), so an actor cannot speak for another even inside its own keys.
 
+use crate::{Keys, Speaker};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -338,79 +340,51 @@ const ALL_MESSAGES: [&str; 9] = [
 ];
 
 /// Zenoh's `access_control` section for the identities of `roles` (see the module's
-/// table), under the run it binds or any run. Default deny; only TLS links are subjects.
+/// table, made from [`Keys::grants`]), under the run it binds or any run. Default deny;
+/// only TLS links are subjects.
 pub fn access_control(roles: &Roles) -> Value {
-    let actors = roles.actors;
-    let run = roles.run.as_deref().unwrap_or("*");
-    let k = |s: &str| format!("usg/{run}/{s}");
+    let keys = match roles.run.as_deref() {
+        // A roles file's run name is checked when it is read ([`Roles::read`]).
+        Some(run) => Keys::new(run).unwrap_or(Keys {
+            root: format!("usg/{run}"),
+        }),
+        None => Keys::any_run(),
+    };
     let mut rules = vec![
         json!({"id": "send", "messages": ALL_MESSAGES, "flows": ["egress"],
                "permission": "allow", "key_exprs": ["**"]}),
         json!({"id": "watch", "flows": ["ingress"], "permission": "allow",
                "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber",
                             "liveliness_query"],
-               "key_exprs": [format!("usg/{run}/**")]}),
+               "key_exprs": [keys.all()]}),
         json!({"id": "forward", "flows": ["ingress"], "permission": "allow",
                "messages": ALL_MESSAGES, "key_exprs": ["**"]}),
     ];
     let mut subjects = vec![json!({"id": "anyone", "link_protocols": ["tls"]})];
     let mut policies = vec![json!({"rules": ["send", "watch"], "subjects": ["anyone"]})];
     // One identity: its certificate's name as a subject, and the rules of what it may
-    // publish (`puts`), answer queries on (`answers`) and hold a liveliness token on.
-    let mut identity = |name: &str, puts: Vec<String>, answers: Vec<String>, token: String| {
+    // publish, answer queries on and hold a liveliness token on.
+    let speakers = [(LEARNER.to_string(), Speaker::Learner)]
+        .into_iter()
+        .chain([(COMMANDER.to_string(), Speaker::Commander)])
+        .chain((0..roles.actors).map(|a| (actor_name(a), Speaker::Actor(a))));
+    for (name, who) in speakers {
+        let g = keys.grants(who);
         subjects.push(json!({"id": name, "link_protocols": ["tls"], "cert_common_names": [name]}));
         let mut own = vec![
             json!({"id": format!("{name}-put"), "flows": ["ingress"], "permission": "allow",
-                   "messages": ["put"], "key_exprs": puts}),
+                   "messages": ["put"], "key_exprs": g.puts}),
             json!({"id": format!("{name}-alive"), "flows": ["ingress"], "permission": "allow",
-                   "messages": ["liveliness_token", "reply"], "key_exprs": [token]}),
+                   "messages": ["liveliness_token", "reply"], "key_exprs": [g.token]}),
         ];
-        if !answers.is_empty() {
+        if !g.answers.is_empty() {
             own.push(json!({"id": format!("{name}-answer"), "flows": ["ingress"],
                             "permission": "allow", "messages": ["declare_queryable", "reply"],
-                            "key_exprs": answers}));
+                            "key_exprs": g.answers}));
         }
         let ids: Vec<Value> = own.iter().map(|r| r["id"].clone()).collect();
         policies.push(json!({"rules": ids, "subjects": [name]}));
         rules.extend(own);
-    };
-    let list = |v: &[&str]| v.iter().map(|s| k(s)).collect::<Vec<_>>();
-    identity(
-        LEARNER,
-        list(&[
-            "weights/*",
-            "flow",
-            "pool/**",
-            "ci/weights",
-            "status/learner/*",
-            "metrics/learner/*",
-        ]),
-        list(&["weights/*", "pool/**", "ci/weights"]),
-        k("alive/learner/*"),
-    );
-    identity(
-        COMMANDER,
-        list(&["intentions/*", "status/commander/*", "metrics/commander/*"]),
-        Vec::new(),
-        k("alive/commander/*"),
-    );
-    for a in 0..actors {
-        let per = |s: &str| k(&format!("{s}/{a}"));
-        identity(
-            &actor_name(a),
-            [
-                "transitions/*",
-                "reports",
-                "truth",
-                "ci/records",
-                "status/actor",
-                "metrics/actor",
-            ]
-            .map(per)
-            .into(),
-            Vec::new(),
-            per("alive/actor"),
-        );
     }
     // The router forwards what it let in: the sessions behind it take all it sends.
     subjects.push(json!({"id": ROUTER, "link_protocols": ["tls"], "cert_common_names": [ROUTER]}));
@@ -464,12 +438,127 @@ mod tests {
             );
         }
         let any_keys = keys(&access_control(&any));
-        assert!(any_keys.iter().any(|(_, k)| k == "usg/*/transitions/*/1"));
+        assert!(any_keys.iter().any(|(_, k)| k == "usg/*/transitions/ugv/1"));
         assert!(
             any_keys
                 .iter()
                 .any(|(id, k)| id == "watch" && k == "usg/*/**")
         );
+    }
+
+    /// Whether `who`'s rules (its own and everyone's) let `msg` in on `key`: with `strict`,
+    /// whether any rule's key expression merely intersects it.
+    fn allows(acl: &Value, who: &str, msg: &str, key: &str, strict: bool) -> bool {
+        use zenoh::key_expr::KeyExpr;
+        let key = KeyExpr::try_from(key.to_string()).unwrap();
+        let mine = |p: &&Value| {
+            p["subjects"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|s| s == who || s == "anyone")
+        };
+        let ids: Vec<&Value> = acl["policies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(mine)
+            .flat_map(|p| p["rules"].as_array().unwrap())
+            .collect();
+        acl["rules"].as_array().unwrap().iter().any(|r| {
+            ids.contains(&&r["id"])
+                && r["flows"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|f| f == "ingress")
+                && r["messages"].as_array().unwrap().iter().any(|m| m == msg)
+                && r["key_exprs"].as_array().unwrap().iter().any(|k| {
+                    let k = KeyExpr::try_from(k.as_str().unwrap().to_string()).unwrap();
+                    if strict {
+                        k.intersects(&key)
+                    } else {
+                        k.includes(&key)
+                    }
+                })
+        })
+    }
+
+    /// Every key a role publishes on, answers on or holds its token on is open to that
+    /// identity and to no other (not even by a pattern that overlaps it); the monitor may
+    /// do none of it.
+    #[test]
+    fn each_identity_may_use_its_own_keys_and_no_other() {
+        use crate::{Role, Team};
+        let roles = Roles {
+            actors: 3,
+            run: Some("r1".into()),
+        };
+        let acl = access_control(&roles);
+        let k = Keys::new("r1").unwrap();
+        let (put, answer, token) = ("put", "declare_queryable", "liveliness_token");
+        let mut uses: Vec<(String, &str, String)> = Vec::new();
+        let learner = LEARNER.to_string();
+        for t in [Team::Uav, Team::Ugv] {
+            uses.push((learner.clone(), put, k.weights(t)));
+            uses.push((learner.clone(), put, k.pool(t)));
+            uses.push((learner.clone(), answer, k.all_pool_weights(t)));
+            uses.push((learner.clone(), "reply", k.pool_weights(t, 5)));
+            uses.push((learner.clone(), "reply", k.weights(t)));
+        }
+        for key in [k.flow(), k.ci_weights(), k.status(Role::Learner, 0)] {
+            uses.push((learner.clone(), put, key));
+        }
+        uses.push((learner.clone(), put, k.metrics(Role::Learner, 0)));
+        uses.push((learner.clone(), answer, k.all_weights()));
+        uses.push((learner.clone(), answer, k.ci_weights()));
+        uses.push((learner.clone(), token, k.alive(Role::Learner, 0)));
+        let commander = COMMANDER.to_string();
+        for key in [k.status(Role::Commander, 0), k.metrics(Role::Commander, 0)] {
+            uses.push((commander.clone(), put, key));
+        }
+        uses.push((commander.clone(), token, k.alive(Role::Commander, 0)));
+        for a in 0..3 {
+            uses.push((commander.clone(), put, k.intention(a)));
+            let me = actor_name(a);
+            for key in [
+                k.transitions(Team::Uav, a),
+                k.transitions(Team::Ugv, a),
+                k.report(a),
+                k.truth(a),
+                k.ci_records(a),
+                k.status(Role::Actor, a),
+                k.metrics(Role::Actor, a),
+            ] {
+                uses.push((me.clone(), put, key));
+            }
+            uses.push((me.clone(), token, k.alive(Role::Actor, a)));
+        }
+        let everyone: Vec<String> = [LEARNER, COMMANDER, MONITOR]
+            .map(String::from)
+            .into_iter()
+            .chain((0..3).map(actor_name))
+            .collect();
+        for (who, msg, key) in &uses {
+            assert!(
+                allows(&acl, who, msg, key, false),
+                "{who} may not {msg} {key}"
+            );
+            for other in everyone.iter().filter(|o| *o != who) {
+                assert!(
+                    !allows(&acl, other, msg, key, true),
+                    "{other} may {msg} {key}, which is {who}'s"
+                );
+            }
+        }
+        // Nobody may delete, and a wildcard put on a run's keys is nobody's.
+        for who in &everyone {
+            assert!(
+                !allows(&acl, who, "delete", &k.all(), true),
+                "{who} deletes"
+            );
+            assert!(!allows(&acl, who, put, &k.all(), false), "{who} puts on **");
+        }
     }
 
     #[test]
