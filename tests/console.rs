@@ -276,19 +276,15 @@ fn forgeries_change_nothing(port: u16, token: &str) {
     );
 }
 
-#[test]
-fn a_correction_made_in_the_console_reaches_the_actor() {
-    for bin in ["/usr/bin/chromium", "/usr/bin/chromedriver"] {
-        assert!(
-            std::path::Path::new(bin).exists(),
-            "{bin} is missing: `apt-get install chromium chromium-driver` (.ci/run does)"
-        );
-    }
-    let (bus_port, page_port, wd_port) = (free_port(), free_port(), free_port());
-    let run = "t-console";
-    let dir = std::env::temp_dir().join(format!("usg-console-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let log = dir.join("interactions.jsonl");
+/// A commander with its console on `page_port`, on the bus at `bus_port`, logging its
+/// interactions to `log`; with the console's token, as an operator reads it from the
+/// address the commander logs.
+fn start_commander(
+    run: &str,
+    bus_port: u16,
+    page_port: u16,
+    log: &std::path::Path,
+) -> (Killed, String) {
     let mut commander = Killed(
         Command::new(env!("CARGO_BIN_EXE_usg"))
             .args([
@@ -310,12 +306,12 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
             .spawn()
             .unwrap(),
     );
-    // The console's token, as an operator reads it: from the address the commander logs.
     let token = console_token(commander.0.stderr.take().unwrap());
-    let page = |method: &str, path: &str, body: Option<&Value>| {
-        with_token(page_port, &token, method, path, body)
-    };
-    // The test plays the actor: its own session, its report, its answers.
+    (commander, token)
+}
+
+/// A peer session connected to `bus_port` only: the test's actor.
+fn actor_session(bus_port: u16) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -325,12 +321,12 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
         &format!("[\"tcp/127.0.0.1:{bus_port}\"]"),
     )
     .unwrap();
-    let session = zenoh::open(c).wait().unwrap();
-    let keys = Keys::new(run).unwrap();
-    let answers = session
-        .declare_subscriber(keys.intention(0))
-        .wait()
-        .unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
+/// Actor 0's copy 0 of scenario 1, ten seconds in, with UGV 1 seen 3 s ago (a belief with
+/// 27.6 m of uncertainty for the page to draw), and its situation report for request 7.
+fn reported_copy() -> (World, bus::SituationReport) {
     let mut world = World::new(&Scenario::resolve("1").unwrap(), 42);
     for _ in 0..100 {
         world.step(&[0.3; 6], &[0.0; 4]);
@@ -339,7 +335,6 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
         actor_id: 0,
         env: 0,
     };
-    // UGV 1 was seen 3 s ago: a belief with 27.6 m of uncertainty for the page to draw.
     let seen = world.step_index() - 30;
     world.tell(
         1,
@@ -349,6 +344,170 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
     );
     let report = situation::report(&world, id, 7, vec![]);
     assert!(report.ugvs[1].uncertainty.is_some());
+    (world, report)
+}
+
+/// A headless Chromium session through chromedriver on `port`; closed however the test
+/// ends, so a failing run leaves no browser behind (killing chromedriver alone orphans it).
+struct Browser {
+    port: u16,
+    sid: String,
+    /// Dropped after the session is closed ([`Drop`] runs before the fields go).
+    _driver: Killed,
+}
+
+impl Browser {
+    /// Starts chromedriver on `port` and a browser with its profile in `profile`.
+    fn start(port: u16, profile: &std::path::Path) -> Browser {
+        let driver = Killed(
+            Command::new("/usr/bin/chromedriver")
+                .arg(format!("--port={port}"))
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        );
+        until(Duration::from_secs(30), "chromedriver", || {
+            (TcpStream::connect(("127.0.0.1", port)).is_ok()
+                && http(port, "GET", "/status", None).0 == 200)
+                .then_some(())
+        });
+        let caps = json!({"capabilities": {"alwaysMatch": {"goog:chromeOptions": {
+            "binary": "/usr/bin/chromium",
+            "args": ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                     "--no-first-run", "--disable-background-networking",
+                     "--disable-component-update", "--disable-sync", "--window-size=1100,900",
+                     format!("--user-data-dir={}", profile.display())]
+        }}}});
+        let sid = wd(port, "POST", "/session", Some(caps))["sessionId"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        Browser {
+            port,
+            sid,
+            _driver: driver,
+        }
+    }
+
+    /// A WebDriver command on this session.
+    fn cmd(&self, method: &str, path: &str, body: Option<Value>) -> Value {
+        wd(
+            self.port,
+            method,
+            &format!("/session/{}{path}", self.sid),
+            body,
+        )
+    }
+
+    fn open(&self, url: &str) {
+        self.cmd("POST", "/url", Some(json!({ "url": url })));
+    }
+
+    /// The element id of the first match of `css`.
+    fn find(&self, css: &str) -> String {
+        let v = self.cmd(
+            "POST",
+            "/element",
+            Some(json!({"using": "css selector", "value": css})),
+        );
+        v.as_object()
+            .and_then(|o| o.values().next())
+            .and_then(|e| e.as_str())
+            .unwrap()
+            .to_string()
+    }
+
+    fn text(&self, css: &str) -> String {
+        let e = self.find(css);
+        self.cmd("GET", &format!("/element/{e}/text"), None)
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    }
+
+    fn click(&self, css: &str) {
+        let e = self.find(css);
+        self.cmd("POST", &format!("/element/{e}/click"), Some(json!({})));
+    }
+
+    /// A mouse click `dx` px right of and `dy` px below the centre of element `css`.
+    fn click_off_centre(&self, css: &str, dx: f64, dy: f64) {
+        let e = self.find(css);
+        let rect = self.cmd("GET", &format!("/element/{e}/rect"), None);
+        let (cx, cy) = (
+            rect["x"].as_f64().unwrap() + rect["width"].as_f64().unwrap() / 2.0,
+            rect["y"].as_f64().unwrap() + rect["height"].as_f64().unwrap() / 2.0,
+        );
+        self.cmd(
+            "POST",
+            "/actions",
+            Some(json!({"actions": [{"type": "pointer", "id": "mouse",
+            "parameters": {"pointerType": "mouse"},
+            "actions": [
+                {"type": "pointerMove", "duration": 0, "origin": "viewport",
+                 "x": (cx + dx).round() as i64, "y": (cy + dy).round() as i64},
+                {"type": "pointerDown", "button": 0},
+                {"type": "pointerUp", "button": 0}
+            ]}]})),
+        );
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        if TcpStream::connect(("127.0.0.1", self.port)).is_ok() {
+            let _ = http(self.port, "DELETE", &format!("/session/{}", self.sid), None);
+        }
+    }
+}
+
+/// Stops the commander with SIGTERM and returns its summary line and all it printed.
+fn stop_commander(mut commander: Killed) -> (Value, String) {
+    let _ = Command::new("kill")
+        .args(["-TERM", &commander.0.id().to_string()])
+        .status();
+    let t0 = Instant::now();
+    while commander.0.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut out = String::new();
+    commander
+        .0
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    let summary: Value = serde_json::from_str(out.lines().last().unwrap_or("{}")).unwrap();
+    (summary, out)
+}
+
+#[test]
+fn a_correction_made_in_the_console_reaches_the_actor() {
+    for bin in ["/usr/bin/chromium", "/usr/bin/chromedriver"] {
+        assert!(
+            std::path::Path::new(bin).exists(),
+            "{bin} is missing: `apt-get install chromium chromium-driver` (.ci/run does)"
+        );
+    }
+    let (bus_port, page_port, wd_port) = (free_port(), free_port(), free_port());
+    let run = "t-console";
+    let dir = std::env::temp_dir().join(format!("usg-console-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("interactions.jsonl");
+    let (commander, token) = start_commander(run, bus_port, page_port, &log);
+    let page = |method: &str, path: &str, body: Option<&Value>| {
+        with_token(page_port, &token, method, path, body)
+    };
+    // The test plays the actor: its own session, its report, its answers.
+    let session = actor_session(bus_port);
+    let keys = Keys::new(run).unwrap();
+    let answers = session
+        .declare_subscriber(keys.intention(0))
+        .wait()
+        .unwrap();
+    let (mut world, report) = reported_copy();
     let arena = report.arena;
     // Until the console has it (the commander may still be starting).
     until(
@@ -366,122 +525,37 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
     );
 
     forgeries_change_nothing(page_port, &token);
-    let _driver = Killed(
-        Command::new("/usr/bin/chromedriver")
-            .arg(format!("--port={wd_port}"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    until(Duration::from_secs(30), "chromedriver", || {
-        (TcpStream::connect(("127.0.0.1", wd_port)).is_ok()
-            && http(wd_port, "GET", "/status", None).0 == 200)
-            .then_some(())
-    });
-    let profile = dir.join("chromium-profile");
-    let caps = json!({"capabilities": {"alwaysMatch": {"goog:chromeOptions": {
-        "binary": "/usr/bin/chromium",
-        "args": ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--window-size=1100,900",
-                 format!("--user-data-dir={}", profile.display())]
-    }}}});
-    let sid = wd(wd_port, "POST", "/session", Some(caps))["sessionId"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    // Closed however the test ends, so a failing run leaves no browser behind (killing
-    // chromedriver alone orphans it).
-    struct Session(u16, String);
-    impl Drop for Session {
-        fn drop(&mut self) {
-            if TcpStream::connect(("127.0.0.1", self.0)).is_ok() {
-                let _ = http(self.0, "DELETE", &format!("/session/{}", self.1), None);
-            }
-        }
-    }
-    let _browser = Session(wd_port, sid.clone());
-    let s = |p: &str| format!("/session/{sid}{p}");
-    wd(
-        wd_port,
-        "POST",
-        &s("/url"),
-        Some(json!({"url": format!("http://127.0.0.1:{page_port}/?token={token}")})),
-    );
-    let find = |css: &str| -> String {
-        let v = wd(
-            wd_port,
-            "POST",
-            &s("/element"),
-            Some(json!({"using": "css selector", "value": css})),
-        );
-        v.as_object()
-            .and_then(|o| o.values().next())
-            .and_then(|e| e.as_str())
-            .unwrap()
-            .to_string()
-    };
-    let text = |css: &str| -> String {
-        let e = find(css);
-        wd(wd_port, "GET", &s(&format!("/element/{e}/text")), None)
-            .as_str()
-            .unwrap_or("")
-            .to_string()
-    };
-    let click = |css: &str| {
-        let e = find(css);
-        wd(
-            wd_port,
-            "POST",
-            &s(&format!("/element/{e}/click")),
-            Some(json!({})),
-        );
-    };
+    let browser = Browser::start(wd_port, &dir.join("chromium-profile"));
+    browser.open(&format!("http://127.0.0.1:{page_port}/?token={token}"));
     // The page shows the copy, and the request waits in its queue.
     until(Duration::from_secs(20), "the page showing the copy", || {
-        text("#status").contains("actor 0 env 0").then_some(())
+        browser
+            .text("#status")
+            .contains("actor 0 env 0")
+            .then_some(())
     });
     until(Duration::from_secs(10), "the request in the queue", || {
-        text("#queue").contains("request 7").then_some(())
+        browser.text("#queue").contains("request 7").then_some(())
     });
     // Correct UGV 0: its button, then a click on the map 100 px right of and 60 px above
     // the canvas's centre (600 px for the arena's width).
-    click("#move-0");
-    let canvas = find("#canvas");
-    let rect = wd(wd_port, "GET", &s(&format!("/element/{canvas}/rect")), None);
-    let (cx, cy) = (
-        rect["x"].as_f64().unwrap() + rect["width"].as_f64().unwrap() / 2.0,
-        rect["y"].as_f64().unwrap() + rect["height"].as_f64().unwrap() / 2.0,
-    );
-    wd(
-        wd_port,
-        "POST",
-        &s("/actions"),
-        Some(json!({"actions": [{"type": "pointer", "id": "mouse",
-        "parameters": {"pointerType": "mouse"},
-        "actions": [
-            {"type": "pointerMove", "duration": 0, "origin": "viewport",
-             "x": (cx + 100.0).round() as i64, "y": (cy - 60.0).round() as i64},
-            {"type": "pointerDown", "button": 0},
-            {"type": "pointerUp", "button": 0}
-        ]}]})),
-    );
+    browser.click("#move-0");
+    browser.click_off_centre("#canvas", 100.0, -60.0);
     let k = 600.0 / arena[0].max(arena[1]);
     let want = [(300.0 + 100.0) / k, (600.0 - (300.0 - 60.0)) / k];
     until(Duration::from_secs(5), "the correction shown", || {
-        text("#corrections").contains("UGV 0").then_some(())
+        browser.text("#corrections").contains("UGV 0").then_some(())
     });
     // UAV 0 → UGV 0, UGV 0 first, and send.
-    click("#assign-0 option[value=\"0\"]");
-    click("#priority option[value=\"0\"]");
+    browser.click("#assign-0 option[value=\"0\"]");
+    browser.click("#priority option[value=\"0\"]");
     if let Ok(path) = std::env::var("USG_CONSOLE_SCREENSHOT") {
-        let png = wd(wd_port, "GET", &s("/screenshot"), None);
+        let png = browser.cmd("GET", "/screenshot", None);
         std::fs::write(&path, base64_decode(png.as_str().unwrap())).unwrap();
     }
-    click("#send");
+    browser.click("#send");
     until(Duration::from_secs(10), "the page confirming", || {
-        text("#result").contains("sent").then_some(())
+        browser.text("#result").contains("sent").then_some(())
     });
 
     // What the actor receives.
@@ -517,22 +591,7 @@ fn a_correction_made_in_the_console_reaches_the_actor() {
     assert_eq!(st, 409, "{body}");
     let (st, body) = page("POST", "/answer", Some(&json!({"nonsense": 1})));
     assert_eq!(st, 400, "{body}");
-    let _ = Command::new("kill")
-        .args(["-TERM", &commander.0.id().to_string()])
-        .status();
-    let t0 = Instant::now();
-    while commander.0.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(20) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let mut out = String::new();
-    commander
-        .0
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    let summary: Value = serde_json::from_str(out.lines().last().unwrap_or("{}")).unwrap();
+    let (summary, out) = stop_commander(commander);
     assert_eq!(summary["human"], 1, "{out}");
     let logged = std::fs::read_to_string(&log).unwrap();
     assert!(logged.contains("\"outcome\":\"human\""), "{logged}");

@@ -78,6 +78,38 @@ fn modified(p: &Path) -> SystemTime {
     std::fs::metadata(p).unwrap().modified().unwrap()
 }
 
+/// A study with `--exploit`: each seed's exploit figures are its `usg exploit` output's
+/// (from fresh networks and from the run's own UGVs), and the study's worst is theirs.
+fn exploit_figures_are_exploits(exploited: &Value) {
+    for p in exploited["per_seed"].as_array().unwrap() {
+        let run = PathBuf::from(p["run"].as_str().unwrap());
+        let e: Value =
+            serde_json::from_slice(&std::fs::read(run.join("exploit/exploit.json")).unwrap())
+                .unwrap();
+        assert_eq!(p["exploit"]["win_rate"], e["win_rate"], "{p}");
+        assert_eq!(p["exploit"]["episodes"], 2);
+        let starts: Vec<&str> = e["exploiters"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["start"].as_str().unwrap())
+            .collect();
+        assert_eq!(starts, ["scratch", "own"]);
+        assert_eq!(e["win_rate_scripted"], p["win_rate"]);
+        assert_eq!(e["win_rate_own"], p["own"]["win_rate"]);
+    }
+    let xs: Vec<f64> = exploited["per_seed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| f(&p["exploit"]["win_rate"]))
+        .collect();
+    assert_eq!(
+        f(&exploited["exploit"]["worst"]),
+        xs.iter().copied().fold(f64::INFINITY, f64::min)
+    );
+}
+
 #[test]
 fn a_study_trains_each_seed_once_and_reports_the_spread() {
     let d = dir("spread");
@@ -153,33 +185,7 @@ fn a_study_trains_each_seed_once_and_reports_the_spread() {
     let mut ex = study(&d, "a", "4,5,6", "3");
     ex.splice(1..1, ["--exploit", "2"].map(String::from));
     let (exploited, _) = ok(&ex);
-    for p in exploited["per_seed"].as_array().unwrap() {
-        let run = PathBuf::from(p["run"].as_str().unwrap());
-        let e: Value =
-            serde_json::from_slice(&std::fs::read(run.join("exploit/exploit.json")).unwrap())
-                .unwrap();
-        assert_eq!(p["exploit"]["win_rate"], e["win_rate"], "{p}");
-        assert_eq!(p["exploit"]["episodes"], 2);
-        let starts: Vec<&str> = e["exploiters"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x["start"].as_str().unwrap())
-            .collect();
-        assert_eq!(starts, ["scratch", "own"]);
-        assert_eq!(e["win_rate_scripted"], p["win_rate"]);
-        assert_eq!(e["win_rate_own"], p["own"]["win_rate"]);
-    }
-    let xs: Vec<f64> = exploited["per_seed"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| f(&p["exploit"]["win_rate"]))
-        .collect();
-    assert_eq!(
-        f(&exploited["exploit"]["worst"]),
-        xs.iter().copied().fold(f64::INFINITY, f64::min)
-    );
+    exploit_figures_are_exploits(&exploited);
     assert_eq!(
         untimed(&three["per_seed"])[0]["win_rate"],
         exploited["per_seed"][0]["win_rate"]
