@@ -218,18 +218,20 @@ impl ScriptedSearcher {
             p.y.clamp(0.0, sc.arena.height),
         )
     }
-}
 
-impl UavPolicy for ScriptedSearcher {
-    fn reset(&mut self, world: &World) {
-        self.plan(world);
-    }
-
-    fn act(&mut self, world: &World, _obs: &[f32], actions: &mut [f32]) {
-        debug_assert_eq!(actions.len(), world.uavs().len() * UAV_ACT_DIM);
-        if self.sweeps.len() != world.uavs().len() {
-            self.plan(world);
-        }
+    /// The targets the group knows well enough to chase, as (ugv, predicted position,
+    /// velocity); each UAV's role, (target slot, rank), by greedy assignment (nearest
+    /// (UAV, target) pairs first, at most n / ng UAVs per target); and how many UAVs pursue
+    /// each target.
+    #[allow(clippy::type_complexity)]
+    fn assign(
+        &self,
+        world: &World,
+    ) -> (
+        Vec<(usize, V2, V2)>,
+        Vec<Option<(usize, usize)>>,
+        Vec<usize>,
+    ) {
         let sc = world.scenario();
         let p = &self.params;
         let dt = sc.episode.dt;
@@ -237,8 +239,6 @@ impl UavPolicy for ScriptedSearcher {
         let n = uavs.len();
         let ng = sc.ugv.count;
         let now = world.step_index();
-
-        // Targets the group knows well enough to chase: (ugv, predicted position, velocity).
         let mut targets: Vec<(usize, V2, V2)> = Vec::new();
         for (j, it) in world.intel().iter().enumerate() {
             if let Some(seen) = it.last_seen_step {
@@ -265,6 +265,26 @@ impl UavPolicy for ScriptedSearcher {
                 filled[t] += 1;
             }
         }
+        (targets, role, filled)
+    }
+}
+
+impl UavPolicy for ScriptedSearcher {
+    fn reset(&mut self, world: &World) {
+        self.plan(world);
+    }
+
+    fn act(&mut self, world: &World, _obs: &[f32], actions: &mut [f32]) {
+        debug_assert_eq!(actions.len(), world.uavs().len() * UAV_ACT_DIM);
+        if self.sweeps.len() != world.uavs().len() {
+            self.plan(world);
+        }
+        let sc = world.scenario();
+        let p = &self.params;
+        let dt = sc.episode.dt;
+        let uavs = world.uavs();
+        let n = uavs.len();
+        let (targets, role, filled) = self.assign(world);
 
         // Encirclement: each target's pursuers take stations evenly spaced on a ring
         // around its predicted position, the first one across its course; when all are

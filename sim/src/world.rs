@@ -829,6 +829,12 @@ impl World {
 
     /// Writes every agent's observation (layouts in docs/scenario.md).
     fn observe(&mut self) {
+        self.observe_uavs();
+        self.observe_ugvs();
+    }
+
+    /// Each UAV's observation ([`World::uav_obs`]).
+    fn observe_uavs(&mut self) {
         let ng = self.ugvs.len();
         let (w, h) = (self.sc.arena.width, self.sc.arena.height);
         let fp = self.sc.uav.footprint_radius;
@@ -891,6 +897,11 @@ impl World {
                 }
             }
         }
+    }
+
+    /// Each UGV's observation ([`World::ugv_obs`]).
+    fn observe_ugvs(&mut self) {
+        let (w, h) = (self.sc.arena.width, self.sc.arena.height);
         let gd = self.sc.ugv_obs_dim();
         let cr = self.sc.ugv.sensing_radius;
         let gsep = self.sc.ugv.separation.max(1.0);
