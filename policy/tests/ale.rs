@@ -363,3 +363,48 @@ fn weights_that_do_not_fit_are_refused_with_the_tensor_named() {
 fn tensor3(v: Vec<f32>, dims: [usize; 3], device: &Device) -> Tensor<3> {
     Tensor::from_data(TensorData::new(v, dims), device)
 }
+
+/// The ALE policy's soft update moves every parameter of every one of its networks
+/// (encoder, gates, M_env, M_pol, P_bal) by τ of the way, in each of the three modes.
+#[test]
+fn the_soft_update_moves_every_ale_parameter_by_tau() {
+    let dev = Device::flex();
+    for sh in modes() {
+        let mut online = AleNet::init(&sh, 1, &dev);
+        // Shifted, so that biases (zero at init) differ between the two as well.
+        online.set_params(
+            online
+                .params()
+                .into_iter()
+                .map(|t| t.add_scalar(0.5))
+                .collect(),
+        );
+        let mut target = AleNet::init(&sh, 2, &dev);
+        let before: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
+        let on: Vec<Vec<f32>> = online.params().iter().map(tensor_vec).collect();
+        target.soft_update(&online, 0.25);
+        let after: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
+        assert_eq!(after.len(), before.len());
+        assert!(
+            after.len() >= 10,
+            "several networks: {} tensors",
+            after.len()
+        );
+        for (p, ((b, o), a)) in before.iter().zip(&on).zip(&after).enumerate() {
+            assert!(
+                b != o,
+                "{sh:?} parameter {p}: target and online start apart"
+            );
+            for k in 0..b.len() {
+                let want = 0.75 * b[k] + 0.25 * o[k];
+                assert!(
+                    (a[k] - want).abs() < 1e-5,
+                    "{sh:?} parameter {p}, value {k}: {} is not 0.75·{} + 0.25·{}",
+                    a[k],
+                    b[k],
+                    o[k]
+                );
+            }
+        }
+    }
+}
