@@ -1645,7 +1645,24 @@ fn a_closed_bus_lets_in_only_its_own_certificates() {
     assert!(e.contains("actor-7"), "{e}");
     monitor.close().wait().ok();
     sigterm(&l);
-    finish(l, Duration::from_secs(60), "learner");
+    let (st, _, err) = wait_exit(l, Duration::from_secs(60), "learner");
+    assert!(st.success(), "learner failed ({st}): {err}");
+    // Why the learner refused each, in the order they came: no client certificate, a client
+    // that broke off the handshake (it does not trust the learner's CA, nor the learner its
+    // own), and bytes that are not TLS at all.
+    let at = |why: &str| {
+        err.find(why)
+            .unwrap_or_else(|| panic!("the learner never said `{why}`: {err}"))
+    };
+    let whys = [
+        at("peer sent no certificates"),
+        at("received fatal alert"),
+        at("InvalidContentType"),
+    ];
+    assert!(
+        whys[0] < whys[1] && whys[1] < whys[2],
+        "refusals out of order: {err}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 
