@@ -137,9 +137,13 @@ pub struct Keys {
 impl Keys {
     pub fn new(run: &str) -> Result<Self, String> {
         check_run_name(run)?;
-        Ok(Keys {
+        Ok(Keys::rooted(run))
+    }
+    /// The keys under `usg/<run>`, the name unchecked.
+    fn rooted(run: &str) -> Keys {
+        Keys {
             root: format!("usg/{run}"),
-        })
+        }
     }
     /// Transition batches of one team from one actor (binary): the key names the actor, so
     /// a closed bus can let each actor publish under its own id only, and the learner
@@ -283,9 +287,7 @@ impl Keys {
     }
     /// The keys of every run as patterns (`usg/*/…`), for access rules that bind no run.
     pub fn any_run() -> Keys {
-        Keys {
-            root: "usg/*".into(),
-        }
+        Keys::rooted("*")
     }
 
     /// What `who` may do on this run's keys beyond watching them: the table the closed

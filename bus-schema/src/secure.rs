@@ -345,9 +345,7 @@ const ALL_MESSAGES: [&str; 9] = [
 pub fn access_control(roles: &Roles) -> Value {
     let keys = match roles.run.as_deref() {
         // A roles file's run name is checked when it is read ([`Roles::read`]).
-        Some(run) => Keys::new(run).unwrap_or(Keys {
-            root: format!("usg/{run}"),
-        }),
+        Some(run) => Keys::rooted(run),
         None => Keys::any_run(),
     };
     let mut rules = vec![

@@ -2,6 +2,8 @@
 //! gates are gates, closed gates leave the channel alone, and the order of the turns
 //! matters.
 
+mod common;
+
 use burn::tensor::Device;
 use burn::tensor::{Tensor, TensorData};
 use usg_bus_schema as bus;
@@ -371,40 +373,24 @@ fn the_soft_update_moves_every_ale_parameter_by_tau() {
     let dev = Device::flex();
     for sh in modes() {
         let mut online = AleNet::init(&sh, 1, &dev);
-        // Shifted, so that biases (zero at init) differ between the two as well.
-        online.set_params(
-            online
-                .params()
-                .into_iter()
-                .map(|t| t.add_scalar(0.5))
-                .collect(),
-        );
+        online.set_params(common::shifted(online.params()));
         let mut target = AleNet::init(&sh, 2, &dev);
-        let before: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
-        let on: Vec<Vec<f32>> = online.params().iter().map(tensor_vec).collect();
+        let before = common::values(&target.params());
         target.soft_update(&online, 0.25);
-        let after: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
-        assert_eq!(after.len(), before.len());
+        let after = common::values(&target.params());
         assert!(
             after.len() >= 10,
             "several networks: {} tensors",
             after.len()
         );
-        for (p, ((b, o), a)) in before.iter().zip(&on).zip(&after).enumerate() {
-            assert!(
-                b != o,
-                "{sh:?} parameter {p}: target and online start apart"
-            );
-            for k in 0..b.len() {
-                let want = 0.75 * b[k] + 0.25 * o[k];
-                assert!(
-                    (a[k] - want).abs() < 1e-5,
-                    "{sh:?} parameter {p}, value {k}: {} is not 0.75·{} + 0.25·{}",
-                    a[k],
-                    b[k],
-                    o[k]
-                );
-            }
-        }
+        let what = format!("{sh:?}");
+        common::moved_by_tau(
+            &what,
+            &before,
+            &common::values(&online.params()),
+            &after,
+            0.25,
+            1e-5,
+        );
     }
 }

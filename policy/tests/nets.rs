@@ -1,3 +1,5 @@
+mod common;
+
 use burn::tensor::{Device, Tensor, TensorData};
 use usg_bus_schema as bus;
 use usg_policy::{
@@ -236,38 +238,24 @@ fn soft_update_is_a_convex_step() {
     let dev = Device::flex();
     let cfg = actor_config(2, 4, 1);
     let mut online = cfg.init(1, &dev);
-    // Shifted, so that biases (zero at init) differ between the two as well.
-    online.set_params(
-        online
-            .params()
-            .into_iter()
-            .map(|t| t.add_scalar(0.5))
-            .collect(),
-    );
+    online.set_params(common::shifted(online.params()));
     let mut target = cfg.init(2, &dev);
-    let before: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
-    let on: Vec<Vec<f32>> = online.params().iter().map(tensor_vec).collect();
+    let before = common::values(&target.params());
     target.soft_update(&online, 0.25);
-    let after: Vec<Vec<f32>> = target.params().iter().map(tensor_vec).collect();
+    let after = common::values(&target.params());
     assert!(
         after.len() >= 6,
         "three layers' weights and biases: {}",
         after.len()
     );
-    for (p, ((b, o), a)) in before.iter().zip(&on).zip(&after).enumerate() {
-        assert_eq!(a.len(), b.len());
-        assert!(b != o, "parameter {p}: target and online start apart");
-        for k in 0..b.len() {
-            let want = 0.75 * b[k] + 0.25 * o[k];
-            assert!(
-                (a[k] - want).abs() < 1e-6,
-                "parameter {p}, value {k}: {} is not 0.75·{} + 0.25·{}",
-                a[k],
-                b[k],
-                o[k]
-            );
-        }
-    }
+    common::moved_by_tau(
+        "actor",
+        &before,
+        &common::values(&online.params()),
+        &after,
+        0.25,
+        1e-6,
+    );
 }
 
 /// Gradient clipping scales each network of the stack by its own norm.
