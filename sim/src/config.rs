@@ -105,6 +105,12 @@ pub struct UavConfig {
     /// without it the UAVs won 8% against the scripted evader where with it they won
     /// 55–57% (docs/results.md). `false` gives the paper's 15 inputs.
     pub observe_velocity: bool,
+    /// Also observe, per UGV, whether some *other* UAV locks it now (1 more value per UGV,
+    /// after the velocities), as the group shares its tracking state: what a UAV needs to
+    /// tell a UGV already held from one nobody holds, which the paper's inputs do not say.
+    /// Ours; default false: trained with it, the README recipe fell on four training seeds of
+    /// four (median 14.3% against 59.6%, docs/results.md).
+    pub observe_locks: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -319,6 +325,7 @@ impl Default for UavConfig {
             altitude: 800.0,
             footprint_radius: 30.0,
             observe_velocity: true,
+            observe_locks: false,
         }
     }
 }
@@ -527,8 +534,19 @@ impl Scenario {
     }
 
     /// Width of one UAV's observation vector: own state (5), per UGV (4), nearest other
-    /// UAV (2). 15 for the paper's 6 vs 2, which is the paper's Actor input width.
+    /// UAV (2). 15 for the paper's 6 vs 2, which is the paper's Actor input width; then
+    /// 2 per UGV with `observe_velocity` and 1 per UGV with `observe_locks`.
     pub fn uav_obs_dim(&self) -> usize {
+        self.uav_lock_obs_offset()
+            + if self.uav.observe_locks {
+                self.ugv.count
+            } else {
+                0
+            }
+    }
+
+    /// Where the `observe_locks` values start in a UAV's observation.
+    pub(crate) fn uav_lock_obs_offset(&self) -> usize {
         let velocity = if self.uav.observe_velocity {
             2 * self.ugv.count
         } else {

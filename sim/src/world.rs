@@ -662,16 +662,19 @@ impl World {
         }
     }
 
+    /// Whether some UAV other than UAV i is within the lock radius of UGV j now.
+    fn held_by_other(&self, i: usize, j: usize) -> bool {
+        let ng = self.ugvs.len();
+        (0..self.uavs.len()).any(|k| k != i && self.dist[k * ng + j] <= self.sc.lock.radius)
+    }
+
     /// The known UGV nearest to UAV i among those no other UAV locks, with that distance.
     fn nearest_free_known_ugv(&self, i: usize) -> Option<(usize, f64)> {
-        let (nu, ng) = (self.uavs.len(), self.ugvs.len());
-        let held_by_other =
-            |j: usize| (0..nu).any(|k| k != i && self.dist[k * ng + j] <= self.sc.lock.radius);
         let p = self.uavs[i].pos;
         self.intel
             .iter()
             .enumerate()
-            .filter(|(j, it)| it.last_seen_step.is_some() && !held_by_other(*j))
+            .filter(|(j, it)| it.last_seen_step.is_some() && !self.held_by_other(i, *j))
             .map(|(j, it)| (j, (it.last_pos - p).norm()))
             .min_by(|a, b| a.1.total_cmp(&b.1))
     }
@@ -894,6 +897,15 @@ impl World {
                     };
                     o[b] = (f / vmax).clamp(-1.0, 1.0) as f32;
                     o[b + 1] = (l / vmax).clamp(-1.0, 1.0) as f32;
+                }
+            }
+        }
+        if self.sc.uav.observe_locks {
+            // Per UGV: 1 while some other UAV is within the lock radius of it.
+            let b = self.sc.uav_lock_obs_offset();
+            for i in 0..self.uavs.len() {
+                for j in 0..ng {
+                    self.uav_obs[i * ud + b + j] = self.held_by_other(i, j) as u8 as f32;
                 }
             }
         }

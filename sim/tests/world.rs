@@ -597,6 +597,53 @@ fn a_sole_member_lock_pays_nothing_for_crowding_a_held_ugv() {
     assert_eq!(team_every, team_sole);
 }
 
+/// `uav.observe_locks`: each UAV reads, per UGV, whether some *other* UAV locks it; its
+/// own lock does not count, and the values follow the UAVs as they move.
+#[test]
+fn a_uav_observes_which_ugvs_another_uav_holds() {
+    let mut sc = formation_scenario();
+    sc.uav.observe_locks = true;
+    sc.validate().unwrap();
+    let d = sc.uav_obs_dim();
+    assert_eq!(
+        d, 21,
+        "two values after the paper's 15 and the 4 velocities"
+    );
+    let mut w = World::new(&sc, 0);
+    let reads = |w: &World, i: usize| w.uav_obs()[i * d + 19..i * d + 21].to_vec();
+    // UAV 0 on UGV 0, UAV 1 3 m from UGV 1 (not locked).
+    let (mut u, g) = formation(60.0, false);
+    w.set_state(&u, &g);
+    assert_eq!(w.locked(), &[true, false]);
+    assert_eq!(
+        reads(&w, 0),
+        [0.0, 0.0],
+        "UAV 0's own lock is not another's"
+    );
+    for i in 1..6 {
+        assert_eq!(reads(&w, i), [1.0, 0.0], "UAV {i} sees UGV 0 held");
+    }
+    // UAV 2 joins UAV 0 on UGV 0 and UAV 1 closes to 1 m of UGV 1.
+    let (mut u2, g2) = formation(60.0, true);
+    u2[2] = veh(60.0, 40.0 - 0.5, 0.0, 8.6);
+    w.set_state(&u2, &g2);
+    assert_eq!(
+        reads(&w, 0),
+        [1.0, 1.0],
+        "UAV 0 sees UAV 2 beside it and UAV 1's lock"
+    );
+    assert_eq!(reads(&w, 1), [1.0, 0.0], "UAV 1 holds UGV 1 alone");
+    assert_eq!(reads(&w, 3), [1.0, 1.0]);
+    // Everyone leaves UGV 0: nobody reads it held.
+    u[0] = veh(60.0, 60.0, 0.0, 8.6);
+    w.set_state(&u, &g);
+    for i in 0..6 {
+        assert_eq!(reads(&w, i)[0], 0.0, "UAV {i}");
+    }
+    // Off, the width is the default's and nothing is appended.
+    assert_eq!(formation_scenario().uav_obs_dim(), 19);
+}
+
 /// `reward.team_worse_progress`: a potential on the UGV held least pays for closing on it
 /// and for the second lock, nothing for holding the first; off, the term is zero.
 #[test]

@@ -8,6 +8,97 @@ use std::time::Instant;
 use usg_sim::rng::Rng;
 use usg_sim::{BatchEnv, Scenario, UAV_ACT_DIM, UGV_ACT_DIM, World};
 
+#[derive(clap::Subcommand)]
+pub enum BenchCmd {
+    /// Simulator agent-steps per second, one core and batched on all cores, against
+    /// PettingZoo MPE2 simple_tag (6 adversaries, 2 good agents, random continuous actions).
+    Sim {
+        /// Seconds to time each of our measurements.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Seconds to time the reference.
+        #[arg(long, default_value_t = 10.0)]
+        reference_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Gradient updates per second of the PDRM-MADDPG step (6 UAVs, batch 128) against
+    /// PyTorch on the CPU at the same thread count.
+    Learner {
+        /// Seconds to time each measurement.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Also time the UAV learner restored from this checkpoint (a PDRM-MADDPG run of
+        /// scenario 1, file or run folder): a long run's weights and optimiser state.
+        #[arg(long)]
+        from: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Transitions per second from a publisher into the learner's replay pool against raw
+    /// Zenoh pub/sub of the same payloads.
+    Bus {
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Steps per transition batch (an actor's default: 4 worlds × 50 steps).
+        #[arg(long, default_value_t = 200)]
+        steps: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Env steps per second of `usg train` end to end with 1, 2 and 4 actors.
+    Train {
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+        actors: Vec<u32>,
+        /// Learner settings to time (TOML, as `usg train --config`); default: the defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
+        #[arg(long, default_value = "1")]
+        scenario: String,
+        /// Also time each actor count on the lockstep schedule (`usg train --lockstep`),
+        /// right after the free run.
+        #[arg(long)]
+        lockstep: bool,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `usg bench …`: each benchmark against its reference.
+pub fn command(what: BenchCmd) -> Result<()> {
+    match what {
+        BenchCmd::Sim {
+            seconds,
+            reference_seconds,
+            json,
+        } => sim(seconds, reference_seconds, json),
+        BenchCmd::Learner {
+            seconds,
+            threads,
+            from,
+            json,
+        } => learner(seconds, threads, from.as_deref(), json),
+        BenchCmd::Bus {
+            seconds,
+            steps,
+            json,
+        } => bus(seconds, steps, json),
+        BenchCmd::Train {
+            seconds,
+            actors,
+            config,
+            scenario,
+            lockstep,
+            json,
+        } => train(seconds, &actors, config, &scenario, lockstep, json),
+    }
+}
+
 const MPE2_SCRIPT: &str = include_str!("../../bench/mpe2_simple_tag.py");
 const MPE2_VERSION: &str = "1.1.1";
 

@@ -6,6 +6,7 @@ mod certs;
 mod ci_eval;
 mod compare;
 mod curves;
+mod eval;
 mod exploit;
 mod monitor;
 mod plot;
@@ -14,12 +15,10 @@ mod replica;
 mod roles;
 mod study;
 
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use usg_sim::Scenario;
-use usg_sim::eval::{EvalSummary, PolicySpec, evaluate};
-use usg_sim::record::record_episode;
 
 #[derive(Parser)]
 #[command(
@@ -37,61 +36,9 @@ enum Cmd {
     /// Train: the learner and K actors in this one process, Zenoh peers on loopback.
     Train {
         #[command(flatten)]
-        t: roles::TrainArgs,
-        /// Episodes to train (counted over all actors).
-        #[arg(long)]
-        episodes: u64,
-        /// Rollout actors.
-        #[arg(long, default_value_t = 2)]
-        actors: u32,
+        run: roles::TrainCommand,
         #[command(flatten)]
-        a: roles::ActorArgs,
-        /// Run name (key namespace).
-        #[arg(long, default_value = "train")]
-        run: String,
-        /// A commander in this process: `oracle` (answers from the copies' ground truth,
-        /// with the `usg commander` flags below; its log goes to OUT/interactions.jsonl
-        /// unless --log says otherwise). Default: none, or `oracle` for `pdrm-maddpg-ci`
-        /// (whose actors then ask as μ_CI says).
-        #[arg(long)]
-        commander: Option<roles::CommanderMode>,
-        #[command(flatten)]
-        c: roles::CommanderArgs,
-        /// The learner's endpoint, for `usg monitor` to connect to (default: a free
-        /// loopback port, logged at the start).
-        #[arg(long)]
-        listen: Option<String>,
-        /// Not in lockstep: batches taken as they come and the newest weights acted with,
-        /// so the outcome follows the machine's pace (and `--episodes` counts the episode
-        /// reports). By default `usg train` runs in lockstep with its actors: the same seed
-        /// gives the same run, byte for byte, however loaded the machine.
-        #[arg(long, conflicts_with = "lockstep")]
-        free: bool,
-        /// Population-based training: K members of this recipe, member k with seed
-        /// --seed + 1000·k, trained --exchange-every episodes at a time; after each segment
-        /// the worst quarter takes a copy of the best (by validation) with perturbed UAV
-        /// learning rates, and OUT ends with the best member's run (OUT/members/ holds
-        /// theirs, OUT/population.csv the exchanges). Costs K runs' time. Default 1: one run.
-        #[arg(long, default_value_t = 1, value_name = "K")]
-        population: u32,
-        /// With --population: episodes between exchanges.
-        #[arg(long, default_value_t = 100, value_name = "EPISODES")]
-        exchange_every: u64,
-        /// With --population: members trained side by side within a segment (each a
-        /// `usg train` process of its own; a member's run is the same byte for byte
-        /// however many share the machine). Default 1: one after another.
-        #[arg(long, default_value_t = 1, value_name = "N")]
-        member_jobs: u32,
-        /// With --population: which of a segment's validations score a member: their
-        /// mean, the last, or the best (the one its `best.usgc` rests on); or `exam`: at
-        /// the end each member's final checkpoint and `best.usgc` play --exam-episodes
-        /// episodes against the scripted evader (seeds from 1,000,000), the best of them is
-        /// OUT/best.usgc and its member the output.
-        #[arg(long, value_enum, default_value_t = population::SelectBy::Mean)]
-        select_by: population::SelectBy,
-        /// With --select-by exam: the episodes of each checkpoint's exam.
-        #[arg(long, default_value_t = 1000, value_name = "EPISODES")]
-        exam_episodes: u64,
+        pop: population::PopulationArgs,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -105,29 +52,7 @@ enum Cmd {
         bus: roles::BusArgs,
     },
     /// One rollout actor as its own process: joins a learner's run and plays.
-    Actor {
-        /// This actor's id (distinct per actor of a run), or `auto`: from the name of the
-        /// container it runs in (replica K of a docker compose service is id K − 1).
-        #[arg(long)]
-        id: replica::ActorId,
-        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file (the learner's).
-        #[arg(long, default_value = "1")]
-        scenario: String,
-        /// Seed of this actor's episodes (with --id).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Stop after this many episodes (default: until the learner stops).
-        #[arg(long)]
-        episodes: Option<u64>,
-        /// Lockstep with the learner's `--lockstep N` (the run's N actors): act each round
-        /// with the weights the schedule names.
-        #[arg(long, value_name = "N")]
-        lockstep: Option<u32>,
-        #[command(flatten)]
-        a: roles::ActorArgs,
-        #[command(flatten)]
-        bus: roles::BusArgs,
-    },
+    Actor(roles::ActorCommand),
     /// The commander as its own process: answers the actors' situation reports from their
     /// ground truth (oracle mode) and logs every exchange.
     Commander {
@@ -194,7 +119,7 @@ enum Cmd {
     /// Play N episodes on seeds S0, S0+1, … on all cores and report win rate and lock times.
     Eval {
         #[command(flatten)]
-        m: Matchup,
+        m: eval::Matchup,
         #[arg(long, default_value_t = 1000)]
         episodes: u64,
         /// First seed; episode k plays seed S0 + k.
@@ -217,7 +142,7 @@ enum Cmd {
     /// Play one episode and write every step to a JSON file (`usg plot` draws it).
     Record {
         #[command(flatten)]
-        m: Matchup,
+        m: eval::Matchup,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -282,92 +207,7 @@ enum Cmd {
     /// Benchmarks, each against a reference measured in the same run.
     Bench {
         #[command(subcommand)]
-        what: BenchCmd,
-    },
-}
-
-/// Who plays whom, where.
-#[derive(clap::Args)]
-struct Matchup {
-    /// UAV policy: `random`, `scripted`, a checkpoint file or a `usg train` output folder.
-    #[arg(long, default_value = "scripted")]
-    uav: String,
-    /// UGV policy: `random`, `scripted`, a checkpoint file or a `usg train` output folder.
-    #[arg(long, default_value = "scripted")]
-    ugv: String,
-    /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
-    #[arg(long, default_value = "1")]
-    scenario: String,
-}
-
-impl Matchup {
-    /// The scenario and both sides' policies (loading checkpoints and checking they fit).
-    fn resolve(&self) -> Result<(Scenario, PolicySpec, PolicySpec)> {
-        let sc = Scenario::resolve(&self.scenario)?;
-        let uav = roles::resolve_policy(&self.uav, &sc)?;
-        let ugv = roles::resolve_policy(&self.ugv, &sc)?;
-        Ok((sc, uav, ugv))
-    }
-}
-
-#[derive(Subcommand)]
-enum BenchCmd {
-    /// Simulator agent-steps per second, one core and batched on all cores, against
-    /// PettingZoo MPE2 simple_tag (6 adversaries, 2 good agents, random continuous actions).
-    Sim {
-        /// Seconds to time each of our measurements.
-        #[arg(long, default_value_t = 3.0)]
-        seconds: f64,
-        /// Seconds to time the reference.
-        #[arg(long, default_value_t = 10.0)]
-        reference_seconds: f64,
-        #[arg(long)]
-        json: bool,
-    },
-    /// Gradient updates per second of the PDRM-MADDPG step (6 UAVs, batch 128) against
-    /// PyTorch on the CPU at the same thread count.
-    Learner {
-        /// Seconds to time each measurement.
-        #[arg(long, default_value_t = 5.0)]
-        seconds: f64,
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
-        /// Also time the UAV learner restored from this checkpoint (a PDRM-MADDPG run of
-        /// scenario 1, file or run folder): a long run's weights and optimiser state.
-        #[arg(long)]
-        from: Option<PathBuf>,
-        #[arg(long)]
-        json: bool,
-    },
-    /// Transitions per second from a publisher into the learner's replay pool against raw
-    /// Zenoh pub/sub of the same payloads.
-    Bus {
-        #[arg(long, default_value_t = 5.0)]
-        seconds: f64,
-        /// Steps per transition batch (an actor's default: 4 worlds × 50 steps).
-        #[arg(long, default_value_t = 200)]
-        steps: u32,
-        #[arg(long)]
-        json: bool,
-    },
-    /// Env steps per second of `usg train` end to end with 1, 2 and 4 actors.
-    Train {
-        #[arg(long, default_value_t = 30.0)]
-        seconds: f64,
-        #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
-        actors: Vec<u32>,
-        /// Learner settings to time (TOML, as `usg train --config`); default: the defaults.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file.
-        #[arg(long, default_value = "1")]
-        scenario: String,
-        /// Also time each actor count on the lockstep schedule (`usg train --lockstep`),
-        /// right after the free run.
-        #[arg(long)]
-        lockstep: bool,
-        #[arg(long)]
-        json: bool,
+        what: bench::BenchCmd,
     },
 }
 
@@ -393,30 +233,8 @@ fn main() -> Result<()> {
     }
     init_logging();
     match cli.cmd {
-        Cmd::Train {
-            t,
-            episodes,
-            actors,
-            a,
-            run,
-            commander,
-            c,
-            listen,
-            free,
-            population: 1,
-            ..
-        } => roles::train(t, episodes, actors, a, run, commander, c, listen, free)?,
-        Cmd::Train {
-            t,
-            episodes,
-            free,
-            population,
-            exchange_every,
-            member_jobs,
-            select_by,
-            exam_episodes,
-            ..
-        } => {
+        Cmd::Train { run, pop } if pop.population == 1 => roles::train(run)?,
+        Cmd::Train { run, pop } => {
             // The members' command line is this one's, less what the population sets.
             let raw: Vec<String> = std::env::args()
                 .skip_while(|a| a != "train")
@@ -425,29 +243,21 @@ fn main() -> Result<()> {
             population::train(
                 &raw,
                 population::Population {
-                    members: population,
-                    exchange_every,
-                    jobs: member_jobs,
-                    select_by,
-                    exam_episodes,
+                    members: pop.population,
+                    exchange_every: pop.exchange_every,
+                    jobs: pop.member_jobs,
+                    select_by: pop.select_by,
+                    exam_episodes: pop.exam_episodes,
                 },
-                (t.seed, &t.scenario),
-                &t.out,
-                t.config.as_deref(),
-                episodes,
-                free,
+                (run.t.seed, &run.t.scenario),
+                &run.t.out,
+                run.t.config.as_deref(),
+                run.episodes,
+                run.free,
             )?
         }
         Cmd::Learner { t, episodes, bus } => roles::learner(t, bus, episodes)?,
-        Cmd::Actor {
-            id,
-            scenario,
-            seed,
-            episodes,
-            lockstep,
-            a,
-            bus,
-        } => roles::actor(id.resolve()?, &scenario, seed, episodes, lockstep, a, bus)?,
+        Cmd::Actor(a) => roles::actor(a)?,
         Cmd::Commander { c, bus } => roles::commander(c, bus)?,
         Cmd::Certs(a) => certs::run(&a)?,
         Cmd::Router { bus } => roles::router(bus)?,
@@ -476,8 +286,8 @@ fn main() -> Result<()> {
             commander,
             ask_every,
             c,
-        } => run_eval(&m, episodes, seed, json, commander, ask_every, &c)?,
-        Cmd::Record { m, seed, out } => run_record(&m, seed, &out)?,
+        } => eval::command(&m, episodes, seed, json, commander, ask_every, &c)?,
+        Cmd::Record { m, seed, out } => eval::record(&m, seed, &out)?,
         Cmd::Plot { input, out } => {
             let rec = plot::load_recording(&input)?;
             plot::draw(&rec, &out)?;
@@ -499,7 +309,7 @@ fn main() -> Result<()> {
             let sc = Scenario::resolve(&scenario)?;
             print!("{}", toml::to_string(&sc)?);
         }
-        Cmd::Bench { what } => run_bench(what)?,
+        Cmd::Bench { what } => bench::command(what)?,
     }
     Ok(())
 }
@@ -515,206 +325,4 @@ fn init_logging() {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-}
-
-/// `usg record`: one episode of the matchup, every step written as JSON to `out`.
-fn run_record(m: &Matchup, seed: u64, out: &Path) -> Result<()> {
-    let (sc, uav, ugv) = m.resolve()?;
-    let mut u = uav.uav_policy(seed);
-    let mut g = ugv.ugv_policy(seed);
-    let rec = record_episode(
-        &sc,
-        seed,
-        u.as_mut(),
-        g.as_mut(),
-        &uav.to_string(),
-        &ugv.to_string(),
-    );
-    let text = serde_json::to_string(&rec)?;
-    std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
-    println!(
-        "wrote {} ({} steps, {}; simultaneous locks at {:?} s)",
-        out.display(),
-        rec.steps.len(),
-        if rec.win { "UAVs win" } else { "UGVs escape" },
-        rec.lock_events
-    );
-    Ok(())
-}
-
-/// `usg bench …`: each benchmark against its reference.
-fn run_bench(what: BenchCmd) -> Result<()> {
-    match what {
-        BenchCmd::Sim {
-            seconds,
-            reference_seconds,
-            json,
-        } => bench::sim(seconds, reference_seconds, json),
-        BenchCmd::Learner {
-            seconds,
-            threads,
-            from,
-            json,
-        } => bench::learner(seconds, threads, from.as_deref(), json),
-        BenchCmd::Bus {
-            seconds,
-            steps,
-            json,
-        } => bench::bus(seconds, steps, json),
-        BenchCmd::Train {
-            seconds,
-            actors,
-            config,
-            scenario,
-            lockstep,
-            json,
-        } => bench::train(seconds, &actors, config, &scenario, lockstep, json),
-    }
-}
-
-/// `usg eval`: the held-out evaluation, with the commander in the loop where asked for.
-fn run_eval(
-    m: &Matchup,
-    episodes: u64,
-    seed: u64,
-    json: bool,
-    commander: Option<roles::CommanderMode>,
-    ask_every: Option<f64>,
-    c: &roles::CommanderArgs,
-) -> Result<()> {
-    let (sc, uav, ugv) = m.resolve()?;
-    if episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    let bar = roles::episode_bar(episodes, format!("{} {uav} vs {ugv}", sc.name));
-    let tick = |n| bar.set_position(n);
-    let (outcomes, link) = match commander {
-        None => (evaluate(&sc, &uav, &ugv, episodes, seed, &tick), None),
-        Some(roles::CommanderMode::Oracle) => {
-            let mu = ci_eval::mu_ci_of(std::path::Path::new(&m.uav), sc.uav.count)?;
-            let ask = match ask_every {
-                Some(seconds) => usg_actor::interaction::AskRule::Every { seconds },
-                None => usg_actor::interaction::AskRule::Learned { every_s: 1.0 },
-            };
-            let oracle = c.oracle()?;
-            let (o, l) = ci_eval::evaluate(
-                &sc,
-                &uav,
-                &ugv,
-                episodes,
-                seed,
-                &oracle,
-                ask,
-                mu.as_ref(),
-                &tick,
-            )?;
-            (o, Some(l))
-        }
-    };
-    bar.finish_and_clear();
-    let s = EvalSummary::from_outcomes(&sc, &uav, &ugv, seed, &outcomes);
-    if json {
-        let mut v = serde_json::to_value(&s)?;
-        if let (Some(l), Some(obj)) = (&link, v.as_object_mut()) {
-            obj.insert("interaction".into(), serde_json::to_value(l)?);
-        }
-        println!("{v}");
-    } else {
-        print_summary(&s, &sc);
-        if let Some(l) = &link {
-            let n = &l.counts;
-            println!(
-                "commander: {} requests ({:.1} an episode, asked by {}), {} applied, {} unanswered; {} beliefs corrected, their position error {:.1} m before and {:.1} m after where the group had one ({}), {:.1} m after over all",
-                n.requests,
-                l.requests_per_episode,
-                l.rule,
-                n.applied,
-                n.unanswered,
-                n.told,
-                n.error_before / n.told_known.max(1) as f64,
-                n.error_after_known / n.told_known.max(1) as f64,
-                n.told_known,
-                n.error_after / n.told.max(1) as f64
-            );
-            let pct =
-                |r: &Option<f64>| r.map_or("–".to_string(), |r| format!("{:.0}%", 100.0 * r));
-            let by: Vec<String> = l
-                .ask_rate_by_situation
-                .iter()
-                .map(|(k, r)| format!("{k} {}", pct(r)))
-                .collect();
-            println!(
-                "UAV decisions that asked: {}; by third of the episode {}",
-                by.join(", "),
-                l.ask_rate_by_third
-                    .iter()
-                    .map(pct)
-                    .collect::<Vec<_>>()
-                    .join(" / ")
-            );
-        }
-    }
-    Ok(())
-}
-
-fn print_summary(s: &EvalSummary, sc: &Scenario) {
-    println!(
-        "{}: UAV {} vs UGV {}, {} episodes from seed {} ({} s each)",
-        s.scenario,
-        s.uav_policy,
-        s.ugv_policy,
-        s.episodes,
-        s.seed0,
-        sc.episode_seconds()
-    );
-    println!(
-        "  win rate            {:.1}%  (95% Wilson interval {:.1}% – {:.1}%; {} wins; a win is {} simultaneous lock{})",
-        100.0 * s.win_rate,
-        100.0 * s.win_ci[0],
-        100.0 * s.win_ci[1],
-        s.wins,
-        sc.lock.win_locks,
-        if sc.lock.win_locks == 1 { "" } else { "s" }
-    );
-    for k in 0..3 {
-        let label = ["1st", "2nd", "3rd"][k];
-        match s.lock_times[k] {
-            Some(t) => println!(
-                "  {label} simultaneous lock  mean {:.2} s over the {} episodes that reach it",
-                t, s.lock_counts[k]
-            ),
-            None => println!("  {label} simultaneous lock  never reached"),
-        }
-        if let Some(l) = s.lock_survival.map(|l| l[k]) {
-            println!(
-                "      over every episode  {:.1}% reach it; restricted mean {:.1} s, median {} (censored at the episode's end)",
-                100.0 * l.reached,
-                l.restricted_mean,
-                l.median
-                    .map_or("not reached by half".into(), |m| format!("{m:.1} s"))
-            );
-        }
-    }
-    println!(
-        "  one UGV locked      {:.1}% of steps (the one-lock trap's signature)",
-        100.0 * s.one_lock_fraction
-    );
-    if let Some(x) = s.uav_saturation {
-        println!(
-            "  UAV actions saturated {:.1}% of values (|a| > 0.99)",
-            100.0 * x
-        );
-    }
-    println!("  mean team reward    {:.1}", s.mean_team_reward);
-    let terms: Vec<String> = s
-        .mean_reward_terms
-        .iter()
-        .filter(|(_, v)| v.abs() >= 0.05)
-        .map(|(k, v)| format!("{k} {v:.1}"))
-        .collect();
-    println!("  reward by term      {}", terms.join(", "));
-    println!(
-        "  separation violations per episode (pair-steps)  UAV {:.0}  UGV {:.0}",
-        s.mean_uav_separation_violations, s.mean_ugv_separation_violations
-    );
 }

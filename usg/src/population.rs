@@ -74,6 +74,36 @@ pub struct Population {
     pub exam_episodes: u64,
 }
 
+/// `usg train --population K`: what sets the members and how they are judged.
+#[derive(clap::Args)]
+pub struct PopulationArgs {
+    /// Population-based training: K members of this recipe, member k with seed
+    /// --seed + 1000·k, trained --exchange-every episodes at a time; after each segment
+    /// the worst quarter takes a copy of the best (by validation) with perturbed UAV
+    /// learning rates, and OUT ends with the best member's run (OUT/members/ holds
+    /// theirs, OUT/population.csv the exchanges). Costs K runs' time. Default 1: one run.
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    pub population: u32,
+    /// With --population: episodes between exchanges.
+    #[arg(long, default_value_t = 100, value_name = "EPISODES")]
+    pub exchange_every: u64,
+    /// With --population: members trained side by side within a segment (each a
+    /// `usg train` process of its own; a member's run is the same byte for byte
+    /// however many share the machine). Default 1: one after another.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub member_jobs: u32,
+    /// With --population: which of a segment's validations score a member: their
+    /// mean, the last, or the best (the one its `best.usgc` rests on); or `exam`: at
+    /// the end each member's final checkpoint and `best.usgc` play --exam-episodes
+    /// episodes against the scripted evader (seeds from 1,000,000), the best of them is
+    /// OUT/best.usgc and its member the output.
+    #[arg(long, value_enum, default_value_t = SelectBy::Mean)]
+    pub select_by: SelectBy,
+    /// With --select-by exam: the episodes of each checkpoint's exam.
+    #[arg(long, default_value_t = 1000, value_name = "EPISODES")]
+    pub exam_episodes: u64,
+}
+
 /// Which of a segment's validation lines score a member (`--select-by`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum SelectBy {

@@ -388,17 +388,45 @@ impl ActorArgs {
     }
 }
 
+/// `usg actor`: one rollout actor as its own process.
+#[derive(clap::Args)]
+pub struct ActorCommand {
+    /// This actor's id (distinct per actor of a run), or `auto`: from the name of the
+    /// container it runs in (replica K of a docker compose service is id K − 1).
+    #[arg(long)]
+    pub id: crate::replica::ActorId,
+    /// Built-in scenario `1` or `2` (or the presets `1-paper-time`, `2-paper-time`), or a TOML file (the learner's).
+    #[arg(long, default_value = "1")]
+    pub scenario: String,
+    /// Seed of this actor's episodes (with --id).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Stop after this many episodes (default: until the learner stops).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Lockstep with the learner's `--lockstep N` (the run's N actors): act each round
+    /// with the weights the schedule names.
+    #[arg(long, value_name = "N")]
+    pub lockstep: Option<u32>,
+    #[command(flatten)]
+    pub a: ActorArgs,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
 /// `usg actor`.
-pub fn actor(
-    id: u32,
-    scenario: &str,
-    seed: u64,
-    episodes: Option<u64>,
-    lockstep: Option<u32>,
-    a: ActorArgs,
-    bus: BusArgs,
-) -> Result<()> {
-    let sc = Scenario::resolve(scenario)?;
+pub fn actor(cmd: ActorCommand) -> Result<()> {
+    let ActorCommand {
+        id,
+        scenario,
+        seed,
+        episodes,
+        lockstep,
+        a,
+        bus,
+    } = cmd;
+    let id = id.resolve()?;
+    let sc = Scenario::resolve(&scenario)?;
     let shutdown = Shutdown::new();
     shutdown_on_signal(shutdown.clone());
     a.check()?;
@@ -761,17 +789,54 @@ pub enum CommanderMode {
 /// `usg train`: the learner and K actors in this process, Zenoh peers on loopback, and a
 /// commander where one is asked for.
 #[allow(clippy::too_many_arguments)]
-pub fn train(
-    t: TrainArgs,
-    episodes: u64,
-    actors: u32,
-    mut a: ActorArgs,
-    run: String,
-    commander: Option<CommanderMode>,
-    c: CommanderArgs,
-    listen: Option<String>,
-    free: bool,
-) -> Result<()> {
+/// `usg train` without a population: the learner and K actors in one process.
+#[derive(clap::Args)]
+pub struct TrainCommand {
+    #[command(flatten)]
+    pub t: TrainArgs,
+    /// Episodes to train (counted over all actors).
+    #[arg(long)]
+    pub episodes: u64,
+    /// Rollout actors.
+    #[arg(long, default_value_t = 2)]
+    pub actors: u32,
+    #[command(flatten)]
+    pub a: ActorArgs,
+    /// Run name (key namespace).
+    #[arg(long, default_value = "train")]
+    pub run: String,
+    /// A commander in this process: `oracle` (answers from the copies' ground truth,
+    /// with the `usg commander` flags below; its log goes to OUT/interactions.jsonl
+    /// unless --log says otherwise). Default: none, or `oracle` for `pdrm-maddpg-ci`
+    /// (whose actors then ask as μ_CI says).
+    #[arg(long)]
+    pub commander: Option<CommanderMode>,
+    #[command(flatten)]
+    pub c: CommanderArgs,
+    /// The learner's endpoint, for `usg monitor` to connect to (default: a free
+    /// loopback port, logged at the start).
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Not in lockstep: batches taken as they come and the newest weights acted with,
+    /// so the outcome follows the machine's pace (and `--episodes` counts the episode
+    /// reports). By default `usg train` runs in lockstep with its actors: the same seed
+    /// gives the same run, byte for byte, however loaded the machine.
+    #[arg(long, conflicts_with = "lockstep")]
+    pub free: bool,
+}
+
+pub fn train(cmd: TrainCommand) -> Result<()> {
+    let TrainCommand {
+        t,
+        episodes,
+        actors,
+        mut a,
+        run,
+        commander,
+        c,
+        listen,
+        free,
+    } = cmd;
     if episodes == 0 || actors == 0 {
         bail!("--episodes and --actors must be at least 1");
     }

@@ -132,18 +132,13 @@ fn parse_recipe(train: &[String]) -> Result<Parsed> {
         )
     })?;
     match cli.cmd {
-        crate::Cmd::Train {
-            t,
-            episodes,
-            actors,
-            ..
-        } => {
-            Scenario::resolve(&t.scenario)?;
+        crate::Cmd::Train { run, .. } => {
+            Scenario::resolve(&run.t.scenario)?;
             Ok(Parsed {
-                scenario: t.scenario,
-                episodes,
-                actors,
-                config: t.config,
+                scenario: run.t.scenario,
+                episodes: run.episodes,
+                actors: run.actors,
+                config: run.t.config,
             })
         }
         _ => unreachable!("parsed as `usg train`"),
