@@ -38,7 +38,7 @@ use std::time::Duration;
 use usg_bus_schema::{self as schema, Metrics, Role, SCHEMA_VERSION};
 use usg_sim::{Scenario, World};
 
-pub use service::run;
+pub use service::{CREDIT_RESYNC, LEARNER_LOST, run};
 
 /// Exploration noise: `σ_e = max(min_std, std · decay^e)` where e is the number of
 /// episodes the learner has counted, over all actors, when an episode starts.

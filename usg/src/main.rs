@@ -38,7 +38,7 @@ enum Cmd {
         #[command(flatten)]
         run: roles::TrainCommand,
         #[command(flatten)]
-        pop: population::PopulationArgs,
+        pop: population::Population,
     },
     /// The learner as its own process: trains on what actors publish until stopped (Ctrl-C)
     /// or until --episodes; resumes from OUT/checkpoint.usgc if there is one.
@@ -233,7 +233,7 @@ fn main() -> Result<()> {
     }
     init_logging();
     match cli.cmd {
-        Cmd::Train { run, pop } if pop.population == 1 => roles::train(run)?,
+        Cmd::Train { run, pop } if pop.members == 1 => roles::train(run)?,
         Cmd::Train { run, pop } => {
             // The members' command line is this one's, less what the population sets.
             let raw: Vec<String> = std::env::args()
@@ -242,13 +242,7 @@ fn main() -> Result<()> {
                 .collect();
             population::train(
                 &raw,
-                population::Population {
-                    members: pop.population,
-                    exchange_every: pop.exchange_every,
-                    jobs: pop.member_jobs,
-                    select_by: pop.select_by,
-                    exam_episodes: pop.exam_episodes,
-                },
+                pop,
                 (run.t.seed, &run.t.scenario),
                 &run.t.out,
                 run.t.config.as_deref(),

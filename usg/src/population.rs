@@ -59,39 +59,24 @@ const COPIED: [&str; 5] = [
     "episodes.csv",
 ];
 
-/// What `--population` and `--exchange-every` ask for.
-#[derive(Clone, Copy, Debug)]
-pub struct Population {
-    /// Members (at least 2).
-    pub members: u32,
-    /// Episodes per segment between exchanges.
-    pub exchange_every: u64,
-    /// Members trained at once within a segment (at least 1).
-    pub jobs: u32,
-    /// Which of a segment's validations score a member.
-    pub select_by: SelectBy,
-    /// With [`SelectBy::Exam`]: the episodes of each candidate's exam.
-    pub exam_episodes: u64,
-}
-
 /// `usg train --population K`: what sets the members and how they are judged.
-#[derive(clap::Args)]
-pub struct PopulationArgs {
+#[derive(Clone, Copy, Debug, clap::Args)]
+pub struct Population {
     /// Population-based training: K members of this recipe, member k with seed
     /// --seed + 1000·k, trained --exchange-every episodes at a time; after each segment
     /// the worst quarter takes a copy of the best (by validation) with perturbed UAV
     /// learning rates, and OUT ends with the best member's run (OUT/members/ holds
     /// theirs, OUT/population.csv the exchanges). Costs K runs' time. Default 1: one run.
-    #[arg(long, default_value_t = 1, value_name = "K")]
-    pub population: u32,
+    #[arg(long = "population", default_value_t = 1, value_name = "K")]
+    pub members: u32,
     /// With --population: episodes between exchanges.
     #[arg(long, default_value_t = 100, value_name = "EPISODES")]
     pub exchange_every: u64,
     /// With --population: members trained side by side within a segment (each a
     /// `usg train` process of its own; a member's run is the same byte for byte
     /// however many share the machine). Default 1: one after another.
-    #[arg(long, default_value_t = 1, value_name = "N")]
-    pub member_jobs: u32,
+    #[arg(long = "member-jobs", default_value_t = 1, value_name = "N")]
+    pub jobs: u32,
     /// With --population: which of a segment's validations score a member: their
     /// mean, the last, or the best (the one its `best.usgc` rests on); or `exam`: at
     /// the end each member's final checkpoint and `best.usgc` play --exam-episodes
